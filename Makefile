@@ -1,0 +1,39 @@
+# DDS discovery stays on this machine (the workplace forbids multicast out of eth0) and test runs get
+# their own domain; every rclpy process started from here inherits these.
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+export ROS_DOMAIN_ID ?= 57
+export RMW_IMPLEMENTATION ?= rmw_fastrtps_cpp
+
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.stereowide-installed
+
+.PHONY: venv install test demo bench clean
+
+venv: $(STAMP)
+
+$(STAMP): setup.py setup.cfg package.xml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	# the CPU build of torch first; the package's range then installs nothing more
+	$(PY) -m pip install -q 'torch==2.13.0'
+	$(PY) -m pip install -q '.[ros,test]'
+	touch $@
+
+# the package itself is reinstalled on every run (2 s) so that the installed executables
+# (<prefix>/lib/stereowide_ros/node) always run the code under test
+install: $(STAMP)
+	$(PY) -m pip install -q --no-deps --force-reinstall . && rm -rf build *.egg-info
+
+test: install
+	AMENT_PREFIX_PATH=$(abspath $(VENV)) $(PY) -m pytest -q test
+
+demo: install
+	AMENT_PREFIX_PATH=$(abspath $(VENV)) $(PY) -m stereowide_ros.demo
+
+bench: install
+	AMENT_PREFIX_PATH=$(abspath $(VENV)) $(PY) benchmarks/bench_inference.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info

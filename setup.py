@@ -1,0 +1,52 @@
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "stereowide_ros"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    description="Widened siamese stereo matching (Brandao et al.) as a ROS 2 node",
+    license="Apache-2.0",
+    python_requires=">=3.10",
+    packages=find_packages(exclude=["test", "test.*", "benchmarks"]),
+    package_data={PACKAGE: ["weights/*.pt", "config/*"]},
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", glob("config/*")),
+        (f"lib/{PACKAGE}", ["scripts/node"]),
+    ],
+    install_requires=[
+        "numpy",
+        # 2.13 is the tested line; an unpinned torch would pull a multi-GB CUDA build
+        "torch>=2.13,<2.15",
+        "opencv-python-headless",
+        "tqdm",
+        "matplotlib",
+    ],
+    extras_require={
+        "ros": [
+            "ros-jazzy-rclpy",
+            "ros-jazzy-sensor-msgs",
+            "ros-jazzy-stereo-msgs",
+            "ros-jazzy-rmw-fastrtps-cpp",
+        ],
+        "test": [
+            "pytest",
+            "hypothesis",
+            "psutil",
+            "rosbags",
+            "colcon-common-extensions",
+        ],
+    },
+    entry_points={
+        "console_scripts": [
+            "stereowide-node = stereowide_ros.node:main",
+            "stereowide-train = stereowide_ros.train:main",
+            "stereowide-eval = stereowide_ros.evaluate:main",
+            "stereowide-bag = stereowide_ros.bag:main",
+        ],
+    },
+)

@@ -1,0 +1,128 @@
+"""The three-line public API::
+
+    from stereowide_ros import StereoMatcher
+    matcher = StereoMatcher.from_checkpoint()            # shipped S7 + learned weights
+    result = matcher.compute(left, right, max_disparity=128)   # result.disparity, result.confidence
+"""
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .model.checkpoint import load_checkpoint
+from .model.network import SUBPIXEL_STEP, InferenceConfig, ReadoutConfig, StereoNetwork, readout
+from .model.siamese import normalize_image
+
+log = logging.getLogger(__name__)
+
+
+def resolve_device(name: str) -> torch.device:
+    """'cpu', 'cuda', 'cuda:N' or 'auto'.  CUDA asked for but absent falls back to the CPU with a
+    warning: a robot should keep running (documented in the README)."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            log.warning("device %r requested but CUDA is not available; falling back to the CPU", name)
+            return torch.device("cpu")
+        return torch.device(name)
+    if name == "cpu":
+        return torch.device("cpu")
+    raise ValueError(f"unknown device {name!r}; expected 'cpu', 'cuda', 'cuda:N' or 'auto'")
+
+
+def to_gray(img: np.ndarray) -> np.ndarray:
+    """HxW or HxWx{1,3,4} (uint8, uint16 or float) -> HxW float32 in [0, 1] (RGB order for 3/4
+    channels; the network is trained on luma, so BGR vs RGB changes the result only slightly)."""
+    a = np.asarray(img)
+    if a.ndim == 3 and a.shape[2] in (1, 3, 4):
+        pass
+    elif a.ndim != 2:
+        raise ValueError(f"image must be HxW or HxWx{{1,3,4}}, got shape {a.shape}")
+    if a.size == 0:
+        raise ValueError(f"image is empty: shape {a.shape}")
+    if a.dtype == np.uint8:
+        f = a.astype(np.float32) / 255.0
+    elif a.dtype == np.uint16:
+        f = a.astype(np.float32) / 65535.0
+    elif np.issubdtype(a.dtype, np.floating):
+        f = a.astype(np.float32)
+        if not np.isfinite(f).all():
+            raise ValueError("image contains NaN or inf")
+    else:
+        raise ValueError(f"unsupported image dtype {a.dtype}")
+    if f.ndim == 3:
+        if f.shape[2] == 1:
+            f = f[..., 0]
+        else:
+            f = 0.299 * f[..., 0] + 0.587 * f[..., 1] + 0.114 * f[..., 2]
+    return np.ascontiguousarray(f, dtype=np.float32)
+
+
+@dataclass
+class DisparityResult:
+    disparity: np.ndarray    # HxW float32, pixels; INVALID (-1) where invalid
+    valid: np.ndarray        # HxW bool
+    confidence: np.ndarray   # HxW float32 softmax peak probability
+    max_disparity: int
+    delta_d: float
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+class StereoMatcher:
+    def __init__(self, model: StereoNetwork, device: str | torch.device = "cpu",
+                 inference: InferenceConfig | None = None, meta: dict | None = None) -> None:
+        self.device = device if isinstance(device, torch.device) else resolve_device(device)
+        self.model = model.to(self.device).eval()
+        self.inference = inference or InferenceConfig()
+        self.meta = meta or {}
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike | None = None, device: str = "cpu",
+                        inference: InferenceConfig | None = None) -> "StereoMatcher":
+        model, ckpt = load_checkpoint(path)
+        return cls(model, device, inference, meta={k: v for k, v in ckpt.items() if k != "state_dict"})
+
+    @torch.inference_mode()
+    def cost_volume(self, left: np.ndarray, right: np.ndarray, max_disparity: int,
+                    timings: dict[str, float] | None = None) -> torch.Tensor:
+        gl, gr = to_gray(left), to_gray(right)
+        if gl.shape != gr.shape:
+            raise ValueError(f"left and right images differ in size: {gl.shape} vs {gr.shape}")
+        if int(max_disparity) != max_disparity or max_disparity < 1:
+            raise ValueError(f"max_disparity must be an integer >= 1, got {max_disparity}")
+        t0 = time.perf_counter()
+        x = torch.from_numpy(np.stack([gl, gr]))[:, None].to(self.device)
+        x = normalize_image(x)
+        f = self.model.features(x)
+        t1 = time.perf_counter()
+        cost = self.model.cost_volume(f[0:1], f[1:2], int(max_disparity), inference=self.inference)
+        if timings is not None:
+            _sync(self.device)
+            timings["features_s"] = t1 - t0
+            timings["correlation_s"] = time.perf_counter() - t1
+        return cost
+
+    def compute(self, left: np.ndarray, right: np.ndarray, max_disparity: int,
+                readout_config: ReadoutConfig | None = None) -> DisparityResult:
+        rc = readout_config or ReadoutConfig()
+        timings: dict[str, float] = {}
+        with torch.inference_mode():
+            cost = self.cost_volume(left, right, max_disparity, timings)
+            t0 = time.perf_counter()
+            r = readout(cost, rc)
+            disp = r.disparity[0].cpu().numpy()
+            valid = r.valid[0].cpu().numpy()
+            conf = r.confidence[0].cpu().numpy()
+            timings["readout_s"] = time.perf_counter() - t0
+        return DisparityResult(disp, valid, conf, int(max_disparity), SUBPIXEL_STEP if rc.subpixel else 1.0, timings)
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)

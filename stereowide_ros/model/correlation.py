@@ -1,0 +1,228 @@
+"""Correlation of left/right siamese features into a cost volume (higher score = better match).
+
+Conventions shared by every implementation here:
+  * features are (B, theta, H, W); the left pixel x at disparity d looks at the right column
+    ``x + offset - d`` (``offset`` = 0 for whole images; training crops whose right view starts D
+    columns earlier use offset = D); right features outside the right view are zero;
+  * cost volumes are (B, D + 1, H, W), d = 0..D.
+
+The learned correlation (paper section "Correlation layer") is a (1,3) hidden conv with 2*theta
+channels + ReLU and a (1,3) output conv, both over the d axis with zero padding, applied to
+Psi(p, d) = [psi_l(p); psi_r(p - d)].  Two implementations:
+  * ``learned_reference``: materialises Psi and applies the convs.  Slow, obviously correct.
+  * ``learned_fast``: the exact factorised form of DESIGN.md section 3 (no Psi, row chunks under a
+    memory budget, differentiable, optionally torch.compile'd).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+log = logging.getLogger(__name__)
+
+
+def _check_pair(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int) -> None:
+    if fl.dim() != 4 or fr.dim() != 4:
+        raise ValueError(f"features must be (B, C, H, W); got {tuple(fl.shape)} and {tuple(fr.shape)}")
+    if fl.shape[:3] != fr.shape[:3]:
+        raise ValueError(f"left/right features differ in batch, channels or height: {tuple(fl.shape)} vs {tuple(fr.shape)}")
+    if int(max_disp) < 1:
+        raise ValueError(f"max disparity must be >= 1, got {max_disp}")
+    if offset < 0:
+        raise ValueError(f"offset must be >= 0, got {offset}")
+
+
+def _shifted_right(fr: torch.Tensor, width: int, max_disp: int, offset: int) -> torch.Tensor:
+    """(B, C, H, W, D+1): entry [..., x, d] = fr[..., x + offset - d] (zero outside the right view)."""
+    cols = torch.arange(width, device=fr.device)[:, None] + offset - torch.arange(max_disp + 1, device=fr.device)[None, :]
+    valid = (cols >= 0) & (cols < fr.shape[-1])
+    g = fr[..., cols.clamp(0, fr.shape[-1] - 1)]
+    return g * valid.to(fr.dtype)
+
+
+# ----------------------------------------------------------------------------------------------
+# inner product
+# ----------------------------------------------------------------------------------------------
+def inner_product_reference(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int = 0) -> torch.Tensor:
+    _check_pair(fl, fr, max_disp, offset)
+    shifted = _shifted_right(fr, fl.shape[-1], max_disp, offset)
+    return (fl[..., None] * shifted).sum(1).permute(0, 3, 1, 2)
+
+
+def inner_product(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int = 0) -> torch.Tensor:
+    """One shifted multiply-sum per disparity: memory stays O(B H W (D+1))."""
+    _check_pair(fl, fr, max_disp, offset)
+    b, _, h, w = fl.shape
+    wr = fr.shape[-1]
+    out = fl.new_zeros((b, max_disp + 1, h, w))
+    for d in range(max_disp + 1):
+        # left columns x with 0 <= x + offset - d < wr
+        x0 = max(0, d - offset)
+        x1 = min(w, wr + d - offset)
+        if x1 <= x0:
+            continue
+        out[:, d, :, x0:x1] = (fl[..., x0:x1] * fr[..., x0 + offset - d:x1 + offset - d]).sum(1)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# learned correlation
+# ----------------------------------------------------------------------------------------------
+class LearnedCorrelation(nn.Module):
+    """Parameters of the learned correlation: hidden (1,3) conv 2θ -> 2θ, output (1,3) conv 2θ -> 1."""
+
+    def __init__(self, theta: int, hidden: int | None = None) -> None:
+        super().__init__()
+        hidden = hidden or 2 * theta
+        self.theta = theta
+        self.hidden = nn.Conv2d(2 * theta, hidden, (1, 3), padding=(0, 1))
+        self.out = nn.Conv2d(hidden, 1, (1, 3), padding=(0, 1))
+
+
+def learned_reference(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation, offset: int = 0) -> torch.Tensor:
+    """Materialise Psi (B, 2θ, H*W, D+1) and convolve it.  Memory O(H W D θ): tests only."""
+    _check_pair(fl, fr, max_disp, offset)
+    b, c, h, w = fl.shape
+    shifted = _shifted_right(fr, w, max_disp, offset)                       # (B, C, H, W, D+1)
+    psi = torch.cat([fl[..., None].expand_as(shifted), shifted], dim=1)     # (B, 2C, H, W, D+1)
+    psi = psi.reshape(b, 2 * c, h * w, max_disp + 1)
+    s = corr.out(F.relu(corr.hidden(psi)))                                  # (B, 1, HW, D+1)
+    return s.reshape(b, h, w, max_disp + 1).permute(0, 3, 1, 2)
+
+
+@dataclass(frozen=True)
+class FastParts:
+    """Per-pixel projections of the factorised form, channels last.
+
+    a_mid/a_0/a_D: the psi_l term for 0<d<D, d=0, d=D, shape (B, H, W, Hd).
+    c: the psi_r term c(u) = sum_k B_k psi_r(u - k) on a padded axis, (B, H, W + D, Hd); the window
+       c[..., x : x + D + 1, :] holds d = D .. 0 for left pixel x ("i-order", i = D - d).
+    c_0/c_D: the psi_r terms at d = 0 and d = D, where one tap is invalid, (B, H, W, Hd).
+    """
+    a_mid: torch.Tensor
+    a_0: torch.Tensor
+    a_D: torch.Tensor
+    c: torch.Tensor
+    c_0: torch.Tensor
+    c_D: torch.Tensor
+
+
+def fast_parts(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation, offset: int = 0) -> FastParts:
+    _check_pair(fl, fr, max_disp, offset)
+    c_in = fl.shape[1]
+    w = fl.shape[-1]
+    wr = fr.shape[-1]
+    wt = corr.hidden.weight[:, :, 0, :]                 # (Hd, 2C, 3), tap t <-> k = t - 1
+    wa, wb = wt[:, :c_in, :], wt[:, c_in:, :]
+    flp = fl.permute(0, 2, 3, 1)                        # (B, H, W, C)
+    frp = fr.permute(0, 2, 3, 1)
+    a = flp @ wa.permute(1, 0, 2).reshape(c_in, -1)     # (B, H, W, Hd*3)
+    a = a.unflatten(-1, (wa.shape[0], 3))
+    a_mid = a.sum(-1)
+    e = (frp @ wb.permute(1, 2, 0).reshape(c_in, -1)).unflatten(-1, (3, wb.shape[0]))  # (B, H, Wr, 3, Hd)
+    # e on the axis v = offset - D - 1 .. W + offset (zeros outside the right view)
+    pad_l = max_disp + 1 - offset
+    pad_r = w + offset - wr + 1
+    ep = F.pad(e, (0, 0, 0, 0, pad_l, pad_r))          # negative pads crop
+    n = w + max_disp
+    c = ep[:, :, 2:n + 2, 0] + ep[:, :, 1:n + 1, 1] + ep[:, :, 0:n, 2]
+    c_0 = ep[:, :, max_disp + 1:max_disp + 1 + w, 1] + ep[:, :, max_disp:max_disp + w, 2]
+    c_D = ep[:, :, 2:w + 2, 0] + ep[:, :, 1:w + 1, 1]
+    return FastParts(a_mid, a_mid - a[..., 0], a_mid - a[..., 2], c, c_0, c_D)
+
+
+def _scores_core(a_mid, a_0, a_D, cw, c_0, c_D, b1, v, b2, fused: bool):
+    """Scores (..., D+1) in d-order from the i-ordered window cw (..., D+1, Hd)."""
+    hm = torch.relu(a_mid.unsqueeze(-2) + cw + b1)       # (..., D+1, Hd)
+    if fused:
+        # written as reductions so inductor fuses add+relu+dot into one loop (hm never stored)
+        g = torch.stack([(hm * v[t]).sum(-1) for t in range(3)], -1)
+    else:
+        g = hm @ v.t()                                   # (..., D+1, 3)
+    g0 = torch.relu(a_0 + c_0 + b1) @ v.t()              # d = 0 (i = D)
+    gd = torch.relu(a_D + c_D + b1) @ v.t()              # d = D (i = 0)
+    g = torch.cat([gd.unsqueeze(-2), g[..., 1:-1, :], g0.unsqueeze(-2)], dim=-2)
+    zero = torch.zeros_like(g[..., :1, 0])
+    # s(d) = b2 + g_-1(d - 1) + g_0(d) + g_+1(d + 1); in i-order d - 1 is i + 1
+    s = g[..., 1] + torch.cat([g[..., 1:, 0], zero], -1) + torch.cat([zero, g[..., :-1, 2]], -1) + b2
+    return s.flip(-1)
+
+
+_compiled_core: Callable | None = None
+_compile_failed = False
+
+
+def _get_core(use_compile: bool) -> tuple[Callable, bool]:
+    """torch.compile'd core when a compiler works, else the eager one (logged once)."""
+    global _compiled_core, _compile_failed
+    if not use_compile or _compile_failed:
+        return _scores_core, False
+    if _compiled_core is None:
+        _compiled_core = torch.compile(_scores_core, dynamic=True)
+    return _compiled_core, True
+
+
+def _weights(corr: LearnedCorrelation):
+    return corr.hidden.bias, corr.out.weight[0, :, 0, :].t().contiguous(), corr.out.bias[0]
+
+
+def learned_fast(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation, offset: int = 0,
+                 memory_budget_mb: float = 512.0, use_compile: bool = False) -> torch.Tensor:
+    """Exact learned correlation for every pixel, in row chunks: (B, D+1, H, W).
+
+    Both layers act per pixel along d, so projections and scores are computed chunk by chunk; peak
+    memory is the chunk's hidden tensor (eager) plus the output volume."""
+    global _compile_failed
+    _check_pair(fl, fr, max_disp, offset)
+    b, _, h, w = fl.shape
+    b1, v, b2 = _weights(corr)
+    hd = corr.hidden.out_channels
+    # eager: hidden + relu mask + product per row; the fused kernel stores none of them, only the
+    # per-row projections (~12 Hd floats per column)
+    per_row = b * w * hd * fl.element_size() * (12 + (0 if use_compile else 3 * (max_disp + 1)))
+    rows = max(1, min(h, int(memory_budget_mb * 2**20 // per_row)))
+    out = fl.new_empty((b, h, w, max_disp + 1))
+    core, fused = _get_core(use_compile)
+    for y0 in range(0, h, rows):
+        sl = slice(y0, y0 + rows)
+        p = fast_parts(fl[:, :, sl], fr[:, :, sl], max_disp, corr, offset)
+        cw = p.c.unfold(2, max_disp + 1, 1).transpose(-1, -2)   # (B, h, W, D+1, Hd) view, i-order
+        args = (p.a_mid, p.a_0, p.a_D, cw, p.c_0, p.c_D, b1, v, b2)
+        if fused:
+            try:
+                out[:, sl] = core(*args, fused=True)
+                continue
+            except Exception as exc:  # noqa: BLE001 - any compiler failure falls back to eager, exactly
+                _compile_failed = True
+                log.warning("torch.compile unavailable (%s: %s); using the eager learned correlation", type(exc).__name__, exc)
+                core, fused = _scores_core, False
+        out[:, sl] = core(*args, fused=False)
+    return out.permute(0, 3, 1, 2)
+
+
+def learned_sparse(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation,
+                   bi: torch.Tensor, yi: torch.Tensor, xi: torch.Tensor, offset: int = 0) -> torch.Tensor:
+    """The same factorised form evaluated only at pixels (bi, yi, xi): (P, D+1).  Used in training,
+    where the loss needs a few hundred pixels per crop, not the whole volume."""
+    parts = fast_parts(fl, fr, max_disp, corr, offset)
+    b1, v, b2 = _weights(corr)
+    win = xi[:, None] + torch.arange(max_disp + 1, device=xi.device)[None, :]
+    cw = parts.c[bi[:, None], yi[:, None], win]                                  # (P, D+1, Hd)
+    return _scores_core(parts.a_mid[bi, yi, xi], parts.a_0[bi, yi, xi], parts.a_D[bi, yi, xi], cw,
+                        parts.c_0[bi, yi, xi], parts.c_D[bi, yi, xi], b1, v, b2, fused=False)
+
+
+def inner_product_sparse(fl: torch.Tensor, fr: torch.Tensor, max_disp: int,
+                         bi: torch.Tensor, yi: torch.Tensor, xi: torch.Tensor, offset: int = 0) -> torch.Tensor:
+    _check_pair(fl, fr, max_disp, offset)
+    cols = xi[:, None] + offset - torch.arange(max_disp + 1, device=xi.device)[None, :]
+    valid = (cols >= 0) & (cols < fr.shape[-1])
+    frp = fr.permute(0, 2, 3, 1)
+    win = frp[bi[:, None], yi[:, None], cols.clamp(0, fr.shape[-1] - 1)] * valid[..., None].to(fr.dtype)
+    left = fl.permute(0, 2, 3, 1)[bi, yi, xi]
+    return (win * left[:, None, :]).sum(-1)

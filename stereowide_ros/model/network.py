@@ -1,0 +1,144 @@
+"""Siamese features + correlation + disparity readout."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from .correlation import (LearnedCorrelation, inner_product, inner_product_sparse, learned_fast,
+                          learned_reference, learned_sparse)
+from .siamese import SiameseConfig, SiameseNet
+
+CORRELATIONS = ("inner", "learned")
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    siamese: SiameseConfig = field(default_factory=SiameseConfig)
+    correlation: str = "learned"
+
+    def __post_init__(self) -> None:
+        if self.correlation not in CORRELATIONS:
+            raise ValueError(f"unknown correlation {self.correlation!r}; expected one of {CORRELATIONS}")
+
+    @property
+    def name(self) -> str:
+        return f"{self.siamese.variant}-{self.correlation}"
+
+
+@dataclass(frozen=True)
+class InferenceConfig:
+    """How the cost volume is computed at inference (never changes results beyond float rounding)."""
+    memory_budget_mb: float = 512.0   # row-chunk budget of the learned correlation's hidden layer
+    use_compile: bool = True          # torch.compile the fused kernel (eager fallback if no compiler)
+
+    def __post_init__(self) -> None:
+        if self.memory_budget_mb <= 0:
+            raise ValueError(f"memory_budget_mb must be > 0, got {self.memory_budget_mb}")
+
+
+@dataclass(frozen=True)
+class ReadoutConfig:
+    subpixel: bool = False
+    lr_check: bool = False
+    lr_tolerance: float = 1.0          # px; |d_L(x) - d_R(x - d_L(x))| above this -> invalid
+    confidence_threshold: float = 0.0  # softmax peak probability below this -> invalid
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.confidence_threshold <= 1.0:
+            raise ValueError(f"confidence_threshold must be in [0, 1], got {self.confidence_threshold}")
+        if self.lr_tolerance < 0:
+            raise ValueError(f"lr_tolerance must be >= 0, got {self.lr_tolerance}")
+
+
+SUBPIXEL_STEP = 1.0 / 16.0  # sub-pixel disparities are quantised to this (DisparityImage.delta_d)
+
+
+class StereoNetwork(nn.Module):
+    def __init__(self, config: NetworkConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.features = SiameseNet(config.siamese)
+        self.corr = LearnedCorrelation(config.siamese.theta) if config.correlation == "learned" else None
+
+    def cost_volume(self, fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int = 0,
+                    inference: InferenceConfig | None = None, reference: bool = False) -> torch.Tensor:
+        """(B, D+1, H, W) scores; ``reference`` selects the slow materialised-Psi path."""
+        inference = inference or InferenceConfig()
+        if self.corr is None:
+            return inner_product(fl, fr, max_disp, offset)
+        if reference:
+            return learned_reference(fl, fr, max_disp, self.corr, offset)
+        return learned_fast(fl, fr, max_disp, self.corr, offset, inference.memory_budget_mb, inference.use_compile)
+
+    def sparse_scores(self, fl, fr, max_disp, bi, yi, xi, offset=0) -> torch.Tensor:
+        if self.corr is None:
+            return inner_product_sparse(fl, fr, max_disp, bi, yi, xi, offset)
+        return learned_sparse(fl, fr, max_disp, self.corr, bi, yi, xi, offset)
+
+
+def mask_left_border(cost: torch.Tensor) -> torch.Tensor:
+    """-inf where d > x: those disparities look past the right image's left border."""
+    d = torch.arange(cost.shape[1], device=cost.device)[:, None, None]
+    x = torch.arange(cost.shape[-1], device=cost.device)[None, None, :]
+    return cost.masked_fill((d > x).unsqueeze(0), float("-inf"))
+
+
+@dataclass
+class Readout:
+    disparity: torch.Tensor   # (B, H, W) float32, INVALID where invalid
+    valid: torch.Tensor       # (B, H, W) bool
+    confidence: torch.Tensor  # (B, H, W) softmax peak probability
+
+
+INVALID = -1.0
+
+
+def readout(cost: torch.Tensor, config: ReadoutConfig | None = None) -> Readout:
+    """Masked argmax (+ optional sub-pixel, confidence threshold, left-right check)."""
+    config = config or ReadoutConfig()
+    masked = mask_left_border(cost.float())
+    best, idx = masked.max(1)
+    disp = idx.float()
+    conf = torch.exp(best - torch.logsumexp(masked, 1))
+    if config.subpixel:
+        disp = disp + _parabola_offset(masked, idx)
+    valid = torch.isfinite(best)
+    if config.confidence_threshold > 0:
+        valid &= conf >= config.confidence_threshold
+    if config.lr_check:
+        valid &= lr_consistent(masked, idx, config.lr_tolerance)
+    disp = torch.where(valid, disp, torch.full_like(disp, INVALID))
+    return Readout(disp, valid, conf)
+
+
+def _parabola_offset(masked: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    n = masked.shape[1]
+    lo = masked.gather(1, (idx - 1).clamp(min=0).unsqueeze(1)).squeeze(1)
+    mid = masked.gather(1, idx.unsqueeze(1)).squeeze(1)
+    hi = masked.gather(1, (idx + 1).clamp(max=n - 1).unsqueeze(1)).squeeze(1)
+    ok = (idx > 0) & (idx < n - 1) & torch.isfinite(lo) & torch.isfinite(hi)
+    denom = lo - 2 * mid + hi
+    ok &= denom < 0
+    off = torch.where(ok, 0.5 * (lo - hi) / torch.where(ok, denom, torch.ones_like(denom)), torch.zeros_like(mid))
+    off = off.clamp(-0.5, 0.5)
+    return torch.round(off / SUBPIXEL_STEP) * SUBPIXEL_STEP
+
+
+def right_disparity(masked: torch.Tensor) -> torch.Tensor:
+    """Argmax of the right view's costs C_R(x, d) = C_L(x + d, d) (-inf where x + d >= W)."""
+    b, n, h, w = masked.shape
+    x = torch.arange(w, device=masked.device)[None, :] + torch.arange(n, device=masked.device)[:, None]  # (D+1, W)
+    ok = x < w
+    cr = masked.gather(3, x.clamp(max=w - 1).expand(b, h, n, w).permute(0, 2, 1, 3))
+    cr = cr.masked_fill(~ok[None, :, None, :], float("-inf"))
+    return cr.argmax(1)
+
+
+def lr_consistent(masked: torch.Tensor, idx: torch.Tensor, tol: float) -> torch.Tensor:
+    dr = right_disparity(masked)                                          # (B, H, W)
+    w = masked.shape[-1]
+    xr = (torch.arange(w, device=idx.device)[None, None, :] - idx).clamp(min=0)
+    back = dr.gather(2, xr)
+    return (idx - back).abs().float() <= tol
