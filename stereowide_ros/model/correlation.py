@@ -112,28 +112,35 @@ class FastParts:
     c_D: torch.Tensor
 
 
+def _shift(e: torch.Tensor, s: int, n: int) -> torch.Tensor:
+    """T[..., j, :] = e[..., j + s, :] for j in [0, n) along dim -2, zero outside e.
+
+    Written as one constant pad (negative pads crop): its backward is a narrow, whereas slicing a
+    padded tensor would allocate and zero-fill the whole padded gradient for every slice."""
+    if s >= e.shape[-2] or s + n <= 0:   # no overlap: all zeros (a pad cannot crop past the end)
+        return e.new_zeros(e.shape[:-2] + (n, e.shape[-1]))
+    return F.pad(e, (0, 0, -s, n - (e.shape[-2] - s)))
+
+
 def fast_parts(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation, offset: int = 0) -> FastParts:
     _check_pair(fl, fr, max_disp, offset)
     c_in = fl.shape[1]
     w = fl.shape[-1]
-    wr = fr.shape[-1]
+    D = max_disp
     wt = corr.hidden.weight[:, :, 0, :]                 # (Hd, 2C, 3), tap t <-> k = t - 1
     wa, wb = wt[:, :c_in, :], wt[:, c_in:, :]
     flp = fl.permute(0, 2, 3, 1)                        # (B, H, W, C)
     frp = fr.permute(0, 2, 3, 1)
-    a = flp @ wa.permute(1, 0, 2).reshape(c_in, -1)     # (B, H, W, Hd*3)
-    a = a.unflatten(-1, (wa.shape[0], 3))
-    a_mid = a.sum(-1)
-    e = (frp @ wb.permute(1, 2, 0).reshape(c_in, -1)).unflatten(-1, (3, wb.shape[0]))  # (B, H, Wr, 3, Hd)
-    # e on the axis v = offset - D - 1 .. W + offset (zeros outside the right view)
-    pad_l = max_disp + 1 - offset
-    pad_r = w + offset - wr + 1
-    ep = F.pad(e, (0, 0, 0, 0, pad_l, pad_r))          # negative pads crop
-    n = w + max_disp
-    c = ep[:, :, 2:n + 2, 0] + ep[:, :, 1:n + 1, 1] + ep[:, :, 0:n, 2]
-    c_0 = ep[:, :, max_disp + 1:max_disp + 1 + w, 1] + ep[:, :, max_disp:max_disp + w, 2]
-    c_D = ep[:, :, 2:w + 2, 0] + ep[:, :, 1:w + 1, 1]
-    return FastParts(a_mid, a_mid - a[..., 0], a_mid - a[..., 2], c, c_0, c_D)
+    a_mid = flp @ wa.sum(-1).t()                        # all three taps valid
+    a_0 = flp @ (wa[..., 1] + wa[..., 2]).t()           # d = 0: tap k = -1 invalid
+    a_D = flp @ (wa[..., 0] + wa[..., 1]).t()           # d = D: tap k = +1 invalid
+    e_m, e_0, e_p = (frp @ wb[..., t].t() for t in range(3))   # (B, H, Wr, Hd)
+    # c(u) = e_-1(u + 1) + e_0(u) + e_+1(u - 1) on u = offset - D .. W - 1 + offset (index j)
+    n, u0 = w + D, offset - D
+    c = _shift(e_m, u0 + 1, n) + _shift(e_0, u0, n) + _shift(e_p, u0 - 1, n)
+    c_0 = _shift(e_0, offset, w) + _shift(e_p, offset - 1, w)            # at u = x + offset
+    c_D = _shift(e_m, offset - D + 1, w) + _shift(e_0, offset - D, w)    # at u = x + offset - D
+    return FastParts(a_mid, a_0, a_D, c, c_0, c_D)
 
 
 def _scores_core(a_mid, a_0, a_D, cw, c_0, c_D, b1, v, b2, fused: bool):
@@ -211,10 +218,19 @@ def learned_sparse(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Lear
     where the loss needs a few hundred pixels per crop, not the whole volume."""
     parts = fast_parts(fl, fr, max_disp, corr, offset)
     b1, v, b2 = _weights(corr)
-    win = xi[:, None] + torch.arange(max_disp + 1, device=xi.device)[None, :]
-    cw = parts.c[bi[:, None], yi[:, None], win]                                  # (P, D+1, Hd)
-    return _scores_core(parts.a_mid[bi, yi, xi], parts.a_0[bi, yi, xi], parts.a_D[bi, yi, xi], cw,
-                        parts.c_0[bi, yi, xi], parts.c_D[bi, yi, xi], b1, v, b2, fused=False)
+    b, h, w, hd = parts.a_mid.shape
+    # flat index_select rather than multi-tensor advanced indexing: its backward is a row-wise
+    # index_add, not a sort-based scatter (10x faster on CPU)
+    wc = parts.c.shape[2]
+    win = ((bi * h + yi) * wc + xi)[:, None] + torch.arange(max_disp + 1, device=xi.device)[None, :]
+    cw = parts.c.reshape(-1, hd).index_select(0, win.reshape(-1)).view(len(xi), max_disp + 1, hd)
+    pix = (bi * h + yi) * w + xi
+
+    def at(t: torch.Tensor) -> torch.Tensor:
+        return t.reshape(-1, hd).index_select(0, pix)
+
+    return _scores_core(at(parts.a_mid), at(parts.a_0), at(parts.a_D), cw, at(parts.c_0), at(parts.c_D),
+                        b1, v, b2, fused=False)
 
 
 def inner_product_sparse(fl: torch.Tensor, fr: torch.Tensor, max_disp: int,

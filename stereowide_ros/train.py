@@ -1,0 +1,367 @@
+"""``stereowide-train``: patch-based training of S4/S7/S9 + inner product / learned correlation.
+
+    stereowide-train --variant S7 --correlation learned --train-split ../shared/data/splits/train.txt \
+        --iterations 20000 --out runs/s7_learned
+    torchrun --nproc_per_node 2 -m stereowide_ros.train ...     # DistributedDataParallel
+
+Softmax cross-entropy over the D+1 disparities (Luo et al.'s smoothed target by default), Adam
+(lr 1e-3, the paper's), checkpoints written atomically every ``--checkpoint-every`` steps and at the
+end, ``--resume`` continues from ``<out>/last.pt`` with its step count, optimizer and sampler state.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import os
+import time
+from contextlib import nullcontext
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from .data.datasets import StereoSample, load_split
+from .data.patches import DEFAULT_PATCH, PatchBatch, PatchConfig, PatchSampler, soft_targets
+from .data.synthetic import SyntheticConfig, make_dataset
+from .matcher import resolve_device
+from .model.checkpoint import read_checkpoint, save_checkpoint
+from .model.network import NetworkConfig, StereoNetwork
+from .model.siamese import SiameseConfig
+
+log = logging.getLogger("stereowide.train")
+
+
+@dataclass
+class TrainConfig:
+    variant: str = "S7"
+    correlation: str = "learned"
+    patch: int | None = None            # None: the paper's size for the variant (10 / 28 / 56)
+    max_disp: int = 128                 # training D (inference may use any D)
+    context: int = 12
+    pixels_per_patch: int = 64
+    batch: int = 16
+    iterations: int = 1000
+    lr: float = 1e-3
+    lr_drops: tuple[float, ...] = (0.6, 0.85)   # fractions of the run where lr is divided by 5
+    seed: int = 0
+    data_root: str | None = None
+    train_split: str | None = None
+    val_split: str | None = None
+    synthetic: int = 0                  # number of synthetic pairs to generate
+    synthetic_fraction: float = 0.0     # share of each batch drawn from them (1.0 if no real data)
+    val_every: int = 500
+    val_batches: int = 8
+    checkpoint_every: int = 500
+    out: str = "runs/train"
+    resume: bool = False
+    device: str = "auto"
+    bf16: str = "auto"                  # bf16 autocast of the siamese pass: auto / on / off
+    threads: int | None = None
+    augment: bool = True
+    smooth_targets: bool = True
+
+    def __post_init__(self) -> None:
+        if self.patch is None:
+            self.patch = DEFAULT_PATCH[SiameseConfig(variant=self.variant).variant]
+        if not 0.0 <= self.synthetic_fraction <= 1.0:
+            raise ValueError("synthetic_fraction must be in [0, 1]")
+        if self.train_split is None and self.synthetic == 0:
+            raise ValueError("nothing to train on: give a train split and/or synthetic pairs")
+        if self.iterations < 1 or self.batch < 1 or self.lr <= 0:
+            raise ValueError("iterations and batch must be >= 1 and lr > 0")
+        if self.bf16 not in ("auto", "on", "off"):
+            raise ValueError("bf16 must be auto, on or off")
+
+
+@dataclass
+class TrainResult:
+    step: int
+    history: list[dict] = field(default_factory=list)
+    checkpoint: str = ""
+
+
+class _Forward(torch.nn.Module):
+    """The training forward as a module, so DistributedDataParallel sees it (its hooks need it)."""
+
+    def __init__(self, net: StereoNetwork, max_disp: int, bf16: bool, rows: slice) -> None:
+        super().__init__()
+        self.net, self.max_disp, self.bf16, self.rows = net, max_disp, bf16, rows
+
+    def forward(self, left, right, bi, yi, xi):
+        ctx = torch.autocast(left.device.type, dtype=torch.bfloat16) if self.bf16 else nullcontext()
+        with ctx:
+            # two passes: the left crop is D columns narrower, so sharing one pass would waste most
+            # of the left's compute; channels_last is what oneDNN's convolutions prefer
+            fl = self.net.features(left.contiguous(memory_format=torch.channels_last))
+            fr = self.net.features(right.contiguous(memory_format=torch.channels_last))
+        # only the patch rows carry targets: project just those (the context rows fed the convs)
+        fl, fr = fl[:, :, self.rows].float(), fr[:, :, self.rows].float()
+        return self.net.sparse_scores(fl, fr, self.max_disp, bi, yi - self.rows.start, xi, offset=self.max_disp)
+
+
+def masked_loss(scores: torch.Tensor, batch: PatchBatch, smooth: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cross-entropy over the allowed disparities (d <= x in the image), and the >3 px errors."""
+    d = torch.arange(scores.shape[1], device=scores.device)
+    allowed = d[None, :] <= batch.x_image.to(scores.device)[:, None]
+    s = scores.masked_fill(~allowed, float("-inf"))
+    logp = torch.log_softmax(s, 1).masked_fill(~allowed, 0.0)
+    t = soft_targets(batch.disparity, scores.shape[1], smooth).to(scores.device) * allowed
+    t = t / t.sum(1, keepdim=True).clamp_min(1e-12)
+    loss = -(t * logp).sum(1).mean()
+    bad = ((s.argmax(1).float() - batch.disparity.to(scores.device)).abs() > 3.0)
+    return loss, bad
+
+
+def _merge(batches: list[PatchBatch]) -> PatchBatch:
+    if len(batches) == 1:
+        return batches[0]
+    n = [b.batch_size for b in batches]
+    offs = np.cumsum([0] + n[:-1])
+    return PatchBatch(torch.cat([b.left for b in batches]), torch.cat([b.right for b in batches]), torch.cat([b.bi + o for b, o in zip(batches, offs)]),
+                      torch.cat([b.yi for b in batches]), torch.cat([b.xi for b in batches]),
+                      torch.cat([b.x_image for b in batches]), torch.cat([b.disparity for b in batches]))
+
+
+def _use_bf16(cfg: TrainConfig, device: torch.device) -> bool:
+    if cfg.bf16 != "auto":
+        return cfg.bf16 == "on"
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    # on CPUs bf16 only pays off with native bf16 matrix units (AMX / AVX512-BF16)
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def params_digest(model: torch.nn.Module) -> str:
+    h = hashlib.sha256()
+    for k, v in sorted(model.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def _lr_at(cfg: TrainConfig, step: int) -> float:
+    return cfg.lr * (0.2 ** sum(step >= f * cfg.iterations for f in cfg.lr_drops))
+
+
+def _plot(history: list[dict], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    if not history:
+        return
+    steps = [h["step"] for h in history]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    ax[0].plot(steps, [h["loss"] for h in history], label="train loss")
+    ax[0].set_xlabel("step"), ax[0].set_ylabel("cross-entropy"), ax[0].legend()
+    ax[1].plot(steps, [h["err3"] for h in history], label="train >3px %")
+    v = [(h["step"], h["val_err3"]) for h in history if "val_err3" in h]
+    if v:
+        ax[1].plot(*zip(*v), "o-", label="val >3px %")
+    ax[1].set_xlabel("step"), ax[1].set_ylabel(">3 px error (%)"), ax[1].legend()
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def _samples(cfg: TrainConfig) -> tuple[list[StereoSample], list[StereoSample], list[StereoSample]]:
+    real = load_split(cfg.train_split, cfg.data_root) if cfg.train_split else []
+    val = load_split(cfg.val_split, cfg.data_root) if cfg.val_split else []
+    syn = []
+    if cfg.synthetic:
+        scfg = SyntheticConfig(height=160, width=320, max_disp=min(float(cfg.max_disp), 100.0))
+        syn = make_dataset(cfg.synthetic, scfg, seed=cfg.seed + 1)
+    return real, val, syn
+
+
+def train(cfg: TrainConfig) -> TrainResult:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    device = resolve_device(cfg.device)
+    if world > 1:
+        import torch.distributed as dist
+        if device.type == "cuda":
+            device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+            torch.cuda.set_device(device)
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    real, val, syn = _samples(cfg)
+    pcfg = PatchConfig(cfg.patch, cfg.max_disp, cfg.context, cfg.pixels_per_patch, cfg.augment)
+    seed = cfg.seed * 7919 + 1000 * rank
+    samplers: list[tuple[PatchSampler, int]] = []
+    frac = cfg.synthetic_fraction if real else 1.0
+    n_syn = int(round(cfg.batch * frac)) if syn else 0
+    if real and cfg.batch - n_syn > 0:
+        samplers.append((PatchSampler(real, pcfg, seed), cfg.batch - n_syn))
+    if n_syn:
+        samplers.append((PatchSampler(syn, pcfg, seed + 1), n_syn))
+    val_batches = []
+    if val:
+        vs = PatchSampler(val, PatchConfig(cfg.patch, cfg.max_disp, cfg.context, cfg.pixels_per_patch, False), 12345)
+        val_batches = [vs.sample(cfg.batch) for _ in range(cfg.val_batches)]
+
+    net = StereoNetwork(NetworkConfig(SiameseConfig(variant=cfg.variant), cfg.correlation)).to(device)
+    net = net.to(memory_format=torch.channels_last)
+    bf16 = _use_bf16(cfg, device)
+    fwd = _Forward(net, cfg.max_disp, bf16, slice(cfg.context, cfg.context + cfg.patch))
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    step, history = 0, []
+    last = out / "last.pt"
+    if cfg.resume and last.is_file():
+        ck = read_checkpoint(last)
+        net.load_state_dict(ck["state_dict"])
+        ex = ck["extra"]
+        opt.load_state_dict(ex["optimizer"])
+        step, history = int(ex["step"]), list(ex.get("history", []))
+        states = ex.get("sampler_states", [])
+        if len(states) == len(samplers) and world == 1:
+            for (s, _), st in zip(samplers, states):
+                s.rng.bit_generator.state = json.loads(st)
+        if rank == 0:
+            log.info("resumed from %s at step %d", last, step)
+    model = fwd
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+        model = DDP(fwd, device_ids=[device.index] if device.type == "cuda" else None)
+
+    def save() -> None:
+        if rank != 0:
+            return
+        extra = {"step": step, "optimizer": opt.state_dict(), "history": history, "train_config": _jsonable(cfg),
+                 "sampler_states": [json.dumps(s.rng.bit_generator.state) for s, _ in samplers],
+                 "bf16_features": bf16}
+        save_checkpoint(net, last, cfg.max_disp, extra)
+        (out / "history.json").write_text(json.dumps(history))
+        _plot(history, out / "curves.png")
+
+    run_loss, run_bad, run_n = 0.0, 0, 0
+    bar = tqdm(total=cfg.iterations, initial=step, disable=rank != 0, desc=f"{cfg.variant}-{cfg.correlation}",
+               mininterval=2.0)
+    t0 = time.perf_counter()
+    while step < cfg.iterations:
+        net.train()
+        for g in opt.param_groups:
+            g["lr"] = _lr_at(cfg, step)
+        batch = _merge([s.sample(n) for s, n in samplers])
+        scores = model(batch.left.to(device), batch.right.to(device), batch.bi.to(device), batch.yi.to(device),
+                       batch.xi.to(device))
+        loss, bad = masked_loss(scores, batch, cfg.smooth_targets)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        run_loss += float(loss) * len(bad)
+        run_bad += int(bad.sum())
+        run_n += len(bad)
+        bar.update(1)
+        log_now = step % 50 == 0 or step == cfg.iterations
+        if log_now:
+            rec = {"step": step, "loss": run_loss / run_n, "err3": 100.0 * run_bad / run_n, "lr": _lr_at(cfg, step - 1),
+                   "s_per_step": (time.perf_counter() - t0) / 50}
+            t0 = time.perf_counter()
+            run_loss, run_bad, run_n = 0.0, 0, 0
+            if val_batches and (step % cfg.val_every == 0 or step == cfg.iterations):
+                rec["val_err3"] = validate(net, val_batches, cfg.max_disp, device)
+            history.append(rec)
+            bar.set_postfix(loss=f"{rec['loss']:.3f}", err3=f"{rec['err3']:.1f}%",
+                            **({"val3": f"{rec['val_err3']:.1f}%"} if "val_err3" in rec else {}))
+        if step % cfg.checkpoint_every == 0 or step == cfg.iterations:
+            save()
+    bar.close()
+    digest = params_digest(net)
+    print(f"rank {rank} weights sha256 {digest}", flush=True)
+    if world > 1:
+        import torch.distributed as dist
+        dist.destroy_process_group()
+    return TrainResult(step, history, str(last))
+
+
+@torch.no_grad()
+def validate(net: StereoNetwork, batches: list[PatchBatch], max_disp: int, device: torch.device) -> float:
+    """>3 px error (%) on fixed validation crops, BN in eval mode as at inference."""
+    was = net.training
+    net.eval()
+    bad = n = 0
+    for b in batches:
+        fl, fr = net.features(b.left.to(device)), net.features(b.right.to(device))
+        s = net.sparse_scores(fl, fr, max_disp, b.bi.to(device), b.yi.to(device), b.xi.to(device), offset=max_disp)
+        _, e = masked_loss(s, b, False)
+        bad += int(e.sum())
+        n += len(e)
+    net.train(was)
+    return 100.0 * bad / max(n, 1)
+
+
+def _jsonable(cfg: TrainConfig) -> dict:
+    d = asdict(cfg)
+    d["lr_drops"] = list(d["lr_drops"])
+    return d
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="stereowide-train", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    d = TrainConfig.__dataclass_fields__
+    ap.add_argument("--variant", choices=["S4", "S7", "S9"], default=d["variant"].default, help="siamese architecture")
+    ap.add_argument("--correlation", choices=["inner", "learned"], default=d["correlation"].default, help="correlation layer")
+    ap.add_argument("--patch", type=int, default=None, help="left patch size (default: 10/28/56 for S4/S7/S9)")
+    ap.add_argument("--max-disp", type=int, default=d["max_disp"].default, help="training max disparity D")
+    ap.add_argument("--context", type=int, default=d["context"].default, help="real-image margin around each crop (px)")
+    ap.add_argument("--pixels-per-patch", type=int, default=d["pixels_per_patch"].default, help="GT pixels per patch in the loss")
+    ap.add_argument("--batch", type=int, default=d["batch"].default, help="patches per step (per process)")
+    ap.add_argument("--iterations", type=int, default=d["iterations"].default, help="training steps")
+    ap.add_argument("--lr", type=float, default=d["lr"].default, help="Adam learning rate (paper: 1e-3)")
+    ap.add_argument("--lr-drops", type=float, nargs="*", default=[0.6, 0.85],
+                    help="fractions of the run at which the lr is divided by 5")
+    ap.add_argument("--seed", type=int, default=d["seed"].default, help="random seed")
+    ap.add_argument("--data-root", default=None, help="dataset root (default: the split file's parent folder's parent)")
+    ap.add_argument("--train-split", default=None, help="split file of training frames (e.g. splits/train.txt)")
+    ap.add_argument("--val-split", default=None, help="split file for periodic validation (monitoring only)")
+    ap.add_argument("--synthetic", type=int, default=0, help="number of synthetic pairs to generate and mix in")
+    ap.add_argument("--synthetic-fraction", type=float, default=0.0, help="share of each batch from synthetic pairs")
+    ap.add_argument("--val-every", type=int, default=d["val_every"].default, help="validate every N steps")
+    ap.add_argument("--val-batches", type=int, default=d["val_batches"].default, help="validation batches (fixed crops)")
+    ap.add_argument("--checkpoint-every", type=int, default=d["checkpoint_every"].default, help="checkpoint every N steps")
+    ap.add_argument("--out", default=d["out"].default, help="output folder (last.pt, history.json, curves.png)")
+    ap.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
+    ap.add_argument("--device", default=d["device"].default, help="cpu, cuda, cuda:N or auto")
+    ap.add_argument("--bf16", choices=["auto", "on", "off"], default="auto", help="bf16 autocast of the siamese pass")
+    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    ap.add_argument("--no-augment", action="store_true", help="disable photometric/flip augmentation")
+    ap.add_argument("--hard-targets", action="store_true", help="one-hot targets instead of Luo et al.'s smoothed ones")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    cfg = TrainConfig(variant=args.variant, correlation=args.correlation, patch=args.patch, max_disp=args.max_disp,
+                      context=args.context, pixels_per_patch=args.pixels_per_patch, batch=args.batch,
+                      iterations=args.iterations, lr=args.lr, lr_drops=tuple(args.lr_drops), seed=args.seed,
+                      data_root=args.data_root, train_split=args.train_split, val_split=args.val_split,
+                      synthetic=args.synthetic, synthetic_fraction=args.synthetic_fraction, val_every=args.val_every,
+                      val_batches=args.val_batches, checkpoint_every=args.checkpoint_every, out=args.out,
+                      resume=args.resume, device=args.device, bf16=args.bf16, threads=args.threads,
+                      augment=not args.no_augment, smooth_targets=not args.hard_targets)
+    res = train(cfg)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"done: {res.step} steps, checkpoint {res.checkpoint}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
