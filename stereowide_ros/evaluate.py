@@ -1,0 +1,357 @@
+"""``stereowide-eval``: network checkpoints and OpenCV SGBM on a split, in the paper's table layout.
+
+For every frame and method: run it (wall time), score it with ``metrics.evaluate_frame`` on the raw
+prediction and after KITTI-style background interpolation, optionally write a picture
+(left | disparity | error).  Writes ``<out>/results.md`` (also printed) and ``<out>/results.json``.
+
+    stereowide-eval --split /work/shared/data/splits/val.txt --sgbm both --out runs/eval
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import re
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from .colorize import colorize_disparity, error_image, save_png, side_by_side
+from .data.datasets import DatasetError, StereoSample, load_split
+from .matcher import StereoMatcher
+from .metrics import evaluate_frame, interpolate_background
+from .model.checkpoint import CheckpointError, default_weights_path
+from .model.network import InferenceConfig, ReadoutConfig
+from .sgbm import run_sgbm, stereo_image_proc_defaults, tuned
+
+log = logging.getLogger(__name__)
+
+
+class EvalError(ValueError):
+    """A usage problem the command reports in one line (unknown dataset, nothing to evaluate)."""
+
+# Disparity search range D (disparities 0..D) per dataset, fixed from the datasets' published
+# ranges before any result was seen, never tuned on results:
+#   KITTI 2012/2015: 228, the range MC-CNN and the paper search on KITTI;
+#   Middlebury v2 (2001/2003): the benchmark's ranges tsukuba 0..15, venus 0..19, teddy and cones
+#   0..59, rounded up to a multiple of 16; other Middlebury scenes (2005/2006 half size, GT <= 109
+#   px): 128; ETH3D two-view: 64.
+# Lookup: "<folder>/<scene>" first, then "<folder>".
+SEARCH_RANGES: dict[str, int] = {
+    "kitti2012": 228,
+    "kitti2015": 228,
+    "middlebury/tsukuba": 16,
+    "middlebury/venus": 32,
+    "middlebury/teddy": 64,
+    "middlebury/cones": 64,
+    "middlebury": 128,
+    "eth3d": 64,
+}
+
+METRIC_COLUMNS: tuple[tuple[str, str], ...] = (
+    (">2px noc", ">2px Non-Occ"), (">2px all", ">2px All"),
+    (">3px noc", ">3px Non-Occ"), (">3px all", ">3px All"),
+    (">5px noc", ">5px Non-Occ"), (">5px all", ">5px All"),
+    ("D1 all", "D1 All"), ("density", "density %"), ("runtime_s", "runtime (s)"),
+)
+VARIANTS = ("raw", "interp")   # raw prediction / after interpolate_background
+SGBM_LABELS = {"defaults": "SGBM (stereo_image_proc defaults)", "tuned": "SGBM (tuned)"}
+
+
+def search_range(frame: str) -> int:
+    """Search range D of a split entry such as ``middlebury/venus`` (see SEARCH_RANGES)."""
+    folder = frame.partition("/")[0]
+    for key in (frame, folder):
+        if key in SEARCH_RANGES:
+            return SEARCH_RANGES[key]
+    raise EvalError(f"no search range known for {frame!r} (known: {sorted(SEARCH_RANGES)}); "
+                     "pass --max-disparity")
+
+
+def slug(text: str) -> str:
+    """A file-name-safe version of a method label or frame name."""
+    s = re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_")
+    return s or "method"
+
+
+@dataclass
+class Method:
+    label: str
+    slug: str
+    kind: str                                          # "network" or "sgbm"
+    run: Callable[[StereoSample, int], np.ndarray]     # (sample, D) -> HxW float32, NaN = none
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def network_method(matcher: StereoMatcher, label: str, readout_config: ReadoutConfig,
+                   info: dict[str, Any]) -> Method:
+    def run(sample: StereoSample, max_disparity: int) -> np.ndarray:
+        r = matcher.compute(sample.left, sample.right, max_disparity, readout_config)
+        # the matcher marks invalid pixels with -1; the metrics want NaN = no prediction
+        return np.where(r.valid, r.disparity, np.nan).astype(np.float32)
+    return Method(label, slug(label), "network", run, info)
+
+
+def sgbm_method(which: str) -> Method:
+    cfg = stereo_image_proc_defaults() if which == "defaults" else tuned()
+
+    def run(sample: StereoSample, max_disparity: int) -> np.ndarray:
+        return run_sgbm(sample.left, sample.right, cfg, max_disparity)
+    info = {"preset": which, "config": asdict(cfg),
+            "note": "num_disparities is replaced per frame by the smallest multiple of 16 covering D"}
+    return Method(SGBM_LABELS[which], f"sgbm_{which}", "sgbm", run, info)
+
+
+def parse_checkpoint_spec(spec: str) -> tuple[Path, str | None]:
+    """``path`` or ``path:label``; a path that exists as given is never split."""
+    if os.path.exists(spec) or ":" not in spec:
+        return Path(spec), None
+    path, _, label = spec.rpartition(":")
+    return Path(path), (label or None)
+
+
+def _unique(label: str, taken: set[str], path: Path) -> str:
+    if label not in taken:
+        return label
+    alt = f"{label} ({path.stem})"
+    n = 2
+    while alt in taken:
+        alt = f"{label} ({path.stem} #{n})"
+        n += 1
+    return alt
+
+
+def load_methods(args: argparse.Namespace) -> list[Method]:
+    specs = [parse_checkpoint_spec(s) for s in args.checkpoint]
+    if not specs and not args.no_default:
+        p = default_weights_path()
+        if p.is_file():
+            specs.append((p, None))
+        else:
+            log.warning("shipped default weights %s not found; evaluating without them", p)
+    inference = InferenceConfig(use_compile=not args.no_compile)
+    readout_config = ReadoutConfig(subpixel=args.subpixel, lr_check=args.lr_check)
+    methods: list[Method] = []
+    taken: set[str] = set()
+    for path, label in specs:
+        matcher = StereoMatcher.from_checkpoint(path, args.device, inference)
+        name = _unique(label or matcher.model.config.name, taken, path)
+        taken.add(name)
+        info = {"checkpoint": str(path), "architecture": matcher.model.config.name,
+                "train_max_disp": matcher.meta.get("train_max_disp"),
+                "readout": asdict(readout_config), "device": str(matcher.device)}
+        methods.append(network_method(matcher, name, readout_config, info))
+    if args.sgbm in ("defaults", "both"):
+        methods.append(sgbm_method("defaults"))
+    if args.sgbm in ("tuned", "both"):
+        methods.append(sgbm_method("tuned"))
+    return methods
+
+
+def evaluate_prediction(pred: np.ndarray, sample: StereoSample) -> dict[str, dict[str, float]]:
+    """Metrics without and with KITTI-style background interpolation."""
+    return {"raw": evaluate_frame(pred, sample.disparity, sample.nonocc),
+            "interp": evaluate_frame(interpolate_background(pred), sample.disparity, sample.nonocc)}
+
+
+def frame_picture(sample: StereoSample, pred: np.ndarray, max_disparity: int) -> np.ndarray:
+    # colour scale from the GT's largest value (as KITTI's devkit does), so every method's picture
+    # of a frame uses the same scale; the search range only when there is no GT
+    vmax = sample.max_gt if sample.max_gt > 0 else float(max_disparity)
+    return side_by_side(sample.left, colorize_disparity(pred, vmax), error_image(pred, sample.disparity))
+
+
+def _nanmean(values: Sequence[float]) -> float:
+    v = np.asarray([x for x in values if x is not None], dtype=np.float64)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else float("nan")
+
+
+def aggregate(per_frame: list[dict]) -> dict:
+    """Per-frame records -> per-method means, in the methods' first-appearance order.
+
+    A record: ``{"frame", "method", "runtime_s", "raw": {metric: value}, "interp": {...}}``.
+    A metric's mean is over the frames where it is defined (not NaN): so Non-Occ means cover only
+    the frames with a non-occluded mask (their count: ``nonocc_frames``)."""
+    by_method: dict[str, list[dict]] = {}
+    for rec in per_frame:
+        by_method.setdefault(rec["method"], []).append(rec)
+    out: dict[str, dict] = {}
+    for method, recs in by_method.items():
+        agg: dict[str, Any] = {"frames": len(recs),
+                               "nonocc_frames": sum(1 for r in recs if math.isfinite(r["raw"].get(">3px noc", float("nan")))),
+                               "runtime_s": _nanmean([r["runtime_s"] for r in recs])}
+        for variant in VARIANTS:
+            keys = list(dict.fromkeys(k for r in recs for k in r[variant]))
+            agg[variant] = {k: _nanmean([r[variant].get(k, float("nan")) for r in recs]) for k in keys}
+        out[method] = agg
+    return out
+
+
+def _fmt(value: Any, key: str) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "n/a"
+    if key == "runtime_s":
+        # sub-millisecond SGBM runs on tiny images would all print as 0.000
+        return f"{value:.3f}" if value >= 1e-3 else f"{value:.1e}"
+    return f"{value:.2f}"
+
+
+def format_table(rows: dict[str, dict]) -> str:
+    """Markdown table, one row per method; ``rows[method]`` maps metric keys (``">3px noc"``,
+    ``"D1 all"``, ``"density"``, ``"runtime_s"``, ...) to numbers.  Missing or NaN -> n/a."""
+    header = "| method | " + " | ".join(title for _, title in METRIC_COLUMNS) + " |"
+    rule = "|---|" + "---:|" * len(METRIC_COLUMNS)
+    lines = [header, rule]
+    for method, row in rows.items():
+        cells = [_fmt(row.get(key), key) for key, _ in METRIC_COLUMNS]
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def table_rows(agg: dict, variant: str) -> dict[str, dict]:
+    return {m: {**a[variant], "runtime_s": a["runtime_s"]} for m, a in agg.items()}
+
+
+def format_per_frame(per_frame: list[dict], metric: str = ">3px all") -> str:
+    """Frames x methods, each cell ``raw / interpolated`` of one metric."""
+    methods = list(dict.fromkeys(r["method"] for r in per_frame))
+    frames = list(dict.fromkeys(r["frame"] for r in per_frame))
+    cell = {(r["frame"], r["method"]): r for r in per_frame}
+    d_of = {r["frame"]: r.get("max_disparity") for r in per_frame}
+    lines = ["| frame | D | " + " | ".join(methods) + " |", "|---|---:|" + "---:|" * len(methods)]
+    for f in frames:
+        cells = []
+        for m in methods:
+            r = cell.get((f, m))
+            cells.append("n/a" if r is None else
+                         f"{_fmt(r['raw'].get(metric), metric)} / {_fmt(r['interp'].get(metric), metric)}")
+        lines.append(f"| {f} | {d_of[f] if d_of[f] is not None else 'n/a'} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def format_report(agg: dict, per_frame: list[dict], header: list[str]) -> str:
+    any_m = next(iter(agg.values()), {"frames": 0, "nonocc_frames": 0})
+    no_mask = sorted({r["frame"] for r in per_frame if not math.isfinite(r["raw"].get(">3px noc", float("nan")))})
+    note = (f"Non-Occ columns are averaged only over the {any_m['nonocc_frames']} of {any_m['frames']} frames "
+            "that have a non-occluded mask" + (f" (none for: {', '.join(no_mask)})" if no_mask else "") + "; "
+            "All, D1 and density over all frames.  Error rates in % of GT pixels; a missing prediction "
+            "counts as an error.  Runtime: mean wall seconds per frame (one untimed warm-up run per "
+            "network excluded).")
+    parts = ["# stereowide-eval results", "", *header, "",
+             "## Raw (no post-processing)", "", format_table(table_rows(agg, "raw")), "",
+             "## With background interpolation", "",
+             "Missing predictions filled as in the KITTI devkit (each gap takes the smaller of its "
+             "bounding disparities along the row).", "",
+             format_table(table_rows(agg, "interp")), "",
+             f"Note: {note}", "",
+             "## Per frame: >3px All (raw / with background interpolation)", "",
+             format_per_frame(per_frame), ""]
+    return "\n".join(parts)
+
+
+def _jsonable(x: Any) -> Any:
+    """NaN/inf -> null (JSON has no NaN); numpy scalars -> Python numbers."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="stereowide-eval",
+        description="Evaluate network checkpoints and OpenCV SGBM on a split; writes results.md "
+                    "(the paper's table layout), results.json and per-frame pictures.")
+    p.add_argument("--split", required=True, help="split file listing <folder>/<frame or scene> entries")
+    p.add_argument("--data-root", default=None,
+                   help="data folder the split entries are relative to (default: the split folder's parent)")
+    p.add_argument("--checkpoint", action="append", default=[], metavar="PATH[:LABEL]",
+                   help="network checkpoint to evaluate (repeatable); LABEL defaults to its architecture, e.g. S7-learned")
+    p.add_argument("--no-default", action="store_true",
+                   help="without --checkpoint, do not evaluate the shipped default weights")
+    p.add_argument("--sgbm", choices=("none", "defaults", "tuned", "both"), default="both",
+                   help="OpenCV SGBM baselines: stereo_image_proc's defaults, a tuned setting, both or none (default: both)")
+    p.add_argument("--max-disparity", type=int, default=None,
+                   help="search range D for every frame (default: the dataset's published range, see SEARCH_RANGES)")
+    p.add_argument("--device", default="cpu", help="torch device for the networks: cpu, cuda, cuda:N or auto (default: cpu)")
+    p.add_argument("--out", default="runs/eval", help="output folder for results.md, results.json and pictures (default: runs/eval)")
+    p.add_argument("--subpixel", action="store_true", help="networks: parabola sub-pixel refinement")
+    p.add_argument("--lr-check", action="store_true", help="networks: left-right consistency check (invalidates failures)")
+    p.add_argument("--no-images", action="store_true", help="do not write per-frame pictures")
+    p.add_argument("--no-compile", action="store_true",
+                   help="networks: eager learned correlation instead of torch.compile (no compile wait; for small runs)")
+    return p
+
+
+def run(args: argparse.Namespace) -> tuple[dict, list[dict], str]:
+    if args.max_disparity is not None and args.max_disparity < 1:
+        raise EvalError(f"--max-disparity must be >= 1, got {args.max_disparity}")
+    samples = load_split(args.split, args.data_root)
+    methods = load_methods(args)
+    if not methods:
+        raise EvalError("nothing to evaluate: no checkpoint (and no default weights) and --sgbm none")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ranges = {s.name: args.max_disparity or search_range(s.name) for s in samples}
+    for s in samples:
+        if s.max_gt > ranges[s.name]:
+            log.warning("%s: GT reaches %.1f px, beyond the search range %d", s.name, s.max_gt, ranges[s.name])
+    # one untimed run per network first: torch.compile and allocator warm-up would otherwise be
+    # charged to the first frame's runtime
+    for m in methods:
+        if m.kind == "network":
+            m.run(samples[0], ranges[samples[0].name])
+    per_frame: list[dict] = []
+    for s in tqdm(samples, desc="frames", unit="frame", file=sys.stderr):
+        d = ranges[s.name]
+        for m in methods:
+            t0 = time.perf_counter()
+            pred = m.run(s, d)
+            dt = time.perf_counter() - t0
+            per_frame.append({"frame": s.name, "method": m.label, "max_disparity": d, "runtime_s": dt,
+                              "has_nonocc": s.nonocc is not None, **evaluate_prediction(pred, s)})
+            if not args.no_images:
+                save_png(out / m.slug / f"{slug(s.name)}.png", frame_picture(s, pred, d))
+    agg = aggregate(per_frame)
+    header = [f"Split: `{args.split}` ({len(samples)} frames); device: `{args.device}`; "
+              f"network readout: subpixel={args.subpixel}, lr_check={args.lr_check}.",
+              "Search range D per frame: " + ", ".join(f"{k} {v}" for k, v in ranges.items()) + ".",
+              "Methods: " + "; ".join(f"{m.label} ({m.info.get('checkpoint', m.kind)})" for m in methods) + "."]
+    report = format_report(agg, per_frame, header)
+    (out / "results.md").write_text(report)
+    payload = {"split": str(args.split), "data_root": args.data_root, "device": args.device,
+               "max_disparity": ranges, "methods": {m.label: {"slug": m.slug, "kind": m.kind, **m.info} for m in methods},
+               "aggregate": agg, "per_frame": per_frame}
+    (out / "results.json").write_text(json.dumps(_jsonable(payload), indent=2, allow_nan=False) + "\n")
+    return agg, per_frame, report
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        _, _, report = run(args)
+    except (DatasetError, CheckpointError, EvalError, OSError) as exc:
+        print(f"stereowide-eval: error: {exc}", file=sys.stderr)
+        return 2
+    print(report)
+    print(f"wrote {Path(args.out) / 'results.md'} and results.json", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

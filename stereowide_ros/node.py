@@ -1,0 +1,393 @@
+"""The stereowide ROS 2 node: synchronized rectified stereo Images in, stereo_msgs/DisparityImage out.
+
+    ros2 run stereowide_ros node [--ros-args -p max_disparity:=192 -r __ns:=/robot]
+
+Behaves like stereo_image_proc's DisparityNode (topics, QoS, sync parameters, message fields); see
+the README for every parameter.  Intake (executor thread) never waits for inference (worker thread):
+the newest complete pair is processed, older unprocessed pairs are dropped and counted.
+"""
+from __future__ import annotations
+
+import math
+import os
+import sys
+import threading
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType,
+                                SetParametersResult)
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, qos_profile_sensor_data
+from rclpy.qos_overriding_options import QoSOverridingOptions
+from rclpy.time import Time
+from sensor_msgs.msg import CameraInfo, Image
+from stereo_msgs.msg import DisparityImage
+
+from .image_msgs import ImageConversionError, float_image, image_to_numpy
+from .sync import PairSynchronizer, StampCache, SyncConfig
+
+PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
+PROFILE_NAME = "fastdds_large_images.xml"
+
+
+@dataclass(frozen=True)
+class NodeParams:
+    max_disparity: int = 128
+    weights: str = ""
+    device: str = "auto"
+    approximate_sync: bool = False
+    approximate_sync_tolerance_seconds: float = 0.0
+    queue_size: int = 5
+    subpixel: bool = False
+    lr_check: bool = False
+    confidence_threshold: float = 0.0
+    publish_confidence: bool = False
+    downscale: int = 1
+    use_compile: bool = True
+    memory_budget_mb: float = 512.0
+
+
+# name -> (description, range or None, read_only)
+_PARAM_DOCS = {
+    "max_disparity": ("largest disparity searched, D (px at full resolution); changes apply to the next frame, same weights",
+                      IntegerRange(from_value=1, to_value=1024, step=1), False),
+    "weights": ("checkpoint file; empty = the shipped S7 + learned weights", None, True),
+    "device": ("cpu, cuda, cuda:N or auto; CUDA requested but absent falls back to the CPU with a warning", None, True),
+    "approximate_sync": ("pair left/right images whose stamps differ by up to the tolerance (default: exact stamps)", None, False),
+    "approximate_sync_tolerance_seconds": ("approximate sync: largest |t_left - t_right| paired",
+                                           FloatingPointRange(from_value=0.0, to_value=10.0, step=0.0), False),
+    "queue_size": ("unmatched images kept per side while waiting for their partner",
+                   IntegerRange(from_value=1, to_value=100, step=1), False),
+    "subpixel": ("parabolic sub-pixel refinement (quantised to 1/16 px = delta_d)", None, False),
+    "lr_check": ("invalidate pixels failing the left-right consistency check", None, False),
+    "confidence_threshold": ("invalidate pixels whose softmax peak probability is below this",
+                             FloatingPointRange(from_value=0.0, to_value=1.0, step=0.0), False),
+    "publish_confidence": ("also publish the confidence (32FC1) on stereo/disparity/confidence", None, False),
+    "downscale": ("match at 1/downscale resolution for CPU-bound robots; disparity scaled back to full size",
+                  IntegerRange(from_value=1, to_value=8, step=1), False),
+    "use_compile": ("torch.compile the fused learned-correlation kernel (first frame of a size is slow)", None, True),
+    "memory_budget_mb": ("row-chunk memory budget of the correlation (MB)",
+                         FloatingPointRange(from_value=16.0, to_value=65536.0, step=0.0), False),
+}
+
+
+class WeightsError(RuntimeError):
+    """Weights that cannot be used: the node must not start with them."""
+
+
+def shipped_profile() -> Path | None:
+    try:
+        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+        try:
+            p = Path(get_package_share_directory("stereowide_ros")) / "config" / PROFILE_NAME
+        except PackageNotFoundError:
+            p = None
+    except ImportError:
+        p = None
+    if p is None or not p.is_file():
+        src = Path(__file__).resolve().parent.parent / "config" / PROFILE_NAME   # running from a source tree
+        p = src if src.is_file() else None
+    return p
+
+
+def apply_dds_profile() -> str:
+    """Use the shipped large-image Fast DDS profile for this process unless the user chose one (or
+    another rmw).  Must run before rclpy.init()."""
+    if os.environ.get(PROFILE_ENV):
+        return f"using the user's {PROFILE_ENV}={os.environ[PROFILE_ENV]}"
+    rmw = os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+    if rmw != "rmw_fastrtps_cpp":
+        return f"RMW_IMPLEMENTATION={rmw}: shipped Fast DDS profile not applied"
+    p = shipped_profile()
+    if p is None:
+        return "shipped Fast DDS profile not found; large images may be dropped"
+    os.environ[PROFILE_ENV] = str(p)
+    return f"Fast DDS profile {p}"
+
+
+@dataclass(frozen=True)
+class Calibration:
+    f: float = 0.0      # right camera fx, P_r[0]
+    t: float = 0.0      # baseline, -P_r[3] / P_r[0]
+    dcx: float = 0.0    # cx_l - cx_r (rectified principal points)
+
+    @staticmethod
+    def from_infos(left: CameraInfo | None, right: CameraInfo | None) -> "Calibration":
+        if left is None or right is None:
+            return Calibration()
+        pr = list(right.p)
+        return Calibration(pr[0], -pr[3] / pr[0], float(left.p[2] - pr[2]))
+
+
+def valid_camera_info(msg: CameraInfo) -> bool:
+    p = list(msg.p)
+    return len(p) == 12 and all(math.isfinite(v) for v in p) and p[0] != 0.0
+
+
+def compute_disparity_msg(matcher, lmsg: Image, rmsg: Image, calib: Calibration,
+                          p: NodeParams) -> tuple[DisparityImage, Image]:
+    """One rectified pair -> (DisparityImage, confidence Image), the node's and the bag tool's shared
+    path.  Raises ImageConversionError for pairs that cannot be used."""
+    from .model.network import ReadoutConfig
+    if lmsg.encoding != rmsg.encoding or (lmsg.width, lmsg.height) != (rmsg.width, rmsg.height):
+        raise ImageConversionError(f"left/right mismatch: {lmsg.width}x{lmsg.height} {lmsg.encoding!r} vs "
+                                   f"{rmsg.width}x{rmsg.height} {rmsg.encoding!r}")
+    left, right = image_to_numpy(lmsg), image_to_numpy(rmsg)
+    h, w = left.shape[:2]
+    s = p.downscale
+    if s > 1:
+        if h // s < 1 or w // s < 1:
+            raise ImageConversionError(f"image {w}x{h} too small for downscale {s}")
+        left = cv2.resize(left, (w // s, h // s), interpolation=cv2.INTER_AREA)
+        right = cv2.resize(right, (w // s, h // s), interpolation=cv2.INTER_AREA)
+    d_eff = max(1, math.ceil(p.max_disparity / s))
+    res = matcher.compute(left, right, d_eff, ReadoutConfig(p.subpixel, p.lr_check, 1.0, p.confidence_threshold))
+    disp, valid, conf = res.disparity, res.valid, res.confidence
+    if s > 1:
+        disp = cv2.resize(disp, (w, h), interpolation=cv2.INTER_NEAREST) * float(s)
+        valid = cv2.resize(valid.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
+        conf = cv2.resize(conf, (w, h), interpolation=cv2.INTER_NEAREST)
+    msg = DisparityImage()
+    msg.header = lmsg.header
+    # stereo_image_proc convention: disparities (and their range) shifted by cx_l - cx_r
+    msg.min_disparity = float(0.0 - calib.dcx)
+    msg.max_disparity = float(d_eff * s - calib.dcx)
+    msg.delta_d = float(res.delta_d * s)
+    out = np.where(valid, disp - calib.dcx, msg.min_disparity - 1.0).astype(np.float32)
+    msg.image = float_image(out, lmsg.header)
+    msg.f, msg.t = float(calib.f), float(calib.t)
+    # columns x < D cannot search the whole range (d <= x): the window of full-range pixels
+    x0 = min(d_eff * s, w - 1)
+    msg.valid_window.x_offset, msg.valid_window.y_offset = int(x0), 0
+    msg.valid_window.width, msg.valid_window.height = int(w - x0), int(h)
+    return msg, float_image(conf, lmsg.header)
+
+
+class StereoWideNode(Node):
+    def __init__(self, **kwargs) -> None:
+        super().__init__("stereowide", **kwargs)
+        for name, default in NodeParams().__dict__.items():
+            desc, rng, ro = _PARAM_DOCS[name]
+            d = ParameterDescriptor(description=desc, read_only=ro)
+            if isinstance(rng, IntegerRange):
+                d.integer_range = [rng]
+            elif isinstance(rng, FloatingPointRange):
+                d.floating_point_range = [rng]
+            self.declare_parameter(name, default, d)
+        self.params = NodeParams(**{k: self.get_parameter(k).value for k in NodeParams().__dict__})
+        problem = self._check(self.params)
+        if problem:
+            raise ValueError(f"invalid parameter: {problem}")
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.matcher = self._load_matcher(self.params)
+
+        self.sync = PairSynchronizer(self._sync_config(self.params))
+        self.info = {"left": StampCache(20), "right": StampCache(20)}
+        self.frames_in = 0
+        self.frames_out = 0
+        self.dropped_stale = 0
+        self.rejected: dict[str, int] = {}
+        self.last_latency_s = float("nan")
+        self.last_model_s = float("nan")
+        self._log_times: dict[str, float] = {}
+        self._warned: set[str] = set()
+        self._cv = threading.Condition()
+        self._pending = None
+        self._stop = False
+
+        qos_in = qos_profile_sensor_data
+        ov = QoSOverridingOptions.with_default_policies()
+        self.create_subscription(Image, "stereo/left/image_rect", lambda m: self._on_image("left", m), qos_in,
+                                 qos_overriding_options=ov)
+        self.create_subscription(Image, "stereo/right/image_rect", lambda m: self._on_image("right", m), qos_in,
+                                 qos_overriding_options=ov)
+        self.create_subscription(CameraInfo, "stereo/left/camera_info", lambda m: self._on_info("left", m), qos_in,
+                                 qos_overriding_options=ov)
+        self.create_subscription(CameraInfo, "stereo/right/camera_info", lambda m: self._on_info("right", m), qos_in,
+                                 qos_overriding_options=ov)
+        self.pub = self.create_publisher(DisparityImage, "stereo/disparity", QoSProfile(depth=10),
+                                         qos_overriding_options=ov)
+        self.pub_conf = self.create_publisher(Image, "stereo/disparity/confidence", QoSProfile(depth=10),
+                                              qos_overriding_options=ov)
+        self._worker = threading.Thread(target=self._work, name="stereowide-inference", daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f"ready: {self.matcher.model.config.name} on {self.matcher.device}, D={self.params.max_disparity}, "
+            f"{'approximate' if self.params.approximate_sync else 'exact'} sync; "
+            f"in: {self.resolve_topic_name('stereo/left/image_rect')}, out: {self.resolve_topic_name('stereo/disparity')}")
+
+    # ------------------------------------------------------------------ parameters
+    @staticmethod
+    def _sync_config(p: NodeParams) -> SyncConfig:
+        return SyncConfig(p.approximate_sync, int(round(p.approximate_sync_tolerance_seconds * 1e9)), p.queue_size)
+
+    @staticmethod
+    def _check(p: NodeParams) -> str | None:
+        if p.device not in ("cpu", "cuda", "auto") and not (p.device.startswith("cuda:") and p.device[5:].isdigit()):
+            return f"device {p.device!r} is not one of cpu, cuda, cuda:N, auto"
+        if p.approximate_sync and p.approximate_sync_tolerance_seconds <= 0:
+            return "approximate_sync needs approximate_sync_tolerance_seconds > 0"
+        if not math.isfinite(p.approximate_sync_tolerance_seconds) or not math.isfinite(p.confidence_threshold):
+            return "tolerance and confidence_threshold must be finite"
+        return None
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        changes = {}
+        for prm in params:
+            if prm.name not in _PARAM_DOCS:
+                continue   # use_sim_time, qos overrides: rclpy's own
+            default = getattr(NodeParams(), prm.name)
+            v = prm.value
+            if isinstance(default, float) and isinstance(v, int) and not isinstance(v, bool):
+                v = float(v)
+            if type(v) is not type(default):
+                return SetParametersResult(successful=False,
+                                           reason=f"{prm.name} must be {type(default).__name__}, got {type(prm.value).__name__}")
+            changes[prm.name] = v
+        new = replace(self.params, **changes)
+        problem = self._check(new)
+        if problem:
+            return SetParametersResult(successful=False, reason=problem)
+        if self._sync_config(new) != self._sync_config(self.params):
+            self.sync = PairSynchronizer(self._sync_config(new))
+        self.params = new   # one reference swap: the worker reads a consistent snapshot per frame
+        return SetParametersResult(successful=True)
+
+    def _load_matcher(self, p: NodeParams):
+        from .matcher import StereoMatcher
+        from .model.checkpoint import CheckpointError
+        from .model.network import InferenceConfig
+        try:
+            return StereoMatcher.from_checkpoint(p.weights or None, p.device,
+                                                 InferenceConfig(memory_budget_mb=p.memory_budget_mb, use_compile=p.use_compile))
+        except CheckpointError as exc:
+            raise WeightsError(str(exc)) from exc
+
+    # ------------------------------------------------------------------ intake (executor thread)
+    def _on_info(self, side: str, msg: CameraInfo) -> None:
+        if not valid_camera_info(msg):
+            self._reject("camera_info", f"{side} camera_info ignored: projection P must have fx = P[0] != 0 and finite values")
+            return
+        self.info[side].add(Time.from_msg(msg.header.stamp).nanoseconds, msg)
+
+    def _on_image(self, side: str, msg: Image) -> None:
+        self.frames_in += 1
+        stamp = Time.from_msg(msg.header.stamp).nanoseconds
+        pair = self.sync.add(side, stamp, (msg, time.monotonic()))
+        if pair is None:
+            return
+        with self._cv:
+            if self._pending is not None:
+                self.dropped_stale += 1
+                self._throttled("stale", f"inference slower than input: dropped {self.dropped_stale} stale pair(s) so far")
+            self._pending = pair
+            self._cv.notify()
+
+    # ------------------------------------------------------------------ inference (worker thread)
+    def _work(self) -> None:
+        while True:
+            with self._cv:
+                while self._pending is None and not self._stop:
+                    self._cv.wait()
+                if self._stop:
+                    return
+                pair, self._pending = self._pending, None
+            try:
+                self._process(*pair)
+            except ImageConversionError as exc:
+                self._reject("image", f"image pair skipped: {exc}")
+            except Exception as exc:  # noqa: BLE001 - one bad frame must never stop the node
+                self._reject("error", f"frame skipped after {type(exc).__name__}: {exc}")
+
+    def _process(self, left_item, right_item, stamp_ns: int) -> None:
+        (lmsg, t_arrival), (rmsg, _) = left_item, right_item
+        p = self.params
+        t0 = time.monotonic()
+        msg, conf = compute_disparity_msg(self.matcher, lmsg, rmsg, self._calibration(stamp_ns), p)
+        self.last_model_s = time.monotonic() - t0
+        self.pub.publish(msg)
+        if p.publish_confidence:
+            self.pub_conf.publish(conf)
+        self.frames_out += 1
+        self.last_latency_s = time.monotonic() - t_arrival
+
+    def _calibration(self, stamp_ns: int) -> Calibration:
+        li, l_exact = self.info["left"].get(stamp_ns)
+        ri, r_exact = self.info["right"].get(stamp_ns)
+        if li is None or ri is None:
+            self._warn_once("no_info", "no valid camera_info on stereo/{left,right}/camera_info: publishing with f = t = 0 "
+                            "(disparities are still correct; depth cannot be computed)")
+        elif not (l_exact and r_exact):
+            self._warn_once("inexact_info", "camera_info stamps do not match the images; using the nearest ones")
+        return Calibration.from_infos(li, ri)
+
+    # ------------------------------------------------------------------ logging
+    def _throttled(self, key: str, text: str, period: float = 2.0) -> None:
+        now = time.monotonic()
+        if now - self._log_times.get(key, -1e9) >= period:
+            self._log_times[key] = now
+            self.get_logger().warning(text)
+
+    def _reject(self, key: str, text: str) -> None:
+        self.rejected[key] = self.rejected.get(key, 0) + 1
+        self._throttled(f"reject:{key}:{text[:40]}", f"{text} [{self.rejected[key]} {key} rejection(s) so far]")
+
+    def _warn_once(self, key: str, text: str) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            self.get_logger().warning(text)
+
+    def shutdown(self) -> None:
+        with self._cv:
+            self._stop = True
+            self._cv.notify_all()
+        self._worker.join(timeout=30.0)
+
+
+@contextmanager
+def ros_session(args=None):
+    """``with ros_session(): ...`` - rclpy.init / try_shutdown (Jazzy's rclpy.init is not yet a
+    context manager)."""
+    rclpy.init(args=args)
+    try:
+        yield
+    finally:
+        rclpy.try_shutdown()
+
+
+def main(args=None) -> int:
+    note = apply_dds_profile()
+    with ros_session(args):
+        try:
+            node = StereoWideNode()
+        except WeightsError as exc:
+            print(f"[stereowide] cannot start: {exc}", file=sys.stderr, flush=True)
+            return 2
+        except ValueError as exc:
+            print(f"[stereowide] cannot start: {exc}", file=sys.stderr, flush=True)
+            return 2
+        node.get_logger().info(note)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        try:
+            executor.spin()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        finally:
+            node.get_logger().info(f"shutting down: {node.frames_out} disparity images published, "
+                                   f"{node.dropped_stale} stale pairs dropped, rejected {node.rejected or 'none'}")
+            node.shutdown()
+            executor.shutdown()
+            node.destroy_node()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,165 @@
+"""Test helpers: the installed node executable as a real process, and an rclpy driver node that
+plays camera driver / consumer over real DDS."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from ament_index_python.packages import get_package_prefix
+from builtin_interfaces.msg import Time as TimeMsg
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import CameraInfo, Image
+from stereo_msgs.msg import DisparityImage
+
+from stereowide_ros.image_msgs import numpy_to_image
+
+FX, CX, CY, BASELINE = 400.0, 48.0, 32.0, 0.12
+
+
+def node_executable() -> str:
+    exe = Path(get_package_prefix("stereowide_ros")) / "lib" / "stereowide_ros" / "node"
+    assert exe.is_file() and os.access(exe, os.X_OK), f"not installed where ros2 run looks: {exe}"
+    return str(exe)
+
+
+class NodeProcess:
+    """``with NodeProcess({'max_disparity': 32}) as node:`` - the real executable, output captured."""
+
+    def __init__(self, params: dict, ns: str | None = None, env: dict | None = None, args: list[str] | None = None) -> None:
+        cmd = [node_executable(), "--ros-args"]
+        for k, v in params.items():
+            v = str(v).lower() if isinstance(v, bool) else v
+            cmd += ["-p", f"{k}:={v}"]
+        if ns:
+            cmd += ["-r", f"__ns:={ns}"]
+        cmd += args or []
+        self.cmd = cmd
+        self.env = {**os.environ, **(env or {}), "PYTHONUNBUFFERED": "1"}
+        self.lines: list[str] = []
+        self.proc: subprocess.Popen | None = None
+
+    def __enter__(self) -> "NodeProcess":
+        self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=self.env)
+        threading.Thread(target=self._read, daemon=True).start()
+        return self
+
+    def _read(self) -> None:
+        assert self.proc and self.proc.stdout
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip())
+
+    @property
+    def output(self) -> str:
+        return "\n".join(self.lines)
+
+    def wait_for_output(self, text: str, timeout: float = 60.0) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if text in self.output:
+                return True
+            if self.proc.poll() is not None:
+                time.sleep(0.2)
+                return text in self.output
+            time.sleep(0.1)
+        return False
+
+    def stop(self, sig: int = signal.SIGINT, timeout: float = 20.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        time.sleep(0.1)
+        return self.proc.returncode
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def stamp(sec: int, nanosec: int = 0) -> TimeMsg:
+    return TimeMsg(sec=sec, nanosec=nanosec)
+
+
+def camera_info(st: TimeMsg, width: int, height: int, right: bool, frame: str = "cam") -> CameraInfo:
+    m = CameraInfo()
+    m.header.stamp, m.header.frame_id = st, frame
+    m.width, m.height = width, height
+    m.k = [FX, 0.0, CX, 0.0, FX, CY, 0.0, 0.0, 1.0]
+    m.p = [FX, 0.0, CX, -FX * BASELINE if right else 0.0, 0.0, FX, CY, 0.0, 0.0, 0.0, 1.0, 0.0]
+    return m
+
+
+class Driver:
+    """Publishes stereo input and collects the node's output, spinning in a background thread."""
+
+    def __init__(self, ns: str = "", reliable_input: bool = True, name: str = "test_driver") -> None:
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx)
+        self.node = rclpy.create_node(name, context=self.ctx, namespace=ns or "/")
+        qos = QoSProfile(depth=10) if reliable_input else qos_profile_sensor_data
+        if not reliable_input:
+            qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+        p = lambda t, typ: self.node.create_publisher(typ, t, qos)  # noqa: E731
+        self.left, self.right = p("stereo/left/image_rect", Image), p("stereo/right/image_rect", Image)
+        self.left_info, self.right_info = p("stereo/left/camera_info", CameraInfo), p("stereo/right/camera_info", CameraInfo)
+        self.received: list[DisparityImage] = []
+        self.confidence: list[Image] = []
+        self.node.create_subscription(DisparityImage, "stereo/disparity", self.received.append, QoSProfile(depth=50))
+        self.node.create_subscription(Image, "stereo/disparity/confidence", self.confidence.append, QoSProfile(depth=50))
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self._thread.start()
+
+    def wait_for_node(self, timeout: float = 60.0) -> None:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if self.left.get_subscription_count() and self.right.get_subscription_count() \
+                    and self.node.count_publishers("stereo/disparity"):
+                time.sleep(0.3)
+                return
+            time.sleep(0.1)
+        raise TimeoutError("the node never subscribed to the input topics")
+
+    def publish_pair(self, left: np.ndarray, right: np.ndarray, st: TimeMsg, encoding: str = "mono8",
+                     right_stamp: TimeMsg | None = None, info: bool = True) -> None:
+        h, w = left.shape[:2]
+        rs = right_stamp or st
+        if info:
+            self.left_info.publish(camera_info(st, w, h, False))
+            self.right_info.publish(camera_info(rs, w, h, True))
+            time.sleep(0.02)
+        lm = numpy_to_image(left, encoding)
+        rm = numpy_to_image(right, encoding)
+        lm.header.stamp, lm.header.frame_id = st, "cam_left_optical"
+        rm.header.stamp, rm.header.frame_id = rs, "cam_right_optical"
+        self.left.publish(lm)
+        self.right.publish(rm)
+
+    def wait_for(self, n: int, timeout: float = 60.0) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if len(self.received) >= n:
+                return True
+            time.sleep(0.05)
+        return len(self.received) >= n
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+
+
+def disparity_array(msg: DisparityImage) -> np.ndarray:
+    im = msg.image
+    assert im.encoding == "32FC1"
+    return np.frombuffer(im.data, dtype="<f4").reshape(im.height, im.step // 4)[:, :im.width]

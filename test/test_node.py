@@ -1,0 +1,179 @@
+"""The node as users run it: the installed executable, real DDS, a separate publisher process."""
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
+
+from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
+from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
+from stereowide_ros.model.checkpoint import save_checkpoint
+from stereowide_ros.model.network import NetworkConfig, StereoNetwork
+from stereowide_ros.model.siamese import SiameseConfig
+
+from node_harness import BASELINE, FX, Driver, NodeProcess, disparity_array, stamp
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    import torch
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("w") / "s4.pt"
+    save_checkpoint(StereoNetwork(NetworkConfig(siamese=SiameseConfig(variant="S4"))), path, train_max_disp=32)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def pair():
+    return make_pair(SyntheticConfig(height=64, width=96, max_disp=20, n_objects=2), seed=7)
+
+
+def _base(weights, **kw):
+    return {"weights": weights, "use_compile": False, "max_disparity": 24, **kw}
+
+
+def _set_param(driver, node_name, name, value):
+    cli = driver.node.create_client(SetParameters, f"{node_name}/set_parameters")
+    assert cli.wait_for_service(timeout_sec=20)
+    pv = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
+    fut = cli.call_async(SetParameters.Request(parameters=[Parameter(name=name, value=pv)]))
+    end = time.monotonic() + 20
+    while not fut.done() and time.monotonic() < end:
+        time.sleep(0.05)
+    assert fut.done()
+    return fut.result().results[0]
+
+
+def test_publishes_disparity_as_the_library_computes(weights, pair):
+    drv = Driver(ns="/t1")
+    try:
+        with NodeProcess(_base(weights), ns="/t1") as node:
+            drv.wait_for_node()
+            drv.publish_pair(pair.left, pair.right, stamp(100, 5))
+            assert drv.wait_for(1, 30), node.output
+            m = drv.received[0]
+    finally:
+        drv.close()
+    assert m.header.stamp.sec == 100 and m.header.stamp.nanosec == 5
+    assert m.header.frame_id == "cam_left_optical"
+    assert m.image.header == m.header
+    assert (m.image.width, m.image.height, m.image.encoding) == (96, 64, "32FC1")
+    assert m.f == pytest.approx(FX) and m.t == pytest.approx(BASELINE)
+    assert m.min_disparity == 0.0 and m.max_disparity == 24.0 and m.delta_d == 1.0
+    vw = m.valid_window
+    assert (vw.x_offset, vw.y_offset, vw.width, vw.height) == (24, 0, 96 - 24, 64)
+    d = disparity_array(m)
+    expected = StereoMatcher.from_checkpoint(weights, inference=InferenceConfig(use_compile=False)) \
+        .compute(pair.left, pair.right, 24, ReadoutConfig())
+    want = np.where(expected.valid, expected.disparity, -1.0)
+    assert np.array_equal(d, want)   # the node adds no error of its own
+    assert d.min() >= -1.0 and d.max() <= 24.0
+
+
+def test_runtime_max_disparity_and_refusal(weights, pair):
+    drv = Driver(ns="/t2")
+    try:
+        with NodeProcess(_base(weights), ns="/t2") as node:
+            drv.wait_for_node()
+            drv.publish_pair(pair.left, pair.right, stamp(1))
+            assert drv.wait_for(1, 30), node.output
+            res = _set_param(drv, "/t2/stereowide", "max_disparity", 8)
+            assert res.successful, res.reason
+            drv.publish_pair(pair.left, pair.right, stamp(2))
+            assert drv.wait_for(2, 30), node.output
+            bad = _set_param(drv, "/t2/stereowide", "max_disparity", 5000)
+            assert not bad.successful and bad.reason
+            drv.publish_pair(pair.left, pair.right, stamp(3))
+            assert drv.wait_for(3, 30), node.output
+    finally:
+        drv.close()
+    first, second, third = drv.received[:3]
+    assert first.max_disparity == 24 and second.max_disparity == 8 and third.max_disparity == 8
+    d2 = disparity_array(second)
+    assert d2.max() <= 8 and not np.array_equal(disparity_array(first), d2)
+
+
+@pytest.mark.parametrize("approximate", [True, False])
+def test_sync_policies(weights, pair, approximate):
+    ns = f"/t3{'a' if approximate else 'e'}"
+    params = _base(weights, approximate_sync=approximate, approximate_sync_tolerance_seconds=0.01)
+    drv = Driver(ns=ns)
+    try:
+        with NodeProcess(params, ns=ns) as node:
+            drv.wait_for_node()
+            for i in range(3):   # right image 5 ms after the left one
+                drv.publish_pair(pair.left, pair.right, stamp(10 + i), right_stamp=stamp(10 + i, 5_000_000))
+                time.sleep(0.3)
+            got = drv.wait_for(1, 20 if approximate else 6)
+            out = node.output
+    finally:
+        drv.close()
+    if approximate:
+        assert got, out
+        assert drv.received[0].header.stamp.sec == 10   # stamped with the left image
+    else:
+        assert not got and not drv.received
+
+
+@pytest.mark.parametrize("reliable", [True, False])
+def test_best_effort_driver_and_reliable_player_are_received(weights, pair, reliable):
+    ns = f"/t4{'r' if reliable else 'b'}"
+    drv = Driver(ns=ns, reliable_input=reliable)
+    try:
+        with NodeProcess(_base(weights), ns=ns) as node:
+            drv.wait_for_node()
+            for i in range(3):
+                drv.publish_pair(pair.left, pair.right, stamp(20 + i))
+                time.sleep(0.5)
+            assert drv.wait_for(1, 20), node.output
+    finally:
+        drv.close()
+
+
+def test_unsupported_encoding_is_logged_and_skipped(weights, pair):
+    drv = Driver(ns="/t5")
+    try:
+        with NodeProcess(_base(weights), ns="/t5") as node:
+            drv.wait_for_node()
+            f32 = pair.left.astype(np.float32)
+            drv.publish_pair(f32, f32, stamp(30), encoding="32FC1")
+            assert node.wait_for_output("unsupported encoding '32FC1'", 20), node.output
+            drv.publish_pair(pair.left, pair.right, stamp(31))
+            assert drv.wait_for(1, 20), node.output
+            assert node.proc.poll() is None
+    finally:
+        drv.close()
+    assert [m.header.stamp.sec for m in drv.received] == [31]
+
+
+def test_confidence_and_no_camera_info(weights, pair):
+    drv = Driver(ns="/t6")
+    try:
+        with NodeProcess(_base(weights, publish_confidence=True), ns="/t6") as node:
+            drv.wait_for_node()
+            drv.publish_pair(pair.left, pair.right, stamp(40), info=False)
+            assert drv.wait_for(1, 30), node.output
+            end = time.monotonic() + 5
+            while not drv.confidence and time.monotonic() < end:
+                time.sleep(0.05)
+            assert node.wait_for_output("no valid camera_info", 5)
+    finally:
+        drv.close()
+    m = drv.received[0]
+    assert m.f == 0.0 and m.t == 0.0
+    c = drv.confidence[0]
+    assert c.encoding == "32FC1" and c.header.stamp == m.header.stamp
+    conf = np.frombuffer(c.data, "<f4")
+    assert conf.size == 96 * 64 and (conf > 0).all() and (conf <= 1.0001).all()
+
+
+def test_bad_weights_exit_nonzero(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    for path in (bad, tmp_path / "missing.pt"):
+        with NodeProcess({"weights": str(path)}) as node:
+            node.proc.wait(60)
+            assert node.proc.returncode == 2, node.output
+            assert "cannot start" in node.output and str(path) in node.output
