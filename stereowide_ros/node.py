@@ -83,18 +83,17 @@ class WeightsError(RuntimeError):
 
 
 def shipped_profile() -> Path | None:
+    """The profile installed under share/stereowide_ros/config (ament index, else this interpreter's
+    prefix), or the source tree's config/ when running from a checkout."""
+    candidates = []
     try:
-        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
-        try:
-            p = Path(get_package_share_directory("stereowide_ros")) / "config" / PROFILE_NAME
-        except PackageNotFoundError:
-            p = None
-    except ImportError:
-        p = None
-    if p is None or not p.is_file():
-        src = Path(__file__).resolve().parent.parent / "config" / PROFILE_NAME   # running from a source tree
-        p = src if src.is_file() else None
-    return p
+        from ament_index_python.packages import get_package_share_directory
+        candidates.append(Path(get_package_share_directory("stereowide_ros")) / "config" / PROFILE_NAME)
+    except (ImportError, LookupError, OSError):   # no index (AMENT_PREFIX_PATH unset) or not indexed
+        pass
+    candidates.append(Path(sys.prefix) / "share" / "stereowide_ros" / "config" / PROFILE_NAME)
+    candidates.append(Path(__file__).resolve().parent.parent / "config" / PROFILE_NAME)
+    return next((p for p in candidates if p.is_file()), None)
 
 
 def apply_dds_profile() -> str:

@@ -101,7 +101,8 @@ def camera_info(st: TimeMsg, width: int, height: int, right: bool, frame: str = 
 class Driver:
     """Publishes stereo input and collects the node's output, spinning in a background thread."""
 
-    def __init__(self, ns: str = "", reliable_input: bool = True, name: str = "test_driver") -> None:
+    def __init__(self, ns: str = "", reliable_input: bool = True, name: str = "test_driver",
+                 best_effort_output: bool = False) -> None:
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx)
         self.node = rclpy.create_node(name, context=self.ctx, namespace=ns or "/")
@@ -113,7 +114,8 @@ class Driver:
         self.left_info, self.right_info = p("stereo/left/camera_info", CameraInfo), p("stereo/right/camera_info", CameraInfo)
         self.received: list[DisparityImage] = []
         self.confidence: list[Image] = []
-        self.node.create_subscription(DisparityImage, "stereo/disparity", self.received.append, QoSProfile(depth=50))
+        out_qos = qos_profile_sensor_data if best_effort_output else QoSProfile(depth=50)
+        self.node.create_subscription(DisparityImage, "stereo/disparity", self.received.append, out_qos)
         self.node.create_subscription(Image, "stereo/disparity/confidence", self.confidence.append, QoSProfile(depth=50))
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)

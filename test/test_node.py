@@ -1,5 +1,6 @@
 """The node as users run it: the installed executable, real DDS, a separate publisher process."""
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -177,3 +178,50 @@ def test_bad_weights_exit_nonzero(tmp_path):
             node.proc.wait(60)
             assert node.proc.returncode == 2, node.output
             assert "cannot start" in node.output and str(path) in node.output
+
+
+def test_kitti_size_disparity_reaches_best_effort_subscriber(weights):
+    """The node's own 1242x375 32FC1 output, best-effort, to another process: >= 95 % arrive with
+    the shipped Fast DDS profile (benchmarks/bench_dds.py measures the loss without it)."""
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 255, (375, 1242), dtype=np.uint8)
+    right = np.roll(left, -10, axis=1)
+    drv = Driver(ns="/t7", best_effort_output=True)
+    try:
+        with NodeProcess(_base(weights, downscale=8, max_disparity=64), ns="/t7") as node:
+            drv.wait_for_node()
+            for i in range(20):
+                drv.publish_pair(left, right, stamp(50 + i))
+                time.sleep(0.3)
+            time.sleep(2.0)
+            assert "Fast DDS profile" in node.output
+            node.stop()
+            published = int(node.output.split("shutting down: ")[1].split(" ")[0])
+    finally:
+        drv.close()
+    assert published >= 10, node.output
+    m = drv.received[0]
+    assert (m.image.width, m.image.height) == (1242, 375)
+    assert len(drv.received) >= 0.95 * published, f"{len(drv.received)} of {published} arrived"
+
+
+def test_params_file_and_invalid_start_values(weights, pair, tmp_path):
+    cfg = tmp_path / "p.yaml"
+    text = (Path(__file__).resolve().parent.parent / "config" / "params.yaml").read_text()
+    cfg.write_text(text.replace("max_disparity: 128", "max_disparity: 20").replace("use_compile: true", "use_compile: false"))
+    drv = Driver(ns="/t8")
+    try:
+        # a later -p overrides the file (weights: "" there means the shipped checkpoint)
+        with NodeProcess({}, ns="/t8", args=["--params-file", str(cfg), "-p", f"weights:={weights}"]) as node:
+            drv.wait_for_node()
+            drv.publish_pair(pair.left, pair.right, stamp(60))
+            assert drv.wait_for(1, 30), node.output
+    finally:
+        drv.close()
+    assert drv.received[0].max_disparity == 20
+    with NodeProcess({"weights": weights, "max_disparity": 0}) as node:
+        node.proc.wait(60)
+        assert node.proc.returncode != 0 and "max_disparity" in node.output, node.output
+    with NodeProcess({"weights": weights, "device": "tpu"}) as node:
+        node.proc.wait(60)
+        assert node.proc.returncode == 2 and "device 'tpu'" in node.output, node.output
