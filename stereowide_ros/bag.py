@@ -9,7 +9,8 @@ the running node would publish for the same frames) and writes a new bag of
 stereo_msgs/msg/DisparityImage at the input stamps.  ``play`` replaces ``ros2 bag play`` where no
 ros2 CLI is installed: every message on its topic, paced by bag time, optionally with /clock.
 
-``write_synthetic_bag`` writes a stereo bag with exact ground truth (tests, the demo).
+``write_synthetic_bag`` writes a stereo bag with exact ground truth (tests; the demo publishes the
+same kind of frames live).
 """
 from __future__ import annotations
 
@@ -33,6 +34,7 @@ import rclpy
 from rclpy.duration import Duration
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message, serialize_message
+from rclpy.signals import SignalHandlerOptions
 from rosbags.interfaces import Connection, Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_typestore
@@ -45,7 +47,7 @@ from .colorize import colorize_disparity, save_png
 from .data.datasets import StereoSample
 from .data.synthetic import SyntheticConfig, make_pair
 from .image_msgs import ENCODINGS, ImageConversionError, numpy_to_image
-from .node import (Calibration, NodeParams, StereoWideNode, apply_dds_profile, compute_disparity_msg, ros_session,
+from .node import (Calibration, NodeParams, StereoWideNode, apply_dds_profile, compute_disparity_msg,
                    valid_camera_info)
 from .sync import PairSynchronizer
 
@@ -276,8 +278,7 @@ class _InfoIndex:
         if not self._sorted:
             self._sorted = sorted(self._by_stamp)
         i = bisect.bisect_left(self._sorted, stamp_ns)
-        near = [s for s in self._sorted[max(0, i - 1):i + 1]]
-        best = min(near, key=lambda s: abs(s - stamp_ns))
+        best = min(self._sorted[max(0, i - 1):i + 1], key=lambda s: abs(s - stamp_ns))
         return self._by_stamp[best], False
 
 
@@ -522,17 +523,35 @@ def _wait_subscribers(pubs: dict[str, object], n: int, timeout_s: float) -> None
         time.sleep(0.05)
 
 
+@dataclass
+class _BagTime:
+    """Bag time as a function of wall time: ``start_ns`` is played at wall ``t0`` (monotonic), then
+    time runs at ``rate``; it stops at the bag's end (rosbag2 does not run the clock past it either
+    while the player waits for acknowledgements)."""
+    start_ns: int
+    end_ns: int
+    rate: float
+    t0: float = 0.0
+
+    def due(self, stamp_ns: int) -> float:
+        return self.t0 + (stamp_ns - self.start_ns) / 1e9 / self.rate
+
+    def now_ns(self) -> int:
+        elapsed = max(0.0, time.monotonic() - self.t0)
+        return min(self.end_ns, self.start_ns + int(elapsed * self.rate * 1e9))
+
+
 class _ClockThread(threading.Thread):
     """Publishes bag time on /clock at a fixed wall rate, as rosbag2's --clock timer does."""
 
-    def __init__(self, pub, now_ns, hz: float) -> None:
+    def __init__(self, pub, bag_time: _BagTime, hz: float) -> None:
         super().__init__(name="bag-clock", daemon=True)
-        self.pub, self.now_ns, self.period = pub, now_ns, 1.0 / hz
+        self.pub, self.bag_time, self.period = pub, bag_time, 1.0 / hz
         self.stop_event = threading.Event()
 
     def publish_now(self) -> None:
         m = Clock()
-        m.clock.sec, m.clock.nanosec = divmod(int(self.now_ns()), 10**9)
+        m.clock.sec, m.clock.nanosec = divmod(self.bag_time.now_ns(), 10**9)
         self.pub.publish(m)
 
     def run(self) -> None:
@@ -564,27 +583,23 @@ def play_bag(cfg: PlayConfig, context=None) -> int:
             group = [c for c in conns if c.topic == topic]
             offered = [q for c in group for q in c.ext.offered_qos_profiles]
             pubs[topic] = node.create_publisher(ros_message_type(group[0].msgtype), topic, playback_qos(offered))
-        start = reader.start_time
-        t0 = [time.monotonic() + cfg.delay_s]   # wall time at which bag time `start` is played
-
-        def bag_now() -> int:
-            return start + max(0, int((time.monotonic() - t0[0]) * cfg.rate * 1e9))
-
+        # rosbags' end_time is one past the last message
+        bag_time = _BagTime(reader.start_time, max(reader.start_time, reader.end_time - 1), cfg.rate)
         if cfg.clock:
             # rclcpp::ClockQoS, what rosbag2 uses for /clock: best effort, keep last 1 (rclpy's
             # TimeSource subscribes with the same profile)
-            clock_pub = node.create_publisher(Clock, "/clock", QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
-            clock_thread = _ClockThread(clock_pub, bag_now, cfg.clock_hz)
+            clock_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+            clock_pub = node.create_publisher(Clock, "/clock", clock_qos)
+            clock_thread = _ClockThread(clock_pub, bag_time, cfg.clock_hz)
         if cfg.wait_for_subscribers > 0:
             images = {t: p for t, p in pubs.items() if any(c.msgtype == IMAGE_TYPE for c in conns if c.topic == t)}
             _wait_subscribers(images or pubs, cfg.wait_for_subscribers, cfg.wait_timeout_s)
-        t0[0] = time.monotonic() + cfg.delay_s
+        bag_time.t0 = time.monotonic() + cfg.delay_s
         if clock_thread is not None:
             clock_thread.start()
         n = 0
         for conn, ts, raw in reader.messages(conns):
-            due = t0[0] + (ts - start) / 1e9 / cfg.rate
-            wait = due - time.monotonic()
+            wait = bag_time.due(ts) - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
             pubs[conn.topic].publish(bytes(raw))
@@ -619,7 +634,8 @@ def _nonneg_float(text: str) -> float:
 def build_parser() -> argparse.ArgumentParser:
     d = NodeParams()
     t = BagTopics()
-    ap = argparse.ArgumentParser(prog="stereowide-bag", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="stereowide-bag", description="The stereowide node's computation on recorded "
+                                 "rosbag2 bags (process), and a small bag player (play).")
     sub = ap.add_subparsers(dest="command", required=True, metavar="{process,play}")
 
     pr = sub.add_parser("process", help="compute DisparityImages for every stereo pair of a bag into a new bag",
@@ -659,7 +675,8 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     pl = sub.add_parser("play", help="publish a bag's messages paced by bag time (ros2 bag play replacement)",
-                        description="Publishes every message of BAG on its topic with rosbag2's playback QoS.")
+                        description="Publishes every message of BAG on its topic with rosbag2's playback QoS. "
+                                    "Arguments after --ros-args go to rclpy (e.g. -r /clock:=/sim/clock).")
     pl.add_argument("bag", type=Path, metavar="BAG", help="rosbag2 bag (directory, or a .db3/.mcap file)")
     pl.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1.0)")
     pl.add_argument("--clock", action="store_true", help="publish bag time on /clock (for use_sim_time nodes)")
@@ -694,12 +711,16 @@ def _play_main(a: argparse.Namespace, ros_args: list[str]) -> int:
     apply_dds_profile()   # large images over reliable Fast DDS need the shipped profile
     cfg = PlayConfig(a.bag, a.rate, a.clock, a.clock_hz, a.delay, a.wait_for_subscribers, a.wait_timeout,
                      tuple(a.topics))
-    with ros_session(["stereowide-bag"] + ros_args):
-        try:
-            n = play_bag(cfg)
-        except KeyboardInterrupt:
-            print("stereowide-bag: interrupted", file=sys.stderr)
-            return 130
+    # rclpy's own SIGINT handler would invalidate the context under the publishing loop; without it
+    # Ctrl-C is a KeyboardInterrupt and play_bag's cleanup runs with a valid context
+    rclpy.init(args=["stereowide-bag"] + ros_args, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        n = play_bag(cfg)
+    except KeyboardInterrupt:
+        print("stereowide-bag: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        rclpy.try_shutdown()
     print(f"published {n} message(s) from {a.bag}")
     return 0
 

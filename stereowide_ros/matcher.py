@@ -81,6 +81,7 @@ class StereoMatcher:
         self.model = model.to(self.device).eval()
         self.inference = inference or InferenceConfig()
         self.meta = meta or {}
+        self.last_timings: dict[str, float] = {}
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike | None = None, device: str = "cpu",
@@ -120,6 +121,7 @@ class StereoMatcher:
             valid = r.valid[0].cpu().numpy()
             conf = r.confidence[0].cpu().numpy()
             timings["readout_s"] = time.perf_counter() - t0
+        self.last_timings = timings
         return DisparityResult(disp, valid, conf, int(max_disparity), SUBPIXEL_STEP if rc.subpixel else 1.0, timings)
 
 

@@ -308,9 +308,8 @@ class StereoWideNode(Node):
     def _process(self, left_item, right_item, stamp_ns: int) -> None:
         (lmsg, t_arrival), (rmsg, _) = left_item, right_item
         p = self.params
-        t0 = time.monotonic()
         msg, conf = compute_disparity_msg(self.matcher, lmsg, rmsg, self._calibration(stamp_ns), p)
-        self.last_model_s = time.monotonic() - t0
+        self.last_model_s = sum(self.matcher.last_timings.values())
         self.pub.publish(msg)
         if p.publish_confidence:
             self.pub_conf.publish(conf)
@@ -380,9 +379,14 @@ def main(args=None) -> int:
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:
-            node.get_logger().info(f"shutting down: {node.frames_out} disparity images published, "
-                                   f"{node.dropped_stale} stale pairs dropped, rejected {node.rejected or 'none'}")
-            node.shutdown()
+            # rclpy's SIGINT/SIGTERM handler has already shut the context down: /rosout is gone, so
+            # the summary goes to stderr; a second Ctrl-C while the frame in flight finishes is ignored
+            print(f"[stereowide] shutting down: {node.frames_out} disparity images published, "
+                  f"{node.dropped_stale} stale pairs dropped, rejected {node.rejected or 'none'}", file=sys.stderr, flush=True)
+            try:
+                node.shutdown()
+            except KeyboardInterrupt:
+                pass
             executor.shutdown()
             node.destroy_node()
     return 0

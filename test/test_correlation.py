@@ -111,8 +111,18 @@ def test_compiled_path_matches_eager():
     corr = _random_corr(8)
     fl, fr = torch.randn(1, 8, 3, 40), torch.randn(1, 8, 3, 40)
     eager = learned_fast(fl, fr, 12, corr)
-    compiled = learned_fast(fl, fr, 12, corr, use_compile=True)
+    with torch.no_grad():   # the compiled kernel serves inference; training stays eager (autograd)
+        compiled = learned_fast(fl, fr, 12, corr, use_compile=True, memory_budget_mb=1.0)
     assert torch.allclose(eager, compiled, atol=1e-4)
+
+
+@pytest.mark.parametrize("offset", [0, 5])
+def test_compiled_inner_product_matches_reference(offset):
+    fl, fr = torch.randn(1, 8, 5, 30), torch.randn(1, 8, 5, 30 + offset)
+    with torch.no_grad():
+        # a tiny budget forces row chunks (and a padded last chunk)
+        fast = inner_product(fl, fr, 9, offset, use_compile=True, memory_budget_mb=0.004)
+    assert torch.allclose(fast, inner_product_reference(fl, fr, 9, offset), atol=1e-4)
 
 
 def test_bad_inputs_are_rejected():

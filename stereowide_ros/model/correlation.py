@@ -24,6 +24,7 @@ from torch import nn
 import torch.nn.functional as F
 
 log = logging.getLogger(__name__)
+_compile_failed = False   # set once a torch.compile attempt failed: eager from then on
 
 
 def _check_pair(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int) -> None:
@@ -54,10 +55,31 @@ def inner_product_reference(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, o
     return (fl[..., None] * shifted).sum(1).permute(0, 3, 1, 2)
 
 
-def inner_product(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int = 0) -> torch.Tensor:
-    """One shifted multiply-sum per disparity: memory stays O(B H W (D+1))."""
+def inner_product(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int = 0,
+                  use_compile: bool = False, memory_budget_mb: float = 512.0) -> torch.Tensor:
+    """Eager: one shifted multiply-sum per disparity, memory O(B H W (D+1)).  Compiled: a fused
+    kernel over row chunks (channels reduced as an outer reduction, vectorised along d)."""
+    global _compile_failed
     _check_pair(fl, fr, max_disp, offset)
-    b, _, h, w = fl.shape
+    b, c, h, w = fl.shape
+    kernel = _get_compiled_inner() if use_compile and not torch.is_grad_enabled() else None
+    if kernel is not None:
+        rows = max(1, min(h, int(memory_budget_mb * 2**20 // (b * c * (2 * w + max_disp) * fl.element_size() * 2))))
+        # right features on the axis u = offset - D .. W - 1 + offset (zero outside the view)
+        frp = _shift(fr.permute(0, 2, 3, 1), offset - max_disp, w + max_disp).permute(0, 3, 1, 2)
+        out = fl.new_empty((b, h, w, max_disp + 1))
+        try:
+            for y0 in range(0, h, rows):
+                n = min(rows, h - y0)
+                a, r = fl[:, :, y0:y0 + n], frp[:, :, y0:y0 + n]
+                if n < rows:   # keep one static shape for the compiled kernel
+                    a = F.pad(a, (0, 0, 0, rows - n))
+                    r = F.pad(r, (0, 0, 0, rows - n))
+                out[:, y0:y0 + n] = kernel(a.contiguous(), r.contiguous(), max_disp + 1)[:, :n].flip(-1)
+            return out.permute(0, 3, 1, 2)
+        except Exception as exc:  # noqa: BLE001 - any compiler failure falls back to eager, exactly
+            _compile_failed = True
+            log.warning("torch.compile unavailable (%s); using the eager inner product", type(exc).__name__)
     wr = fr.shape[-1]
     out = fl.new_zeros((b, max_disp + 1, h, w))
     for d in range(max_disp + 1):
@@ -68,6 +90,25 @@ def inner_product(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int
             continue
         out[:, d, :, x0:x1] = (fl[..., x0:x1] * fr[..., x0 + offset - d:x1 + offset - d]).sum(1)
     return out
+
+
+def _inner_outer(fl: torch.Tensor, frp: torch.Tensor, n_d: int) -> torch.Tensor:
+    """(B, h, W, D+1) in i-order; frp is the right view on the padded axis (see inner_product)."""
+    w = fl.shape[-1]
+    win = frp.unfold(3, n_d, 1)[:, :, :, :w]             # (B, C, h, W, D+1)
+    return (fl.unsqueeze(-1) * win).sum(1)
+
+
+_compiled_inner: Callable | None = None
+
+
+def _get_compiled_inner() -> Callable | None:
+    global _compiled_inner
+    if _compile_failed:
+        return None
+    if _compiled_inner is None:
+        _compiled_inner = torch.compile(_inner_outer, dynamic=False)
+    return _compiled_inner
 
 
 # ----------------------------------------------------------------------------------------------
@@ -143,16 +184,10 @@ def fast_parts(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedC
     return FastParts(a_mid, a_0, a_D, c, c_0, c_D)
 
 
-def _scores_core(a_mid, a_0, a_D, cw, c_0, c_D, b1, v, b2, fused: bool):
-    """Scores (..., D+1) in d-order from the i-ordered window cw (..., D+1, Hd)."""
-    hm = torch.relu(a_mid.unsqueeze(-2) + cw + b1)       # (..., D+1, Hd)
-    if fused:
-        # written as reductions so inductor fuses add+relu+dot into one loop (hm never stored)
-        g = torch.stack([(hm * v[t]).sum(-1) for t in range(3)], -1)
-    else:
-        g = hm @ v.t()                                   # (..., D+1, 3)
-    g0 = torch.relu(a_0 + c_0 + b1) @ v.t()              # d = 0 (i = D)
-    gd = torch.relu(a_D + c_D + b1) @ v.t()              # d = D (i = 0)
+def _combine(g: torch.Tensor, g0: torch.Tensor, gd: torch.Tensor, b2: torch.Tensor) -> torch.Tensor:
+    """Output layer from the per-tap products g (..., D+1, 3) in i-order (i = D - d); g0 / gd are
+    the products at d = 0 / d = D, where the hidden layer saw one tap fewer.  Returns (..., D+1) in
+    d-order."""
     g = torch.cat([gd.unsqueeze(-2), g[..., 1:-1, :], g0.unsqueeze(-2)], dim=-2)
     zero = torch.zeros_like(g[..., :1, 0])
     # s(d) = b2 + g_-1(d - 1) + g_0(d) + g_+1(d + 1); in i-order d - 1 is i + 1
@@ -160,18 +195,38 @@ def _scores_core(a_mid, a_0, a_D, cw, c_0, c_D, b1, v, b2, fused: bool):
     return s.flip(-1)
 
 
-_compiled_core: Callable | None = None
-_compile_failed = False
+def _scores_core(a_mid, a_0, a_D, cw, c_0, c_D, b1, v, b2):
+    """Scores (..., D+1) in d-order from the i-ordered window cw (..., D+1, Hd), channels last."""
+    hm = torch.relu(a_mid.unsqueeze(-2) + cw + b1)       # (..., D+1, Hd)
+    g = hm @ v.t()                                       # (..., D+1, 3)
+    g0 = torch.relu(a_0 + c_0 + b1) @ v.t()              # d = 0 (i = D)
+    gd = torch.relu(a_D + c_D + b1) @ v.t()              # d = D (i = 0)
+    return _combine(g, g0, gd, b2)
 
 
-def _get_core(use_compile: bool) -> tuple[Callable, bool]:
-    """torch.compile'd core when a compiler works, else the eager one (logged once)."""
-    global _compiled_core, _compile_failed
-    if not use_compile or _compile_failed:
-        return _scores_core, False
-    if _compiled_core is None:
-        _compiled_core = torch.compile(_scores_core, dynamic=True)
-    return _compiled_core, True
+def _g_outer(a_t: torch.Tensor, c_t: torch.Tensor, b1: torch.Tensor, v: torch.Tensor, n_d: int) -> torch.Tensor:
+    """Per-tap products for all d with channels *outside* the window axis: a_t (B, h, Hd, W),
+    c_t (B, h, Hd, W + D).  Inductor turns the channel sums into outer reductions vectorised along
+    d, one fused loop that never stores the hidden layer (about 2x the channels-last form)."""
+    w = a_t.shape[-1]
+    cw = c_t.unfold(3, n_d, 1)[:, :, :, :w]                                  # (B, h, Hd, W, D+1)
+    hm = torch.relu(a_t.unsqueeze(-1) + cw + b1[:, None, None])
+    return torch.stack([(hm * v[t][:, None, None]).sum(2) for t in range(3)], -1)  # (B, h, W, D+1, 3)
+
+
+_compiled_g: Callable | None = None
+
+
+def _get_compiled() -> Callable | None:
+    """torch.compile'd fused kernel, or None when compilation failed once (then: eager)."""
+    global _compiled_g
+    if _compile_failed:
+        return None
+    if _compiled_g is None:
+        # static shapes: a robot's stream has one image size and D, and the static kernel is the
+        # fastest; the last row chunk is padded to the chunk size so it reuses the same kernel
+        _compiled_g = torch.compile(_g_outer, dynamic=False)
+    return _compiled_g
 
 
 def _weights(corr: LearnedCorrelation):
@@ -183,32 +238,40 @@ def learned_fast(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Learne
     """Exact learned correlation for every pixel, in row chunks: (B, D+1, H, W).
 
     Both layers act per pixel along d, so projections and scores are computed chunk by chunk; peak
-    memory is the chunk's hidden tensor (eager) plus the output volume."""
+    memory is the chunk's hidden tensor (eager) or just its projections (compiled, fused)."""
     global _compile_failed
     _check_pair(fl, fr, max_disp, offset)
     b, _, h, w = fl.shape
     b1, v, b2 = _weights(corr)
     hd = corr.hidden.out_channels
-    # eager: hidden + relu mask + product per row; the fused kernel stores none of them, only the
-    # per-row projections (~12 Hd floats per column)
-    per_row = b * w * hd * fl.element_size() * (12 + (0 if use_compile else 3 * (max_disp + 1)))
+    kernel = _get_compiled() if use_compile and not torch.is_grad_enabled() else None
+    # eager: hidden + relu mask + product per row; fused: only the projections (~14 Hd per column)
+    per_row = b * w * hd * fl.element_size() * (14 + (0 if kernel else 3 * (max_disp + 1)))
     rows = max(1, min(h, int(memory_budget_mb * 2**20 // per_row)))
     out = fl.new_empty((b, h, w, max_disp + 1))
-    core, fused = _get_core(use_compile)
     for y0 in range(0, h, rows):
-        sl = slice(y0, y0 + rows)
+        sl = slice(y0, min(h, y0 + rows))
         p = fast_parts(fl[:, :, sl], fr[:, :, sl], max_disp, corr, offset)
-        cw = p.c.unfold(2, max_disp + 1, 1).transpose(-1, -2)   # (B, h, W, D+1, Hd) view, i-order
-        args = (p.a_mid, p.a_0, p.a_D, cw, p.c_0, p.c_D, b1, v, b2)
-        if fused:
+        n = sl.stop - sl.start
+        if kernel is not None:
             try:
-                out[:, sl] = core(*args, fused=True)
+                a_t = p.a_mid.permute(0, 1, 3, 2)
+                c_t = p.c.permute(0, 1, 3, 2)
+                if n < rows:   # same shape as the other chunks: no recompilation
+                    a_t = F.pad(a_t, (0, 0, 0, 0, 0, rows - n))
+                    c_t = F.pad(c_t, (0, 0, 0, 0, 0, rows - n))
+                g = kernel(a_t.contiguous(), c_t.contiguous(), b1, v, max_disp + 1)[:, :n]
+                g0 = torch.relu(p.a_0 + p.c_0 + b1) @ v.t()
+                gd = torch.relu(p.a_D + p.c_D + b1) @ v.t()
+                out[:, sl] = _combine(g, g0, gd, b2)
                 continue
             except Exception as exc:  # noqa: BLE001 - any compiler failure falls back to eager, exactly
                 _compile_failed = True
-                log.warning("torch.compile unavailable (%s: %s); using the eager learned correlation", type(exc).__name__, exc)
-                core, fused = _scores_core, False
-        out[:, sl] = core(*args, fused=False)
+                kernel = None
+                log.warning("torch.compile unavailable (%s: %s); using the eager learned correlation",
+                            type(exc).__name__, str(exc).splitlines()[0] if str(exc) else "")
+        cw = p.c.unfold(2, max_disp + 1, 1).transpose(-1, -2)   # (B, h, W, D+1, Hd) view, i-order
+        out[:, sl] = _scores_core(p.a_mid, p.a_0, p.a_D, cw, p.c_0, p.c_D, b1, v, b2)
     return out.permute(0, 3, 1, 2)
 
 
@@ -229,8 +292,7 @@ def learned_sparse(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Lear
     def at(t: torch.Tensor) -> torch.Tensor:
         return t.reshape(-1, hd).index_select(0, pix)
 
-    return _scores_core(at(parts.a_mid), at(parts.a_0), at(parts.a_D), cw, at(parts.c_0), at(parts.c_D),
-                        b1, v, b2, fused=False)
+    return _scores_core(at(parts.a_mid), at(parts.a_0), at(parts.a_D), cw, at(parts.c_0), at(parts.c_D), b1, v, b2)
 
 
 def inner_product_sparse(fl: torch.Tensor, fr: torch.Tensor, max_disp: int,

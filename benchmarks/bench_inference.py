@@ -1,0 +1,190 @@
+"""Inference speed of S7 + inner product vs S7 + learned correlation (fast form), on this machine.
+
+    python benchmarks/bench_inference.py [--repeats 2] [--skip-node] [--quick]
+
+Prints, in one run: per-frame time split into features / correlation / readout at KITTI size
+(1242x375, D=228) and VGA (640x480, D=128); the learned / inner ratio; the materialised-Psi
+reference vs the fast path on a size the reference can run; FLOPs per frame, achieved GFLOP/s and
+torch's fp32 matmul GFLOP/s (the practical ceiling); peak RSS; the node's overhead at VGA (message
+in to message out minus model time, real DDS, in-process node).  Untrained weights: speed does not
+depend on them.  The first call per shape (torch.compile) is a warm-up and not timed."""
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import statistics
+import time
+
+import numpy as np
+import torch
+
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"   # the node part must not leave the machine
+os.environ.setdefault("ROS_DOMAIN_ID", "89")
+
+from stereowide_ros import InferenceConfig, NetworkConfig, StereoMatcher, StereoNetwork  # noqa: E402
+from stereowide_ros.model.correlation import learned_fast, learned_reference  # noqa: E402
+
+
+def feature_flops(net: StereoNetwork, h: int, w: int) -> float:
+    """Multiply-adds x 2 of the siamese branch at H x W (padded size), per image."""
+    m = net.features.multiple
+    hh, ww = -(-h // m) * m, -(-w // m) * m
+    flops, scale = 0.0, 1
+    for layer in net.features.layers.modules():
+        if isinstance(layer, torch.nn.Conv2d):
+            flops += 2 * layer.in_channels * layer.out_channels * 9 * (hh // scale) * (ww // scale)
+        elif isinstance(layer, torch.nn.MaxPool2d):
+            scale *= 2
+        elif isinstance(layer, torch.nn.ConvTranspose2d):
+            flops += 2 * layer.in_channels * layer.out_channels * 9 * (hh // scale) * (ww // scale)
+            scale //= 2
+    return flops
+
+
+def correlation_flops(corr: str, h: int, w: int, d: int, theta: int = 64) -> float:
+    n = h * w * (d + 1)
+    if corr == "inner":
+        return 2.0 * theta * n
+    hd = 2 * theta
+    proj = 2.0 * h * w * theta * hd * 6           # 3 left + 3 right projections
+    return proj + n * hd * (3 + 6)                # add a, add b1, relu; 3 taps x (mul + add)
+
+
+def matmul_gflops(n: int = 2048, repeats: int = 5) -> float:
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    t = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * n ** 3 * repeats / (time.perf_counter() - t) / 1e9
+
+
+def time_frame(matcher: StereoMatcher, left, right, d: int, repeats: int) -> dict[str, float]:
+    matcher.compute(left, right, d)          # warm-up / compile
+    runs = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        r = matcher.compute(left, right, d)
+        tt = dict(r.timings)
+        tt["total_s"] = time.perf_counter() - t
+        runs.append(tt)
+    return {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+
+
+def node_overhead(matcher_cfg: InferenceConfig, frames: int = 10) -> tuple[float, float, float]:
+    """Median (round trip, model time, overhead) in ms for VGA pairs through an in-process node."""
+    import threading
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile
+    from sensor_msgs.msg import Image
+    from stereo_msgs.msg import DisparityImage
+
+    from stereowide_ros.image_msgs import numpy_to_image
+    from stereowide_ros.model.checkpoint import save_checkpoint
+    from stereowide_ros.node import StereoWideNode, apply_dds_profile
+    import tempfile
+
+    apply_dds_profile()
+    torch.manual_seed(0)
+    tmp = tempfile.mkdtemp()
+    wpath = os.path.join(tmp, "s7.pt")
+    save_checkpoint(StereoNetwork(NetworkConfig()), wpath, 128)
+    rclpy.init()
+    from rclpy.parameter import Parameter
+    node = StereoWideNode(parameter_overrides=[Parameter("weights", value=wpath),
+                                               Parameter("use_compile", value=matcher_cfg.use_compile),
+                                               Parameter("max_disparity", value=128)])
+    drv = rclpy.create_node("bench_driver")
+    pub_l = drv.create_publisher(Image, "stereo/left/image_rect", QoSProfile(depth=10))
+    pub_r = drv.create_publisher(Image, "stereo/right/image_rect", QoSProfile(depth=10))
+    got: dict[int, float] = {}
+    drv.create_subscription(DisparityImage, "stereo/disparity", lambda m: got.__setitem__(m.header.stamp.sec, time.perf_counter()),
+                            QoSProfile(depth=10))
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    ex.add_node(drv)
+    th = threading.Thread(target=ex.spin, daemon=True)
+    th.start()
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 255, (480, 640), dtype=np.uint8)
+    right = np.roll(left, -12, axis=1)
+    while pub_l.get_subscription_count() == 0:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    rt, model = [], []
+    for i in range(frames + 1):
+        lm, rm = numpy_to_image(left, "mono8"), numpy_to_image(right, "mono8")
+        lm.header.stamp.sec = rm.header.stamp.sec = i
+        t0 = time.perf_counter()
+        pub_l.publish(lm)
+        pub_r.publish(rm)
+        end = time.monotonic() + 120
+        while i not in got and time.monotonic() < end:
+            time.sleep(0.001)
+        if i > 0:   # frame 0 compiles
+            rt.append(got[i] - t0)
+            model.append(node.last_model_s)
+    ex.shutdown()
+    node.shutdown()
+    rclpy.try_shutdown()
+    r, m = statistics.median(rt) * 1e3, statistics.median(model) * 1e3
+    return r, m, statistics.median([a - b for a, b in zip(rt, model)]) * 1e3
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repeats", type=int, default=2, help="timed runs per configuration (median)")
+    ap.add_argument("--skip-node", action="store_true", help="skip the node overhead measurement")
+    ap.add_argument("--quick", action="store_true", help="VGA only (skip KITTI size)")
+    ap.add_argument("--eager", action="store_true", help="disable torch.compile")
+    args = ap.parse_args()
+    print(f"machine: {os.cpu_count()} CPUs, torch {torch.__version__}, {torch.get_num_threads()} threads, "
+          f"compile={not args.eager}")
+    ceiling = matmul_gflops()
+    print(f"torch fp32 matmul 2048^3: {ceiling:.1f} GFLOP/s (practical ceiling)")
+    torch.manual_seed(0)
+    icfg = InferenceConfig(use_compile=not args.eager)
+    nets = {c: StereoMatcher(StereoNetwork(NetworkConfig(correlation=c)), inference=icfg) for c in ("inner", "learned")}
+    sizes = [("VGA", 480, 640, 128)] + ([] if args.quick else [("KITTI", 375, 1242, 228)])
+    rng = np.random.default_rng(0)
+    for name, h, w, d in sizes:
+        left = rng.random((h, w)).astype(np.float32)
+        right = np.roll(left, -10, axis=1)
+        res = {}
+        for c, m in nets.items():
+            t = time_frame(m, left, right, d, args.repeats)
+            ff = 2 * feature_flops(m.model, h, w)
+            cf = correlation_flops(c, h, w, d)
+            res[c] = t
+            print(f"{name} {w}x{h} D={d} S7+{c:7s}: total {t['total_s']:.2f} s = features {t['features_s']:.2f} + "
+                  f"correlation {t['correlation_s']:.2f} + readout {t['readout_s']:.2f} | "
+                  f"{(ff + cf) / 1e9:.0f} GFLOP ({ff / 1e9:.0f} features + {cf / 1e9:.0f} corr), "
+                  f"{(ff + cf) / t['total_s'] / 1e9:.1f} GFLOP/s achieved; at the matmul ceiling: "
+                  f"{(ff + cf) / ceiling / 1e9:.2f} s -> {t['total_s'] / ((ff + cf) / ceiling / 1e9):.2f}x of it")
+        print(f"{name}: learned / inner time ratio = {res['learned']['total_s'] / res['inner']['total_s']:.2f}")
+    # reference (materialised Psi) vs fast on a size the reference can still run
+    h, w, d = 48, 160, 64
+    corr = nets["learned"].model.corr
+    fl, fr = torch.randn(1, 64, h, w), torch.randn(1, 64, h, w)
+    with torch.inference_mode():
+        t = time.perf_counter()
+        ref = learned_reference(fl, fr, d, corr)
+        t_ref = time.perf_counter() - t
+        learned_fast(fl, fr, d, corr, use_compile=not args.eager)
+        t = time.perf_counter()
+        fast = learned_fast(fl, fr, d, corr, use_compile=not args.eager)
+        t_fast = time.perf_counter() - t
+    print(f"reference Psi path vs fast path, {w}x{h} D={d}: {t_ref:.3f} s vs {t_fast:.4f} s = {t_ref / t_fast:.0f}x "
+          f"(max |diff| {float((ref - fast).abs().max()):.1e})")
+    print(f"peak RSS so far: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GB")
+    if not args.skip_node:
+        r, m, o = node_overhead(icfg)
+        print(f"node at VGA (D=128, real DDS, in-process): message in -> out {r:.1f} ms, model {m:.1f} ms, "
+              f"overhead {o:.1f} ms (goal <= 10 ms)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,240 @@
+"""stereowide-bag: bag in -> DisparityImage bag out (equal to the node's computation), refusals,
+and a bag replayed through the running node with use_sim_time."""
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message, serialize_message
+from rosbags.rosbag2 import Reader, Writer
+from rosbags.typesys import Stores, get_typestore
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import CameraInfo, Image
+from stereo_msgs.msg import DisparityImage
+
+from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
+from stereowide_ros.bag import (BAG_VERSION, IMAGE_TYPE, STORAGES, BagTopics, bag_storage, decode_disparity, main,
+                                write_synthetic_bag)
+from stereowide_ros.image_msgs import numpy_to_image
+from stereowide_ros.model.checkpoint import save_checkpoint
+from stereowide_ros.model.network import NetworkConfig, StereoNetwork
+from stereowide_ros.model.siamese import SiameseConfig
+from stereowide_ros.node import Calibration, NodeParams, compute_disparity_msg
+
+from node_harness import NodeProcess
+
+REPO = Path(__file__).resolve().parent.parent
+D = 16
+TS = get_typestore(Stores.ROS2_JAZZY)
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    import torch
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("w") / "s4.pt"
+    save_checkpoint(StereoNetwork(NetworkConfig(siamese=SiameseConfig(variant="S4"))), path, train_max_disp=16)
+    return str(path)
+
+
+@pytest.fixture
+def ament_env(monkeypatch):
+    """The installed node executable is found through AMENT_PREFIX_PATH (make test sets it; a bare
+    pytest run from the venv gets the venv, where pip installed the package)."""
+    paths = [p for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    if sys.prefix not in paths:
+        monkeypatch.setenv("AMENT_PREFIX_PATH", os.pathsep.join([sys.prefix] + paths))
+
+
+def _process(inp, out, weights, *extra):
+    return main(["process", str(inp), str(out), "--weights", weights, "--no-compile", "--max-disparity", str(D),
+                 "--no-progress", *extra])
+
+
+def _messages(path, topic):
+    with Reader(path) as r:
+        conns = [c for c in r.connections if c.topic == topic]
+        assert conns, f"{topic} not in {path}: {[c.topic for c in r.connections]}"
+        return conns[0], [(ts, bytes(raw)) for _, ts, raw in r.messages(conns)]
+
+
+def _stamp(h):
+    return h.stamp.sec * 10**9 + h.stamp.nanosec
+
+
+@pytest.mark.parametrize("storage,encoding", [("sqlite3", "mono8"), ("mcap", "rgb8")])
+def test_process_writes_what_the_node_computes(tmp_path, weights, storage, encoding):
+    bag = write_synthetic_bag(tmp_path / "in", 3, storage=storage, height=64, width=96, max_disp=12,
+                              encoding=encoding)
+    out = tmp_path / "out"
+    assert _process(bag.path, out, weights, "--png-dir", str(tmp_path / "png"), "--confidence") == 0
+    assert bag_storage(out) == storage                       # default: the input's storage
+    assert len(list(out.glob("*.mcap" if storage == "mcap" else "*.db3"))) == 1
+
+    conn, msgs = _messages(out, "/stereo/disparity")
+    assert conn.msgtype == "stereo_msgs/msg/DisparityImage"
+    assert "float32 min_disparity" in conn.msgdef.data        # type definition registered for ROS readers
+    assert conn.digest == TS.hash_rihs01("stereo_msgs/msg/DisparityImage")
+    assert [ts for ts, _ in msgs] == bag.bag_stamps_ns       # bag time = the left image's bag time
+    _, conf = _messages(out, "/stereo/disparity/confidence")
+    assert [ts for ts, _ in conf] == bag.bag_stamps_ns
+    assert len(list((tmp_path / "png").glob("*.png"))) == 3
+
+    _, left = _messages(bag.path, "/stereo/left/image_rect")
+    _, right = _messages(bag.path, "/stereo/right/image_rect")
+    _, linfo = _messages(bag.path, "/stereo/left/camera_info")
+    _, rinfo = _messages(bag.path, "/stereo/right/camera_info")
+    matcher = StereoMatcher.from_checkpoint(weights, inference=InferenceConfig(use_compile=False))
+    params = NodeParams(max_disparity=D, weights=weights, use_compile=False)
+    for i, (_, raw) in enumerate(msgs):
+        ros = deserialize_message(raw, DisparityImage)       # rclpy reads it ...
+        rb = TS.deserialize_cdr(raw, "stereo_msgs/msg/DisparityImage")   # ... and so does rosbags
+        assert _stamp(ros.header) == _stamp(rb.header) == bag.stamps_ns[i]
+        assert ros.header.frame_id == "stereo_left_optical"
+        assert ros.f == pytest.approx(bag.fx) and ros.t == pytest.approx(bag.baseline_m)
+        lm, rm = (deserialize_message(x[i][1], Image) for x in (left, right))
+        calib = Calibration.from_infos(deserialize_message(linfo[i][1], CameraInfo),
+                                       deserialize_message(rinfo[i][1], CameraInfo))
+        want, _ = compute_disparity_msg(matcher, lm, rm, calib, params)
+        # field for field the node's message (through CDR both ways: float32 fields rounded alike;
+        # bytes cannot be compared, CDR padding is not zeroed)
+        assert deserialize_message(serialize_message(want), DisparityImage) == ros
+        # and the library API's numbers (principal points equal: no cx shift)
+        sample = bag.samples[i]
+        lib = matcher.compute(sample.left, sample.right, D, ReadoutConfig())
+        got = decode_disparity(rb)
+        assert np.array_equal(np.isnan(got), ~lib.valid)
+        assert np.array_equal(np.nan_to_num(got, nan=-1.0), np.where(lib.valid, lib.disparity, -1.0))
+
+
+def test_storage_conversion_and_approximate_sync(tmp_path, weights):
+    bag = write_synthetic_bag(tmp_path / "in", 2, storage="sqlite3", height=32, width=64, max_disp=8)
+    out = tmp_path / "out"
+    assert _process(bag.path, out, weights, "--storage", "mcap", "--approximate-sync", "--tolerance", "0.01") == 0
+    assert bag_storage(out) == "mcap"
+    _, msgs = _messages(out, "/stereo/disparity")
+    assert [_stamp(deserialize_message(raw, DisparityImage).header) for _, raw in msgs] == bag.stamps_ns
+
+
+def test_refuses_to_overwrite(tmp_path, weights, capsys):
+    bag = write_synthetic_bag(tmp_path / "in", 1, height=32, width=48, max_disp=8)
+    before = {p: p.read_bytes() for p in bag.path.iterdir()}
+    assert _process(bag.path, bag.path, weights) == 2
+    assert "input bag" in capsys.readouterr().err
+    assert {p: p.read_bytes() for p in bag.path.iterdir()} == before
+    existing = tmp_path / "existing"
+    existing.mkdir()
+    (existing / "keep.txt").write_text("mine")
+    assert _process(bag.path, existing, weights) == 2
+    assert "refusing to overwrite existing" in capsys.readouterr().err
+    assert (existing / "keep.txt").read_text() == "mine" and len(list(existing.iterdir())) == 1
+
+
+def test_missing_topic_is_named(tmp_path, weights, capsys):
+    bag = write_synthetic_bag(tmp_path / "in", 1, height=32, width=48, max_disp=8)
+    assert _process(bag.path, tmp_path / "out", weights, "--right-topic", "/cam/right/image") == 2
+    err = capsys.readouterr().err
+    assert "/cam/right/image" in err and "/stereo/right/image_rect" in err   # the missing one, and those present
+    assert not (tmp_path / "out").exists()
+
+
+def _write_pairs(path, pairs, storage="sqlite3"):
+    """A bag of hand-made image pairs (no camera_info) at 10 Hz."""
+    t = BagTopics()
+    with Writer(path, version=BAG_VERSION, storage_plugin=STORAGES[storage]) as w:
+        conns = [w.add_connection(topic, IMAGE_TYPE, typestore=TS) for topic in (t.left_image, t.right_image)]
+        for i, pair in enumerate(pairs):
+            for conn, msg in zip(conns, pair):
+                msg.header.stamp.sec, msg.header.stamp.nanosec = 500, i * 100_000_000
+                w.write(conn, 500 * 10**9 + i * 100_000_000, serialize_message(msg))
+
+
+def test_unsupported_encoding_is_refused(tmp_path, weights, capsys):
+    img = np.zeros((16, 32, 2), np.uint8)
+    _write_pairs(tmp_path / "in", [(numpy_to_image(img, "yuv422"), numpy_to_image(img, "yuv422"))])
+    assert _process(tmp_path / "in", tmp_path / "out", weights) == 2
+    assert "unsupported encoding 'yuv422'" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_bad_pair_is_skipped_and_reported(tmp_path, weights, capsys):
+    rng = np.random.default_rng(0)
+    pairs = []
+    for i in range(3):
+        left, right = (numpy_to_image(rng.integers(0, 255, (24, 40), dtype=np.uint8), "mono8") for _ in range(2))
+        if i == 1:
+            right.data = bytes(right.data)[:-7]   # truncated in transport
+        pairs.append((left, right))
+    _write_pairs(tmp_path / "in", pairs)
+    assert _process(tmp_path / "in", tmp_path / "out", weights) == 0
+    cap = capsys.readouterr()
+    assert "skipped 1 pair(s): 1 x image: truncated data" in cap.out
+    assert "without camera_info" in cap.out and "camera_info" in cap.err
+    _, msgs = _messages(tmp_path / "out", "/stereo/disparity")
+    assert [_stamp(deserialize_message(raw, DisparityImage).header) for _, raw in msgs] == \
+        [500 * 10**9, 500 * 10**9 + 200_000_000]
+
+
+class _Listener:
+    """DisparityImage and /clock as a consumer node sees them, spinning in a background thread."""
+
+    def __init__(self) -> None:
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx)
+        self.node = rclpy.create_node("bag_test_listener", context=self.ctx)
+        self.disparities: list[DisparityImage] = []
+        self.clock: list[int] = []
+        self.node.create_subscription(DisparityImage, "/stereo/disparity", self.disparities.append, QoSProfile(depth=50))
+        self.node.create_subscription(Clock, "/clock", lambda m: self.clock.append(m.clock.sec * 10**9 + m.clock.nanosec),
+                                      QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT))
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        threading.Thread(target=self.executor.spin, daemon=True).start()
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+
+
+def _wait(cond, timeout):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return cond()
+
+
+def test_replay_through_the_running_node_with_sim_time(tmp_path, weights, ament_env):
+    bag = write_synthetic_bag(tmp_path / "in", 3, storage="mcap", height=48, width=64, max_disp=10)
+    assert abs(bag.stamps_ns[0] - time.time_ns()) > 10 * 365 * 86400 * 10**9   # bag time is not "now"
+    listener = _Listener()
+    try:
+        params = {"weights": weights, "use_compile": False, "max_disparity": D, "use_sim_time": True}
+        with NodeProcess(params) as node:
+            assert _wait(lambda: listener.node.count_publishers("/stereo/disparity") > 0, 60), node.output
+            # slow playback: the node keeps only the newest pair, and this must not depend on speed
+            play = subprocess.run([sys.executable, "-m", "stereowide_ros.bag", "play", str(bag.path), "--clock",
+                                   "--rate", "0.25", "--wait-for-subscribers", "1", "--wait-timeout", "60"],
+                                  cwd=REPO, capture_output=True, text=True, timeout=120)
+            assert play.returncode == 0, play.stdout + play.stderr
+            assert "published 12 message(s)" in play.stdout
+            assert _wait(lambda: len(listener.disparities) >= 3, 30), node.output
+        stamps = [_stamp(m.header) for m in listener.disparities]
+        assert stamps == bag.stamps_ns
+        assert listener.clock, "no /clock received"
+        # /clock carried bag time, from the first message's bag time to the last one's
+        start, end = min(bag.bag_stamps_ns), max(bag.bag_stamps_ns)
+        assert all(start <= c <= end for c in listener.clock), (listener.clock, start, end)
+        assert max(listener.clock) - min(listener.clock) > (end - start) // 2   # and it ran
+        assert listener.clock == sorted(listener.clock)
+    finally:
+        listener.close()
