@@ -124,7 +124,8 @@ def _merge(batches: list[PatchBatch]) -> PatchBatch:
     offs = np.cumsum([0] + n[:-1])
     return PatchBatch(torch.cat([b.left for b in batches]), torch.cat([b.right for b in batches]), torch.cat([b.bi + o for b, o in zip(batches, offs)]),
                       torch.cat([b.yi for b in batches]), torch.cat([b.xi for b in batches]),
-                      torch.cat([b.x_image for b in batches]), torch.cat([b.disparity for b in batches]))
+                      torch.cat([b.x_image for b in batches]), torch.cat([b.y_image for b in batches]),
+                      torch.cat([b.disparity for b in batches]))
 
 
 def _use_bf16(cfg: TrainConfig, device: torch.device) -> bool:
@@ -282,6 +283,12 @@ def train(cfg: TrainConfig) -> TrainResult:
         if step % cfg.checkpoint_every == 0 or step == cfg.iterations:
             save()
     bar.close()
+    if world > 1:
+        # DDP syncs gradients, but each rank's BN running statistics follow its own batches: hand
+        # every rank rank 0's (the ones its checkpoint holds)
+        import torch.distributed as dist
+        for buf in net.buffers():
+            dist.broadcast(buf, 0)
     digest = params_digest(net)
     print(f"rank {rank} weights sha256 {digest}", flush=True)
     if world > 1:

@@ -6,3 +6,8 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 # 20..99: inside the range Fast DDS maps to ports below Linux's ephemeral range
 os.environ.setdefault("ROS_DOMAIN_ID", str(20 + os.getpid() % 80))
 os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+
+# The tests' own publishers play camera driver and bag player: like the README tells driver users,
+# they use the shipped large-image Fast DDS profile (benchmarks/bench_dds.py measures the defaults)
+_profile = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "config", "fastdds_large_images.xml")
+os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", _profile)

@@ -41,7 +41,9 @@ class NodeProcess:
             cmd += ["-r", f"__ns:={ns}"]
         cmd += args or []
         self.cmd = cmd
-        self.env = {**os.environ, **(env or {}), "PYTHONUNBUFFERED": "1"}
+        # the node applies its own shipped DDS profile unless a test hands it one explicitly
+        base = {k: v for k, v in os.environ.items() if k != "FASTRTPS_DEFAULT_PROFILES_FILE"}
+        self.env = {**base, **(env or {}), "PYTHONUNBUFFERED": "1"}
         self.lines: list[str] = []
         self.proc: subprocess.Popen | None = None
 

@@ -36,6 +36,7 @@ def test_colcon_build_and_run(tmp_path):
     weights = tmp_path / "s4.pt"
     save_checkpoint(StereoNetwork(NetworkConfig(siamese=SiameseConfig(variant="S4"))), weights, 16)
     env.pop("AMENT_PREFIX_PATH", None)
+    env.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
     script = f"source {ws}/install/setup.bash && exec {exe} \"$@\""
     node = NodeProcess({"weights": weights, "use_compile": False, "max_disparity": 16}, ns="/colcon", env=env)
     node.cmd = ["bash", "-c", script, "node"] + node.cmd[1:]

@@ -50,6 +50,7 @@ class PatchBatch:
     yi: torch.Tensor         # (P,) row in the crop
     xi: torch.Tensor         # (P,) column in the left crop
     x_image: torch.Tensor    # (P,) column in the image (disparities d > x_image are impossible)
+    y_image: torch.Tensor    # (P,) row in the image
     disparity: torch.Tensor  # (P,) float GT
 
     @property
@@ -90,7 +91,7 @@ class PatchSampler:
         P, m, D = cfg.patch, cfg.context, cfg.max_disp
         hc, wl, wr = cfg.crop_shape
         lefts, rights = np.empty((batch, hc, wl), np.float32), np.empty((batch, hc, wr), np.float32)
-        bi, yi, xi, xim, dd = [], [], [], [], []
+        bi, yi, xi, xim, yim, dd = [], [], [], [], [], []
         for b in range(batch):
             it = self.items[rng.integers(len(self.items))]
             k = rng.integers(len(it.ys))
@@ -113,12 +114,13 @@ class PatchSampler:
             yi.append(iy - y0 + m)
             xi.append(ix - x0 + m)
             xim.append(ix)
+            yim.append(iy)
             dd.append(it.disp[iy, ix])
         yi_a, dd_a = np.concatenate(yi), np.concatenate(dd)
         if cfg.augment:
             lefts, rights, yi_a = self._augment(lefts, rights, np.concatenate(bi), yi_a)
         t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).long()  # noqa: E731
-        return PatchBatch(torch.from_numpy(lefts)[:, None], torch.from_numpy(rights)[:, None], t(np.concatenate(bi)), t(yi_a), t(np.concatenate(xi)), t(np.concatenate(xim)),
+        return PatchBatch(torch.from_numpy(lefts)[:, None], torch.from_numpy(rights)[:, None], t(np.concatenate(bi)), t(yi_a), t(np.concatenate(xi)), t(np.concatenate(xim)), t(np.concatenate(yim)),
                           torch.from_numpy(dd_a.astype(np.float32)))
 
     def _augment(self, lefts, rights, bi, yi):

@@ -1,0 +1,106 @@
+"""Training on self-generated synthetic data: it learns, resumes, survives SIGKILL, runs under DDP."""
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from stereowide_ros import InferenceConfig, StereoMatcher
+from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
+from stereowide_ros.metrics import bad_pixel_rate
+from stereowide_ros.model.checkpoint import read_checkpoint
+from stereowide_ros.train import TrainConfig, params_digest, train
+
+SMALL = dict(variant="S4", correlation="learned", max_disp=24, context=6, pixels_per_patch=32, batch=8,
+             synthetic=12, val_every=100, checkpoint_every=100, bf16="off", threads=2, seed=3)
+
+
+def _err3(ckpt: str, pairs) -> float:
+    m = StereoMatcher.from_checkpoint(ckpt, inference=InferenceConfig(use_compile=False))
+    errs = []
+    for s in pairs:
+        r = m.compute(s.left, s.right, 24)
+        errs.append(bad_pixel_rate(np.where(r.valid, r.disparity, np.nan), s.disparity, 3.0, s.nonocc))
+    return float(np.mean(errs))
+
+
+def test_short_training_learns_and_resumes(tmp_path):
+    out = tmp_path / "run"
+    res = train(TrainConfig(iterations=1, out=str(out), **SMALL))
+    untrained = _err3(res.checkpoint, held := [make_pair(SyntheticConfig(96, 160, max_disp=20), 900 + i) for i in range(2)])
+    res = train(TrainConfig(iterations=300, out=str(out), resume=True, **SMALL))
+    assert res.step == 300
+    losses = [h["loss"] for h in res.history]
+    assert losses[-1] < 0.7 * losses[0], losses
+    trained = _err3(res.checkpoint, held)
+    assert trained < 0.5 * untrained, (trained, untrained)
+    assert (out / "curves.png").is_file() and (out / "history.json").is_file()
+
+    # --resume: same step count and optimizer state as the checkpoint it continues from
+    ck = read_checkpoint(out / "last.pt")
+    assert ck["extra"]["step"] == 300
+    opt_state = ck["extra"]["optimizer"]["state"]
+    assert opt_state and all(int(v["step"]) == 300 for v in opt_state.values())
+    res2 = train(TrainConfig(iterations=310, out=str(out), resume=True, **SMALL))
+    assert res2.step == 310 and len(res2.history) > len(res.history)
+    ck2 = read_checkpoint(out / "last.pt")
+    assert all(int(v["step"]) == 310 for v in ck2["extra"]["optimizer"]["state"].values())
+
+
+_KILL_MID_WRITE = r"""
+import os, signal, sys
+import torch
+import stereowide_ros.model.checkpoint as ck
+from stereowide_ros.train import TrainConfig, train
+cfg = dict(variant="S4", synthetic=4, batch=2, max_disp=16, context=4, pixels_per_patch=8, bf16="off",
+           checkpoint_every=1, threads=1)
+train(TrainConfig(iterations=3, out=sys.argv[1], **cfg))
+real_save = torch.save
+def dying_save(obj, f, *a, **k):
+    f.write(b"\x00" * 1000)       # half a checkpoint on disk ...
+    f.flush()
+    os.kill(os.getpid(), signal.SIGKILL)   # ... and the process dies mid-write
+ck.torch.save = dying_save
+train(TrainConfig(iterations=5, out=sys.argv[1], resume=True, **cfg))
+"""
+
+
+def test_sigkill_mid_checkpoint_write_resumes_from_last_complete(tmp_path):
+    out = tmp_path / "run"
+    p = subprocess.run([sys.executable, "-c", _KILL_MID_WRITE, str(out)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == -signal.SIGKILL, p.stderr[-2000:]
+    ck = read_checkpoint(out / "last.pt")          # still the complete step-3 checkpoint
+    assert ck["extra"]["step"] == 3
+    res = train(TrainConfig(variant="S4", synthetic=4, batch=2, max_disp=16, context=4, pixels_per_patch=8, bf16="off",
+                            checkpoint_every=1, threads=1, iterations=5, out=str(out), resume=True))
+    assert res.step == 5 and read_checkpoint(out / "last.pt")["extra"]["step"] == 5
+
+
+def test_torchrun_two_processes_identical_weights(tmp_path):
+    torchrun = Path(sys.executable).parent / "torchrun"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    p = subprocess.run([str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "stereowide_ros.train",
+                        "--variant", "S4", "--synthetic", "4", "--iterations", "6", "--batch", "2", "--max-disp", "16",
+                        "--context", "4", "--pixels-per-patch", "8", "--bf16", "off", "--threads", "1",
+                        "--out", str(tmp_path / "ddp")], capture_output=True, text=True, timeout=300, env=env)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+    digests = {line.split()[1]: line.split()[-1] for line in p.stdout.splitlines() if "weights sha256" in line}
+    assert set(digests) == {"0", "1"}, p.stdout
+    assert digests["0"] == digests["1"]
+    # and they did train: the weights differ from the seed-initialised ones
+    from stereowide_ros.model.network import NetworkConfig, StereoNetwork
+    from stereowide_ros.model.siamese import SiameseConfig
+    torch.manual_seed(0)
+    init = StereoNetwork(NetworkConfig(SiameseConfig(variant="S4"), "learned")).to(memory_format=torch.channels_last)
+    assert params_digest(init) != digests["0"]
+
+
+def test_config_errors():
+    with pytest.raises(ValueError, match="nothing to train on"):
+        TrainConfig()
+    with pytest.raises(ValueError, match="synthetic_fraction"):
+        TrainConfig(synthetic=2, synthetic_fraction=2.0)
