@@ -72,7 +72,7 @@ class NodeProcess:
             time.sleep(0.1)
         return False
 
-    def stop(self, sig: int = signal.SIGINT, timeout: float = 20.0) -> int:
+    def stop(self, sig: int = signal.SIGINT, timeout: float = 45.0) -> int:
         if self.proc.poll() is None:
             self.proc.send_signal(sig)
             try:

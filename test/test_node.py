@@ -1,4 +1,5 @@
 """The node as users run it: the installed executable, real DDS, a separate publisher process."""
+import signal
 import time
 from pathlib import Path
 
@@ -225,3 +226,55 @@ def test_params_file_and_invalid_start_values(weights, pair, tmp_path):
     with NodeProcess({"weights": weights, "device": "tpu"}) as node:
         node.proc.wait(60)
         assert node.proc.returncode == 2 and "device 'tpu'" in node.output, node.output
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_cuda_fallback_and_clean_shutdown(weights, pair, sig):
+    """device:=cuda on a machine without one: a clear warning, CPU fallback, still publishing;
+    SIGINT and SIGTERM both end it cleanly (exit 0, summary printed)."""
+    import torch
+    assert not torch.cuda.is_available(), "this test checks the fallback on a machine without CUDA"
+    ns = f"/t9{int(sig)}"
+    drv = Driver(ns=ns)
+    try:
+        with NodeProcess(_base(weights, device="cuda"), ns=ns) as node:
+            drv.wait_for_node()
+            drv.publish_pair(pair.left, pair.right, stamp(70))
+            assert drv.wait_for(1, 30), node.output
+            assert "CUDA is not available; falling back to the CPU" in node.output
+            assert "on cpu" in node.output
+            rc = node.stop(sig)
+    finally:
+        drv.close()
+    assert rc == 0, node.output
+    assert "shutting down: 1 disparity images published" in node.output
+    assert "Traceback" not in node.output
+
+
+def test_runtime_invalid_values_keep_the_old_ones(weights, pair):
+    drv = Driver(ns="/t10")
+    try:
+        with NodeProcess(_base(weights), ns="/t10") as node:
+            drv.wait_for_node()
+            cli = drv.node.create_client(SetParameters, "/t10/stereowide/set_parameters")
+            assert cli.wait_for_service(timeout_sec=20)
+
+            def setp(name, pv):
+                fut = cli.call_async(SetParameters.Request(parameters=[Parameter(name=name, value=pv)]))
+                end = time.monotonic() + 20
+                while not fut.done() and time.monotonic() < end:
+                    time.sleep(0.05)
+                return fut.result().results[0]
+
+            r1 = setp("max_disparity", ParameterValue(type=ParameterType.PARAMETER_STRING, string_value="big"))
+            r2 = setp("confidence_threshold", ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=1.5))
+            r3 = setp("approximate_sync", ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=True))
+            r4 = setp("weights", ParameterValue(type=ParameterType.PARAMETER_STRING, string_value="/x.pt"))
+            drv.publish_pair(pair.left, pair.right, stamp(80))
+            assert drv.wait_for(1, 30), node.output
+    finally:
+        drv.close()
+    for r in (r1, r2, r3, r4):
+        assert not r.successful and r.reason
+    assert "tolerance" in r3.reason     # approximate sync needs a tolerance > 0
+    assert drv.received[0].max_disparity == 24

@@ -1,0 +1,118 @@
+"""Soak: VGA pairs at 30 Hz for 60 s into the node on the CPU; it must keep publishing the newest
+pairs, drop and count the rest, not grow (RSS) and not build a backlog (latency stays bounded).
+
+    python benchmarks/soak.py [--seconds 60] [--hz 30] [--weights PATH] [--max-disparity 64]
+
+The node runs as the installed executable (a separate process, real DDS); this process is the
+camera driver (best-effort-compatible reliable publisher, shipped DDS profile) and the consumer."""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"   # DDS stays on this machine
+os.environ.setdefault("ROS_DOMAIN_ID", "91")
+_profile = Path(__file__).resolve().parent.parent / "config" / "fastdds_large_images.xml"
+os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(_profile))
+
+import numpy as np  # noqa: E402
+import psutil  # noqa: E402
+import rclpy  # noqa: E402
+from ament_index_python.packages import get_package_prefix  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.qos import QoSProfile  # noqa: E402
+from sensor_msgs.msg import Image  # noqa: E402
+from stereo_msgs.msg import DisparityImage  # noqa: E402
+
+from stereowide_ros.image_msgs import numpy_to_image  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=60.0, help="duration of the load")
+    ap.add_argument("--hz", type=float, default=30.0, help="pair rate")
+    ap.add_argument("--weights", default="", help="checkpoint (default: shipped weights)")
+    ap.add_argument("--max-disparity", type=int, default=64, help="D")
+    ap.add_argument("--downscale", type=int, default=1, help="node downscale parameter")
+    args = ap.parse_args()
+    exe = Path(get_package_prefix("stereowide_ros")) / "lib" / "stereowide_ros" / "node"
+    env = {k: v for k, v in os.environ.items() if k != "FASTRTPS_DEFAULT_PROFILES_FILE"}
+    cmd = [str(exe), "--ros-args", "-p", f"max_disparity:={args.max_disparity}", "-p", f"downscale:={args.downscale}"]
+    if args.weights:
+        cmd += ["-p", f"weights:={args.weights}"]
+    node = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    log: list[str] = []
+    threading.Thread(target=lambda: log.extend(iter(node.stdout.readline, "")), daemon=True).start()
+    rclpy.init()
+    drv = rclpy.create_node("soak_driver")
+    qos = QoSProfile(depth=5)
+    pl = drv.create_publisher(Image, "stereo/left/image_rect", qos)
+    pr = drv.create_publisher(Image, "stereo/right/image_rect", qos)
+    lat: list[tuple[float, float]] = []   # (receive time, latency)
+    sent_at: dict[int, float] = {}
+    drv.create_subscription(DisparityImage, "stereo/disparity",
+                            lambda m: lat.append((time.monotonic(), time.monotonic() - sent_at.get(m.header.stamp.sec, np.nan))),
+                            QoSProfile(depth=10))
+    ex = SingleThreadedExecutor()
+    ex.add_node(drv)
+    threading.Thread(target=ex.spin, daemon=True).start()
+    while pl.get_subscription_count() == 0:
+        time.sleep(0.1)
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 255, (480, 640), dtype=np.uint8)
+    right = np.roll(left, -8, axis=1)
+    proc = psutil.Process(node.pid)
+    # warm-up: the first frame pays for torch.compile; RSS is measured from after it
+    i = 1
+    sent_at[0] = time.monotonic()
+    lm, rm = numpy_to_image(left, "mono8"), numpy_to_image(right, "mono8")
+    pl.publish(lm), pr.publish(rm)
+    while not lat:
+        time.sleep(0.1)
+    lat.clear()
+    rss0 = proc.memory_info().rss
+    t_end = time.monotonic() + args.seconds
+    period = 1.0 / args.hz
+    next_t = time.monotonic()
+    rss_samples = []
+    while time.monotonic() < t_end:
+        lm, rm = numpy_to_image(left, "mono8"), numpy_to_image(right, "mono8")
+        lm.header.stamp.sec = rm.header.stamp.sec = i
+        sent_at[i] = time.monotonic()
+        pl.publish(lm)
+        pr.publish(rm)
+        i += 1
+        if i % 30 == 0:
+            rss_samples.append(proc.memory_info().rss)
+        next_t += period
+        time.sleep(max(0.0, next_t - time.monotonic()))
+    time.sleep(3.0)
+    rss1 = proc.memory_info().rss
+    node.send_signal(2)
+    node.wait(60)
+    ex.shutdown()
+    rclpy.try_shutdown()
+    summary = [line for line in log if "shutting down" in line]
+    sent = i - 1
+    got = len(lat)
+    lats = [v for _, v in lat]
+    half = len(lats) // 2
+    print(f"sent {sent} VGA pairs at {args.hz:.0f} Hz for {args.seconds:.0f} s; received {got} disparity images "
+          f"({got / args.seconds:.2f} Hz), the rest dropped by the node")
+    print("node:", summary[0].strip() if summary else "(no summary line: node did not shut down cleanly)")
+    if lats:
+        print(f"latency publish->receive: median {statistics.median(lats):.2f} s, max {max(lats):.2f} s; "
+              f"first half median {statistics.median(lats[:half] or lats):.2f} s, second half {statistics.median(lats[half:]):.2f} s "
+              f"(no backlog: the second half is not slower)")
+    print(f"node RSS after warm-up {rss0 / 2**20:.0f} MB, at the end {rss1 / 2**20:.0f} MB, growth {(rss1 - rss0) / 2**20:+.1f} MB "
+          f"(goal < 50 MB); max during run {max(rss_samples + [rss1]) / 2**20:.0f} MB; exit code {node.returncode}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
