@@ -104,3 +104,41 @@ def load_checkpoint(path: str | os.PathLike | None = None, expect: NetworkConfig
         raise CheckpointError(f"{path}: weights do not fit {cfg.name}: {str(exc).splitlines()[0]}") from exc
     model.eval()
     return model, ckpt
+
+
+def export_checkpoint(src: str | os.PathLike, dst: str | os.PathLike) -> None:
+    """A release copy of a training checkpoint: weights, architecture and provenance (step,
+    training config, history), without optimizer and sampler state (3x smaller)."""
+    model, ck = load_checkpoint(src)
+    extra = {k: v for k, v in ck.get("extra", {}).items() if k in ("step", "train_config", "history", "bf16_features")}
+    save_checkpoint(model, dst, ck["train_max_disp"], extra)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+    ap = argparse.ArgumentParser(prog="python -m stereowide_ros.model.checkpoint",
+                                 description="checkpoint utilities")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    ex = sub.add_parser("export", help="strip a training checkpoint to weights + metadata for shipping")
+    ex.add_argument("src", help="training checkpoint (e.g. runs/s7_learned/last.pt)")
+    ex.add_argument("dst", help="release file to write (e.g. stereowide_ros/weights/s7_learned.pt)")
+    info = sub.add_parser("info", help="print a checkpoint's metadata")
+    info.add_argument("path", help="checkpoint file")
+    args = ap.parse_args(argv)
+    try:
+        if args.cmd == "export":
+            export_checkpoint(args.src, args.dst)
+            print(f"wrote {args.dst} ({Path(args.dst).stat().st_size / 1e6:.1f} MB)")
+        else:
+            ck = read_checkpoint(args.path)
+            ex_ = ck.get("extra", {})
+            print({"config": ck["config"], "train_max_disp": ck["train_max_disp"], "step": ex_.get("step"),
+                   "normalization": ck["normalization"]})
+    except CheckpointError as exc:
+        print(f"error: {exc}")
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
