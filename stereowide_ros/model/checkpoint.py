@@ -45,6 +45,7 @@ def atomic_save(obj: Any, path: str | os.PathLike) -> None:
             torch.save(obj, f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)   # mkstemp's 0600 would make shipped/shared weights unreadable to others
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
