@@ -78,7 +78,8 @@ class StereoMatcher:
     def __init__(self, model: StereoNetwork, device: str | torch.device = "cpu",
                  inference: InferenceConfig | None = None, meta: dict | None = None) -> None:
         self.device = device if isinstance(device, torch.device) else resolve_device(device)
-        self.model = model.to(self.device).eval()
+        # channels_last: oneDNN's (and cuDNN's) preferred conv layout, ~1.5x faster features here
+        self.model = model.to(self.device, memory_format=torch.channels_last).eval()
         self.inference = inference or InferenceConfig()
         self.meta = meta or {}
         self.last_timings: dict[str, float] = {}
@@ -99,7 +100,7 @@ class StereoMatcher:
             raise ValueError(f"max_disparity must be an integer >= 1, got {max_disparity}")
         t0 = time.perf_counter()
         x = torch.from_numpy(np.stack([gl, gr]))[:, None].to(self.device)
-        x = normalize_image(x)
+        x = normalize_image(x).contiguous(memory_format=torch.channels_last)
         f = self.model.features(x)
         t1 = time.perf_counter()
         cost = self.model.cost_volume(f[0:1], f[1:2], int(max_disparity), inference=self.inference)
