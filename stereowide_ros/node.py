@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+import signal
 import sys
 import threading
 import time
@@ -350,10 +351,11 @@ class StereoWideNode(Node):
 
 
 @contextmanager
-def ros_session(args=None):
+def ros_session(args=None, signal_handlers: bool = True):
     """``with ros_session(): ...`` - rclpy.init / try_shutdown (Jazzy's rclpy.init is not yet a
-    context manager)."""
-    rclpy.init(args=args)
+    context manager).  ``signal_handlers=False``: the caller handles SIGINT/SIGTERM itself."""
+    from rclpy.signals import SignalHandlerOptions
+    rclpy.init(args=args, signal_handler_options=None if signal_handlers else SignalHandlerOptions.NO)
     try:
         yield
     finally:
@@ -362,31 +364,30 @@ def ros_session(args=None):
 
 def main(args=None) -> int:
     note = apply_dds_profile()
-    with ros_session(args):
+    # Our own SIGINT/SIGTERM handling: a flag checked by a spin loop that returns to Python every
+    # 0.1 s, so shutdown is deterministic (rclpy's handler shuts the context down under the node,
+    # /rosout and the frame in flight included) and a second Ctrl-C changes nothing.
+    stop = threading.Event()
+    with ros_session(args, signal_handlers=False):
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
         try:
             node = StereoWideNode()
-        except WeightsError as exc:
-            print(f"[stereowide] cannot start: {exc}", file=sys.stderr, flush=True)
-            return 2
-        except ValueError as exc:
+        except (WeightsError, ValueError) as exc:
             print(f"[stereowide] cannot start: {exc}", file=sys.stderr, flush=True)
             return 2
         node.get_logger().info(note)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         try:
-            executor.spin()
-        except (KeyboardInterrupt, ExternalShutdownException):
+            while not stop.is_set() and rclpy.ok():
+                executor.spin_once(timeout_sec=0.1)
+        except ExternalShutdownException:
             pass
         finally:
-            # rclpy's SIGINT/SIGTERM handler has already shut the context down: /rosout is gone, so
-            # the summary goes to stderr; a second Ctrl-C while the frame in flight finishes is ignored
-            print(f"[stereowide] shutting down: {node.frames_out} disparity images published, "
-                  f"{node.dropped_stale} stale pairs dropped, rejected {node.rejected or 'none'}", file=sys.stderr, flush=True)
-            try:
-                node.shutdown()
-            except KeyboardInterrupt:
-                pass
+            node.get_logger().info(f"shutting down: {node.frames_out} disparity images published, "
+                                   f"{node.dropped_stale} stale pairs dropped, rejected {node.rejected or 'none'}")
+            node.shutdown()
             executor.shutdown()
             node.destroy_node()
     return 0

@@ -79,3 +79,14 @@ def test_demo_without_weights_says_so(tmp_path):
     r = _run("--weights", tmp_path / "missing.pt", "--frames", 1, "--out", tmp_path / "demo", timeout=60)
     assert r.returncode == 2
     assert "weights file not found" in r.stderr and "missing.pt" in r.stderr
+
+
+def test_demo_with_the_shipped_weights(tmp_path):
+    """`make demo` as shipped: default weights, real node, figures from the run; the shipped S7 +
+    learned weights must actually match the synthetic scene well."""
+    from stereowide_ros.model.checkpoint import default_weights_path
+    assert default_weights_path().is_file(), "the shipped weights are package data"
+    r = _run("--frames", 2, "--height", 120, "--width", 160, "--max-disparity", 48, "--out", tmp_path / "d", timeout=400)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "S7-learned" in r.stdout
+    assert _number(r"^>3px noc: ([\d.]+) %$", r.stdout) < 10.0, r.stdout

@@ -278,3 +278,23 @@ def test_runtime_invalid_values_keep_the_old_ones(weights, pair):
         assert not r.successful and r.reason
     assert "tolerance" in r3.reason     # approximate sync needs a tolerance > 0
     assert drv.received[0].max_disparity == 24
+
+
+def test_shipped_weights_are_accurate_through_the_node():
+    """Default weights (no `weights` parameter): textured fronto-parallel planes at two depths,
+    within 1 px of the truth on >= 90 % of the textured, non-occluded pixels."""
+    from stereowide_ros.model.checkpoint import default_weights_path
+    assert default_weights_path().is_file()
+    s = make_pair(SyntheticConfig(height=120, width=200, min_disp=6, max_disp=30, n_objects=1, slant=False), seed=11)
+    drv = Driver(ns="/t11")
+    try:
+        with NodeProcess({"use_compile": False, "max_disparity": 48}, ns="/t11") as node:
+            drv.wait_for_node()
+            drv.publish_pair(s.left, s.right, stamp(90))
+            assert drv.wait_for(1, 90), node.output
+    finally:
+        drv.close()
+    d = disparity_array(drv.received[0])
+    m = s.nonocc & (np.arange(200)[None, :] >= 48)   # left of x = D the match may be outside the view
+    ok = np.abs(d - s.disparity)[m] <= 1.0
+    assert ok.mean() >= 0.9, ok.mean()
