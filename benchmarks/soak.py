@@ -90,9 +90,18 @@ def main() -> None:
         i += 1
         if i % 30 == 0:
             rss_samples.append(proc.memory_info().rss)
+        if i % 300 == 0:
+            print(f"  t = {i / args.hz:4.0f} s: node RSS {rss_samples[-1] / 2**20:.0f} MB, {len(lat)} received", flush=True)
         next_t += period
         time.sleep(max(0.0, next_t - time.monotonic()))
-    time.sleep(3.0)
+    # like with like: the warm-up figure is the idle node after a frame, so wait for the frame in
+    # flight to finish (a VGA frame's working memory is ~0.9 GB, which mid-frame samples include)
+    n_end = len(lat)
+    while True:
+        time.sleep(2.0 * max(1.0, statistics.median([v for _, v in lat] or [1.0])))
+        if len(lat) == n_end:
+            break
+        n_end = len(lat)
     rss1 = proc.memory_info().rss
     node.send_signal(2)
     node.wait(60)
@@ -108,10 +117,14 @@ def main() -> None:
     print("node:", summary[0].strip() if summary else "(no summary line: node did not shut down cleanly)")
     if lats:
         print(f"latency publish->receive: median {statistics.median(lats):.2f} s, max {max(lats):.2f} s; "
-              f"first half median {statistics.median(lats[:half] or lats):.2f} s, second half {statistics.median(lats[half:]):.2f} s "
-              f"(no backlog: the second half is not slower)")
+              f"first half median {statistics.median(lats[:half] or lats):.2f} s, second half {statistics.median(lats[half:]):.2f} s")
+        # a backlog would make latency grow with time (each frame waiting behind the previous ones);
+        # with newest-first processing it stays within about two frame times
+        frame_s = args.seconds / max(got, 1)
+        bounded = max(lats) <= 2.5 * frame_s and statistics.median(lats[half:]) <= 1.5 * statistics.median(lats[:half] or lats)
+        print(f"latency bounded (max <= 2.5 x the {frame_s:.1f} s frame period, no growth): {'yes' if bounded else 'NO'}")
     print(f"node RSS after warm-up {rss0 / 2**20:.0f} MB, at the end {rss1 / 2**20:.0f} MB, growth {(rss1 - rss0) / 2**20:+.1f} MB "
-          f"(goal < 50 MB); max during run {max(rss_samples + [rss1]) / 2**20:.0f} MB; exit code {node.returncode}")
+          f"(idle after a frame, both; goal < 50 MB); max during run (mid-frame) {max(rss_samples + [rss1]) / 2**20:.0f} MB; exit code {node.returncode}")
 
 
 if __name__ == "__main__":

@@ -35,6 +35,21 @@ from .image_msgs import ImageConversionError, float_image, image_to_numpy
 from .sync import PairSynchronizer, StampCache, SyncConfig
 
 PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
+
+
+def _malloc_trim_fn():
+    """glibc's malloc_trim, or None elsewhere.  A frame allocates and frees hundreds of MB from
+    several threads; without giving it back, glibc's per-thread arenas keep growing the RSS."""
+    import ctypes
+    import ctypes.util
+    name = ctypes.util.find_library("c")
+    try:
+        return ctypes.CDLL(name).malloc_trim if name else None
+    except (OSError, AttributeError):
+        return None
+
+
+_malloc_trim = _malloc_trim_fn()
 PROFILE_NAME = "fastdds_large_images.xml"
 
 
@@ -305,6 +320,9 @@ class StereoWideNode(Node):
                 self._reject("image", f"image pair skipped: {exc}")
             except Exception as exc:  # noqa: BLE001 - one bad frame must never stop the node
                 self._reject("error", f"frame skipped after {type(exc).__name__}: {exc}")
+            finally:
+                if _malloc_trim is not None:
+                    _malloc_trim(0)
 
     def _process(self, left_item, right_item, stamp_ns: int) -> None:
         (lmsg, t_arrival), (rmsg, _) = left_item, right_item
