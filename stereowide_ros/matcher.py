@@ -117,7 +117,7 @@ class StereoMatcher:
         with torch.inference_mode():
             cost = self.cost_volume(left, right, max_disparity, timings)
             t0 = time.perf_counter()
-            r = readout(cost, rc)
+            r = readout(cost, rc, fused=self.inference.use_compile)
             disp = r.disparity[0].cpu().numpy()
             valid = r.valid[0].cpu().numpy()
             conf = r.confidence[0].cpu().numpy()

@@ -117,3 +117,10 @@ def test_rgb_and_gray_inputs():
     rgb = (rng.random((10, 14, 3)) * 255).astype(np.uint8)
     r = m.compute(rgb, rgb, 5)
     assert r.disparity.shape == (10, 14) and r.disparity.dtype == np.float32
+
+
+def test_fused_readout_matches_eager():
+    torch.manual_seed(0)
+    cost = torch.randn(1, 9, 5, 14)
+    a, b = readout(cost), readout(cost, fused=True)
+    assert torch.equal(a.disparity, b.disparity) and torch.allclose(a.confidence, b.confidence, atol=1e-6)

@@ -95,13 +95,40 @@ class Readout:
 INVALID = -1.0
 
 
-def readout(cost: torch.Tensor, config: ReadoutConfig | None = None) -> Readout:
-    """Masked argmax (+ optional sub-pixel, confidence threshold, left-right check)."""
-    config = config or ReadoutConfig()
-    masked = mask_left_border(cost.float())
+def _peak(cost: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(best score, argmax, logsumexp) over allowed disparities; one pass when compiled."""
+    masked = mask_left_border(cost)
     best, idx = masked.max(1)
+    return best, idx, torch.logsumexp(masked, 1)
+
+
+_compiled_peak = None
+_peak_compile_failed = False
+
+
+def _peak_fn(fused: bool):
+    global _compiled_peak
+    if not fused or _peak_compile_failed:
+        return _peak
+    if _compiled_peak is None:
+        _compiled_peak = torch.compile(_peak, dynamic=False)
+    return _compiled_peak
+
+
+def readout(cost: torch.Tensor, config: ReadoutConfig | None = None, fused: bool = False) -> Readout:
+    """Masked argmax (+ optional sub-pixel, confidence threshold, left-right check).  ``fused``:
+    the mask, max and logsumexp as one compiled pass over the volume (no masked copy)."""
+    config = config or ReadoutConfig()
+    cost = cost.float()
+    global _peak_compile_failed
+    try:
+        best, idx, lse = _peak_fn(fused)(cost)
+    except Exception:  # noqa: BLE001 - a compiler failure falls back to the eager pass, same result
+        _peak_compile_failed = True
+        best, idx, lse = _peak(cost)
     disp = idx.float()
-    conf = torch.exp(best - torch.logsumexp(masked, 1))
+    conf = torch.exp(best - lse)
+    masked = mask_left_border(cost) if (config.subpixel or config.lr_check) else None
     if config.subpixel:
         disp = disp + _parabola_offset(masked, idx)
     valid = torch.isfinite(best)
