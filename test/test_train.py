@@ -1,5 +1,6 @@
 """Training on self-generated synthetic data: it learns, resumes, survives SIGKILL, runs under DDP."""
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -88,7 +89,8 @@ def test_torchrun_two_processes_identical_weights(tmp_path):
                         "--context", "4", "--pixels-per-patch", "8", "--bf16", "off", "--threads", "1",
                         "--out", str(tmp_path / "ddp")], capture_output=True, text=True, timeout=300, env=env)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
-    digests = {line.split()[1]: line.split()[-1] for line in p.stdout.splitlines() if "weights sha256" in line}
+    # both ranks write to the same pipe: their lines may interleave, so match the pattern anywhere
+    digests = dict(re.findall(r"rank (\d+) weights sha256 ([0-9a-f]{64})", p.stdout))
     assert set(digests) == {"0", "1"}, p.stdout
     assert digests["0"] == digests["1"]
     # and they did train: the weights differ from the seed-initialised ones
