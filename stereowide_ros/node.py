@@ -50,6 +50,11 @@ def _malloc_trim_fn():
 
 
 _malloc_trim = _malloc_trim_fn()
+
+
+def _trim() -> None:
+    if _malloc_trim is not None:
+        _malloc_trim(0)
 PROFILE_NAME = "fastdds_large_images.xml"
 
 
@@ -307,10 +312,14 @@ class StereoWideNode(Node):
 
     # ------------------------------------------------------------------ inference (worker thread)
     def _work(self) -> None:
+        last_trim, dirty = time.monotonic(), False
         while True:
             with self._cv:
                 while self._pending is None and not self._stop:
-                    self._cv.wait()
+                    if not self._cv.wait(timeout=1.0) and dirty:
+                        # idle for a second: give the last frames' freed memory back to the OS
+                        _trim()
+                        last_trim, dirty = time.monotonic(), False
                 if self._stop:
                     return
                 pair, self._pending = self._pending, None
@@ -320,9 +329,10 @@ class StereoWideNode(Node):
                 self._reject("image", f"image pair skipped: {exc}")
             except Exception as exc:  # noqa: BLE001 - one bad frame must never stop the node
                 self._reject("error", f"frame skipped after {type(exc).__name__}: {exc}")
-            finally:
-                if _malloc_trim is not None:
-                    _malloc_trim(0)
+            dirty = True
+            if time.monotonic() - last_trim > 30.0:   # under continuous load too, but rarely (it costs ~40 ms)
+                _trim()
+                last_trim, dirty = time.monotonic(), False
 
     def _process(self, left_item, right_item, stamp_ns: int) -> None:
         (lmsg, t_arrival), (rmsg, _) = left_item, right_item

@@ -248,6 +248,10 @@ def learned_fast(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Learne
     # eager: hidden + relu mask + product per row; fused: only the projections (~14 Hd per column)
     per_row = b * w * hd * fl.element_size() * (14 + (0 if kernel else 3 * (max_disp + 1)))
     rows = max(1, min(h, int(memory_budget_mb * 2**20 // per_row)))
+    if kernel is not None:
+        # small chunks keep the fused loop's inputs in cache: 8 rows measured 2x faster than 57
+        # at 1242x375, D = 228 (benchmarks/bench_inference.py)
+        rows = min(rows, 8)
     out = fl.new_empty((b, h, w, max_disp + 1))
     for y0 in range(0, h, rows):
         sl = slice(y0, min(h, y0 + rows))
