@@ -265,7 +265,7 @@ def train(cfg: TrainConfig) -> TrainResult:
         loss.backward()
         opt.step()
         step += 1
-        run_loss += float(loss) * len(bad)
+        run_loss += float(loss.detach()) * len(bad)
         run_bad += int(bad.sum())
         run_n += len(bad)
         bar.update(1)
