@@ -23,9 +23,6 @@ from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
 from stereowide_ros.bag import (BAG_VERSION, IMAGE_TYPE, STORAGES, BagTopics, bag_storage, decode_disparity, main,
                                 write_synthetic_bag)
 from stereowide_ros.image_msgs import numpy_to_image
-from stereowide_ros.model.checkpoint import save_checkpoint
-from stereowide_ros.model.network import NetworkConfig, StereoNetwork
-from stereowide_ros.model.siamese import SiameseConfig
 from stereowide_ros.node import Calibration, NodeParams, compute_disparity_msg
 
 from node_harness import NodeProcess
@@ -33,15 +30,6 @@ from node_harness import NodeProcess
 REPO = Path(__file__).resolve().parent.parent
 D = 16
 TS = get_typestore(Stores.ROS2_JAZZY)
-
-
-@pytest.fixture(scope="module")
-def weights(tmp_path_factory):
-    import torch
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("w") / "s4.pt"
-    save_checkpoint(StereoNetwork(NetworkConfig(siamese=SiameseConfig(variant="S4"))), path, train_max_disp=16)
-    return str(path)
 
 
 @pytest.fixture

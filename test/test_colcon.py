@@ -5,7 +5,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
 from stereowide_ros.model.checkpoint import save_checkpoint

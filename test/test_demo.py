@@ -11,21 +11,9 @@ import pytest
 from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
 from stereowide_ros.demo import DemoConfig, make_frames
 from stereowide_ros.metrics import bad_pixel_rate, epe
-from stereowide_ros.model.checkpoint import save_checkpoint
-from stereowide_ros.model.network import NetworkConfig, StereoNetwork
-from stereowide_ros.model.siamese import SiameseConfig
 
 REPO = Path(__file__).resolve().parent.parent
 FRAMES, H, W, D = 3, 64, 96, 16
-
-
-@pytest.fixture(scope="module")
-def weights(tmp_path_factory):
-    import torch
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("w") / "s4.pt"
-    save_checkpoint(StereoNetwork(NetworkConfig(siamese=SiameseConfig(variant="S4"))), path, train_max_disp=16)
-    return path
 
 
 def _env():

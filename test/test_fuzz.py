@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import Image
 
 from stereowide_ros import InferenceConfig, StereoMatcher
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair

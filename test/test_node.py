@@ -5,26 +5,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import rclpy
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 
 from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
-from stereowide_ros.model.checkpoint import save_checkpoint
-from stereowide_ros.model.network import NetworkConfig, StereoNetwork
-from stereowide_ros.model.siamese import SiameseConfig
 
 from node_harness import BASELINE, FX, Driver, NodeProcess, disparity_array, stamp
-
-
-@pytest.fixture(scope="module")
-def weights(tmp_path_factory):
-    import torch
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("w") / "s4.pt"
-    save_checkpoint(StereoNetwork(NetworkConfig(siamese=SiameseConfig(variant="S4"))), path, train_max_disp=32)
-    return str(path)
 
 
 @pytest.fixture(scope="module")
