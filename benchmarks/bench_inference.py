@@ -96,13 +96,19 @@ def node_overhead(matcher_cfg: InferenceConfig, frames: int = 10) -> tuple[float
     from rclpy.parameter import Parameter
     node = StereoWideNode(parameter_overrides=[Parameter("weights", value=wpath),
                                                Parameter("use_compile", value=matcher_cfg.use_compile),
+                                               Parameter("native_kernel", value=matcher_cfg.native_kernel),
                                                Parameter("max_disparity", value=128)])
     drv = rclpy.create_node("bench_driver")
     pub_l = drv.create_publisher(Image, "stereo/left/image_rect", QoSProfile(depth=10))
     pub_r = drv.create_publisher(Image, "stereo/right/image_rect", QoSProfile(depth=10))
     got: dict[int, float] = {}
-    drv.create_subscription(DisparityImage, "stereo/disparity", lambda m: got.__setitem__(m.header.stamp.sec, time.perf_counter()),
-                            QoSProfile(depth=10))
+    arrived = threading.Event()
+
+    def on_disp(m: DisparityImage) -> None:
+        got[m.header.stamp.sec] = time.perf_counter()
+        arrived.set()
+
+    drv.create_subscription(DisparityImage, "stereo/disparity", on_disp, QoSProfile(depth=10))
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     ex.add_node(drv)
@@ -122,8 +128,11 @@ def node_overhead(matcher_cfg: InferenceConfig, frames: int = 10) -> tuple[float
         pub_l.publish(lm)
         pub_r.publish(rm)
         end = time.monotonic() + 120
+        # an Event, not a sleep-poll: a thread waking every millisecond would fight the node's
+        # threads for the GIL and inflate the very overhead measured here
         while i not in got and time.monotonic() < end:
-            time.sleep(0.001)
+            arrived.wait(timeout=1.0)
+            arrived.clear()
         if i > 0:   # frame 0 compiles
             rt.append(got[i] - t0)
             model.append(node.last_model_s)
@@ -140,14 +149,21 @@ def main() -> None:
     ap.add_argument("--skip-node", action="store_true", help="skip the node overhead measurement")
     ap.add_argument("--quick", action="store_true", help="VGA only (skip KITTI size)")
     ap.add_argument("--eager", action="store_true", help="disable torch.compile")
+    ap.add_argument("--no-native", action="store_true", help="disable the C correlation kernel (torch paths only)")
     args = ap.parse_args()
+    from stereowide_ros.model import native
+    native_ok = not args.no_native and native.library() is not None
     print(f"machine: {os.cpu_count()} CPUs, torch {torch.__version__}, {torch.get_num_threads()} threads, "
-          f"compile={not args.eager}")
+          f"compile={not args.eager}, native C kernel={native_ok}")
     ceiling = matmul_gflops()
     print(f"torch fp32 matmul 2048^3: {ceiling:.1f} GFLOP/s (practical ceiling)")
     torch.manual_seed(0)
-    icfg = InferenceConfig(use_compile=not args.eager)
+    icfg = InferenceConfig(use_compile=not args.eager, native_kernel=native_ok)
     nets = {c: StereoMatcher(StereoNetwork(NetworkConfig(correlation=c)), inference=icfg) for c in ("inner", "learned")}
+    if native_ok:
+        # the same learned network through the torch.compile kernel, to show what the C kernel buys
+        nets["learned-torch"] = StereoMatcher(nets["learned"].model,
+                                              inference=InferenceConfig(use_compile=not args.eager, native_kernel=False))
     sizes = [("VGA", 480, 640, 128)] + ([] if args.quick else [("KITTI", 375, 1242, 228)])
     rng = np.random.default_rng(0)
     for name, h, w, d in sizes:
@@ -157,14 +173,17 @@ def main() -> None:
         for c, m in nets.items():
             t = time_frame(m, left, right, d, args.repeats)
             ff = 2 * feature_flops(m.model, h, w)
-            cf = correlation_flops(c, h, w, d)
+            cf = correlation_flops(c.split("-")[0], h, w, d)
             res[c] = t
-            print(f"{name} {w}x{h} D={d} S7+{c:7s}: total {t['total_s']:.2f} s = features {t['features_s']:.2f} + "
+            print(f"{name} {w}x{h} D={d} S7+{c:13s}: total {t['total_s']:.2f} s = features {t['features_s']:.2f} + "
                   f"correlation {t['correlation_s']:.2f} + readout {t['readout_s']:.2f} | "
                   f"{(ff + cf) / 1e9:.0f} GFLOP ({ff / 1e9:.0f} features + {cf / 1e9:.0f} corr), "
                   f"{(ff + cf) / t['total_s'] / 1e9:.1f} GFLOP/s achieved; at the matmul ceiling: "
                   f"{(ff + cf) / ceiling / 1e9:.2f} s -> {t['total_s'] / ((ff + cf) / ceiling / 1e9):.2f}x of it")
         print(f"{name}: learned / inner time ratio = {res['learned']['total_s'] / res['inner']['total_s']:.2f}")
+        if "learned-torch" in res:
+            print(f"{name}: learned correlation, C kernel vs torch.compile kernel: "
+                  f"{res['learned-torch']['correlation_s'] / res['learned']['correlation_s']:.2f}x faster")
     # reference (materialised Psi) vs fast on a size the reference can still run
     h, w, d = 48, 160, 64
     corr = nets["learned"].model.corr
@@ -173,11 +192,14 @@ def main() -> None:
         t = time.perf_counter()
         ref = learned_reference(fl, fr, d, corr)
         t_ref = time.perf_counter() - t
-        learned_fast(fl, fr, d, corr, use_compile=not args.eager)
-        t = time.perf_counter()
-        fast = learned_fast(fl, fr, d, corr, use_compile=not args.eager)
-        t_fast = time.perf_counter() - t
-    print(f"reference Psi path vs fast path, {w}x{h} D={d}: {t_ref:.3f} s vs {t_fast:.4f} s = {t_ref / t_fast:.0f}x "
+        fast = learned_fast(fl, fr, d, corr, use_compile=not args.eager, native=native_ok)
+        times = []
+        for _ in range(5):
+            t = time.perf_counter()
+            fast = learned_fast(fl, fr, d, corr, use_compile=not args.eager, native=native_ok)
+            times.append(time.perf_counter() - t)
+        t_fast = statistics.median(times)
+    print(f"reference Psi path vs fast path (median of 5), {w}x{h} D={d}: {t_ref:.3f} s vs {t_fast:.4f} s = {t_ref / t_fast:.0f}x "
           f"(max |diff| {float((ref - fast).abs().max()):.1e})")
     print(f"peak RSS so far: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GB")
     if not args.skip_node:

@@ -14,4 +14,5 @@
     publish_confidence: false
     downscale: 1                    # 2 = match at half resolution (disparity scaled back to full size)
     use_compile: true               # torch.compile the fused correlation kernel (first frame is slow)
+    native_kernel: true             # CPU: C correlation kernel, built with gcc on first use (torch fallback)
     memory_budget_mb: 512.0

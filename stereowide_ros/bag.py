@@ -350,7 +350,8 @@ def load_matcher(params: NodeParams):
     try:
         return StereoMatcher.from_checkpoint(params.weights or None, params.device,
                                              InferenceConfig(memory_budget_mb=params.memory_budget_mb,
-                                                             use_compile=params.use_compile))
+                                                             use_compile=params.use_compile,
+                                                             native_kernel=params.native_kernel))
     except CheckpointError as exc:
         raise BagError(str(exc)) from exc
 

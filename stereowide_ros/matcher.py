@@ -104,6 +104,9 @@ class StereoMatcher:
         f = self.model.features(x)
         t1 = time.perf_counter()
         cost = self.model.cost_volume(f[0:1], f[1:2], int(max_disparity), inference=self.inference)
+        # freeing the features (~150 MB at VGA, an munmap of 10+ ms) is the model's work: inside
+        # its timing, not left to the caller's return
+        del f, x
         if timings is not None:
             _sync(self.device)
             timings["features_s"] = t1 - t0
@@ -118,6 +121,7 @@ class StereoMatcher:
             cost = self.cost_volume(left, right, max_disparity, timings)
             t0 = time.perf_counter()
             r = readout(cost, rc, fused=self.inference.use_compile)
+            del cost   # the volume's munmap belongs to the model's time too
             disp = r.disparity[0].cpu().numpy()
             valid = r.valid[0].cpu().numpy()
             conf = r.confidence[0].cpu().numpy()

@@ -72,6 +72,7 @@ class NodeParams:
     publish_confidence: bool = False
     downscale: int = 1
     use_compile: bool = True
+    native_kernel: bool = True
     memory_budget_mb: float = 512.0
 
 
@@ -94,6 +95,8 @@ _PARAM_DOCS = {
     "downscale": ("match at 1/downscale resolution for CPU-bound robots; disparity scaled back to full size",
                   IntegerRange(from_value=1, to_value=8, step=1), False),
     "use_compile": ("torch.compile the fused learned-correlation kernel (first frame of a size is slow)", None, True),
+    "native_kernel": ("CPU: use the C learned-correlation kernel, built with the system compiler on first use "
+                      "(falls back to torch if none)", None, True),
     "memory_budget_mb": ("row-chunk memory budget of the correlation (MB)",
                          FloatingPointRange(from_value=16.0, to_value=65536.0, step=0.0), False),
 }
@@ -286,7 +289,8 @@ class StereoWideNode(Node):
         from .model.network import InferenceConfig
         try:
             return StereoMatcher.from_checkpoint(p.weights or None, p.device,
-                                                 InferenceConfig(memory_budget_mb=p.memory_budget_mb, use_compile=p.use_compile))
+                                                 InferenceConfig(memory_budget_mb=p.memory_budget_mb, use_compile=p.use_compile,
+                                                                 native_kernel=p.native_kernel))
         except CheckpointError as exc:
             raise WeightsError(str(exc)) from exc
 

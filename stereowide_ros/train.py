@@ -28,7 +28,7 @@ from .data.datasets import StereoSample, load_split
 from .data.patches import DEFAULT_PATCH, PatchBatch, PatchConfig, PatchSampler, soft_targets
 from .data.synthetic import SyntheticConfig, make_dataset
 from .matcher import resolve_device
-from .model.checkpoint import read_checkpoint, save_checkpoint
+from .model.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
 from .model.network import NetworkConfig, StereoNetwork
 from .model.siamese import SiameseConfig
 
@@ -63,6 +63,8 @@ class TrainConfig:
     threads: int | None = None
     augment: bool = True
     smooth_targets: bool = True
+    init_features: str | None = None    # checkpoint whose siamese towers start this run (head starts fresh)
+    head_warmup: int = 0                # first N steps train only the correlation head (towers frozen)
 
     def __post_init__(self) -> None:
         if self.patch is None:
@@ -75,6 +77,8 @@ class TrainConfig:
             raise ValueError("iterations and batch must be >= 1 and lr > 0")
         if self.bf16 not in ("auto", "on", "off"):
             raise ValueError("bf16 must be auto, on or off")
+        if self.head_warmup < 0:
+            raise ValueError("head_warmup must be >= 0")
 
 
 @dataclass
@@ -150,6 +154,24 @@ def params_digest(model: torch.nn.Module) -> str:
 
 def _lr_at(cfg: TrainConfig, step: int) -> float:
     return cfg.lr * (0.2 ** sum(step >= f * cfg.iterations for f in cfg.lr_drops))
+
+
+def init_features_from(net: StereoNetwork, path: str | os.PathLike) -> int:
+    """Copy the siamese towers of another checkpoint (same variant, any correlation) into ``net``;
+    returns the number of tensors copied.  Lets a learned-correlation run start from towers an
+    inner-product run already trained, so only the head starts from scratch."""
+    ck = read_checkpoint(path)
+    want = asdict(net.config.siamese)
+    got = ck["config"].get("siamese", {})
+    diffs = [f"{k}: checkpoint has {got.get(k)!r}, this run has {v!r}" for k, v in want.items() if got.get(k) != v]
+    if diffs:
+        raise CheckpointError(f"{path}: towers do not fit this run: " + "; ".join(diffs))
+    towers = {k[len("features."):]: v for k, v in ck["state_dict"].items() if k.startswith("features.")}
+    try:
+        net.features.load_state_dict(towers, strict=True)
+    except RuntimeError as exc:
+        raise CheckpointError(f"{path}: towers do not fit this run: {str(exc).splitlines()[0]}") from exc
+    return len(towers)
 
 
 def _plot(history: list[dict], path: Path) -> None:
@@ -233,6 +255,10 @@ def train(cfg: TrainConfig) -> TrainResult:
                 s.rng.bit_generator.state = json.loads(st)
         if rank == 0:
             log.info("resumed from %s at step %d", last, step)
+    elif cfg.init_features:
+        n = init_features_from(net, cfg.init_features)
+        if rank == 0:
+            log.info("siamese towers initialised from %s (%d tensors); correlation head starts fresh", cfg.init_features, n)
     model = fwd
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel as DDP
@@ -256,6 +282,11 @@ def train(cfg: TrainConfig) -> TrainResult:
         net.train()
         for g in opt.param_groups:
             g["lr"] = _lr_at(cfg, step)
+        frozen = step < cfg.head_warmup
+        # a random head's first gradients would scramble towers that were already trained; a
+        # frozen tower also skips its backward, so the warm-up steps are cheaper
+        for prm in net.features.parameters():
+            prm.requires_grad_(not frozen)
         batch = _merge([s.sample(n) for s, n in samplers])
         scores = model(batch.left.to(device), batch.right.to(device), batch.bi.to(device), batch.yi.to(device),
                        batch.xi.to(device))
@@ -349,6 +380,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     ap.add_argument("--no-augment", action="store_true", help="disable photometric/flip augmentation")
     ap.add_argument("--hard-targets", action="store_true", help="one-hot targets instead of Luo et al.'s smoothed ones")
+    ap.add_argument("--init-features", default=None, metavar="CKPT",
+                    help="start the siamese towers from this checkpoint (same variant; e.g. an inner-product run)")
+    ap.add_argument("--head-warmup", type=int, default=0, metavar="N",
+                    help="train only the correlation head for the first N steps (with --init-features)")
     return ap
 
 
@@ -362,8 +397,13 @@ def main(argv: list[str] | None = None) -> int:
                       synthetic=args.synthetic, synthetic_fraction=args.synthetic_fraction, val_every=args.val_every,
                       val_batches=args.val_batches, checkpoint_every=args.checkpoint_every, out=args.out,
                       resume=args.resume, device=args.device, bf16=args.bf16, threads=args.threads,
-                      augment=not args.no_augment, smooth_targets=not args.hard_targets)
-    res = train(cfg)
+                      augment=not args.no_augment, smooth_targets=not args.hard_targets,
+                      init_features=args.init_features, head_warmup=args.head_warmup)
+    try:
+        res = train(cfg)
+    except CheckpointError as exc:
+        print(f"error: {exc}")
+        return 2
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"done: {res.step} steps, checkpoint {res.checkpoint}")
     return 0

@@ -106,3 +106,27 @@ def test_config_errors():
         TrainConfig()
     with pytest.raises(ValueError, match="synthetic_fraction"):
         TrainConfig(synthetic=2, synthetic_fraction=2.0)
+
+
+def test_init_features_copies_towers_and_head_warmup_freezes_them(tmp_path):
+    from stereowide_ros.model.checkpoint import CheckpointError, load_checkpoint
+    inner = train(TrainConfig(iterations=20, out=str(tmp_path / "inner"), **{**SMALL, "correlation": "inner"}))
+    towers = {k: v for k, v in read_checkpoint(inner.checkpoint)["state_dict"].items() if k.startswith("features.")}
+    # warm-up longer than the run: the towers must come out exactly as they went in (weights; BN
+    # running statistics keep following the batches), while the head trained
+    res = train(TrainConfig(iterations=5, out=str(tmp_path / "ft"), init_features=inner.checkpoint, head_warmup=10,
+                            **SMALL))
+    net, _ = load_checkpoint(res.checkpoint)
+    sd = net.state_dict()
+    for k, v in towers.items():
+        if "running" not in k and "num_batches" not in k:
+            assert torch.equal(sd[k], v), k
+    # after the warm-up the towers train too
+    res2 = train(TrainConfig(iterations=5, out=str(tmp_path / "ft2"), init_features=inner.checkpoint, head_warmup=2,
+                             **SMALL))
+    sd2 = read_checkpoint(res2.checkpoint)["state_dict"]
+    assert any(not torch.equal(sd2[k], v) for k, v in towers.items() if "weight" in k)
+    # towers of another variant are refused with the field named
+    with pytest.raises(CheckpointError, match="variant"):
+        train(TrainConfig(iterations=1, out=str(tmp_path / "bad"), init_features=inner.checkpoint,
+                          **{**SMALL, "variant": "S7"}))

@@ -233,14 +233,85 @@ def _weights(corr: LearnedCorrelation):
     return corr.hidden.bias, corr.out.weight[0, :, 0, :].t().contiguous(), corr.out.bias[0]
 
 
+def _add_shifted(dst: torch.Tensor, src: torch.Tensor, s: int) -> None:
+    """dst[..., j] += src[..., j + s] wherever j + s indexes src (zero outside)."""
+    j0, j1 = max(0, -s), min(dst.shape[-1], src.shape[-1] - s)
+    if j1 > j0:
+        dst[..., j0:j1] += src[..., j0 + s:j1 + s]
+
+
+def _learned_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation, offset: int,
+                    memory_budget_mb: float) -> torch.Tensor | None:
+    """learned_fast through the C kernel (model/corr_kernel.c), or None where it cannot run.
+
+    Same factorised form as fast_parts, laid out for the kernel: the three psi_l terms come from one
+    GEMM (pixels x 3Hd, channels last, b1 folded in), the psi_r taps from one GEMM that writes
+    channel-major rows directly (the kernel runs along d, i.e. along columns of one channel)."""
+    from . import native
+    if fl.device.type != "cpu" or fl.dtype != torch.float32 or torch.is_grad_enabled() or native.library() is None:
+        return None
+    b, c_in, h, w = fl.shape
+    wr = fr.shape[-1]
+    D = max_disp
+    b1, v, b2 = _weights(corr)
+    hd = corr.hidden.out_channels
+    wt = corr.hidden.weight[:, :, 0, :]                      # (Hd, 2C, 3), tap t <-> k = t - 1
+    wa, wb = wt[:, :c_in, :], wt[:, c_in:, :]
+    # rows of WA: a_mid (all taps), a_0 (d = 0: no k = -1), a_D (d = D: no k = +1)
+    WA = torch.cat([wa.sum(-1), wa[..., 1] + wa[..., 2], wa[..., 0] + wa[..., 1]], 0)   # (3Hd, C)
+    WB = torch.cat([wb[..., 0], wb[..., 1], wb[..., 2]], 0)                                # (3Hd, C): e_-1, e_0, e_+1
+    bias = b1.repeat(3)[:, None]
+    wc = w + D + native.PAD
+    # per row: the projections (3Hd x (W + Wr)), the padded window and the edge terms
+    per_row = hd * fl.element_size() * (3 * w + 3 * wr + wc + 2 * w)
+    rows = max(1, min(h, 16, int(memory_budget_mb * 2**20 // per_row)))
+    out = fl.new_empty((b, h, w, D + 1))
+    vc = v.contiguous()
+    b2f = float(b2)
+    u0 = offset - D          # c's column j is the right-view position u = j + u0
+    for bi in range(b):
+        for y0 in range(0, h, rows):
+            sl = slice(y0, min(h, y0 + rows))
+            n = sl.stop - sl.start
+            # (C, n*W) views when the features are channels_last (the network's layout); GEMMs
+            # straight into channel-major (3Hd, n, W) so the kernel reads along columns
+            left = fl[bi, :, sl].reshape(c_in, n * w)
+            right = fr[bi, :, sl].reshape(c_in, n * wr)
+            a_all = torch.addmm(bias, WA, left).view(3 * hd, n, w)
+            e = (WB @ right).view(3, hd, n, wr).transpose(1, 2)          # (3, n, Hd, Wr) views
+            e_m, e_0, e_p = e[0], e[1], e[2]
+            # c(u) = e_-1(u + 1) + e_0(u) + e_+1(u - 1); columns past W + D stay zero for the
+            # kernel's last vector
+            c_t = fl.new_zeros((n, hd, wc))
+            cv = c_t[..., :w + D]
+            _add_shifted(cv, e_m, u0 + 1)
+            _add_shifted(cv, e_0, u0)
+            _add_shifted(cv, e_p, u0 - 1)
+            # edges: at d = 0 (u = x + offset) tap k = -1 is invalid, at d = D (u = x + offset - D) k = +1
+            c0 = fl.new_zeros((n, hd, w))
+            _add_shifted(c0, e_0, offset)
+            _add_shifted(c0, e_p, offset - 1)
+            cD = fl.new_zeros((n, hd, w))
+            _add_shifted(cD, e_m, offset - D + 1)
+            _add_shifted(cD, e_0, offset - D)
+            target = out[bi, sl]
+            native.learned_scores(a_all, c_t, c0, cD, vc, b2f, target)
+    return out.permute(0, 3, 1, 2)
+
+
 def learned_fast(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation, offset: int = 0,
-                 memory_budget_mb: float = 512.0, use_compile: bool = False) -> torch.Tensor:
+                 memory_budget_mb: float = 512.0, use_compile: bool = False, native: bool = False) -> torch.Tensor:
     """Exact learned correlation for every pixel, in row chunks: (B, D+1, H, W).
 
     Both layers act per pixel along d, so projections and scores are computed chunk by chunk; peak
-    memory is the chunk's hidden tensor (eager) or just its projections (compiled, fused)."""
+    memory is the chunk's hidden tensor (eager) or just its projections (compiled, fused).
+    ``native``: the C kernel first (CPU inference), then torch.compile, then eager."""
     global _compile_failed
     _check_pair(fl, fr, max_disp, offset)
+    if native:
+        res = _learned_native(fl, fr, max_disp, corr, offset, memory_budget_mb)
+        if res is not None:
+            return res
     b, _, h, w = fl.shape
     b1, v, b2 = _weights(corr)
     hd = corr.hidden.out_channels

@@ -32,6 +32,7 @@ class InferenceConfig:
     """How the cost volume is computed at inference (never changes results beyond float rounding)."""
     memory_budget_mb: float = 512.0   # row-chunk budget of the learned correlation's hidden layer
     use_compile: bool = True          # torch.compile the fused kernel (eager fallback if no compiler)
+    native_kernel: bool = True        # CPU: the C kernel of model/corr_kernel.c first (built on first use)
 
     def __post_init__(self) -> None:
         if self.memory_budget_mb <= 0:
@@ -70,7 +71,8 @@ class StereoNetwork(nn.Module):
             return inner_product(fl, fr, max_disp, offset, inference.use_compile, inference.memory_budget_mb)
         if reference:
             return learned_reference(fl, fr, max_disp, self.corr, offset)
-        return learned_fast(fl, fr, max_disp, self.corr, offset, inference.memory_budget_mb, inference.use_compile)
+        return learned_fast(fl, fr, max_disp, self.corr, offset, inference.memory_budget_mb, inference.use_compile,
+                            inference.native_kernel)
 
     def sparse_scores(self, fl, fr, max_disp, bi, yi, xi, offset=0) -> torch.Tensor:
         if self.corr is None:

@@ -1,0 +1,159 @@
+"""The native learned-correlation kernel (corr_kernel.c): compiled once per machine, called via ctypes.
+
+Why not a torch C++ extension: it needs torch's headers, ninja and a minute of compiling, and a
+build-time torch dependency that would make ``pip install .`` fetch a CUDA wheel.  The kernel only
+needs float pointers, so a plain C file built with the system compiler (under a second) and loaded
+with ctypes does it.  ctypes releases the GIL during the call, so the rows of a chunk are split
+across ``torch.get_num_threads()`` Python threads.
+
+Anything that goes wrong (no compiler, a failed build, an unloadable library) is logged once and
+reported as ``None``: the caller then uses the torch.compile / eager paths, which give the same
+scores.
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from concurrent.futures import ThreadPoolExecutor
+from importlib import resources
+from pathlib import Path
+
+import torch
+
+log = logging.getLogger(__name__)
+
+SOURCE = "corr_kernel.c"
+CFLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fPIC", "-shared", "-std=gnu11"]
+PAD = 15   # columns of zeros the kernel may read past the last window (one 16-float vector)
+
+_lib: ctypes.CDLL | None = None
+_failed = False
+_pool: ThreadPoolExecutor | None = None
+_pool_size = 0
+
+
+def cache_dir() -> Path:
+    root = os.environ.get("STEREOWIDE_CACHE") or os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(root) / "stereowide_ros"
+
+
+def _cpu_signature() -> str:
+    # -march=native bakes the CPU's instruction set into the library: a cache shared between
+    # machines (an NFS home, a copied image) must not hand one CPU's build to another
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _compiler() -> str | None:
+    cc = os.environ.get("CC")
+    if cc:
+        return shutil.which(cc)
+    return shutil.which("gcc") or shutil.which("cc")
+
+
+def build(src: Path | None = None) -> Path:
+    """Compile the kernel into the cache (once per source, compiler and CPU); returns the .so."""
+    src = src or Path(str(resources.files("stereowide_ros.model") / SOURCE))
+    cc = _compiler()
+    if cc is None:
+        raise RuntimeError("no C compiler found (set CC or install gcc)")
+    text = src.read_bytes()
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout
+    key = hashlib.sha256(b"\0".join([text, " ".join(CFLAGS).encode(), version.encode(),
+                                     platform.machine().encode(), _cpu_signature().encode()])).hexdigest()[:16]
+    out_dir = cache_dir()
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        out_dir = Path(tempfile.gettempdir()) / f"stereowide_ros-{os.getuid()}"
+        out_dir.mkdir(parents=True, exist_ok=True)
+    so = out_dir / f"corr_kernel-{key}.so"
+    if so.is_file():
+        return so
+    fd, tmp = tempfile.mkstemp(prefix=".corr_kernel-", suffix=".so", dir=out_dir)
+    os.close(fd)
+    try:
+        res = subprocess.run([cc, *CFLAGS, "-o", tmp, str(src)], capture_output=True, text=True, check=False)
+        if res.returncode != 0:
+            raise RuntimeError(f"{Path(cc).name} failed: {res.stderr.strip().splitlines()[-1] if res.stderr.strip() else res.returncode}")
+        os.replace(tmp, so)   # concurrent first uses (node + bag tool) never load a half-written file
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return so
+
+
+def library() -> ctypes.CDLL | None:
+    """The loaded kernel, or None if it cannot be built here (logged once)."""
+    global _lib, _failed
+    if _lib is not None or _failed:
+        return _lib
+    if os.environ.get("STEREOWIDE_NATIVE", "1") == "0":
+        _failed = True
+        return None
+    try:
+        lib = ctypes.CDLL(str(build()))
+        f = lib.learned_scores
+        p = ctypes.c_void_p
+        f.argtypes = [p, p, p, ctypes.c_long, p, p, p, p, ctypes.c_float, p] + [ctypes.c_int] * 6
+        f.restype = ctypes.c_int
+        _lib = lib
+    except (OSError, RuntimeError) as exc:
+        _failed = True
+        log.warning("native correlation kernel unavailable (%s); using the torch path", exc)
+    return _lib
+
+
+def _threads() -> ThreadPoolExecutor:
+    global _pool, _pool_size
+    n = max(1, torch.get_num_threads())
+    if _pool is None or _pool_size != n:
+        if _pool is not None:
+            _pool.shutdown()
+        _pool, _pool_size = ThreadPoolExecutor(n, thread_name_prefix="stereowide-corr"), n
+    return _pool
+
+
+def learned_scores(a_all: torch.Tensor, c: torch.Tensor, c0: torch.Tensor, cD: torch.Tensor, v: torch.Tensor,
+                   b2: float, out: torch.Tensor) -> None:
+    """Fill ``out`` (R, W, D+1) with scores; float32 CPU tensors, layouts as in corr_kernel.c:
+    a_all (3 Hd, R, W) = [a; a0; aD] (+ b1), c (R, Hd, Wc) with Wc >= W + D + PAD, c0 / cD
+    (R, Hd, W), v (3, Hd)."""
+    lib = library()
+    if lib is None:
+        raise RuntimeError("native kernel unavailable")
+    rows, w, n = out.shape
+    hd, wc = c.shape[1], c.shape[2]
+    tensors = (a_all, c, c0, cD, v, out)
+    if any(t.dtype != torch.float32 or t.device.type != "cpu" or not t.is_contiguous() for t in tensors):
+        raise ValueError("native kernel needs contiguous float32 CPU tensors")
+    if a_all.shape != (3 * hd, rows, w) or c.shape[0] != rows or c0.shape != (rows, hd, w) \
+            or cD.shape != (rows, hd, w) or v.shape != (3, hd) or wc < w + n - 1 + PAD:
+        raise ValueError(f"native kernel: inconsistent shapes a{tuple(a_all.shape)} c{tuple(c.shape)} "
+                         f"c0{tuple(c0.shape)} out{tuple(out.shape)}")
+    a_cs = rows * w
+    pa = a_all.data_ptr()
+    step = hd * a_cs * a_all.element_size()
+    args = (pa, pa + step, pa + 2 * step, a_cs, c.data_ptr(), c0.data_ptr(), cD.data_ptr(), v.data_ptr(),
+            float(b2), out.data_ptr())
+    pool = _threads()
+    nt = min(_pool_size, rows)
+    bounds = [rows * k // nt for k in range(nt + 1)]
+
+    def part(k: int) -> int:
+        return lib.learned_scores(*args, bounds[k], bounds[k + 1], w, hd, wc, n - 1)
+
+    codes = list(pool.map(part, range(nt))) if nt > 1 else [part(0)]
+    if any(codes):
+        raise MemoryError("native kernel could not allocate its scratch buffer")

@@ -1,0 +1,151 @@
+"""The C learned-correlation kernel against the materialised-Psi reference, and its fallbacks."""
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+
+from stereowide_ros import InferenceConfig, NetworkConfig, StereoMatcher, StereoNetwork
+from stereowide_ros.model import native
+from stereowide_ros.model.correlation import LearnedCorrelation, learned_fast, learned_reference
+from stereowide_ros.model.siamese import SiameseConfig
+
+
+@pytest.fixture(scope="module", autouse=True)
+def kernel():
+    if shutil.which(os.environ.get("CC", "gcc")) is None and shutil.which("cc") is None:
+        pytest.skip("no C compiler on this machine: the native kernel cannot be built")
+    lib = native.library()
+    assert lib is not None, "a compiler is present, so the kernel must build"
+    return lib
+
+
+def _corr(theta, seed=0):
+    torch.manual_seed(seed)
+    corr = LearnedCorrelation(theta)
+    for p in corr.parameters():
+        torch.nn.init.normal_(p, std=0.4)
+    return corr
+
+
+@pytest.mark.parametrize("max_disp", [1, 7, 64, 100])
+@pytest.mark.parametrize("width", [5, 37, 90])
+@pytest.mark.parametrize("offset", [0, 6])
+def test_native_matches_reference(max_disp, width, offset):
+    theta = 16
+    corr = _corr(theta)
+    torch.manual_seed(1)
+    fl = torch.randn(2, theta, 5, width)
+    fr = torch.randn(2, theta, 5, width + offset)
+    with torch.no_grad():
+        ref = learned_reference(fl, fr, max_disp, corr, offset)
+        # a tiny budget: one row per chunk; batch 2 exercises the per-item loop
+        fast = learned_fast(fl, fr, max_disp, corr, offset, memory_budget_mb=1e-4, native=True)
+    assert fast.shape == ref.shape
+    assert (fast - ref).abs().max().item() <= 1e-4
+    for d in (0, max_disp):   # the one-tap-fewer edges, singled out
+        assert torch.allclose(fast[:, d], ref[:, d], atol=1e-4)
+    assert torch.allclose(fast[..., :min(width, max_disp + 1)], ref[..., :min(width, max_disp + 1)], atol=1e-4)
+
+
+def test_native_reads_channels_last_features_and_is_really_used(monkeypatch):
+    corr = _corr(64, seed=3)
+    fl = torch.randn(1, 64, 19, 70).contiguous(memory_format=torch.channels_last)
+    fr = torch.randn(1, 64, 19, 70).contiguous(memory_format=torch.channels_last)
+    calls = []
+    real = native.learned_scores
+    monkeypatch.setattr(native, "learned_scores", lambda *a: (calls.append(a[-1].shape), real(*a))[1])
+    with torch.no_grad():
+        fast = learned_fast(fl, fr, 40, corr, native=True)
+        assert calls, "the native kernel was not called"
+        n = len(calls)
+        torch_path = learned_fast(fl, fr, 40, corr, native=False)
+        assert len(calls) == n   # native=False never touches it
+    assert torch.allclose(fast, learned_reference(fl, fr, 40, corr), atol=1e-4)
+    assert torch.allclose(fast, torch_path, atol=1e-4)
+
+
+def test_training_never_uses_the_native_kernel(monkeypatch):
+    """The kernel has no backward: with autograd on, the differentiable torch form must run."""
+    monkeypatch.setattr(native, "learned_scores", lambda *a: pytest.fail("native kernel used with grad enabled"))
+    corr = _corr(8)
+    fl = torch.randn(1, 8, 2, 20, requires_grad=True)
+    out = learned_fast(fl, torch.randn(1, 8, 2, 20), 6, corr, native=True)
+    out.sum().backward()
+    assert fl.grad is not None and fl.grad.abs().sum() > 0
+
+
+def test_matcher_native_and_torch_paths_agree():
+    torch.manual_seed(0)
+    net = StereoNetwork(NetworkConfig(SiameseConfig(variant="S4")))
+    rng = np.random.default_rng(0)
+    left = rng.random((23, 61)).astype(np.float32)
+    right = np.roll(left, -3, axis=1)
+    a = StereoMatcher(net, inference=InferenceConfig(use_compile=False, native_kernel=True))
+    b = StereoMatcher(net, inference=InferenceConfig(use_compile=False, native_kernel=False))
+    ca, cb = a.cost_volume(left, right, 20), b.cost_volume(left, right, 20)
+    assert torch.allclose(ca, cb, atol=1e-4)
+
+
+def test_kernel_refuses_inconsistent_buffers():
+    rows, w, hd, d = 2, 8, 4, 3
+    a = torch.zeros(3 * hd, rows, w)
+    c = torch.zeros(rows, hd, w + d + native.PAD - 1)   # one column too few for the last vector
+    c0 = torch.zeros(rows, hd, w)
+    v = torch.zeros(3, hd)
+    out = torch.empty(rows, w, d + 1)
+    with pytest.raises(ValueError, match="inconsistent shapes"):
+        native.learned_scores(a, c, c0, c0, v, 0.0, out)
+    with pytest.raises(ValueError, match="float32"):
+        native.learned_scores(a.double(), torch.zeros(rows, hd, w + d + native.PAD), c0, c0, v, 0.0, out)
+
+
+def test_build_is_cached_per_source(tmp_path, monkeypatch):
+    monkeypatch.setenv("STEREOWIDE_CACHE", str(tmp_path))
+    so = native.build()
+    mtime = so.stat().st_mtime_ns
+    assert native.build() == so and so.stat().st_mtime_ns == mtime   # second call: no rebuild
+    src = tmp_path / "k.c"
+    src.write_text(native.Path(str(native.resources.files("stereowide_ros.model") / native.SOURCE)).read_text()
+                   + "\n/* changed */\n")
+    assert native.build(src) != so   # another source, another library
+
+
+def _run(code: str, **env) -> subprocess.CompletedProcess:
+    full = {**os.environ, **env}
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, env=full,
+                          timeout=300)
+
+
+FALLBACK = """
+    import logging, torch
+    logging.basicConfig(level=logging.WARNING)
+    from stereowide_ros.model import native
+    from stereowide_ros.model.correlation import LearnedCorrelation, learned_fast, learned_reference
+    assert native.library() is None
+    torch.manual_seed(0)
+    corr = LearnedCorrelation(8)
+    fl, fr = torch.randn(1, 8, 3, 30), torch.randn(1, 8, 3, 30)
+    with torch.no_grad():
+        out = learned_fast(fl, fr, 9, corr, native=True)
+        assert torch.allclose(out, learned_reference(fl, fr, 9, corr), atol=1e-4)
+    print("fallback ok")
+"""
+
+
+def test_no_compiler_falls_back_to_torch_with_a_warning(tmp_path):
+    r = _run(FALLBACK, CC=str(tmp_path / "no-such-cc"), STEREOWIDE_CACHE=str(tmp_path / "cache"))
+    assert r.returncode == 0, r.stderr
+    assert "fallback ok" in r.stdout
+    assert "native correlation kernel unavailable" in r.stderr and "no C compiler" in r.stderr
+
+
+def test_native_can_be_switched_off_by_environment(tmp_path):
+    r = _run(FALLBACK, STEREOWIDE_NATIVE="0", STEREOWIDE_CACHE=str(tmp_path / "cache"))
+    assert r.returncode == 0, r.stderr
+    assert "fallback ok" in r.stdout
+    assert not (tmp_path / "cache").exists()   # nothing was built
