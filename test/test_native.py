@@ -11,7 +11,8 @@ import torch
 
 from stereowide_ros import InferenceConfig, NetworkConfig, StereoMatcher, StereoNetwork
 from stereowide_ros.model import native
-from stereowide_ros.model.correlation import LearnedCorrelation, learned_fast, learned_reference
+from stereowide_ros.model.correlation import (LearnedCorrelation, inner_product, inner_product_reference, learned_fast,
+                                              learned_reference)
 from stereowide_ros.model.siamese import SiameseConfig
 
 
@@ -52,6 +53,22 @@ def test_native_matches_reference(max_disp, width, offset):
     assert torch.allclose(fast[..., :min(width, max_disp + 1)], ref[..., :min(width, max_disp + 1)], atol=1e-4)
 
 
+@pytest.mark.parametrize("max_disp", [1, 7, 100])
+@pytest.mark.parametrize("width", [5, 90])
+@pytest.mark.parametrize("offset", [0, 6])
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_native_inner_product_matches_reference(max_disp, width, offset, channels_last):
+    torch.manual_seed(2)
+    fl, fr = torch.randn(2, 16, 5, width), torch.randn(2, 16, 5, width + offset)
+    if channels_last:
+        fl, fr = fl.contiguous(memory_format=torch.channels_last), fr.contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        fast = inner_product(fl, fr, max_disp, offset, memory_budget_mb=1e-4, native=True)
+    ref = inner_product_reference(fl, fr, max_disp, offset)
+    assert fast.shape == ref.shape
+    assert (fast - ref).abs().max().item() <= 1e-4
+
+
 def test_native_reads_channels_last_features_and_is_really_used(monkeypatch):
     corr = _corr(64, seed=3)
     fl = torch.randn(1, 64, 19, 70).contiguous(memory_format=torch.channels_last)
@@ -89,6 +106,10 @@ def test_matcher_native_and_torch_paths_agree():
     b = StereoMatcher(net, inference=InferenceConfig(use_compile=False, native_kernel=False))
     ca, cb = a.cost_volume(left, right, 20), b.cost_volume(left, right, 20)
     assert torch.allclose(ca, cb, atol=1e-4)
+    inner = StereoNetwork(NetworkConfig(SiameseConfig(variant="S4"), correlation="inner"))
+    a = StereoMatcher(inner, inference=InferenceConfig(use_compile=False, native_kernel=True))
+    b = StereoMatcher(inner, inference=InferenceConfig(use_compile=False, native_kernel=False))
+    assert torch.allclose(a.cost_volume(left, right, 20), b.cost_volume(left, right, 20), atol=1e-3)
 
 
 def test_kernel_refuses_inconsistent_buffers():
@@ -125,7 +146,8 @@ FALLBACK = """
     import logging, torch
     logging.basicConfig(level=logging.WARNING)
     from stereowide_ros.model import native
-    from stereowide_ros.model.correlation import LearnedCorrelation, learned_fast, learned_reference
+    from stereowide_ros.model.correlation import (LearnedCorrelation, inner_product, inner_product_reference, learned_fast,
+                                              learned_reference)
     assert native.library() is None
     torch.manual_seed(0)
     corr = LearnedCorrelation(8)

@@ -137,3 +137,40 @@ int learned_scores(const float *a, const float *a0, const float *aD, long a_cs,
     free(buf);
     return 0;
 }
+
+/* Inner product s(d) = sum_ch a[ch](x) * c[ch](x + D - d): the same window walk with one FMA per
+ * element instead of add + max + 3 FMAs.  a at [ch * a_cs + r * a_rs + x * a_xs] (any strided view
+ * of the left features: channels_last, cropped), c as above with Hd = C channels. */
+int inner_scores(const float *a, long a_cs, long a_rs, long a_xs, const float *c, float *out,
+                 int r0, int r1, int W, int C, int Wc, int D) {
+    const int n = D + 1;
+    const int npad = (n + VL - 1) / VL * VL;
+    float *g = (float *)malloc(sizeof(float) * (size_t)npad);
+    if (!g) return -1;
+    for (int r = r0; r < r1; r++) {
+        const float *crow = c + (size_t)r * C * Wc;
+        for (int x = 0; x < W; x++) {
+            const float *ap = a + (long)r * a_rs + (long)x * a_xs;
+            int i0 = 0;
+            for (; i0 + 4 * VL <= npad; i0 += 4 * VL) {
+                vf acc[4] = {bcast(0.f), bcast(0.f), bcast(0.f), bcast(0.f)};
+                for (int ch = 0; ch < C; ch++) {
+                    const vf A = bcast(ap[ch * a_cs]);
+                    const float *cp = crow + (size_t)ch * Wc + x + i0;
+                    for (int k = 0; k < 4; k++) acc[k] += A * *(const vfu *)(cp + k * VL);
+                }
+                memcpy(g + i0, acc, sizeof(acc));
+            }
+            for (; i0 < npad; i0 += VL) {
+                vf acc = bcast(0.f);
+                for (int ch = 0; ch < C; ch++)
+                    acc += bcast(ap[ch * a_cs]) * *(const vfu *)(crow + (size_t)ch * Wc + x + i0);
+                memcpy(g + i0, &acc, sizeof(vf));
+            }
+            float *o = out + ((size_t)r * W + x) * n;
+            for (int d = 0; d <= D; d++) o[d] = g[D - d];
+        }
+    }
+    free(g);
+    return 0;
+}

@@ -46,6 +46,13 @@ def _shifted_right(fr: torch.Tensor, width: int, max_disp: int, offset: int) -> 
     return g * valid.to(fr.dtype)
 
 
+def _add_shifted(dst: torch.Tensor, src: torch.Tensor, s: int) -> None:
+    """dst[..., j] += src[..., j + s] wherever j + s indexes src (zero outside)."""
+    j0, j1 = max(0, -s), min(dst.shape[-1], src.shape[-1] - s)
+    if j1 > j0:
+        dst[..., j0:j1] += src[..., j0 + s:j1 + s]
+
+
 # ----------------------------------------------------------------------------------------------
 # inner product
 # ----------------------------------------------------------------------------------------------
@@ -55,12 +62,40 @@ def inner_product_reference(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, o
     return (fl[..., None] * shifted).sum(1).permute(0, 3, 1, 2)
 
 
+def _inner_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int,
+                  memory_budget_mb: float) -> torch.Tensor | None:
+    """inner_product through the C kernel, or None where it cannot run."""
+    from . import native
+    if fl.device.type != "cpu" or fl.dtype != torch.float32 or torch.is_grad_enabled() or native.library() is None:
+        return None
+    b, c_in, h, w = fl.shape
+    wr = fr.shape[-1]
+    D = max_disp
+    wc = w + D + native.PAD
+    rows = max(1, min(h, 16, int(memory_budget_mb * 2**20 // (c_in * fl.element_size() * (wc + w + wr)))))
+    out = fl.new_empty((b, h, w, D + 1))
+    for bi in range(b):
+        for y0 in range(0, h, rows):
+            sl = slice(y0, min(h, y0 + rows))
+            n = sl.stop - sl.start
+            # the right view on the window axis u = j + offset - D, channel-major, zero outside it
+            c_t = fl.new_zeros((n, c_in, wc))
+            _add_shifted(c_t[..., :w + D], fr[bi, :, sl].transpose(0, 1), offset - D)
+            native.inner_scores(fl[bi, :, sl], c_t, out[bi, sl])
+    return out.permute(0, 3, 1, 2)
+
+
 def inner_product(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int = 0,
-                  use_compile: bool = False, memory_budget_mb: float = 512.0) -> torch.Tensor:
+                  use_compile: bool = False, memory_budget_mb: float = 512.0, native: bool = False) -> torch.Tensor:
     """Eager: one shifted multiply-sum per disparity, memory O(B H W (D+1)).  Compiled: a fused
-    kernel over row chunks (channels reduced as an outer reduction, vectorised along d)."""
+    kernel over row chunks (channels reduced as an outer reduction, vectorised along d).
+    ``native``: the C kernel first (CPU inference)."""
     global _compile_failed
     _check_pair(fl, fr, max_disp, offset)
+    if native:
+        res = _inner_native(fl, fr, max_disp, offset, memory_budget_mb)
+        if res is not None:
+            return res
     b, c, h, w = fl.shape
     kernel = _get_compiled_inner() if use_compile and not torch.is_grad_enabled() else None
     if kernel is not None:
@@ -231,13 +266,6 @@ def _get_compiled() -> Callable | None:
 
 def _weights(corr: LearnedCorrelation):
     return corr.hidden.bias, corr.out.weight[0, :, 0, :].t().contiguous(), corr.out.bias[0]
-
-
-def _add_shifted(dst: torch.Tensor, src: torch.Tensor, s: int) -> None:
-    """dst[..., j] += src[..., j + s] wherever j + s indexes src (zero outside)."""
-    j0, j1 = max(0, -s), min(dst.shape[-1], src.shape[-1] - s)
-    if j1 > j0:
-        dst[..., j0:j1] += src[..., j0 + s:j1 + s]
 
 
 def _learned_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation, offset: int,

@@ -108,6 +108,9 @@ def library() -> ctypes.CDLL | None:
         p = ctypes.c_void_p
         f.argtypes = [p, p, p, ctypes.c_long, p, p, p, p, ctypes.c_float, p] + [ctypes.c_int] * 6
         f.restype = ctypes.c_int
+        g = lib.inner_scores
+        g.argtypes = [p, ctypes.c_long, ctypes.c_long, ctypes.c_long, p, p] + [ctypes.c_int] * 6
+        g.restype = ctypes.c_int
         _lib = lib
     except (OSError, RuntimeError) as exc:
         _failed = True
@@ -147,13 +150,35 @@ def learned_scores(a_all: torch.Tensor, c: torch.Tensor, c0: torch.Tensor, cD: t
     step = hd * a_cs * a_all.element_size()
     args = (pa, pa + step, pa + 2 * step, a_cs, c.data_ptr(), c0.data_ptr(), cD.data_ptr(), v.data_ptr(),
             float(b2), out.data_ptr())
+    _split_rows(rows, lambda r0, r1: lib.learned_scores(*args, r0, r1, w, hd, wc, n - 1))
+
+
+def inner_scores(a: torch.Tensor, c: torch.Tensor, out: torch.Tensor) -> None:
+    """Inner-product scores into ``out`` (R, W, D+1): ``a`` (C, R, W) left features in any strides
+    (channels_last, cropped), ``c`` (R, C, Wc) the right
+    view, channel-major, zero outside the view, Wc >= W + D + PAD."""
+    lib = library()
+    if lib is None:
+        raise RuntimeError("native kernel unavailable")
+    rows, w, n = out.shape
+    ch, wc = c.shape[1], c.shape[2]
+    if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (a, c, out)) \
+            or not (c.is_contiguous() and out.is_contiguous()):
+        raise ValueError("native kernel needs float32 CPU tensors (c, out contiguous)")
+    if a.shape != (ch, rows, w) or c.shape[0] != rows or wc < w + n - 1 + PAD:
+        raise ValueError(f"native kernel: inconsistent shapes a{tuple(a.shape)} c{tuple(c.shape)} out{tuple(out.shape)}")
+    args = (a.data_ptr(), a.stride(0), a.stride(1), a.stride(2), c.data_ptr(), out.data_ptr())
+    _split_rows(rows, lambda r0, r1: lib.inner_scores(*args, r0, r1, w, ch, wc, n - 1))
+
+
+def _split_rows(rows: int, run) -> None:
+    """run(r0, r1) on row ranges in parallel threads (the C code releases the GIL via ctypes)."""
     pool = _threads()
     nt = min(_pool_size, rows)
     bounds = [rows * k // nt for k in range(nt + 1)]
-
-    def part(k: int) -> int:
-        return lib.learned_scores(*args, bounds[k], bounds[k + 1], w, hd, wc, n - 1)
-
-    codes = list(pool.map(part, range(nt))) if nt > 1 else [part(0)]
+    if nt > 1:
+        codes = list(pool.map(lambda k: run(bounds[k], bounds[k + 1]), range(nt)))
+    else:
+        codes = [run(0, rows)]
     if any(codes):
         raise MemoryError("native kernel could not allocate its scratch buffer")

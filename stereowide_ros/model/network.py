@@ -68,7 +68,8 @@ class StereoNetwork(nn.Module):
         """(B, D+1, H, W) scores; ``reference`` selects the slow materialised-Psi path."""
         inference = inference or InferenceConfig()
         if self.corr is None:
-            return inner_product(fl, fr, max_disp, offset, inference.use_compile, inference.memory_budget_mb)
+            return inner_product(fl, fr, max_disp, offset, inference.use_compile, inference.memory_budget_mb,
+                                 inference.native_kernel)
         if reference:
             return learned_reference(fl, fr, max_disp, self.corr, offset)
         return learned_fast(fl, fr, max_disp, self.corr, offset, inference.memory_budget_mb, inference.use_compile,
