@@ -210,8 +210,11 @@ def test_replay_through_the_running_node_with_sim_time(tmp_path, weights, ament_
         with NodeProcess(params) as node:
             assert _wait(lambda: listener.node.count_publishers("/stereo/disparity") > 0, 60), node.output
             # slow playback: the node keeps only the newest pair, and this must not depend on speed
+            # --delay: /clock (at the start time) for 3 s before the first message, so this
+            # listener's /clock subscription is matched even when discovery is slow under load
             play = subprocess.run([sys.executable, "-m", "stereowide_ros.bag", "play", str(bag.path), "--clock",
-                                   "--rate", "0.25", "--wait-for-subscribers", "1", "--wait-timeout", "60"],
+                                   "--rate", "0.25", "--delay", "3", "--wait-for-subscribers", "1",
+                                   "--wait-timeout", "60"],
                                   cwd=REPO, capture_output=True, text=True, timeout=120)
             assert play.returncode == 0, play.stdout + play.stderr
             assert "published 12 message(s)" in play.stdout
