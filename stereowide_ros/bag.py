@@ -426,13 +426,13 @@ def _write_disparities(reader: Reader, inputs: _Inputs, w: Writer, cfg: ProcessC
         for bag_ts, lmsg, rmsg, stamp in _pairs(reader, inputs, sync, bar):
             calib = _calibration(inputs, stamp, report)
             try:
-                dmsg, conf = compute_disparity_msg(matcher, lmsg, rmsg, calib, cfg.params)
+                dmsg, conf = compute_disparity_msg(matcher, lmsg, rmsg, calib, cfg.params, cfg.confidence)
             except ValueError as exc:   # ImageConversionError and the matcher's own input checks
                 kind = "image" if isinstance(exc, ImageConversionError) else "input"
                 report.skipped[f"{kind}: {exc}"] += 1
                 continue
             w.write(out_conn, bag_ts, serialize_message(dmsg))
-            if conf_conn is not None:
+            if conf is not None:
                 w.write(conf_conn, bag_ts, serialize_message(conf))
             if cfg.png_dir is not None:
                 _write_png(cfg.png_dir, report.written, stamp, dmsg)

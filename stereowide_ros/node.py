@@ -155,9 +155,9 @@ def valid_camera_info(msg: CameraInfo) -> bool:
 
 
 def compute_disparity_msg(matcher, lmsg: Image, rmsg: Image, calib: Calibration,
-                          p: NodeParams) -> tuple[DisparityImage, Image]:
-    """One rectified pair -> (DisparityImage, confidence Image), the node's and the bag tool's shared
-    path.  Raises ImageConversionError for pairs that cannot be used."""
+                          p: NodeParams, with_confidence: bool = True) -> tuple[DisparityImage, Image | None]:
+    """One rectified pair -> (DisparityImage, confidence Image or None when not asked for), the
+    node's and the bag tool's shared path.  Raises ImageConversionError for pairs that cannot be used."""
     from .model.network import ReadoutConfig
     if lmsg.encoding != rmsg.encoding or (lmsg.width, lmsg.height) != (rmsg.width, rmsg.height):
         raise ImageConversionError(f"left/right mismatch: {lmsg.width}x{lmsg.height} {lmsg.encoding!r} vs "
@@ -183,14 +183,14 @@ def compute_disparity_msg(matcher, lmsg: Image, rmsg: Image, calib: Calibration,
     msg.min_disparity = float(0.0 - calib.dcx)
     msg.max_disparity = float(d_eff * s - calib.dcx)
     msg.delta_d = float(res.delta_d * s)
-    out = np.where(valid, disp - calib.dcx, msg.min_disparity - 1.0).astype(np.float32)
+    out = np.where(valid, disp - calib.dcx, msg.min_disparity - 1.0).astype(np.float32, copy=False)
     msg.image = float_image(out, lmsg.header)
     msg.f, msg.t = float(calib.f), float(calib.t)
     # columns x < D cannot search the whole range (d <= x): the window of full-range pixels
     x0 = min(d_eff * s, w - 1)
     msg.valid_window.x_offset, msg.valid_window.y_offset = int(x0), 0
     msg.valid_window.width, msg.valid_window.height = int(w - x0), int(h)
-    return msg, float_image(conf, lmsg.header)
+    return msg, (float_image(conf, lmsg.header) if with_confidence else None)
 
 
 class StereoWideNode(Node):
@@ -341,10 +341,10 @@ class StereoWideNode(Node):
     def _process(self, left_item, right_item, stamp_ns: int) -> None:
         (lmsg, t_arrival), (rmsg, _) = left_item, right_item
         p = self.params
-        msg, conf = compute_disparity_msg(self.matcher, lmsg, rmsg, self._calibration(stamp_ns), p)
+        msg, conf = compute_disparity_msg(self.matcher, lmsg, rmsg, self._calibration(stamp_ns), p, p.publish_confidence)
         self.last_model_s = sum(self.matcher.last_timings.values())
         self.pub.publish(msg)
-        if p.publish_confidence:
+        if conf is not None:
             self.pub_conf.publish(conf)
         self.frames_out += 1
         self.last_latency_s = time.monotonic() - t_arrival
