@@ -184,23 +184,25 @@ def main() -> None:
         if "learned-torch" in res:
             print(f"{name}: learned correlation, C kernel vs torch.compile kernel: "
                   f"{res['learned-torch']['correlation_s'] / res['learned']['correlation_s']:.2f}x faster")
-    # reference (materialised Psi) vs fast on a size the reference can still run
-    h, w, d = 48, 160, 64
+    # reference (materialised Psi) vs fast on sizes the reference can still run (its Psi and hidden
+    # tensors take ~0.6 GB at 160x48 and ~2.5 GB at 320x96, D = 64)
     corr = nets["learned"].model.corr
-    fl, fr = torch.randn(1, 64, h, w), torch.randn(1, 64, h, w)
-    with torch.inference_mode():
-        t = time.perf_counter()
-        ref = learned_reference(fl, fr, d, corr)
-        t_ref = time.perf_counter() - t
-        fast = learned_fast(fl, fr, d, corr, use_compile=not args.eager, native=native_ok)
-        times = []
-        for _ in range(5):
+    for h, w, d in ((48, 160, 64), (96, 320, 64)):
+        fl, fr = torch.randn(1, 64, h, w), torch.randn(1, 64, h, w)
+        with torch.inference_mode():
             t = time.perf_counter()
+            ref = learned_reference(fl, fr, d, corr)
+            t_ref = time.perf_counter() - t
             fast = learned_fast(fl, fr, d, corr, use_compile=not args.eager, native=native_ok)
-            times.append(time.perf_counter() - t)
-        t_fast = statistics.median(times)
-    print(f"reference Psi path vs fast path (median of 5), {w}x{h} D={d}: {t_ref:.3f} s vs {t_fast:.4f} s = {t_ref / t_fast:.0f}x "
-          f"(max |diff| {float((ref - fast).abs().max()):.1e})")
+            times = []
+            for _ in range(5):
+                t = time.perf_counter()
+                fast = learned_fast(fl, fr, d, corr, use_compile=not args.eager, native=native_ok)
+                times.append(time.perf_counter() - t)
+            t_fast = statistics.median(times)
+        print(f"reference Psi path vs fast path (median of 5), {w}x{h} D={d}: {t_ref:.3f} s vs {t_fast:.4f} s = "
+              f"{t_ref / t_fast:.0f}x (max |diff| {float((ref - fast).abs().max()):.1e})")
+        del ref
     print(f"peak RSS so far: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GB")
     if not args.skip_node:
         r, m, o = node_overhead(icfg)

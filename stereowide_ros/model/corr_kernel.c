@@ -1,19 +1,21 @@
 /* Fused learned-correlation scores (DESIGN.md section 3), compiled on first use by native.py.
  *
  * For every left pixel x of a row and every window position i = D - d:
- *     g_t(i) = sum_ch v[t][ch] * relu(a[ch](x) + c[ch](x + i))              t = 0, 1, 2
- * (a already holds the hidden bias b1), and at the edges d = 0 / d = D, where the hidden layer saw
+ *     g_t(i) = sum_ch v[t][ch] * relu(a[ch](x) + b1[ch] + c[ch](x + i))      t = 0, 1, 2
+ * and at the edges d = 0 / d = D, where the hidden layer saw
  * one tap fewer, the same with a0 + c0 / aD + cD; then with d = D - i
  *     s(d) = b2 + g_0(d - 1) + g_1(d) + g_2(d + 1)                            (zero outside 0..D)
  *
  * Why C and not inductor: the channel sum has to stay in registers while the loop runs along d.
- * Twelve accumulators (3 taps x 4 vectors of 16 disparities) make every channel one broadcast and
- * four add/max/3-FMA groups, which neither the eager form nor inductor's generated loop reaches.
+ * Up to fifteen accumulators (3 taps x 5 vectors of 16 disparities) make every channel four
+ * broadcasts and five add/max/3-FMA groups, which neither the eager form nor inductor's generated
+ * loop reaches.
  * GCC vector extensions keep it portable: 16-float vectors are split into whatever SIMD width
  * -march=native offers (AVX-512, AVX2, NEON).
  *
  * Layouts (float32), for rows r of a chunk, channels ch < Hd:
- *     a, a0, aD  [ch * a_cs + r * W + x]        left terms + b1, channel-major (straight from a GEMM)
+ *     a, a0, aD  [ch * a_cs + r * W + x]        left terms, channel-major (straight from a GEMM)
+ *     b1         [ch]                          hidden bias
  *     c          [(r * Hd + ch) * Wc + col]     right term; the i-order window of x is col = x .. x + D,
  *                                              Wc >= W + D + 15 (the last vector may read past D: zeros)
  *     c0, cD     [(r * Hd + ch) * W + x]        right terms at d = 0 and d = D
@@ -52,7 +54,7 @@ static inline vf bcast(float s) {
         vf acc0[NB], acc1[NB], acc2[NB];                                             \
         for (int k = 0; k < NB; k++) acc0[k] = acc1[k] = acc2[k] = bcast(0.f);       \
         for (int ch = 0; ch < Hd; ch++) {                                            \
-            const vf A = bcast(ap[ch * a_cs]);                                              \
+            const vf A = bcast(ap[ch * a_cs] + b1[ch]);                                              \
             const vf V0 = bcast(v[ch]), V1 = bcast(v[Hd + ch]), V2 = bcast(v[2 * Hd + ch]); \
             const float *cp = crow + (size_t)ch * Wc + x + i0;                       \
             for (int k = 0; k < NB; k++) {                                           \
@@ -71,13 +73,13 @@ static inline vf bcast(float s) {
     } while (0)
 
 /* the three tap products at d = 0 or d = D for every x of row r: e[t * W + x] */
-static void edge_products(const float *a, long a_cs, const float *c, const float *v, float *e,
+static void edge_products(const float *a, long a_cs, const float *b1, const float *c, const float *v, float *e,
                           int r, int W, int Hd) {
     int x = 0;
     for (; x + VL <= W; x += VL) {
         vf acc0 = bcast(0.f), acc1 = bcast(0.f), acc2 = bcast(0.f);
         for (int ch = 0; ch < Hd; ch++) {
-            const vf A = *(const vfu *)(a + ch * a_cs + (long)r * W + x);
+            const vf A = *(const vfu *)(a + ch * a_cs + (long)r * W + x) + bcast(b1[ch]);
             vf h = relu_add(*(const vfu *)(c + ((long)r * Hd + ch) * W + x), A);
             acc0 += bcast(v[ch]) * h;
             acc1 += bcast(v[Hd + ch]) * h;
@@ -90,7 +92,7 @@ static void edge_products(const float *a, long a_cs, const float *c, const float
     for (; x < W; x++) {
         float s0 = 0.f, s1 = 0.f, s2 = 0.f;
         for (int ch = 0; ch < Hd; ch++) {
-            float h = a[ch * a_cs + (long)r * W + x] + c[((long)r * Hd + ch) * W + x];
+            float h = a[ch * a_cs + (long)r * W + x] + b1[ch] + c[((long)r * Hd + ch) * W + x];
             h = h > 0.f ? h : 0.f;
             s0 += v[ch] * h;
             s1 += v[Hd + ch] * h;
@@ -103,7 +105,7 @@ static void edge_products(const float *a, long a_cs, const float *c, const float
 }
 
 /* Rows [r0, r1) of the chunk.  Returns 0, or -1 when scratch memory could not be allocated. */
-int learned_scores(const float *a, const float *a0, const float *aD, long a_cs,
+int learned_scores(const float *a, const float *a0, const float *aD, long a_cs, const float *b1,
                    const float *c, const float *c0, const float *cD, const float *v,
                    float b2, float *out, int r0, int r1, int W, int Hd, int Wc, int D) {
     const int n = D + 1;
@@ -114,13 +116,21 @@ int learned_scores(const float *a, const float *a0, const float *aD, long a_cs,
     float *e0 = buf + 3 * npad, *eD = e0 + 3 * W;
     for (int r = r0; r < r1; r++) {
         const float *crow = c + (size_t)r * Hd * Wc;
-        edge_products(a0, a_cs, c0, v, e0, r, W, Hd);
-        edge_products(aD, a_cs, cD, v, eD, r, W, Hd);
+        edge_products(a0, a_cs, b1, c0, v, e0, r, W, Hd);
+        edge_products(aD, a_cs, b1, cD, v, eD, r, W, Hd);
         for (int x = 0; x < W; x++) {
             const float *ap = a + (long)r * W + x;   /* channel ch at ap[ch * a_cs] */
+            /* blocks of up to 5 vectors: 15 accumulators + 4 broadcasts fit AVX-512's 32 registers,
+             * and D + 1 = 229 (KITTI) or 65 pads to whole blocks of 5 */
             int i0 = 0;
-            while (i0 + 4 * VL <= npad) BLOCK(4);
-            while (i0 < npad) BLOCK(1);
+            while (npad - i0 >= 5 * VL) BLOCK(5);
+            switch ((npad - i0) / VL) {
+                case 4: BLOCK(4); break;
+                case 3: BLOCK(3); break;
+                case 2: BLOCK(2); break;
+                case 1: BLOCK(1); break;
+                default: break;
+            }
             /* d = D - i; the edges come from the one-tap-fewer products */
             g0b[D] = e0[x]; g1b[D] = e0[W + x]; g2b[D] = e0[2 * W + x];    /* i = D <-> d = 0 */
             g0b[0] = eD[x]; g1b[0] = eD[W + x]; g2b[0] = eD[2 * W + x];    /* i = 0 <-> d = D */

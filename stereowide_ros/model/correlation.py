@@ -25,6 +25,7 @@ import torch.nn.functional as F
 
 log = logging.getLogger(__name__)
 _compile_failed = False   # set once a torch.compile attempt failed: eager from then on
+_CHUNK_PIXELS = 16 * 1242  # row-chunk size of the C kernels' paths (see _learned_native)
 
 
 def _check_pair(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int) -> None:
@@ -72,7 +73,7 @@ def _inner_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int
     wr = fr.shape[-1]
     D = max_disp
     wc = w + D + native.PAD
-    rows = max(1, min(h, 16, int(memory_budget_mb * 2**20 // (c_in * fl.element_size() * (wc + w + wr)))))
+    rows = max(1, min(h, max(1, _CHUNK_PIXELS // w), int(memory_budget_mb * 2**20 // (c_in * fl.element_size() * (wc + w + wr)))))
     out = fl.new_empty((b, h, w, D + 1))
     for bi in range(b):
         for y0 in range(0, h, rows):
@@ -273,8 +274,8 @@ def _learned_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Lea
     """learned_fast through the C kernel (model/corr_kernel.c), or None where it cannot run.
 
     Same factorised form as fast_parts, laid out for the kernel: the three psi_l terms come from one
-    GEMM (pixels x 3Hd, channels last, b1 folded in), the psi_r taps from one GEMM that writes
-    channel-major rows directly (the kernel runs along d, i.e. along columns of one channel)."""
+    GEMM and the three psi_r taps from another, both written channel-major (the kernel runs along
+    d, i.e. along the columns of one channel)."""
     from . import native
     if fl.device.type != "cpu" or fl.dtype != torch.float32 or torch.is_grad_enabled() or native.library() is None:
         return None
@@ -288,13 +289,15 @@ def _learned_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Lea
     # rows of WA: a_mid (all taps), a_0 (d = 0: no k = -1), a_D (d = D: no k = +1)
     WA = torch.cat([wa.sum(-1), wa[..., 1] + wa[..., 2], wa[..., 0] + wa[..., 1]], 0)   # (3Hd, C)
     WB = torch.cat([wb[..., 0], wb[..., 1], wb[..., 2]], 0)                                # (3Hd, C): e_-1, e_0, e_+1
-    bias = b1.repeat(3)[:, None]
     wc = w + D + native.PAD
-    # per row: the projections (3Hd x (W + Wr)), the padded window and the edge terms
+    # per row: the projections (3Hd x (W + Wr)), the padded window and the edge terms.  About 20K
+    # pixels per chunk: measured at KITTI size, 16 rows ran 1.3x faster than 32 and 1.8x faster
+    # than 64 (the chunk's projections stay closer in cache); on narrow images the same pixel count
+    # means fewer chunks, whose fixed per-chunk cost dominates there
     per_row = hd * fl.element_size() * (3 * w + 3 * wr + wc + 2 * w)
-    rows = max(1, min(h, 16, int(memory_budget_mb * 2**20 // per_row)))
+    rows = max(1, min(h, max(1, _CHUNK_PIXELS // w), int(memory_budget_mb * 2**20 // per_row)))
     out = fl.new_empty((b, h, w, D + 1))
-    vc = v.contiguous()
+    vc, b1c = v.contiguous(), b1.contiguous()
     b2f = float(b2)
     u0 = offset - D          # c's column j is the right-view position u = j + u0
     for bi in range(b):
@@ -305,7 +308,7 @@ def _learned_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Lea
             # straight into channel-major (3Hd, n, W) so the kernel reads along columns
             left = fl[bi, :, sl].reshape(c_in, n * w)
             right = fr[bi, :, sl].reshape(c_in, n * wr)
-            a_all = torch.addmm(bias, WA, left).view(3 * hd, n, w)
+            a_all = (WA @ left).view(3 * hd, n, w)   # b1 is added in the kernel (a broadcast addmm costs 2x)
             e = (WB @ right).view(3, hd, n, wr).transpose(1, 2)          # (3, n, Hd, Wr) views
             e_m, e_0, e_p = e[0], e[1], e[2]
             # c(u) = e_-1(u + 1) + e_0(u) + e_+1(u - 1); columns past W + D stay zero for the
@@ -323,7 +326,7 @@ def _learned_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Lea
             _add_shifted(cD, e_m, offset - D + 1)
             _add_shifted(cD, e_0, offset - D)
             target = out[bi, sl]
-            native.learned_scores(a_all, c_t, c0, cD, vc, b2f, target)
+            native.learned_scores(a_all, b1c, c_t, c0, cD, vc, b2f, target)
     return out.permute(0, 3, 1, 2)
 
 
