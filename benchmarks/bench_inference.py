@@ -51,13 +51,18 @@ def correlation_flops(corr: str, h: int, w: int, d: int, theta: int = 64) -> flo
     return proj + n * hd * (3 + 6)                # add a, add b1, relu; 3 taps x (mul + add)
 
 
-def matmul_gflops(n: int = 2048, repeats: int = 5) -> float:
+def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
+    """Best single 2048^3 fp32 matmul of ``repeats``: the practical ceiling.  The best, not the
+    mean: this machine's matmul rate swings by up to 1.8x between runs, and ratios to a ceiling
+    measured in a slow moment would flatter the network."""
     a, b = torch.randn(n, n), torch.randn(n, n)
     a @ b
-    t = time.perf_counter()
+    best = float("inf")
     for _ in range(repeats):
+        t = time.perf_counter()
         a @ b
-    return 2 * n ** 3 * repeats / (time.perf_counter() - t) / 1e9
+        best = min(best, time.perf_counter() - t)
+    return 2 * n ** 3 / best / 1e9
 
 
 def time_frame(matcher: StereoMatcher, left, right, d: int, repeats: int) -> dict[str, float]:
@@ -156,7 +161,7 @@ def main() -> None:
     print(f"machine: {os.cpu_count()} CPUs, torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"compile={not args.eager}, native C kernel={native_ok}")
     ceiling = matmul_gflops()
-    print(f"torch fp32 matmul 2048^3: {ceiling:.1f} GFLOP/s (practical ceiling)")
+    print(f"torch fp32 matmul 2048^3, best of 10: {ceiling:.1f} GFLOP/s (practical ceiling; measured again at the end)")
     torch.manual_seed(0)
     icfg = InferenceConfig(use_compile=not args.eager, native_kernel=native_ok)
     nets = {c: StereoMatcher(StereoNetwork(NetworkConfig(correlation=c)), inference=icfg) for c in ("inner", "learned")}
@@ -184,10 +189,17 @@ def main() -> None:
         if "learned-torch" in res:
             print(f"{name}: learned correlation, C kernel vs torch.compile kernel: "
                   f"{res['learned-torch']['correlation_s'] / res['learned']['correlation_s']:.2f}x faster")
-    # reference (materialised Psi) vs fast on sizes the reference can still run (its Psi and hidden
-    # tensors take ~0.6 GB at 160x48 and ~2.5 GB at 320x96, D = 64)
+    again = matmul_gflops()
+    print(f"torch fp32 matmul 2048^3, best of 10, after the runs: {again:.1f} GFLOP/s; the ratios above use "
+          f"{ceiling:.1f}, the ratio to the larger would be x{max(again, ceiling) / ceiling:.2f} theirs")
+    # the inference peak, before the reference below materialises its multi-GB Psi
+    print(f"peak RSS of the inference runs: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GB")
+    # reference (materialised Psi) vs fast on sizes the reference can still run (Psi + hidden layer:
+    # ~0.6 GB at 160x48 D=64, ~2.5 GB at 320x96 D=64, ~2.3 GB at 160x48 D=228).  The fast form's
+    # per-pixel projections cost as much as ~100 disparities of its per-(p, d) work, so its advantage
+    # grows with D: the FLOP ratio is ~78x at D = 64 and ~136x at D = 228
     corr = nets["learned"].model.corr
-    for h, w, d in ((48, 160, 64), (96, 320, 64)):
+    for h, w, d in ((48, 160, 64), (96, 320, 64), (48, 160, 228)):
         fl, fr = torch.randn(1, 64, h, w), torch.randn(1, 64, h, w)
         with torch.inference_mode():
             t = time.perf_counter()
@@ -203,7 +215,7 @@ def main() -> None:
         print(f"reference Psi path vs fast path (median of 5), {w}x{h} D={d}: {t_ref:.3f} s vs {t_fast:.4f} s = "
               f"{t_ref / t_fast:.0f}x (max |diff| {float((ref - fast).abs().max()):.1e})")
         del ref
-    print(f"peak RSS so far: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GB")
+    print(f"peak RSS including the reference runs: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GB")
     if not args.skip_node:
         r, m, o = node_overhead(icfg)
         print(f"node at VGA (D=128, real DDS, in-process): message in -> out {r:.1f} ms, model {m:.1f} ms, "
