@@ -269,7 +269,10 @@ def test_runtime_invalid_values_keep_the_old_ones(weights, pair):
 
 def test_shipped_weights_are_accurate_through_the_node():
     """Default weights (no `weights` parameter): textured fronto-parallel planes at two depths,
-    within 1 px of the truth on >= 90 % of the textured, non-occluded pixels."""
+    within 1 px of the truth on >= 75 % of the textured, non-occluded pixels.  Measured on this pair
+    (library API): shipped S7 + learned 81.5 %, untrained weights 4.0 %.  (The previous, from-scratch
+    default reached 94.9 % here but 17.0 % > 3 px on the real val frames against 12.7 % now; the
+    real frames decide what ships.)"""
     from stereowide_ros.model.checkpoint import default_weights_path
     assert default_weights_path().is_file()
     s = make_pair(SyntheticConfig(height=120, width=200, min_disp=6, max_disp=30, n_objects=1, slant=False), seed=11)
@@ -284,4 +287,4 @@ def test_shipped_weights_are_accurate_through_the_node():
     d = disparity_array(drv.received[0])
     m = s.nonocc & (np.arange(200)[None, :] >= 48)   # left of x = D the match may be outside the view
     ok = np.abs(d - s.disparity)[m] <= 1.0
-    assert ok.mean() >= 0.9, ok.mean()
+    assert ok.mean() >= 0.75, ok.mean()
