@@ -278,15 +278,17 @@ def train(cfg: TrainConfig) -> TrainResult:
     bar = tqdm(total=cfg.iterations, initial=step, disable=rank != 0, desc=f"{cfg.variant}-{cfg.correlation}",
                mininterval=2.0)
     t0 = time.perf_counter()
+    towers_frozen = False
     while step < cfg.iterations:
         net.train()
         for g in opt.param_groups:
             g["lr"] = _lr_at(cfg, step)
-        frozen = step < cfg.head_warmup
-        # a random head's first gradients would scramble towers that were already trained; a
-        # frozen tower also skips its backward, so the warm-up steps are cheaper
-        for prm in net.features.parameters():
-            prm.requires_grad_(not frozen)
+        if (step < cfg.head_warmup) != towers_frozen:
+            # a random head's first gradients would scramble towers that were already trained; a
+            # frozen tower also skips its backward, so the warm-up steps are cheaper
+            towers_frozen = step < cfg.head_warmup
+            for prm in net.features.parameters():
+                prm.requires_grad_(not towers_frozen)
         batch = _merge([s.sample(n) for s, n in samplers])
         scores = model(batch.left.to(device), batch.right.to(device), batch.bi.to(device), batch.yi.to(device),
                        batch.xi.to(device))

@@ -25,7 +25,7 @@ import torch.nn.functional as F
 
 log = logging.getLogger(__name__)
 _compile_failed = False   # set once a torch.compile attempt failed: eager from then on
-_CHUNK_PIXELS = 16 * 1242  # row-chunk size of the C kernels' paths (see _learned_native)
+_CHUNK_PIXELS = 16 * 1242  # pixels per row chunk of the C kernels' paths (see _chunk_rows)
 
 
 def _check_pair(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int) -> None:
@@ -63,17 +63,34 @@ def inner_product_reference(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, o
     return (fl[..., None] * shifted).sum(1).permute(0, 3, 1, 2)
 
 
+def _native_for(fl: torch.Tensor):
+    """The native-kernel module when the C kernels can serve ``fl`` (CPU float32 inference and a
+    built library), else None."""
+    from . import native
+    if fl.device.type != "cpu" or fl.dtype != torch.float32 or torch.is_grad_enabled() or native.library() is None:
+        return None
+    return native
+
+
+def _chunk_rows(h: int, w: int, bytes_per_row: int, memory_budget_mb: float) -> int:
+    """Row-chunk height of the C kernels' paths: about _CHUNK_PIXELS pixels (measured at KITTI size,
+    16 rows ran 1.3x faster than 32 and 1.8x faster than 64: the chunk's projections stay closer in
+    cache; on narrow images the same pixel count means fewer chunks, whose fixed cost dominates
+    there), never above the memory budget."""
+    return max(1, min(h, max(1, _CHUNK_PIXELS // w), int(memory_budget_mb * 2**20 // bytes_per_row)))
+
+
 def _inner_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int,
                   memory_budget_mb: float) -> torch.Tensor | None:
     """inner_product through the C kernel, or None where it cannot run."""
-    from . import native
-    if fl.device.type != "cpu" or fl.dtype != torch.float32 or torch.is_grad_enabled() or native.library() is None:
+    native = _native_for(fl)
+    if native is None:
         return None
     b, c_in, h, w = fl.shape
     wr = fr.shape[-1]
     D = max_disp
     wc = w + D + native.PAD
-    rows = max(1, min(h, max(1, _CHUNK_PIXELS // w), int(memory_budget_mb * 2**20 // (c_in * fl.element_size() * (wc + w + wr)))))
+    rows = _chunk_rows(h, w, c_in * fl.element_size() * (wc + w + wr), memory_budget_mb)
     out = fl.new_empty((b, h, w, D + 1))
     for bi in range(b):
         for y0 in range(0, h, rows):
@@ -199,19 +216,28 @@ def _shift(e: torch.Tensor, s: int, n: int) -> torch.Tensor:
     return F.pad(e, (0, 0, -s, n - (e.shape[-2] - s)))
 
 
+def _projection_weights(corr: LearnedCorrelation, c_in: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The hidden layer's weights as two (3Hd, C) projections (DESIGN.md section 3).
+    WA rows: a_mid (all three taps valid, 0 < d < D), a_0 (d = 0: tap k = -1 invalid), a_D (d = D:
+    tap k = +1 invalid).  WB rows: the psi_r taps k = -1, 0, +1."""
+    wt = corr.hidden.weight[:, :, 0, :]                 # (Hd, 2C, 3), tap t <-> k = t - 1
+    wa, wb = wt[:, :c_in, :], wt[:, c_in:, :]
+    WA = torch.cat([wa.sum(-1), wa[..., 1] + wa[..., 2], wa[..., 0] + wa[..., 1]], 0)
+    WB = torch.cat([wb[..., 0], wb[..., 1], wb[..., 2]], 0)
+    return WA, WB
+
+
 def fast_parts(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation, offset: int = 0) -> FastParts:
     _check_pair(fl, fr, max_disp, offset)
     c_in = fl.shape[1]
     w = fl.shape[-1]
     D = max_disp
-    wt = corr.hidden.weight[:, :, 0, :]                 # (Hd, 2C, 3), tap t <-> k = t - 1
-    wa, wb = wt[:, :c_in, :], wt[:, c_in:, :]
+    hd = corr.hidden.out_channels
+    WA, WB = _projection_weights(corr, c_in)
     flp = fl.permute(0, 2, 3, 1)                        # (B, H, W, C)
     frp = fr.permute(0, 2, 3, 1)
-    a_mid = flp @ wa.sum(-1).t()                        # all three taps valid
-    a_0 = flp @ (wa[..., 1] + wa[..., 2]).t()           # d = 0: tap k = -1 invalid
-    a_D = flp @ (wa[..., 0] + wa[..., 1]).t()           # d = D: tap k = +1 invalid
-    e_m, e_0, e_p = (frp @ wb[..., t].t() for t in range(3))   # (B, H, Wr, Hd)
+    a_mid, a_0, a_D = (flp @ WA[t * hd:(t + 1) * hd].t() for t in range(3))
+    e_m, e_0, e_p = (frp @ WB[t * hd:(t + 1) * hd].t() for t in range(3))   # (B, H, Wr, Hd)
     # c(u) = e_-1(u + 1) + e_0(u) + e_+1(u - 1) on u = offset - D .. W - 1 + offset (index j)
     n, u0 = w + D, offset - D
     c = _shift(e_m, u0 + 1, n) + _shift(e_0, u0, n) + _shift(e_p, u0 - 1, n)
@@ -276,26 +302,18 @@ def _learned_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Lea
     Same factorised form as fast_parts, laid out for the kernel: the three psi_l terms come from one
     GEMM and the three psi_r taps from another, both written channel-major (the kernel runs along
     d, i.e. along the columns of one channel)."""
-    from . import native
-    if fl.device.type != "cpu" or fl.dtype != torch.float32 or torch.is_grad_enabled() or native.library() is None:
+    native = _native_for(fl)
+    if native is None:
         return None
     b, c_in, h, w = fl.shape
     wr = fr.shape[-1]
     D = max_disp
     b1, v, b2 = _weights(corr)
     hd = corr.hidden.out_channels
-    wt = corr.hidden.weight[:, :, 0, :]                      # (Hd, 2C, 3), tap t <-> k = t - 1
-    wa, wb = wt[:, :c_in, :], wt[:, c_in:, :]
-    # rows of WA: a_mid (all taps), a_0 (d = 0: no k = -1), a_D (d = D: no k = +1)
-    WA = torch.cat([wa.sum(-1), wa[..., 1] + wa[..., 2], wa[..., 0] + wa[..., 1]], 0)   # (3Hd, C)
-    WB = torch.cat([wb[..., 0], wb[..., 1], wb[..., 2]], 0)                                # (3Hd, C): e_-1, e_0, e_+1
+    WA, WB = _projection_weights(corr, c_in)
     wc = w + D + native.PAD
-    # per row: the projections (3Hd x (W + Wr)), the padded window and the edge terms.  About 20K
-    # pixels per chunk: measured at KITTI size, 16 rows ran 1.3x faster than 32 and 1.8x faster
-    # than 64 (the chunk's projections stay closer in cache); on narrow images the same pixel count
-    # means fewer chunks, whose fixed per-chunk cost dominates there
-    per_row = hd * fl.element_size() * (3 * w + 3 * wr + wc + 2 * w)
-    rows = max(1, min(h, max(1, _CHUNK_PIXELS // w), int(memory_budget_mb * 2**20 // per_row)))
+    # per row: the projections (3Hd x (W + Wr)), the padded window and the edge terms
+    rows = _chunk_rows(h, w, hd * fl.element_size() * (3 * w + 3 * wr + wc + 2 * w), memory_budget_mb)
     out = fl.new_empty((b, h, w, D + 1))
     vc, b1c = v.contiguous(), b1.contiguous()
     b2f = float(b2)
