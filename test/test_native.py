@@ -116,13 +116,12 @@ def test_kernel_refuses_inconsistent_buffers():
     rows, w, hd, d = 2, 8, 4, 3
     a = torch.zeros(3 * hd, rows, w)
     c = torch.zeros(rows, hd, w + d + native.PAD - 1)   # one column too few for the last vector
-    c0 = torch.zeros(rows, hd, w)
     v = torch.zeros(3, hd)
     out = torch.empty(rows, w, d + 1)
     with pytest.raises(ValueError, match="inconsistent shapes"):
-        native.learned_scores(a, torch.zeros(hd), c, c0, c0, v, 0.0, out)
+        native.learned_scores(a, torch.zeros(hd), c, v, 0.0, out)
     with pytest.raises(ValueError, match="float32"):
-        native.learned_scores(a.double(), torch.zeros(hd), torch.zeros(rows, hd, w + d + native.PAD), c0, c0, v, 0.0, out)
+        native.learned_scores(a.double(), torch.zeros(hd), torch.zeros(rows, hd, w + d + native.PAD), v, 0.0, out)
 
 
 def test_build_is_cached_per_source(tmp_path, monkeypatch):

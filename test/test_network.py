@@ -29,6 +29,30 @@ def test_features_full_resolution_any_size(variant, hw):
     assert y.shape == (2, 64, *hw)
 
 
+@pytest.mark.parametrize("variant", ["S4", "S7"])
+def test_folded_batchnorm_matches_layers_in_eval(variant):
+    torch.manual_seed(0)
+    net = SiameseNet(SiameseConfig(variant=variant))
+    # non-trivial statistics and affine terms, as after training (fresh BN would fold to identity)
+    for m in net.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.normal_()
+            m.running_var.uniform_(0.3, 3.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.normal_()
+    x = torch.randn(2, 1, 24, 40)
+    net.eval()
+    with torch.no_grad():
+        ref = net.layers(x)
+        folded = net.forward_folded(x)
+        assert torch.allclose(folded, ref, rtol=1e-4, atol=1e-4)
+        assert torch.allclose(net(x), ref, atol=1e-4)
+    net.train()   # training keeps the real BatchNorm (batch statistics), not the fold
+    with torch.no_grad():
+        assert torch.allclose(net(x), net.layers(x))
+        assert not torch.allclose(net(x), folded, atol=1e-2)
+
+
 def test_unknown_variant():
     with pytest.raises(ValueError, match="unknown siamese variant"):
         SiameseConfig(variant="S5")

@@ -1,15 +1,21 @@
 /* Fused learned-correlation scores (DESIGN.md section 3), compiled on first use by native.py.
  *
- * For every left pixel x of a row and every window position i = D - d:
- *     g_t(i) = sum_ch v[t][ch] * relu(a[ch](x) + b1[ch] + c[ch](x + i))      t = 0, 1, 2
- * and at the edges d = 0 / d = D, where the hidden layer saw
- * one tap fewer, the same with a0 + c0 / aD + cD; then with d = D - i
- *     s(d) = b2 + g_0(d - 1) + g_1(d) + g_2(d + 1)                            (zero outside 0..D)
+ * For every left pixel x of a row and every window position i = D - d, with nA = -(a + b1):
+ *     g_t(i) = sum_ch v[t][ch] * relu(a[ch](x) + b1[ch] + c[ch](x + i))                 t = 0, 1, 2
+ *            = sum_ch v[t][ch] * max(c[ch](x + i), nA[ch](x))  -  sum_ch v[t][ch] * nA[ch](x)
+ * (relu(c - nA) = max(c, nA) - nA: one max instead of add + max per element; the second sum is a
+ * per-pixel constant).  At the edges d = 0 / d = D the hidden layer saw one tap fewer: there the
+ * left term is a0 / aD, which already has the dropped tap's right term subtracted (the caller does
+ * that), so the same window of c serves all d.  Then, with d = D - i,
+ *     s(d) = b2 + g_0(d - 1) + g_1(d) + g_2(d + 1)                                       (zero outside 0..D)
  *
  * Why C and not inductor: the channel sum has to stay in registers while the loop runs along d.
- * Up to fifteen accumulators (3 taps x 5 vectors of 16 disparities) make every channel four
- * broadcasts and five add/max/3-FMA groups, which neither the eager form nor inductor's generated
- * loop reaches.
+ * Register tile: P pixels x 3 taps x one 16-disparity vector = 18 accumulators; per channel that
+ * is 3 + P broadcasts and P x (max + 3 FMA).  Loop order: groups of XG pixels, then disparity
+ * blocks, then pixel tiles, then channels.  Neighbouring pixels' windows overlap all but one
+ * column, so a block's slice of c for the whole group (Hd x (XG + 16) floats) is read from L2 once
+ * and then from L1; walking each pixel's whole window first (the previous kernel) streamed
+ * Hd x (D + 1) floats per pixel from L2 and ran at half this speed.
  * GCC vector extensions keep it portable: 16-float vectors are split into whatever SIMD width
  * -march=native offers (AVX-512, AVX2, NEON).
  *
@@ -17,8 +23,7 @@
  *     a, a0, aD  [ch * a_cs + r * W + x]        left terms, channel-major (straight from a GEMM)
  *     b1         [ch]                          hidden bias
  *     c          [(r * Hd + ch) * Wc + col]     right term; the i-order window of x is col = x .. x + D,
- *                                              Wc >= W + D + 15 (the last vector may read past D: zeros)
- *     c0, cD     [(r * Hd + ch) * W + x]        right terms at d = 0 and d = D
+ *                                              Wc >= W + D + 15 (the last vector may read past D)
  *     v          [t * Hd + ch]                  output-layer taps
  *     out        [(r * W + x) * (D + 1) + d]    scores in d-order
  */
@@ -34,13 +39,12 @@ typedef int vi __attribute__((vector_size(64)));
 
 #define VL 16
 
-static inline vf relu_add(vf c, vf a) {
-    vf h = c + a;
+static inline vf vmax(vf x, vf y) {
 #ifdef __AVX512F__
-    return (vf)_mm512_max_ps((__m512)h, _mm512_setzero_ps());   /* one uop instead of compare + mask */
+    return (vf)_mm512_max_ps((__m512)x, (__m512)y);   /* one uop instead of compare + blend */
 #else
-    vi keep = h > (vf){0};
-    return (vf)((vi)h & keep);
+    vi keep = x > y;
+    return (vf)(((vi)x & keep) | ((vi)y & ~keep));
 #endif
 }
 
@@ -48,99 +52,126 @@ static inline vf bcast(float s) {
     return (vf){s, s, s, s, s, s, s, s, s, s, s, s, s, s, s, s};
 }
 
-/* g[t][i] for i in [i0, i0 + NB * VL) of one pixel */
-#define BLOCK(NB)                                                                    \
-    do {                                                                             \
-        vf acc0[NB], acc1[NB], acc2[NB];                                             \
-        for (int k = 0; k < NB; k++) acc0[k] = acc1[k] = acc2[k] = bcast(0.f);       \
-        for (int ch = 0; ch < Hd; ch++) {                                            \
-            const vf A = bcast(ap[ch * a_cs] + b1[ch]);                                              \
-            const vf V0 = bcast(v[ch]), V1 = bcast(v[Hd + ch]), V2 = bcast(v[2 * Hd + ch]); \
-            const float *cp = crow + (size_t)ch * Wc + x + i0;                       \
-            for (int k = 0; k < NB; k++) {                                           \
-                vf h = relu_add(*(const vfu *)(cp + k * VL), A);                     \
-                acc0[k] += V0 * h;                                                   \
-                acc1[k] += V1 * h;                                                   \
-                acc2[k] += V2 * h;                                                   \
-            }                                                                        \
-        }                                                                            \
-        for (int k = 0; k < NB; k++) {                                               \
-            memcpy(g0b + i0 + k * VL, &acc0[k], sizeof(vf));                         \
-            memcpy(g1b + i0 + k * VL, &acc1[k], sizeof(vf));                         \
-            memcpy(g2b + i0 + k * VL, &acc2[k], sizeof(vf));                         \
-        }                                                                            \
-        i0 += NB * VL;                                                               \
+#ifndef TILE_P
+#define TILE_P 6
+#endif
+#ifndef XG
+#define XG 48   /* pixels per group (a multiple of TILE_P): the slice of c and nA stay in L1 (see top) */
+#endif
+
+#ifndef TILE_NB
+#define TILE_NB 1
+#endif
+/* g[t][p][1 + i] for the P pixels p0 .. p0 + P - 1 of the group and i in [i0, i0 + NB * VL) */
+#define TILE(P, NB)                                                                          \
+    do {                                                                                     \
+        vf acc[P][NB][3];                                                                    \
+        for (int q = 0; q < P; q++)                                                          \
+            for (int k = 0; k < NB; k++)                                                     \
+                for (int t = 0; t < 3; t++) acc[q][k][t] = bcast(-K[t * XG + p0 + q]);      \
+        const float *cp = crow + x0 + p0 + i0;                                               \
+        const float *np = nA + p0;                                                           \
+        for (int ch = 0; ch < Hd; ch++) {                                                    \
+            const vf V0 = bcast(v[ch]), V1 = bcast(v[Hd + ch]), V2 = bcast(v[2 * Hd + ch]);  \
+            for (int q = 0; q < P; q++) {                                                    \
+                const vf N = bcast(np[q]);                                                   \
+                for (int k = 0; k < NB; k++) {                                               \
+                    vf m = vmax(*(const vfu *)(cp + q + k * VL), N);                         \
+                    acc[q][k][0] += V0 * m;                                                  \
+                    acc[q][k][1] += V1 * m;                                                  \
+                    acc[q][k][2] += V2 * m;                                                  \
+                }                                                                            \
+            }                                                                                \
+            cp += Wc;                                                                        \
+            np += XG;                                                                        \
+        }                                                                                    \
+        for (int q = 0; q < P; q++)                                                          \
+            for (int k = 0; k < NB; k++)                                                     \
+                for (int t = 0; t < 3; t++)                                                  \
+                    memcpy(g + ((size_t)t * XG + p0 + q) * gs + 1 + i0 + k * VL, &acc[q][k][t], sizeof(vf)); \
     } while (0)
 
-/* the three tap products at d = 0 or d = D for every x of row r: e[t * W + x] */
-static void edge_products(const float *a, long a_cs, const float *b1, const float *c, const float *v, float *e,
-                          int r, int W, int Hd) {
-    int x = 0;
-    for (; x + VL <= W; x += VL) {
-        vf acc0 = bcast(0.f), acc1 = bcast(0.f), acc2 = bcast(0.f);
+/* the three tap products of the edge (left term aE, window column x + col) for the group's pixels,
+ * 16 pixels per vector: both aE and c are contiguous along x */
+static void edge_products(const float *aE, long a_cs, const float *b1, const float *crow, int Wc, int col,
+                          const float *v, float *e, int rW, int x0, int xg, int Hd) {
+    int p = 0;
+    for (; p + VL <= xg; p += VL) {
+        vf s0 = bcast(0.f), s1 = bcast(0.f), s2 = bcast(0.f);
         for (int ch = 0; ch < Hd; ch++) {
-            const vf A = *(const vfu *)(a + ch * a_cs + (long)r * W + x) + bcast(b1[ch]);
-            vf h = relu_add(*(const vfu *)(c + ((long)r * Hd + ch) * W + x), A);
-            acc0 += bcast(v[ch]) * h;
-            acc1 += bcast(v[Hd + ch]) * h;
-            acc2 += bcast(v[2 * Hd + ch]) * h;
+            vf h = *(const vfu *)(aE + ch * a_cs + rW + x0 + p) + bcast(b1[ch])
+                   + *(const vfu *)(crow + (size_t)ch * Wc + x0 + p + col);
+            h = vmax(h, bcast(0.f));
+            s0 += bcast(v[ch]) * h;
+            s1 += bcast(v[Hd + ch]) * h;
+            s2 += bcast(v[2 * Hd + ch]) * h;
         }
-        memcpy(e + x, &acc0, sizeof(vf));
-        memcpy(e + W + x, &acc1, sizeof(vf));
-        memcpy(e + 2 * W + x, &acc2, sizeof(vf));
+        memcpy(e + p, &s0, sizeof(vf));
+        memcpy(e + XG + p, &s1, sizeof(vf));
+        memcpy(e + 2 * XG + p, &s2, sizeof(vf));
     }
-    for (; x < W; x++) {
+    for (; p < xg; p++) {
         float s0 = 0.f, s1 = 0.f, s2 = 0.f;
         for (int ch = 0; ch < Hd; ch++) {
-            float h = a[ch * a_cs + (long)r * W + x] + b1[ch] + c[((long)r * Hd + ch) * W + x];
+            float h = aE[ch * a_cs + rW + x0 + p] + b1[ch] + crow[(size_t)ch * Wc + x0 + p + col];
             h = h > 0.f ? h : 0.f;
             s0 += v[ch] * h;
             s1 += v[Hd + ch] * h;
             s2 += v[2 * Hd + ch] * h;
         }
-        e[x] = s0;
-        e[W + x] = s1;
-        e[2 * W + x] = s2;
+        e[p] = s0;
+        e[XG + p] = s1;
+        e[2 * XG + p] = s2;
     }
 }
 
 /* Rows [r0, r1) of the chunk.  Returns 0, or -1 when scratch memory could not be allocated. */
 int learned_scores(const float *a, const float *a0, const float *aD, long a_cs, const float *b1,
-                   const float *c, const float *c0, const float *cD, const float *v,
-                   float b2, float *out, int r0, int r1, int W, int Hd, int Wc, int D) {
+                   const float *c, const float *v, float b2, float *out, int r0, int r1, int W, int Hd, int Wc,
+                   int D) {
     const int n = D + 1;
     const int npad = (n + VL - 1) / VL * VL;
-    float *buf = (float *)malloc(sizeof(float) * (3 * (size_t)npad + 6 * (size_t)W));
+    const int gs = npad + 2;     /* g row: [0] = 0 (i = -1), [1 + i], then i = D + 1 set to 0 */
+    /* calloc: the last group's unused pixel slots are read (and ignored) by the K sums */
+    float *buf = (float *)calloc(3 * (size_t)XG * gs + (size_t)Hd * XG + 9 * XG, sizeof(float));
     if (!buf) return -1;
-    float *g0b = buf, *g1b = buf + npad, *g2b = buf + 2 * npad;
-    float *e0 = buf + 3 * npad, *eD = e0 + 3 * W;
+    float *g = buf, *nA = g + 3 * (size_t)XG * gs, *K = nA + (size_t)Hd * XG;
+    float *e0 = K + 3 * XG, *eD = e0 + 3 * XG;
     for (int r = r0; r < r1; r++) {
         const float *crow = c + (size_t)r * Hd * Wc;
-        edge_products(a0, a_cs, b1, c0, v, e0, r, W, Hd);
-        edge_products(aD, a_cs, b1, cD, v, eD, r, W, Hd);
-        for (int x = 0; x < W; x++) {
-            const float *ap = a + (long)r * W + x;   /* channel ch at ap[ch * a_cs] */
-            /* blocks of up to 5 vectors: 15 accumulators + 4 broadcasts fit AVX-512's 32 registers,
-             * and D + 1 = 229 (KITTI) or 65 pads to whole blocks of 5 */
+        const long rW = (long)r * W;
+        for (int x0 = 0; x0 < W; x0 += XG) {
+            const int xg = W - x0 < XG ? W - x0 : XG;
+            for (int ch = 0; ch < Hd; ch++)
+                for (int p = 0; p < xg; p++) nA[ch * XG + p] = -(a[ch * a_cs + rW + x0 + p] + b1[ch]);
+            memset(K, 0, sizeof(float) * 3 * XG);
+            for (int ch = 0; ch < Hd; ch++)
+                for (int t = 0; t < 3; t++)
+                    for (int p = 0; p < XG; p++) K[t * XG + p] += v[t * Hd + ch] * nA[ch * XG + p];
             int i0 = 0;
-            while (npad - i0 >= 5 * VL) BLOCK(5);
-            switch ((npad - i0) / VL) {
-                case 4: BLOCK(4); break;
-                case 3: BLOCK(3); break;
-                case 2: BLOCK(2); break;
-                case 1: BLOCK(1); break;
-                default: break;
+            for (; i0 + TILE_NB * VL <= npad; i0 += TILE_NB * VL) {
+                int p0 = 0;
+                for (; p0 + TILE_P <= xg; p0 += TILE_P) TILE(TILE_P, TILE_NB);
+                for (; p0 < xg; p0++) TILE(1, TILE_NB);
             }
-            /* d = D - i; the edges come from the one-tap-fewer products */
-            g0b[D] = e0[x]; g1b[D] = e0[W + x]; g2b[D] = e0[2 * W + x];    /* i = D <-> d = 0 */
-            g0b[0] = eD[x]; g1b[0] = eD[W + x]; g2b[0] = eD[2 * W + x];    /* i = 0 <-> d = D */
-            float *o = out + ((size_t)r * W + x) * n;
-            for (int d = 0; d <= D; d++) {
-                const int i = D - d;
-                float s = b2 + g1b[i];
-                if (d > 0) s += g0b[i + 1];     /* tap k = -1 at d - 1 */
-                if (d < D) s += g2b[i - 1];     /* tap k = +1 at d + 1 */
-                o[d] = s;
+            for (; i0 < npad; i0 += VL) {
+                int p0 = 0;
+                for (; p0 + TILE_P <= xg; p0 += TILE_P) TILE(TILE_P, 1);
+                for (; p0 < xg; p0++) TILE(1, 1);
+            }
+            edge_products(a0, a_cs, b1, crow, Wc, D, v, e0, rW, x0, xg, Hd);   /* i = D <-> d = 0 */
+            edge_products(aD, a_cs, b1, crow, Wc, 0, v, eD, rW, x0, xg, Hd);   /* i = 0 <-> d = D */
+            for (int p = 0; p < xg; p++) {
+                float *g0 = g + (size_t)p * gs + 1, *g1 = g0 + (size_t)XG * gs, *g2 = g1 + (size_t)XG * gs;
+                g0[D] = e0[p]; g1[D] = e0[XG + p]; g2[D] = e0[2 * XG + p];
+                g0[0] = eD[p]; g1[0] = eD[XG + p]; g2[0] = eD[2 * XG + p];
+                g0[D + 1] = 0.f;     /* tap k = -1 at d = 0 looks at d = -1 */
+                g2[-1] = 0.f;        /* tap k = +1 at d = D looks at d = D + 1 */
+                float *o = out + ((size_t)(rW + x0 + p)) * n;
+                for (int d = 0; d <= D; d++) {
+                    const int i = D - d;
+                    o[d] = b2 + g1[i] + g0[i + 1] + g2[i - 1];
+                }
             }
         }
     }

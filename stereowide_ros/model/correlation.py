@@ -54,6 +54,15 @@ def _add_shifted(dst: torch.Tensor, src: torch.Tensor, s: int) -> None:
         dst[..., j0:j1] += src[..., j0 + s:j1 + s]
 
 
+def _gemm_shifted(dst: torch.Tensor, wt: torch.Tensor, src: torch.Tensor, s: int, alpha: float = 1.0) -> None:
+    """dst[r, :, j] += alpha * wt @ src[r, :, j + s] wherever j + s indexes src; dst (R, M, L) and
+    src (R, K, Ls) may be strided views (BLAS takes the leading dimensions as they are)."""
+    j0, j1 = max(0, -s), min(dst.shape[-1], src.shape[-1] - s)
+    if j1 > j0:
+        d = dst[..., j0:j1]
+        d.baddbmm_(wt.expand(d.shape[0], -1, -1), src[..., j0 + s:j1 + s], alpha=alpha)
+
+
 # ----------------------------------------------------------------------------------------------
 # inner product
 # ----------------------------------------------------------------------------------------------
@@ -92,12 +101,13 @@ def _inner_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int
     wc = w + D + native.PAD
     rows = _chunk_rows(h, w, c_in * fl.element_size() * (wc + w + wr), memory_budget_mb)
     out = fl.new_empty((b, h, w, D + 1))
+    c_buf = fl.new_empty((rows, c_in, wc))   # reused across chunks (see _learned_native)
     for bi in range(b):
         for y0 in range(0, h, rows):
             sl = slice(y0, min(h, y0 + rows))
             n = sl.stop - sl.start
             # the right view on the window axis u = j + offset - D, channel-major, zero outside it
-            c_t = fl.new_zeros((n, c_in, wc))
+            c_t = c_buf[:n].zero_()
             _add_shifted(c_t[..., :w + D], fr[bi, :, sl].transpose(0, 1), offset - D)
             native.inner_scores(fl[bi, :, sl], c_t, out[bi, sl])
     return out.permute(0, 3, 1, 2)
@@ -300,7 +310,7 @@ def _learned_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Lea
     """learned_fast through the C kernel (model/corr_kernel.c), or None where it cannot run.
 
     Same factorised form as fast_parts, laid out for the kernel: the three psi_l terms come from one
-    GEMM and the three psi_r taps from another, both written channel-major (the kernel runs along
+    GEMM, the psi_r term c from one GEMM per tap, all written channel-major (the kernel runs along
     d, i.e. along the columns of one channel)."""
     native = _native_for(fl)
     if native is None:
@@ -312,39 +322,39 @@ def _learned_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Lea
     hd = corr.hidden.out_channels
     WA, WB = _projection_weights(corr, c_in)
     wc = w + D + native.PAD
-    # per row: the projections (3Hd x (W + Wr)), the padded window and the edge terms
-    rows = _chunk_rows(h, w, hd * fl.element_size() * (3 * w + 3 * wr + wc + 2 * w), memory_budget_mb)
+    # per row: the left projections (3Hd x W) and the padded window of c (Hd x Wc)
+    rows = _chunk_rows(h, w, hd * fl.element_size() * (3 * w + wc), memory_budget_mb)
     out = fl.new_empty((b, h, w, D + 1))
     vc, b1c = v.contiguous(), b1.contiguous()
     b2f = float(b2)
     u0 = offset - D          # c's column j is the right-view position u = j + u0
+    # one set of chunk buffers, reused: fresh 40 MB tensors per chunk cost a page fault per 4 kB
+    # on first touch and an munmap on free (~0.3 s per KITTI frame)
+    a_buf = fl.new_empty(3 * hd * rows * w)
+    c_buf = fl.new_empty((rows, hd, wc))
     for bi in range(b):
         for y0 in range(0, h, rows):
             sl = slice(y0, min(h, y0 + rows))
             n = sl.stop - sl.start
-            # (C, n*W) views when the features are channels_last (the network's layout); GEMMs
-            # straight into channel-major (3Hd, n, W) so the kernel reads along columns
+            # (C, n*W) view when the features are channels_last (the network's layout); the GEMM
+            # writes channel-major (3Hd, n, W) so the kernel reads along columns
             left = fl[bi, :, sl].reshape(c_in, n * w)
-            right = fr[bi, :, sl].reshape(c_in, n * wr)
-            a_all = (WA @ left).view(3 * hd, n, w)   # b1 is added in the kernel (a broadcast addmm costs 2x)
-            e = (WB @ right).view(3, hd, n, wr).transpose(1, 2)          # (3, n, Hd, Wr) views
-            e_m, e_0, e_p = e[0], e[1], e[2]
-            # c(u) = e_-1(u + 1) + e_0(u) + e_+1(u - 1); columns past W + D stay zero for the
-            # kernel's last vector
-            c_t = fl.new_zeros((n, hd, wc))
+            a_all = torch.mm(WA, left, out=a_buf[:3 * hd * n * w].view(3 * hd, n * w)).view(3 * hd, n, w)  # b1: in the kernel
+            right = fr[bi, :, sl].transpose(0, 1)    # (n, C, Wr)
+            # c(u) = e_-1(u + 1) + e_0(u) + e_+1(u - 1), e_k = WB_k psi_r: each tap's GEMM adds
+            # straight into its shifted columns (no (3Hd, n, Wr) intermediate, no shifted adds);
+            # columns past W + D stay zero for the kernel's last vector
+            c_t = c_buf[:n].zero_()
             cv = c_t[..., :w + D]
-            _add_shifted(cv, e_m, u0 + 1)
-            _add_shifted(cv, e_0, u0)
-            _add_shifted(cv, e_p, u0 - 1)
-            # edges: at d = 0 (u = x + offset) tap k = -1 is invalid, at d = D (u = x + offset - D) k = +1
-            c0 = fl.new_zeros((n, hd, w))
-            _add_shifted(c0, e_0, offset)
-            _add_shifted(c0, e_p, offset - 1)
-            cD = fl.new_zeros((n, hd, w))
-            _add_shifted(cD, e_m, offset - D + 1)
-            _add_shifted(cD, e_0, offset - D)
+            for t, s in ((0, u0 + 1), (1, u0), (2, u0 - 1)):
+                _gemm_shifted(cv, WB[t * hd:(t + 1) * hd], right, s)
+            # edges: at d = 0 (u = x + offset) tap k = -1 is invalid, at d = D (u = x + offset - D)
+            # k = +1.  c there holds that tap's term too; subtracting it from the left term instead
+            # (a0 - e_-1(u + 1), aD - e_+1(u - 1)) lets the kernel read every d from the one window
+            _gemm_shifted(a_all[hd:2 * hd].transpose(0, 1), WB[:hd], right, offset + 1, alpha=-1.0)
+            _gemm_shifted(a_all[2 * hd:].transpose(0, 1), WB[2 * hd:], right, offset - D - 1, alpha=-1.0)
             target = out[bi, sl]
-            native.learned_scores(a_all, b1c, c_t, c0, cD, vc, b2f, target)
+            native.learned_scores(a_all, b1c, c_t, vc, b2f, target)
     return out.permute(0, 3, 1, 2)
 
 

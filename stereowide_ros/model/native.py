@@ -106,7 +106,7 @@ def library() -> ctypes.CDLL | None:
         lib = ctypes.CDLL(str(build()))
         f = lib.learned_scores
         p = ctypes.c_void_p
-        f.argtypes = [p, p, p, ctypes.c_long, p, p, p, p, p, ctypes.c_float, p] + [ctypes.c_int] * 6
+        f.argtypes = [p, p, p, ctypes.c_long, p, p, p, ctypes.c_float, p] + [ctypes.c_int] * 6
         f.restype = ctypes.c_int
         g = lib.inner_scores
         g.argtypes = [p, ctypes.c_long, ctypes.c_long, ctypes.c_long, p, p] + [ctypes.c_int] * 6
@@ -128,28 +128,27 @@ def _threads() -> ThreadPoolExecutor:
     return _pool
 
 
-def learned_scores(a_all: torch.Tensor, b1: torch.Tensor, c: torch.Tensor, c0: torch.Tensor, cD: torch.Tensor,
-                   v: torch.Tensor, b2: float, out: torch.Tensor) -> None:
+def learned_scores(a_all: torch.Tensor, b1: torch.Tensor, c: torch.Tensor, v: torch.Tensor, b2: float,
+                   out: torch.Tensor) -> None:
     """Fill ``out`` (R, W, D+1) with scores; float32 CPU tensors, layouts as in corr_kernel.c:
-    a_all (3 Hd, R, W) = [a; a0; aD], b1 (Hd,), c (R, Hd, Wc) with Wc >= W + D + PAD, c0 / cD
-    (R, Hd, W), v (3, Hd)."""
+    a_all (3 Hd, R, W) = [a; a0; aD] (the edge terms with the dropped tap's right term already
+    subtracted), b1 (Hd,), c (R, Hd, Wc) with Wc >= W + D + PAD, v (3, Hd)."""
     lib = library()
     if lib is None:
         raise RuntimeError("native kernel unavailable")
     rows, w, n = out.shape
     hd, wc = c.shape[1], c.shape[2]
-    tensors = (a_all, b1, c, c0, cD, v, out)
+    tensors = (a_all, b1, c, v, out)
     if any(t.dtype != torch.float32 or t.device.type != "cpu" or not t.is_contiguous() for t in tensors):
         raise ValueError("native kernel needs contiguous float32 CPU tensors")
-    if a_all.shape != (3 * hd, rows, w) or c.shape[0] != rows or c0.shape != (rows, hd, w) \
-            or cD.shape != (rows, hd, w) or v.shape != (3, hd) or b1.shape != (hd,) or wc < w + n - 1 + PAD:
+    if a_all.shape != (3 * hd, rows, w) or c.shape[0] != rows or v.shape != (3, hd) or b1.shape != (hd,) \
+            or wc < w + n - 1 + PAD:
         raise ValueError(f"native kernel: inconsistent shapes a{tuple(a_all.shape)} c{tuple(c.shape)} "
-                         f"c0{tuple(c0.shape)} out{tuple(out.shape)}")
+                         f"v{tuple(v.shape)} out{tuple(out.shape)}")
     a_cs = rows * w
     pa = a_all.data_ptr()
     step = hd * a_cs * a_all.element_size()
-    args = (pa, pa + step, pa + 2 * step, a_cs, b1.data_ptr(), c.data_ptr(), c0.data_ptr(), cD.data_ptr(), v.data_ptr(),
-            float(b2), out.data_ptr())
+    args = (pa, pa + step, pa + 2 * step, a_cs, b1.data_ptr(), c.data_ptr(), v.data_ptr(), float(b2), out.data_ptr())
     _split_rows(rows, lambda r0, r1: lib.learned_scores(*args, r0, r1, w, hd, wc, n - 1))
 
 
