@@ -23,6 +23,7 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"   # the node part must
 os.environ.setdefault("ROS_DOMAIN_ID", "89")
 
 from stereowide_ros import InferenceConfig, NetworkConfig, StereoMatcher, StereoNetwork  # noqa: E402
+from stereowide_ros.memory import reuse_freed_memory  # noqa: E402
 from stereowide_ros.model.correlation import learned_fast, learned_reference  # noqa: E402
 
 
@@ -171,6 +172,17 @@ def main() -> None:
                                               inference=InferenceConfig(use_compile=not args.eager, native_kernel=False))
     sizes = [("VGA", 480, 640, 128)] + ([] if args.quick else [("KITTI", 375, 1242, 228)])
     rng = np.random.default_rng(0)
+    # the allocator setting the node applies (memory.py), side by side: glibc's default first (it
+    # cannot be undone in-process), then the setting, which stays on for everything below
+    name, h, w, d = sizes[-1]
+    left = rng.random((h, w)).astype(np.float32)
+    right = np.roll(left, -10, axis=1)
+    before = time_frame(nets["learned"], left, right, d, args.repeats)
+    applied = reuse_freed_memory()
+    after = time_frame(nets["learned"], left, right, d, args.repeats)
+    print(f"allocator, {name} S7+learned: glibc default {before['total_s']:.2f} s (features {before['features_s']:.2f}) "
+          f"vs reuse_freed_memory {after['total_s']:.2f} s (features {after['features_s']:.2f}) = "
+          f"{before['total_s'] / after['total_s']:.2f}x{'' if applied else ' (NOT applied: not glibc?)'}")
     for name, h, w, d in sizes:
         left = rng.random((h, w)).astype(np.float32)
         right = np.roll(left, -10, axis=1)

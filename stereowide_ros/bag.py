@@ -47,6 +47,7 @@ from .colorize import colorize_disparity, save_png
 from .data.datasets import StereoSample
 from .data.synthetic import SyntheticConfig, make_pair
 from .image_msgs import ENCODINGS, ImageConversionError, numpy_to_image
+from .memory import reuse_freed_memory
 from .node import (Calibration, NodeParams, StereoWideNode, apply_dds_profile, compute_disparity_msg,
                    valid_camera_info)
 from .sync import PairSynchronizer
@@ -739,6 +740,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(own)
     try:
         if a.command == "process":
+            reuse_freed_memory()   # frame n + 1 reuses frame n's pages (memory.py)
             return _process_main(a)
         return _play_main(a, ros_args)
     except BagError as exc:

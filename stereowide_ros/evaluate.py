@@ -26,6 +26,7 @@ from tqdm import tqdm
 from .colorize import colorize_disparity, error_image, save_png, side_by_side
 from .data.datasets import DatasetError, StereoSample, load_split
 from .matcher import StereoMatcher
+from .memory import reuse_freed_memory
 from .metrics import evaluate_frame, interpolate_background
 from .model.checkpoint import CheckpointError, default_weights_path
 from .model.network import InferenceConfig, ReadoutConfig
@@ -343,6 +344,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    reuse_freed_memory()   # frame n + 1 reuses frame n's pages (memory.py)
     try:
         _, _, report = run(args)
     except (DatasetError, CheckpointError, EvalError, OSError) as exc:

@@ -32,6 +32,7 @@ from sensor_msgs.msg import CameraInfo, Image
 from stereo_msgs.msg import DisparityImage
 
 from .image_msgs import ImageConversionError, float_image, image_to_numpy
+from .memory import reuse_freed_memory
 from .sync import PairSynchronizer, StampCache, SyncConfig
 
 PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
@@ -395,6 +396,7 @@ def ros_session(args=None, signal_handlers: bool = True):
 
 
 def main(args=None) -> int:
+    reuse_freed_memory()   # frame n + 1 reuses frame n's pages (memory.py)
     note = apply_dds_profile()
     # Our own SIGINT/SIGTERM handling: a flag checked by a spin loop that returns to Python every
     # 0.1 s, so shutdown is deterministic (rclpy's handler shuts the context down under the node,

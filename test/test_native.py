@@ -36,7 +36,8 @@ def _corr(theta, seed=0):
 @pytest.mark.parametrize("max_disp", [1, 7, 64, 100])
 @pytest.mark.parametrize("width", [5, 37, 90])
 @pytest.mark.parametrize("offset", [0, 6])
-def test_native_matches_reference(max_disp, width, offset):
+@pytest.mark.parametrize("budget", [1e-4, 512.0])
+def test_native_matches_reference(max_disp, width, offset, budget):
     theta = 16
     corr = _corr(theta)
     torch.manual_seed(1)
@@ -44,8 +45,9 @@ def test_native_matches_reference(max_disp, width, offset):
     fr = torch.randn(2, theta, 5, width + offset)
     with torch.no_grad():
         ref = learned_reference(fl, fr, max_disp, corr, offset)
-        # a tiny budget: one row per chunk; batch 2 exercises the per-item loop
-        fast = learned_fast(fl, fr, max_disp, corr, offset, memory_budget_mb=1e-4, native=True)
+        # a tiny budget: one row per chunk; the default: all 5 rows in one chunk, whose flat layout
+        # must keep each row's taps out of its neighbours'; batch 2 exercises the per-item loop
+        fast = learned_fast(fl, fr, max_disp, corr, offset, memory_budget_mb=budget, native=True)
     assert fast.shape == ref.shape
     assert (fast - ref).abs().max().item() <= 1e-4
     for d in (0, max_disp):   # the one-tap-fewer edges, singled out

@@ -22,8 +22,8 @@
  * Layouts (float32), for rows r of a chunk, channels ch < Hd:
  *     a, a0, aD  [ch * a_cs + r * W + x]        left terms, channel-major (straight from a GEMM)
  *     b1         [ch]                          hidden bias
- *     c          [(r * Hd + ch) * Wc + col]     right term; the i-order window of x is col = x .. x + D,
- *                                              Wc >= W + D + 15 (the last vector may read past D)
+ *     c          [ch * c_cs + r * c_rs + col]   right term; the i-order window of x is col = x .. x + D,
+ *                                              col < W + D + 15 readable (the last vector may read past D)
  *     v          [t * Hd + ch]                  output-layer taps
  *     out        [(r * W + x) * (D + 1) + d]    scores in d-order
  */
@@ -82,7 +82,7 @@ static inline vf bcast(float s) {
                     acc[q][k][2] += V2 * m;                                                  \
                 }                                                                            \
             }                                                                                \
-            cp += Wc;                                                                        \
+            cp += c_cs;                                                                      \
             np += XG;                                                                        \
         }                                                                                    \
         for (int q = 0; q < P; q++)                                                          \
@@ -93,14 +93,14 @@ static inline vf bcast(float s) {
 
 /* the three tap products of the edge (left term aE, window column x + col) for the group's pixels,
  * 16 pixels per vector: both aE and c are contiguous along x */
-static void edge_products(const float *aE, long a_cs, const float *b1, const float *crow, int Wc, int col,
+static void edge_products(const float *aE, long a_cs, const float *b1, const float *crow, long c_cs, int col,
                           const float *v, float *e, int rW, int x0, int xg, int Hd) {
     int p = 0;
     for (; p + VL <= xg; p += VL) {
         vf s0 = bcast(0.f), s1 = bcast(0.f), s2 = bcast(0.f);
         for (int ch = 0; ch < Hd; ch++) {
             vf h = *(const vfu *)(aE + ch * a_cs + rW + x0 + p) + bcast(b1[ch])
-                   + *(const vfu *)(crow + (size_t)ch * Wc + x0 + p + col);
+                   + *(const vfu *)(crow + ch * c_cs + x0 + p + col);
             h = vmax(h, bcast(0.f));
             s0 += bcast(v[ch]) * h;
             s1 += bcast(v[Hd + ch]) * h;
@@ -113,7 +113,7 @@ static void edge_products(const float *aE, long a_cs, const float *b1, const flo
     for (; p < xg; p++) {
         float s0 = 0.f, s1 = 0.f, s2 = 0.f;
         for (int ch = 0; ch < Hd; ch++) {
-            float h = aE[ch * a_cs + rW + x0 + p] + b1[ch] + crow[(size_t)ch * Wc + x0 + p + col];
+            float h = aE[ch * a_cs + rW + x0 + p] + b1[ch] + crow[ch * c_cs + x0 + p + col];
             h = h > 0.f ? h : 0.f;
             s0 += v[ch] * h;
             s1 += v[Hd + ch] * h;
@@ -127,8 +127,8 @@ static void edge_products(const float *aE, long a_cs, const float *b1, const flo
 
 /* Rows [r0, r1) of the chunk.  Returns 0, or -1 when scratch memory could not be allocated. */
 int learned_scores(const float *a, const float *a0, const float *aD, long a_cs, const float *b1,
-                   const float *c, const float *v, float b2, float *out, int r0, int r1, int W, int Hd, int Wc,
-                   int D) {
+                   const float *c, long c_cs, long c_rs, const float *v, float b2, float *out, int r0, int r1,
+                   int W, int Hd, int D) {
     const int n = D + 1;
     const int npad = (n + VL - 1) / VL * VL;
     const int gs = npad + 2;     /* g row: [0] = 0 (i = -1), [1 + i], then i = D + 1 set to 0 */
@@ -138,7 +138,7 @@ int learned_scores(const float *a, const float *a0, const float *aD, long a_cs, 
     float *g = buf, *nA = g + 3 * (size_t)XG * gs, *K = nA + (size_t)Hd * XG;
     float *e0 = K + 3 * XG, *eD = e0 + 3 * XG;
     for (int r = r0; r < r1; r++) {
-        const float *crow = c + (size_t)r * Hd * Wc;
+        const float *crow = c + r * c_rs;
         const long rW = (long)r * W;
         for (int x0 = 0; x0 < W; x0 += XG) {
             const int xg = W - x0 < XG ? W - x0 : XG;
@@ -159,8 +159,8 @@ int learned_scores(const float *a, const float *a0, const float *aD, long a_cs, 
                 for (; p0 + TILE_P <= xg; p0 += TILE_P) TILE(TILE_P, 1);
                 for (; p0 < xg; p0++) TILE(1, 1);
             }
-            edge_products(a0, a_cs, b1, crow, Wc, D, v, e0, rW, x0, xg, Hd);   /* i = D <-> d = 0 */
-            edge_products(aD, a_cs, b1, crow, Wc, 0, v, eD, rW, x0, xg, Hd);   /* i = 0 <-> d = D */
+            edge_products(a0, a_cs, b1, crow, c_cs, D, v, e0, rW, x0, xg, Hd);   /* i = D <-> d = 0 */
+            edge_products(aD, a_cs, b1, crow, c_cs, 0, v, eD, rW, x0, xg, Hd);   /* i = 0 <-> d = D */
             for (int p = 0; p < xg; p++) {
                 float *g0 = g + (size_t)p * gs + 1, *g1 = g0 + (size_t)XG * gs, *g2 = g1 + (size_t)XG * gs;
                 g0[D] = e0[p]; g1[D] = e0[XG + p]; g2[D] = e0[2 * XG + p];
@@ -181,7 +181,7 @@ int learned_scores(const float *a, const float *a0, const float *aD, long a_cs, 
 
 /* Inner product s(d) = sum_ch a[ch](x) * c[ch](x + D - d): the same window walk with one FMA per
  * element instead of add + max + 3 FMAs.  a at [ch * a_cs + r * a_rs + x * a_xs] (any strided view
- * of the left features: channels_last, cropped), c as above with Hd = C channels. */
+ * of the left features: channels_last, cropped); c at [(r * C + ch) * Wc + col], the window as above. */
 int inner_scores(const float *a, long a_cs, long a_rs, long a_xs, const float *c, float *out,
                  int r0, int r1, int W, int C, int Wc, int D) {
     const int n = D + 1;
@@ -213,5 +213,53 @@ int inner_scores(const float *a, long a_cs, long a_rs, long a_xs, const float *c
         }
     }
     free(g);
+    return 0;
+}
+
+/* dst[ch * d_cs + r * d_rs + x] = src[ch * s_cs + r * s_rs + x * s_xs] for ch < C, r in [r0, r1),
+ * x < W: channels_last features into the channel-major layouts above.  torch's strided copy does
+ * this transpose at ~1 GB/s; 16 x 16 register blocks run it near memory speed. */
+#ifdef __AVX512F__
+static inline void transpose16(const float *src, long s_xs, float *dst, long d_cs) {
+    __m512 r[16], t[16];
+    for (int i = 0; i < 16; i++) r[i] = _mm512_loadu_ps(src + i * s_xs);   /* row i = pixel x0 + i */
+    for (int i = 0; i < 8; i++) {
+        t[2 * i] = _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+        t[2 * i + 1] = _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+    }
+    /* then s[4g + k], lane L = channel 4L + k of pixels 4g .. 4g + 3 */
+    for (int g = 0; g < 4; g++) {
+        __m512d a = _mm512_castps_pd(t[4 * g]), b = _mm512_castps_pd(t[4 * g + 1]);
+        __m512d c = _mm512_castps_pd(t[4 * g + 2]), d = _mm512_castps_pd(t[4 * g + 3]);
+        r[4 * g + 0] = _mm512_castpd_ps(_mm512_unpacklo_pd(a, c));
+        r[4 * g + 1] = _mm512_castpd_ps(_mm512_unpackhi_pd(a, c));
+        r[4 * g + 2] = _mm512_castpd_ps(_mm512_unpacklo_pd(b, d));
+        r[4 * g + 3] = _mm512_castpd_ps(_mm512_unpackhi_pd(b, d));
+    }
+    for (int k = 0; k < 4; k++) {
+        __m512 p = _mm512_shuffle_f32x4(r[k], r[4 + k], 0x44), q = _mm512_shuffle_f32x4(r[k], r[4 + k], 0xEE);
+        __m512 p2 = _mm512_shuffle_f32x4(r[8 + k], r[12 + k], 0x44), q2 = _mm512_shuffle_f32x4(r[8 + k], r[12 + k], 0xEE);
+        _mm512_storeu_ps(dst + (0 + k) * d_cs, _mm512_shuffle_f32x4(p, p2, 0x88));
+        _mm512_storeu_ps(dst + (4 + k) * d_cs, _mm512_shuffle_f32x4(p, p2, 0xDD));
+        _mm512_storeu_ps(dst + (8 + k) * d_cs, _mm512_shuffle_f32x4(q, q2, 0x88));
+        _mm512_storeu_ps(dst + (12 + k) * d_cs, _mm512_shuffle_f32x4(q, q2, 0xDD));
+    }
+}
+#endif
+
+int to_channel_major(const float *src, long s_cs, long s_rs, long s_xs, float *dst, long d_cs, long d_rs,
+                     int r0, int r1, int C, int W) {
+    for (int r = r0; r < r1; r++) {
+        const float *s = src + r * s_rs;
+        float *d = dst + r * d_rs;
+        int x0 = 0;
+#ifdef __AVX512F__
+        if (s_cs == 1 && C % 16 == 0)
+            for (; x0 + 16 <= W; x0 += 16)
+                for (int c0 = 0; c0 < C; c0 += 16) transpose16(s + x0 * s_xs + c0, s_xs, d + c0 * d_cs + x0, d_cs);
+#endif
+        for (int ch = 0; ch < C; ch++)
+            for (int x = x0; x < W; x++) d[ch * d_cs + x] = s[ch * s_cs + x * s_xs];
+    }
     return 0;
 }

@@ -108,7 +108,10 @@ def _inner_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int
             n = sl.stop - sl.start
             # the right view on the window axis u = j + offset - D, channel-major, zero outside it
             c_t = c_buf[:n].zero_()
-            _add_shifted(c_t[..., :w + D], fr[bi, :, sl].transpose(0, 1), offset - D)
+            j0, j1 = max(0, D - offset), min(w + D, wr + D - offset)   # columns inside the right view
+            if j1 > j0:
+                native.to_channel_major(fr[bi, :, sl, j0 + offset - D:j1 + offset - D],
+                                        c_t.transpose(0, 1)[:, :, j0:j1])
             native.inner_scores(fl[bi, :, sl], c_t, out[bi, sl])
     return out.permute(0, 3, 1, 2)
 
@@ -321,17 +324,23 @@ def _learned_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Lea
     b1, v, b2 = _weights(corr)
     hd = corr.hidden.out_channels
     WA, WB = _projection_weights(corr, c_in)
-    wc = w + D + native.PAD
-    # per row: the left projections (3Hd x W) and the padded window of c (Hd x Wc)
-    rows = _chunk_rows(h, w, hd * fl.element_size() * (3 * w + wc), memory_budget_mb)
+    wc = w + D + native.PAD  # window columns the kernel may read per row
+    wcs = wc + 2             # row stride of the flat layout: a guard column either side (see below)
+    # per row: the left projections and edge copies (3Hd x W + 2C x W) and c with its input (Hd + C) x wcs
+    rows = _chunk_rows(h, w, fl.element_size() * ((3 * hd + 2 * c_in) * w + (hd + c_in) * wcs), memory_budget_mb)
     out = fl.new_empty((b, h, w, D + 1))
     vc, b1c = v.contiguous(), b1.contiguous()
     b2f = float(b2)
-    u0 = offset - D          # c's column j is the right-view position u = j + u0
     # one set of chunk buffers, reused: fresh 40 MB tensors per chunk cost a page fault per 4 kB
     # on first touch and an munmap on free (~0.3 s per KITTI frame)
     a_buf = fl.new_empty(3 * hd * rows * w)
-    c_buf = fl.new_empty((rows, hd, wc))
+    x_buf = fl.new_empty(c_in * rows * wcs)
+    c_buf = fl.new_empty(hd * rows * wcs)
+    e_buf = fl.new_empty(2 * c_in * rows * w)
+    # window column j of row r (right-view position u = j + offset - D) sits at flat column
+    # r * wcs + 1 + j; x holds psi_r there for j = -1 .. wc (zero outside the view), so the taps'
+    # one-column shifts below stay inside each row's own span and every GEMM is one large 2-D call
+    j_lo, j_hi = max(-1, D - offset), min(wc, wr + D - offset - 1)      # j with 0 <= u < wr
     for bi in range(b):
         for y0 in range(0, h, rows):
             sl = slice(y0, min(h, y0 + rows))
@@ -339,22 +348,29 @@ def _learned_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Lea
             # (C, n*W) view when the features are channels_last (the network's layout); the GEMM
             # writes channel-major (3Hd, n, W) so the kernel reads along columns
             left = fl[bi, :, sl].reshape(c_in, n * w)
-            a_all = torch.mm(WA, left, out=a_buf[:3 * hd * n * w].view(3 * hd, n * w)).view(3 * hd, n, w)  # b1: in the kernel
-            right = fr[bi, :, sl].transpose(0, 1)    # (n, C, Wr)
-            # c(u) = e_-1(u + 1) + e_0(u) + e_+1(u - 1), e_k = WB_k psi_r: each tap's GEMM adds
-            # straight into its shifted columns (no (3Hd, n, Wr) intermediate, no shifted adds);
-            # columns past W + D stay zero for the kernel's last vector
-            c_t = c_buf[:n].zero_()
-            cv = c_t[..., :w + D]
-            for t, s in ((0, u0 + 1), (1, u0), (2, u0 - 1)):
-                _gemm_shifted(cv, WB[t * hd:(t + 1) * hd], right, s)
+            a_all = torch.mm(WA, left, out=a_buf[:3 * hd * n * w].view(3 * hd, n * w))   # b1: in the kernel
+            right = fr[bi, :, sl]                                               # (C, n, Wr)
+            xf = x_buf[:c_in * n * wcs].view(c_in, n * wcs).zero_()
+            if j_hi >= j_lo:
+                native.to_channel_major(right[:, :, j_lo + offset - D:j_hi + offset - D + 1],
+                                        xf.view(c_in, n, wcs)[:, :, 1 + j_lo:2 + j_hi])
+            # c(j) = e_-1(j + 1) + e_0(j) + e_+1(j - 1), e_k = WB_k psi_r: three GEMMs over the chunk
+            cf = torch.mm(WB[hd:2 * hd], xf, out=c_buf[:hd * n * wcs].view(hd, n * wcs))
+            cf[:, :-1].addmm_(WB[:hd], xf[:, 1:])
+            cf[:, 1:].addmm_(WB[2 * hd:], xf[:, :-1])
             # edges: at d = 0 (u = x + offset) tap k = -1 is invalid, at d = D (u = x + offset - D)
             # k = +1.  c there holds that tap's term too; subtracting it from the left term instead
             # (a0 - e_-1(u + 1), aD - e_+1(u - 1)) lets the kernel read every d from the one window
-            _gemm_shifted(a_all[hd:2 * hd].transpose(0, 1), WB[:hd], right, offset + 1, alpha=-1.0)
-            _gemm_shifted(a_all[2 * hd:].transpose(0, 1), WB[2 * hd:], right, offset - D - 1, alpha=-1.0)
-            target = out[bi, sl]
-            native.learned_scores(a_all, b1c, c_t, vc, b2f, target)
+            # psi_r(x + offset + 1) is window column j = x + D + 1 and psi_r(x + offset - D - 1) is
+            # j = x - 1, both inside the stored span j = -1 .. wc: plain copies out of x
+            ef = e_buf[:2 * c_in * n * w].view(2, c_in, n, w)
+            xv = xf.view(c_in, n, wcs)
+            ef[0].copy_(xv[:, :, D + 2:D + 2 + w])
+            ef[1].copy_(xv[:, :, :w])
+            a_all[hd:2 * hd].addmm_(WB[:hd], ef[0].view(c_in, n * w), alpha=-1.0)
+            a_all[2 * hd:].addmm_(WB[2 * hd:], ef[1].view(c_in, n * w), alpha=-1.0)
+            c_win = cf.view(hd, n, wcs)[:, :, 1:1 + wc]
+            native.learned_scores(a_all.view(3 * hd, n, w), b1c, c_win, vc, b2f, out[bi, sl])
     return out.permute(0, 3, 1, 2)
 
 

@@ -106,11 +106,15 @@ def library() -> ctypes.CDLL | None:
         lib = ctypes.CDLL(str(build()))
         f = lib.learned_scores
         p = ctypes.c_void_p
-        f.argtypes = [p, p, p, ctypes.c_long, p, p, p, ctypes.c_float, p] + [ctypes.c_int] * 6
+        f.argtypes = [p, p, p, ctypes.c_long, p, p, ctypes.c_long, ctypes.c_long, p, ctypes.c_float, p] \
+            + [ctypes.c_int] * 5
         f.restype = ctypes.c_int
         g = lib.inner_scores
         g.argtypes = [p, ctypes.c_long, ctypes.c_long, ctypes.c_long, p, p] + [ctypes.c_int] * 6
         g.restype = ctypes.c_int
+        t = lib.to_channel_major
+        t.argtypes = [p, ctypes.c_long, ctypes.c_long, ctypes.c_long, p, ctypes.c_long, ctypes.c_long] + [ctypes.c_int] * 4
+        t.restype = ctypes.c_int
         _lib = lib
     except (OSError, RuntimeError) as exc:
         _failed = True
@@ -132,24 +136,27 @@ def learned_scores(a_all: torch.Tensor, b1: torch.Tensor, c: torch.Tensor, v: to
                    out: torch.Tensor) -> None:
     """Fill ``out`` (R, W, D+1) with scores; float32 CPU tensors, layouts as in corr_kernel.c:
     a_all (3 Hd, R, W) = [a; a0; aD] (the edge terms with the dropped tap's right term already
-    subtracted), b1 (Hd,), c (R, Hd, Wc) with Wc >= W + D + PAD, v (3, Hd)."""
+    subtracted), b1 (Hd,), c (Hd, R, >= W + D + PAD) in any channel and row strides with
+    contiguous columns, v (3, Hd)."""
     lib = library()
     if lib is None:
         raise RuntimeError("native kernel unavailable")
     rows, w, n = out.shape
-    hd, wc = c.shape[1], c.shape[2]
-    tensors = (a_all, b1, c, v, out)
-    if any(t.dtype != torch.float32 or t.device.type != "cpu" or not t.is_contiguous() for t in tensors):
-        raise ValueError("native kernel needs contiguous float32 CPU tensors")
-    if a_all.shape != (3 * hd, rows, w) or c.shape[0] != rows or v.shape != (3, hd) or b1.shape != (hd,) \
-            or wc < w + n - 1 + PAD:
+    hd = c.shape[0]
+    tensors = (a_all, b1, v, out)
+    if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (*tensors, c)) \
+            or not all(t.is_contiguous() for t in tensors) or c.stride(2) != 1:
+        raise ValueError("native kernel needs float32 CPU tensors (c with contiguous columns, the rest contiguous)")
+    if a_all.shape != (3 * hd, rows, w) or c.dim() != 3 or c.shape[1] != rows or v.shape != (3, hd) \
+            or b1.shape != (hd,) or c.shape[2] < w + n - 1 + PAD:
         raise ValueError(f"native kernel: inconsistent shapes a{tuple(a_all.shape)} c{tuple(c.shape)} "
                          f"v{tuple(v.shape)} out{tuple(out.shape)}")
     a_cs = rows * w
     pa = a_all.data_ptr()
     step = hd * a_cs * a_all.element_size()
-    args = (pa, pa + step, pa + 2 * step, a_cs, b1.data_ptr(), c.data_ptr(), v.data_ptr(), float(b2), out.data_ptr())
-    _split_rows(rows, lambda r0, r1: lib.learned_scores(*args, r0, r1, w, hd, wc, n - 1))
+    args = (pa, pa + step, pa + 2 * step, a_cs, b1.data_ptr(), c.data_ptr(), c.stride(0), c.stride(1), v.data_ptr(),
+            float(b2), out.data_ptr())
+    _split_rows(rows, lambda r0, r1: lib.learned_scores(*args, r0, r1, w, hd, n - 1))
 
 
 def inner_scores(a: torch.Tensor, c: torch.Tensor, out: torch.Tensor) -> None:
@@ -168,6 +175,21 @@ def inner_scores(a: torch.Tensor, c: torch.Tensor, out: torch.Tensor) -> None:
         raise ValueError(f"native kernel: inconsistent shapes a{tuple(a.shape)} c{tuple(c.shape)} out{tuple(out.shape)}")
     args = (a.data_ptr(), a.stride(0), a.stride(1), a.stride(2), c.data_ptr(), out.data_ptr())
     _split_rows(rows, lambda r0, r1: lib.inner_scores(*args, r0, r1, w, ch, wc, n - 1))
+
+
+def to_channel_major(src: torch.Tensor, dst: torch.Tensor) -> None:
+    """``dst.copy_(src)`` for (C, R, W) float32 CPU views whose last dimension is contiguous in
+    ``dst``; fast when ``src`` is channels_last (channel stride 1), where torch's copy is slow."""
+    lib = library()
+    if lib is None:
+        raise RuntimeError("native kernel unavailable")
+    if src.shape != dst.shape or src.dim() != 3:
+        raise ValueError(f"to_channel_major: shapes differ or are not (C, R, W): {tuple(src.shape)} vs {tuple(dst.shape)}")
+    if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (src, dst)) or dst.stride(2) != 1:
+        raise ValueError("to_channel_major needs float32 CPU tensors, dst with contiguous columns")
+    c, rows, w = src.shape
+    args = (src.data_ptr(), src.stride(0), src.stride(1), src.stride(2), dst.data_ptr(), dst.stride(0), dst.stride(1))
+    _split_rows(rows, lambda r0, r1: lib.to_channel_major(*args, r0, r1, c, w))
 
 
 def _split_rows(rows: int, run) -> None:

@@ -1,0 +1,50 @@
+"""Process-wide allocator setting for inference: keep freed memory for reuse.
+
+A KITTI frame allocates a few GB in blocks of 50-450 MB: conv outputs, the cost volume.  glibc
+serves every block over 32 MB with a fresh mmap and returns it with munmap on free.  The next frame
+then page-faults its way through the same sizes again, one fault per 4 kB.  Measured with
+``benchmarks/bench_inference.py``, that is about a third of the feature extractor's time.
+
+``mallopt(M_MMAP_MAX, 0)`` sends those blocks to the heap, and a high trim threshold keeps the freed
+heap mapped, so frame n + 1 reuses frame n's pages.  The cost: the process keeps its peak heap
+(1.3-1.7 GB at KITTI size, against 1.1 GB without) instead of shrinking between frames.  A robot node
+holds that memory anyway.
+
+This is a process-wide setting, so the library never applies it on its own.  The entry points call
+it: the node, the bag tool, evaluation, the demo and the benchmarks.  ``STEREOWIDE_MALLOC_TUNING=0``
+switches it off, and it does nothing where the C library is not glibc.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import logging
+import os
+
+log = logging.getLogger(__name__)
+
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_MAX = -4
+_TRIM_THRESHOLD = 2**31 - 1   # mallopt takes an int: keep up to 2 GB of free heap mapped
+_applied = False
+
+
+def reuse_freed_memory() -> bool:
+    """Apply the setting (once per process).  Returns whether it is in effect."""
+    global _applied
+    if _applied:
+        return True
+    if os.environ.get("STEREOWIDE_MALLOC_TUNING", "1") == "0":
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):   # not glibc (musl, macOS): leave the allocator alone
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    mallopt.restype = ctypes.c_int
+    if mallopt(_M_MMAP_MAX, 0) != 1 or mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD) != 1:
+        log.warning("mallopt refused the allocator setting; large blocks stay mmap-backed")
+        return False
+    _applied = True
+    return True

@@ -1,0 +1,66 @@
+"""The allocator setting of memory.py: freed large blocks are reused, not faulted in again."""
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from stereowide_ros import evaluate, node
+
+# Allocates and fills a 256 MB tensor twice (freed in between) and prints the minor page faults of
+# the second fill: ~65k (one per 4 kB page) when the block went back to the OS, ~0 when reused.
+_PROBE = textwrap.dedent("""
+    import resource, sys, torch
+    from stereowide_ros.memory import reuse_freed_memory
+    applied = reuse_freed_memory() if sys.argv[1] == "1" else False
+    n = 64 * 2**20
+    x = torch.empty(n); x.fill_(1.0); del x
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    y = torch.empty(n); y.fill_(2.0)
+    print(applied, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+""")
+
+
+def _probe(apply: bool, env_extra: dict | None = None) -> tuple[bool, int]:
+    env = dict(os.environ, **(env_extra or {}))
+    out = subprocess.run([sys.executable, "-c", _PROBE, "1" if apply else "0"], capture_output=True, text=True,
+                         env=env, timeout=120, check=True).stdout.split()
+    return out[0] == "True", int(out[1])
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc allocator setting")
+def test_freed_blocks_are_reused():
+    applied, faults = _probe(True)
+    _, faults_default = _probe(False)
+    assert applied
+    pages = 256 * 2**20 // 4096
+    assert faults_default > pages // 2, "the probe must see glibc's mmap/munmap of large blocks by default"
+    assert faults < pages // 20
+
+
+def test_opt_out_by_environment():
+    applied, faults = _probe(True, {"STEREOWIDE_MALLOC_TUNING": "0"})
+    assert not applied
+    assert faults > 256 * 2**20 // 4096 // 2
+
+
+class _Stop(Exception):
+    pass
+
+
+def _stop(*_a, **_k):
+    raise _Stop
+
+
+def test_entry_points_apply_it(monkeypatch, tmp_path):
+    calls = []
+    monkeypatch.setattr(node, "reuse_freed_memory", lambda: calls.append("node"))
+    monkeypatch.setattr(node, "apply_dds_profile", _stop)   # stop right after, before rclpy starts
+    with pytest.raises(_Stop):
+        node.main([])
+    monkeypatch.setattr(evaluate, "reuse_freed_memory", lambda: calls.append("eval"))
+    monkeypatch.setattr(evaluate, "run", _stop)
+    with pytest.raises(_Stop):
+        evaluate.main(["--split", str(tmp_path / "split.txt"), "--out", str(tmp_path)])
+    assert calls == ["node", "eval"]
