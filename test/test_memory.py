@@ -8,16 +8,20 @@ import pytest
 
 from stereowide_ros import evaluate, node
 
-# Allocates and fills a 256 MB tensor twice (freed in between) and prints the minor page faults of
-# the second fill: ~65k (one per 4 kB page) when the block went back to the OS, ~0 when reused.
-_PROBE = textwrap.dedent("""
+# Allocates, fills and frees a 256 MB tensor CYCLES + 1 times, as frames do, and prints the minor
+# page faults of the last CYCLES fills: ~65k per fill (one per 4 kB page) when each block went back
+# to the OS.  With the setting, glibc was measured to fault one of 4-5 cycles in again at most
+# (its bins' order varies between runs), so the bound below is for the total.
+CYCLES = 6
+_PROBE = textwrap.dedent(f"""
     import resource, sys, torch
     from stereowide_ros.memory import reuse_freed_memory
     applied = reuse_freed_memory() if sys.argv[1] == "1" else False
     n = 64 * 2**20
     x = torch.empty(n); x.fill_(1.0); del x
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    y = torch.empty(n); y.fill_(2.0)
+    for _ in range({CYCLES}):
+        y = torch.empty(n); y.fill_(2.0); del y
     print(applied, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 """)
 
@@ -35,14 +39,14 @@ def test_freed_blocks_are_reused():
     _, faults_default = _probe(False)
     assert applied
     pages = 256 * 2**20 // 4096
-    assert faults_default > pages // 2, "the probe must see glibc's mmap/munmap of large blocks by default"
-    assert faults < pages // 20
+    assert faults_default > CYCLES * pages // 2, "the probe must see glibc's mmap/munmap of large blocks by default"
+    assert faults <= 2 * pages + pages // 10
 
 
 def test_opt_out_by_environment():
     applied, faults = _probe(True, {"STEREOWIDE_MALLOC_TUNING": "0"})
     assert not applied
-    assert faults > 256 * 2**20 // 4096 // 2
+    assert faults > CYCLES * 256 * 2**20 // 4096 // 2
 
 
 class _Stop(Exception):
