@@ -1,8 +1,9 @@
-"""Peak RSS of one S7 + learned inference at KITTI size (1242x375, D = 228).
+"""Peak RSS of S7 + learned inference at KITTI size (1242x375, D = 228), a few frames in a row.
 
-    python benchmarks/bench_memory.py [--budget-mb 512] [--eager]
+    python benchmarks/bench_memory.py [--budget-mb 512] [--eager] [--default-allocator]
 
-Runs in a fresh process so ru_maxrss is this inference's peak (plus the interpreter and torch)."""
+Runs in a fresh process so ru_maxrss is the inference's peak (plus the interpreter and torch); with
+the allocator setting the node applies (memory.py) unless --default-allocator."""
 from __future__ import annotations
 
 import argparse
@@ -13,6 +14,7 @@ import numpy as np
 import torch
 
 from stereowide_ros import InferenceConfig, NetworkConfig, StereoMatcher, StereoNetwork
+from stereowide_ros.memory import reuse_freed_memory
 
 
 def main() -> None:
@@ -22,7 +24,11 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=1242, help="image width")
     ap.add_argument("--height", type=int, default=375, help="image height")
     ap.add_argument("--max-disparity", type=int, default=228, help="D")
+    ap.add_argument("--frames", type=int, default=3, help="frames to run (the node keeps freed memory between them)")
+    ap.add_argument("--default-allocator", action="store_true",
+                    help="skip memory.reuse_freed_memory (the node applies it)")
     args = ap.parse_args()
+    applied = False if args.default_allocator else reuse_freed_memory()
     torch.manual_seed(0)
     matcher = StereoMatcher(StereoNetwork(NetworkConfig()),
                             inference=InferenceConfig(memory_budget_mb=args.budget_mb, use_compile=not args.eager))
@@ -31,11 +37,13 @@ def main() -> None:
     right = np.roll(left, -20, axis=1)
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     t = time.perf_counter()
-    res = matcher.compute(left, right, args.max_disparity)
+    for _ in range(max(1, args.frames)):
+        res = matcher.compute(left, right, args.max_disparity)
     dt = time.perf_counter() - t
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     print(f"S7+learned {args.width}x{args.height} D={args.max_disparity} budget={args.budget_mb:.0f} MB "
-          f"compile={not args.eager}: {dt:.2f} s (incl. any compile), peak RSS {peak:.2f} GB "
+          f"compile={not args.eager}, allocator setting {'on' if applied else 'off'}: {args.frames} frames in "
+          f"{dt:.2f} s (incl. any compile), peak RSS {peak:.2f} GB "
           f"(before inference {base:.2f} GB), goal < 4 GB: {'met' if peak < 4 else 'NOT met'}")
     print("timings:", {k: round(v, 3) for k, v in res.timings.items()})
 
