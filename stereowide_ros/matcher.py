@@ -120,7 +120,7 @@ class StereoMatcher:
         with torch.inference_mode():
             cost = self.cost_volume(left, right, max_disparity, timings)
             t0 = time.perf_counter()
-            r = readout(cost, rc, fused=self.inference.use_compile)
+            r = readout(cost, rc, fused=self.inference.use_compile, native=self.inference.native_kernel)
             del cost   # the volume's munmap belongs to the model's time too
             disp = r.disparity[0].cpu().numpy()
             valid = r.valid[0].cpu().numpy()

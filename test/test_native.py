@@ -172,3 +172,46 @@ def test_native_can_be_switched_off_by_environment(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "fallback ok" in r.stdout
     assert not (tmp_path / "cache").exists()   # nothing was built
+
+
+@pytest.mark.parametrize("max_disp", [1, 16, 64, 228])
+@pytest.mark.parametrize("width", [5, 40, 300])
+def test_native_peak_matches_torch(max_disp, width):
+    from stereowide_ros.model.network import _peak
+    torch.manual_seed(3)
+    # the layout the C paths write: (B, H, W, D+1) contiguous, seen as (B, D+1, H, W); scores spread
+    # over a wide range so the log-sum-exp sees both dominant and underflowing terms
+    vol = (torch.randn(2, 3, width, max_disp + 1) * 30).permute(0, 3, 1, 2)
+    vol[0, :, 1, 2] = float("nan")                       # one broken pixel: invalid in both
+    with torch.no_grad():
+        best, idx, lse = native.peak_scores(vol.permute(0, 2, 3, 1))
+        rb, ri, rl = _peak(vol)
+    finite = torch.isfinite(rb)
+    assert torch.equal(finite, torch.isfinite(best)) and not finite[0, 1, 2]
+    assert torch.equal(best[finite], rb[finite])
+    assert torch.equal(idx[finite], ri[finite])
+    assert torch.allclose(lse[finite], rl[finite], rtol=1e-6, atol=1e-5)
+    assert int(idx[..., 0].max()) == 0   # x = 0 sees d = 0 only
+
+
+def test_readout_native_equals_torch_readout():
+    from stereowide_ros.model.network import ReadoutConfig, readout
+    torch.manual_seed(4)
+    vol = (torch.randn(1, 6, 50, 41) * 5).permute(0, 3, 1, 2)   # (B, H, W, D+1) memory, as the C paths write
+    for cfg in (ReadoutConfig(), ReadoutConfig(confidence_threshold=0.3), ReadoutConfig(subpixel=True, lr_check=True)):
+        with torch.no_grad():
+            a, b = readout(vol, cfg, native=True), readout(vol, cfg, native=False)
+        assert torch.equal(a.disparity, b.disparity) and torch.equal(a.valid, b.valid)
+        assert torch.allclose(a.confidence, b.confidence, atol=1e-6)
+
+
+def test_readout_uses_native_peak(monkeypatch):
+    from stereowide_ros.model import network
+    calls = []
+    real = native.peak_scores
+    monkeypatch.setattr(native, "peak_scores", lambda v: (calls.append(v.shape), real(v))[1])
+    vol = torch.randn(1, 7, 9, 11).permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)
+    with torch.no_grad():
+        network.readout(vol, native=True)
+        network.readout(vol.contiguous(), native=True)   # another layout: the torch pass serves it
+    assert calls == [(1, 9, 11, 7)]

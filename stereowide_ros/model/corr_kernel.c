@@ -29,6 +29,7 @@
  */
 #include <stdlib.h>
 #include <string.h>
+#include <math.h>
 #ifdef __AVX512F__
 #include <immintrin.h>
 #endif
@@ -260,6 +261,84 @@ int to_channel_major(const float *src, long s_cs, long s_rs, long s_xs, float *d
 #endif
         for (int ch = 0; ch < C; ch++)
             for (int x = x0; x < W; x++) d[ch * d_cs + x] = s[ch * s_cs + x * s_xs];
+    }
+    return 0;
+}
+
+/* exp(x) for x <= 0 (the terms of a log-sum-exp after subtracting the maximum): Cephes' expf
+ * polynomial after x = k ln2 + f, |f| <= ln2 / 2, ~1 ulp; below -87.3 it returns 0 as expf
+ * underflows there. */
+static inline vf vexp_nonpos(vf x) {
+    const vf lo = bcast(-87.33654f);
+    vi under = x < lo;
+    x = vmax(x, lo);
+    vf k = x * bcast(1.44269504088896341f) - bcast(0.5f);      /* floor(x / ln2 + 0.5) below */
+    vi ki = __builtin_convertvector(k, vi);                      /* truncation toward 0 */
+    ki -= (vi)(__builtin_convertvector(ki, vf) > k) & 1;          /* -> floor */
+    vf kf = __builtin_convertvector(ki, vf) + bcast(1.0f);
+    vf f = x - kf * bcast(0.693359375f) + kf * bcast(2.12194440e-4f);
+    vf p = bcast(1.9875691500e-4f);
+    p = p * f + bcast(1.3981999507e-3f);
+    p = p * f + bcast(8.3334519073e-3f);
+    p = p * f + bcast(4.1665795894e-2f);
+    p = p * f + bcast(1.6666665459e-1f);
+    p = p * f + bcast(5.0000001201e-1f);
+    p = p * f * f + f + bcast(1.0f);
+    vi e = ((ki + 1) + 127) << 23;                              /* 2^(k) as a float's exponent */
+    vf r = p * (vf)e;
+    return (vf)((vi)r & ~under);
+}
+
+/* Masked peak of a cost volume (rows r of (r, x, d) contiguous, n = D + 1 per pixel): over the
+ * disparities d <= min(D, x) (larger ones look past the left border), best score, first argmax
+ * and log-sum-exp.  A NaN anywhere in a pixel's range makes its best and lse NaN (as torch). */
+int peak_scores(const float *vol, int r0, int r1, int W, int D, float *best, long *idx, float *lse) {
+    const int n = D + 1;
+    for (int r = r0; r < r1; r++) {
+        for (int x = 0; x < W; x++) {
+            const float *s = vol + ((size_t)r * W + x) * n;
+            const int m = (x < D ? x : D) + 1;                  /* allowed: d < m */
+            /* max and NaN check 16 lanes at a time, then the first index holding the max */
+            vf vb = bcast(-INFINITY);
+            vi vnan = (vi){0};
+            int d = 0;
+            for (; d + VL <= m; d += VL) {
+                const vf v = *(const vfu *)(s + d);
+                vnan |= v != v;
+                vb = vmax(vb, v);
+            }
+            float b = -INFINITY;
+            int nan = 0;
+            for (int k = 0; k < VL; k++) {
+                b = vb[k] > b ? vb[k] : b;
+                nan |= vnan[k];
+            }
+            for (; d < m; d++) {
+                b = s[d] > b ? s[d] : b;
+                nan |= s[d] != s[d];
+            }
+            const size_t o = (size_t)r * W + x;
+            if (nan) {
+                long first = 0;
+                while (s[first] == s[first]) first++;
+                best[o] = s[first]; idx[o] = first; lse[o] = s[first];
+                continue;
+            }
+            long bi = 0;
+            while (s[bi] != b) bi++;   /* terminates inside [0, m): b is the max of s[0..m), no NaN */
+            vf acc = bcast(0.f);
+            const vf B = bcast(b);
+            for (d = 0; d + VL <= m; d += VL) acc += vexp_nonpos(*(const vfu *)(s + d) - B);
+            float sum = 0.f;
+            for (int k = 0; k < VL; k++) sum += acc[k];
+            if (d < m) {
+                vf t = bcast(-INFINITY);
+                memcpy(&t, s + d, sizeof(float) * (size_t)(m - d));
+                vf e = vexp_nonpos(t - B);
+                for (int k = 0; k < m - d; k++) sum += e[k];
+            }
+            best[o] = b; idx[o] = bi; lse[o] = b + logf(sum);
+        }
     }
     return 0;
 }

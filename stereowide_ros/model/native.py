@@ -30,6 +30,7 @@ log = logging.getLogger(__name__)
 
 SOURCE = "corr_kernel.c"
 CFLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fPIC", "-shared", "-std=gnu11"]
+LIBS = ["-lm"]
 PAD = 15   # columns of zeros the kernel may read past the last window (one 16-float vector)
 
 _lib: ctypes.CDLL | None = None
@@ -84,7 +85,7 @@ def build(src: Path | None = None) -> Path:
     fd, tmp = tempfile.mkstemp(prefix=".corr_kernel-", suffix=".so", dir=out_dir)
     os.close(fd)
     try:
-        res = subprocess.run([cc, *CFLAGS, "-o", tmp, str(src)], capture_output=True, text=True, check=False)
+        res = subprocess.run([cc, *CFLAGS, "-o", tmp, str(src), *LIBS], capture_output=True, text=True, check=False)
         if res.returncode != 0:
             raise RuntimeError(f"{Path(cc).name} failed: {res.stderr.strip().splitlines()[-1] if res.stderr.strip() else res.returncode}")
         os.replace(tmp, so)   # concurrent first uses (node + bag tool) never load a half-written file
@@ -115,6 +116,9 @@ def library() -> ctypes.CDLL | None:
         t = lib.to_channel_major
         t.argtypes = [p, ctypes.c_long, ctypes.c_long, ctypes.c_long, p, ctypes.c_long, ctypes.c_long] + [ctypes.c_int] * 4
         t.restype = ctypes.c_int
+        k = lib.peak_scores
+        k.argtypes = [p] + [ctypes.c_int] * 4 + [p, p, p]
+        k.restype = ctypes.c_int
         _lib = lib
     except (OSError, RuntimeError) as exc:
         _failed = True
@@ -190,6 +194,23 @@ def to_channel_major(src: torch.Tensor, dst: torch.Tensor) -> None:
     c, rows, w = src.shape
     args = (src.data_ptr(), src.stride(0), src.stride(1), src.stride(2), dst.data_ptr(), dst.stride(0), dst.stride(1))
     _split_rows(rows, lambda r0, r1: lib.to_channel_major(*args, r0, r1, c, w))
+
+
+def peak_scores(vol: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Masked peak of a (B, H, W, D+1) contiguous float32 CPU volume (the layout the C paths
+    write): best score, first argmax and log-sum-exp over d <= min(D, x), each (B, H, W)."""
+    lib = library()
+    if lib is None:
+        raise RuntimeError("native kernel unavailable")
+    if vol.dim() != 4 or vol.dtype != torch.float32 or vol.device.type != "cpu" or not vol.is_contiguous():
+        raise ValueError("peak_scores needs a contiguous (B, H, W, D+1) float32 CPU volume")
+    b, h, w, n = vol.shape
+    best = vol.new_empty((b, h, w))
+    idx = torch.empty((b, h, w), dtype=torch.int64)
+    lse = vol.new_empty((b, h, w))
+    args = (vol.data_ptr(), best.data_ptr(), idx.data_ptr(), lse.data_ptr())
+    _split_rows(b * h, lambda r0, r1: lib.peak_scores(args[0], r0, r1, w, n - 1, *args[1:]))
+    return best, idx, lse
 
 
 def _split_rows(rows: int, run) -> None:

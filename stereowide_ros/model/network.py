@@ -118,17 +118,33 @@ def _peak_fn(fused: bool):
     return _compiled_peak
 
 
-def readout(cost: torch.Tensor, config: ReadoutConfig | None = None, fused: bool = False) -> Readout:
+def _native_peak(cost: torch.Tensor):
+    """(best, argmax, logsumexp) from the C routine when it can serve ``cost``: a CPU float32
+    inference volume in the (B, H, W, D+1) layout the C correlation paths write; else None."""
+    from . import native
+    if cost.device.type != "cpu" or cost.dtype != torch.float32 or torch.is_grad_enabled() \
+            or not cost.permute(0, 2, 3, 1).is_contiguous() or native.library() is None:
+        return None
+    return native.peak_scores(cost.permute(0, 2, 3, 1))
+
+
+def readout(cost: torch.Tensor, config: ReadoutConfig | None = None, fused: bool = False,
+            native: bool = False) -> Readout:
     """Masked argmax (+ optional sub-pixel, confidence threshold, left-right check).  ``fused``:
-    the mask, max and logsumexp as one compiled pass over the volume (no masked copy)."""
+    the mask, max and logsumexp as one compiled pass over the volume (no masked copy).
+    ``native``: that pass in C first (model/corr_kernel.c), for the volumes the C paths write."""
     config = config or ReadoutConfig()
     cost = cost.float()
     global _peak_compile_failed
-    try:
-        best, idx, lse = _peak_fn(fused)(cost)
-    except Exception:  # noqa: BLE001 - a compiler failure falls back to the eager pass, same result
-        _peak_compile_failed = True
-        best, idx, lse = _peak(cost)
+    peak = _native_peak(cost) if native else None
+    if peak is not None:
+        best, idx, lse = peak
+    else:
+        try:
+            best, idx, lse = _peak_fn(fused)(cost)
+        except Exception:  # noqa: BLE001 - a compiler failure falls back to the eager pass, same result
+            _peak_compile_failed = True
+            best, idx, lse = _peak(cost)
     disp = idx.float()
     conf = torch.exp(best - lse)
     masked = mask_left_border(cost) if (config.subpixel or config.lr_check) else None
