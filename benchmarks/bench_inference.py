@@ -25,6 +25,7 @@ os.environ.setdefault("ROS_DOMAIN_ID", "89")
 from stereowide_ros import InferenceConfig, NetworkConfig, StereoMatcher, StereoNetwork  # noqa: E402
 from stereowide_ros.memory import reuse_freed_memory  # noqa: E402
 from stereowide_ros.model.correlation import learned_fast, learned_reference  # noqa: E402
+from stereowide_ros.model.network import readout  # noqa: E402
 
 
 def feature_flops(net: StereoNetwork, h: int, w: int) -> float:
@@ -183,6 +184,21 @@ def main() -> None:
     print(f"allocator, {name} S7+learned: glibc default {before['total_s']:.2f} s (features {before['features_s']:.2f}) "
           f"vs reuse_freed_memory {after['total_s']:.2f} s (features {after['features_s']:.2f}) = "
           f"{before['total_s'] / after['total_s']:.2f}x{'' if applied else ' (NOT applied: not glibc?)'}")
+    # the default readout's peak computed inside the C kernels (no volume stored) vs the volume + the
+    # C readout pass over it (what sub-pixel / LR check need), side by side, interleaved
+    vol_t, peak_t = [], []
+    for _ in range(args.repeats):
+        t = time.perf_counter()
+        with torch.inference_mode():
+            vol = nets["learned"].cost_volume(left, right, d)
+            readout(vol, native=native_ok)
+            del vol
+        vol_t.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        nets["learned"].compute(left, right, d)
+        peak_t.append(time.perf_counter() - t)
+    print(f"readout, {name} S7+learned: volume + readout pass {statistics.median(vol_t):.2f} s vs peak inside the "
+          f"kernel (the default) {statistics.median(peak_t):.2f} s = {statistics.median(vol_t) / statistics.median(peak_t):.2f}x")
     for name, h, w, d in sizes:
         left = rng.random((h, w)).astype(np.float32)
         right = np.roll(left, -10, axis=1)

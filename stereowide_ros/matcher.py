@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from .model.checkpoint import load_checkpoint
-from .model.network import SUBPIXEL_STEP, InferenceConfig, ReadoutConfig, StereoNetwork, readout
+from .model.network import SUBPIXEL_STEP, InferenceConfig, ReadoutConfig, StereoNetwork, readout, readout_from_peak
 from .model.siamese import normalize_image
 
 log = logging.getLogger(__name__)
@@ -90,38 +90,54 @@ class StereoMatcher:
         model, ckpt = load_checkpoint(path)
         return cls(model, device, inference, meta={k: v for k, v in ckpt.items() if k != "state_dict"})
 
-    @torch.inference_mode()
-    def cost_volume(self, left: np.ndarray, right: np.ndarray, max_disparity: int,
-                    timings: dict[str, float] | None = None) -> torch.Tensor:
+    def _features(self, left: np.ndarray, right: np.ndarray, max_disparity: int) -> torch.Tensor:
         gl, gr = to_gray(left), to_gray(right)
         if gl.shape != gr.shape:
             raise ValueError(f"left and right images differ in size: {gl.shape} vs {gr.shape}")
         if int(max_disparity) != max_disparity or max_disparity < 1:
             raise ValueError(f"max_disparity must be an integer >= 1, got {max_disparity}")
-        t0 = time.perf_counter()
         x = torch.from_numpy(np.stack([gl, gr]))[:, None].to(self.device)
         x = normalize_image(x).contiguous(memory_format=torch.channels_last)
-        f = self.model.features(x)
+        return self.model.features(x)
+
+    def _scores(self, left: np.ndarray, right: np.ndarray, max_disparity: int, timings: dict[str, float] | None,
+                want_peak: bool):
+        """(peak, None) with the C kernels' per-pixel (best, argmax, logsumexp) when ``want_peak``
+        and they can serve, else (None, the (1, D+1, H, W) volume)."""
+        t0 = time.perf_counter()
+        f = self._features(left, right, max_disparity)
         t1 = time.perf_counter()
-        cost = self.model.cost_volume(f[0:1], f[1:2], int(max_disparity), inference=self.inference)
+        peak = self.model.cost_peak(f[0:1], f[1:2], int(max_disparity), inference=self.inference) if want_peak else None
+        cost = None if peak is not None else \
+            self.model.cost_volume(f[0:1], f[1:2], int(max_disparity), inference=self.inference)
         # freeing the features (~150 MB at VGA, an munmap of 10+ ms) is the model's work: inside
         # its timing, not left to the caller's return
-        del f, x
+        del f
         if timings is not None:
             _sync(self.device)
             timings["features_s"] = t1 - t0
             timings["correlation_s"] = time.perf_counter() - t1
-        return cost
+        return peak, cost
+
+    @torch.inference_mode()
+    def cost_volume(self, left: np.ndarray, right: np.ndarray, max_disparity: int,
+                    timings: dict[str, float] | None = None) -> torch.Tensor:
+        return self._scores(left, right, max_disparity, timings, want_peak=False)[1]
 
     def compute(self, left: np.ndarray, right: np.ndarray, max_disparity: int,
                 readout_config: ReadoutConfig | None = None) -> DisparityResult:
         rc = readout_config or ReadoutConfig()
         timings: dict[str, float] = {}
         with torch.inference_mode():
-            cost = self.cost_volume(left, right, max_disparity, timings)
+            # the default readout needs only each pixel's peak: the C kernels give it without ever
+            # storing the volume (400 MB at KITTI size); sub-pixel and the LR check need the volume
+            peak, cost = self._scores(left, right, max_disparity, timings, want_peak=not (rc.subpixel or rc.lr_check))
             t0 = time.perf_counter()
-            r = readout(cost, rc, fused=self.inference.use_compile, native=self.inference.native_kernel)
-            del cost   # the volume's munmap belongs to the model's time too
+            if peak is not None:
+                r = readout_from_peak(*peak, rc)
+            else:
+                r = readout(cost, rc, fused=self.inference.use_compile, native=self.inference.native_kernel)
+                del cost   # the volume's munmap belongs to the model's time too
             disp = r.disparity[0].cpu().numpy()
             valid = r.valid[0].cpu().numpy()
             conf = r.confidence[0].cpu().numpy()

@@ -77,7 +77,7 @@ def test_native_reads_channels_last_features_and_is_really_used(monkeypatch):
     fr = torch.randn(1, 64, 19, 70).contiguous(memory_format=torch.channels_last)
     calls = []
     real = native.learned_scores
-    monkeypatch.setattr(native, "learned_scores", lambda *a: (calls.append(a[-1].shape), real(*a))[1])
+    monkeypatch.setattr(native, "learned_scores", lambda *a, **k: (calls.append(a[5].shape), real(*a, **k))[1])
     with torch.no_grad():
         fast = learned_fast(fl, fr, 40, corr, native=True)
         assert calls, "the native kernel was not called"
@@ -215,3 +215,41 @@ def test_readout_uses_native_peak(monkeypatch):
         network.readout(vol, native=True)
         network.readout(vol.contiguous(), native=True)   # another layout: the torch pass serves it
     assert calls == [(1, 9, 11, 7)]
+
+
+@pytest.mark.parametrize("corr_kind", ["learned", "inner"])
+@pytest.mark.parametrize("max_disp,width", [(1, 9), (20, 37), (64, 50)])
+def test_peak_only_kernels_match_volume_peak(corr_kind, max_disp, width):
+    from stereowide_ros.model.correlation import inner_product_peak, learned_peak
+    corr = _corr(16)
+    torch.manual_seed(5)
+    fl, fr = torch.randn(2, 16, 4, width), torch.randn(2, 16, 4, width)
+    with torch.no_grad():
+        if corr_kind == "learned":
+            vol = learned_fast(fl, fr, max_disp, corr, native=True)
+            got = learned_peak(fl, fr, max_disp, corr)
+        else:
+            vol = inner_product(fl, fr, max_disp, native=True)
+            got = inner_product_peak(fl, fr, max_disp)
+        want = native.peak_scores(vol.permute(0, 2, 3, 1))
+    assert got is not None
+    for g, w_ in zip(got, want):   # the same scores, the same per-pixel routine: identical
+        assert torch.equal(g, w_)
+
+
+def test_matcher_default_readout_never_stores_the_volume(monkeypatch):
+    from stereowide_ros.model import correlation
+    torch.manual_seed(0)
+    m = StereoMatcher(StereoNetwork(NetworkConfig()), inference=InferenceConfig(use_compile=False))
+    rng = np.random.default_rng(0)
+    left = rng.random((24, 70)).astype(np.float32)
+    right = np.roll(left, -4, axis=1)
+    with torch.no_grad():
+        vol = m.cost_volume(left, right, 16)
+        ref = __import__("stereowide_ros.model.network", fromlist=["readout"]).readout(vol, native=True)
+    monkeypatch.setattr(correlation, "_outputs", lambda *a: pytest.fail("volume allocated") if not a[-1] else
+                        (None, tuple(torch.empty(a[1:4], dtype=t) for t in (torch.float32, torch.int64, torch.float32))))
+    res = m.compute(left, right, 16)
+    assert np.array_equal(res.disparity, ref.disparity[0].numpy())
+    assert np.array_equal(res.valid, ref.valid[0].numpy())
+    assert np.allclose(res.confidence, ref.confidence[0].numpy(), atol=1e-6)

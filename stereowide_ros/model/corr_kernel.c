@@ -25,7 +25,8 @@
  *     c          [ch * c_cs + r * c_rs + col]   right term; the i-order window of x is col = x .. x + D,
  *                                              col < W + D + 15 readable (the last vector may read past D)
  *     v          [t * Hd + ch]                  output-layer taps
- *     out        [(r * W + x) * (D + 1) + d]    scores in d-order
+ *     out        [(r * W + x) * (D + 1) + d]    scores in d-order; or, with out == NULL, only each
+ *                                              pixel's masked peak (pixel_peak) into pbest / pidx / plse [r * W + x]
  */
 #include <stdlib.h>
 #include <string.h>
@@ -51,6 +52,74 @@ static inline vf vmax(vf x, vf y) {
 
 static inline vf bcast(float s) {
     return (vf){s, s, s, s, s, s, s, s, s, s, s, s, s, s, s, s};
+}
+
+/* exp(x) for x <= 0 (the terms of a log-sum-exp after subtracting the maximum): Cephes' expf
+ * polynomial after x = k ln2 + f, |f| <= ln2 / 2, ~1 ulp; below -87.3 it returns 0 as expf
+ * underflows there. */
+static inline vf vexp_nonpos(vf x) {
+    const vf lo = bcast(-87.33654f);
+    vi under = x < lo;
+    x = vmax(x, lo);
+    vf k = x * bcast(1.44269504088896341f) - bcast(0.5f);      /* floor(x / ln2 + 0.5) below */
+    vi ki = __builtin_convertvector(k, vi);                      /* truncation toward 0 */
+    ki -= (vi)(__builtin_convertvector(ki, vf) > k) & 1;          /* -> floor */
+    vf kf = __builtin_convertvector(ki, vf) + bcast(1.0f);
+    vf f = x - kf * bcast(0.693359375f) + kf * bcast(2.12194440e-4f);
+    vf p = bcast(1.9875691500e-4f);
+    p = p * f + bcast(1.3981999507e-3f);
+    p = p * f + bcast(8.3334519073e-3f);
+    p = p * f + bcast(4.1665795894e-2f);
+    p = p * f + bcast(1.6666665459e-1f);
+    p = p * f + bcast(5.0000001201e-1f);
+    p = p * f * f + f + bcast(1.0f);
+    vi e = ((ki + 1) + 127) << 23;                              /* 2^(k) as a float's exponent */
+    vf r = p * (vf)e;
+    return (vf)((vi)r & ~under);
+}
+
+/* Masked peak of one pixel's scores s[0..m) (m = min(D, x) + 1: larger d look past the left
+ * border): best score, first argmax and log-sum-exp.  A NaN makes best and lse NaN (as torch). */
+static void pixel_peak(const float *s, int m, float *best, long *idx, float *lse) {
+    /* max and NaN check 16 lanes at a time, then the first index holding the max */
+    vf vb = bcast(-INFINITY);
+    vi vnan = (vi){0};
+    int d = 0;
+    for (; d + VL <= m; d += VL) {
+        const vf v = *(const vfu *)(s + d);
+        vnan |= v != v;
+        vb = vmax(vb, v);
+    }
+    float b = -INFINITY;
+    int nan = 0;
+    for (int k = 0; k < VL; k++) {
+        b = vb[k] > b ? vb[k] : b;
+        nan |= vnan[k];
+    }
+    for (; d < m; d++) {
+        b = s[d] > b ? s[d] : b;
+        nan |= s[d] != s[d];
+    }
+    if (nan) {
+        long first = 0;
+        while (s[first] == s[first]) first++;
+        *best = s[first]; *idx = first; *lse = s[first];
+        return;
+    }
+    long bi = 0;
+    while (s[bi] != b) bi++;   /* terminates inside [0, m): b is the max of s[0..m), no NaN */
+    vf acc = bcast(0.f);
+    const vf B = bcast(b);
+    for (d = 0; d + VL <= m; d += VL) acc += vexp_nonpos(*(const vfu *)(s + d) - B);
+    float sum = 0.f;
+    for (int k = 0; k < VL; k++) sum += acc[k];
+    if (d < m) {
+        vf t = bcast(-INFINITY);
+        memcpy(&t, s + d, sizeof(float) * (size_t)(m - d));
+        vf e = vexp_nonpos(t - B);
+        for (int k = 0; k < m - d; k++) sum += e[k];
+    }
+    *best = b; *idx = bi; *lse = b + logf(sum);
 }
 
 #ifndef TILE_P
@@ -128,16 +197,17 @@ static void edge_products(const float *aE, long a_cs, const float *b1, const flo
 
 /* Rows [r0, r1) of the chunk.  Returns 0, or -1 when scratch memory could not be allocated. */
 int learned_scores(const float *a, const float *a0, const float *aD, long a_cs, const float *b1,
-                   const float *c, long c_cs, long c_rs, const float *v, float b2, float *out, int r0, int r1,
-                   int W, int Hd, int D) {
+                   const float *c, long c_cs, long c_rs, const float *v, float b2, float *out, float *pbest,
+                   long *pidx, float *plse, int r0, int r1, int W, int Hd, int D) {
     const int n = D + 1;
     const int npad = (n + VL - 1) / VL * VL;
     const int gs = npad + 2;     /* g row: [0] = 0 (i = -1), [1 + i], then i = D + 1 set to 0 */
     /* calloc: the last group's unused pixel slots are read (and ignored) by the K sums */
-    float *buf = (float *)calloc(3 * (size_t)XG * gs + (size_t)Hd * XG + 9 * XG, sizeof(float));
+    float *buf = (float *)calloc(3 * (size_t)XG * gs + (size_t)Hd * XG + 9 * XG + (size_t)npad, sizeof(float));
     if (!buf) return -1;
     float *g = buf, *nA = g + 3 * (size_t)XG * gs, *K = nA + (size_t)Hd * XG;
     float *e0 = K + 3 * XG, *eD = e0 + 3 * XG;
+    float *scratch = eD + 3 * XG;   /* one pixel's scores when only their peak is wanted (out == NULL) */
     for (int r = r0; r < r1; r++) {
         const float *crow = c + r * c_rs;
         const long rW = (long)r * W;
@@ -168,10 +238,15 @@ int learned_scores(const float *a, const float *a0, const float *aD, long a_cs, 
                 g0[0] = eD[p]; g1[0] = eD[XG + p]; g2[0] = eD[2 * XG + p];
                 g0[D + 1] = 0.f;     /* tap k = -1 at d = 0 looks at d = -1 */
                 g2[-1] = 0.f;        /* tap k = +1 at d = D looks at d = D + 1 */
-                float *o = out + ((size_t)(rW + x0 + p)) * n;
+                const size_t px = (size_t)(rW + x0 + p);
+                float *o = out ? out + px * n : scratch;
                 for (int d = 0; d <= D; d++) {
                     const int i = D - d;
                     o[d] = b2 + g1[i] + g0[i + 1] + g2[i - 1];
+                }
+                if (!out) {
+                    const int x = x0 + p;
+                    pixel_peak(o, (x < D ? x : D) + 1, pbest + px, pidx + px, plse + px);
                 }
             }
         }
@@ -181,13 +256,13 @@ int learned_scores(const float *a, const float *a0, const float *aD, long a_cs, 
 }
 
 /* Inner product s(d) = sum_ch a[ch](x) * c[ch](x + D - d): the same window walk with one FMA per
- * element instead of add + max + 3 FMAs.  a at [ch * a_cs + r * a_rs + x * a_xs] (any strided view
+ * element instead of max + 3 FMAs (out == NULL: peaks only, as above).  a at [ch * a_cs + r * a_rs + x * a_xs] (any strided view
  * of the left features: channels_last, cropped); c at [(r * C + ch) * Wc + col], the window as above. */
-int inner_scores(const float *a, long a_cs, long a_rs, long a_xs, const float *c, float *out,
-                 int r0, int r1, int W, int C, int Wc, int D) {
+int inner_scores(const float *a, long a_cs, long a_rs, long a_xs, const float *c, float *out, float *pbest,
+                 long *pidx, float *plse, int r0, int r1, int W, int C, int Wc, int D) {
     const int n = D + 1;
     const int npad = (n + VL - 1) / VL * VL;
-    float *g = (float *)malloc(sizeof(float) * (size_t)npad);
+    float *g = (float *)malloc(sizeof(float) * 2 * (size_t)npad);
     if (!g) return -1;
     for (int r = r0; r < r1; r++) {
         const float *crow = c + (size_t)r * C * Wc;
@@ -209,8 +284,10 @@ int inner_scores(const float *a, long a_cs, long a_rs, long a_xs, const float *c
                     acc += bcast(ap[ch * a_cs]) * *(const vfu *)(crow + (size_t)ch * Wc + x + i0);
                 memcpy(g + i0, &acc, sizeof(vf));
             }
-            float *o = out + ((size_t)r * W + x) * n;
+            const size_t px = (size_t)r * W + x;
+            float *o = out ? out + px * n : g + npad;
             for (int d = 0; d <= D; d++) o[d] = g[D - d];
+            if (!out) pixel_peak(o, (x < D ? x : D) + 1, pbest + px, pidx + px, plse + px);
         }
     }
     free(g);
@@ -265,80 +342,14 @@ int to_channel_major(const float *src, long s_cs, long s_rs, long s_xs, float *d
     return 0;
 }
 
-/* exp(x) for x <= 0 (the terms of a log-sum-exp after subtracting the maximum): Cephes' expf
- * polynomial after x = k ln2 + f, |f| <= ln2 / 2, ~1 ulp; below -87.3 it returns 0 as expf
- * underflows there. */
-static inline vf vexp_nonpos(vf x) {
-    const vf lo = bcast(-87.33654f);
-    vi under = x < lo;
-    x = vmax(x, lo);
-    vf k = x * bcast(1.44269504088896341f) - bcast(0.5f);      /* floor(x / ln2 + 0.5) below */
-    vi ki = __builtin_convertvector(k, vi);                      /* truncation toward 0 */
-    ki -= (vi)(__builtin_convertvector(ki, vf) > k) & 1;          /* -> floor */
-    vf kf = __builtin_convertvector(ki, vf) + bcast(1.0f);
-    vf f = x - kf * bcast(0.693359375f) + kf * bcast(2.12194440e-4f);
-    vf p = bcast(1.9875691500e-4f);
-    p = p * f + bcast(1.3981999507e-3f);
-    p = p * f + bcast(8.3334519073e-3f);
-    p = p * f + bcast(4.1665795894e-2f);
-    p = p * f + bcast(1.6666665459e-1f);
-    p = p * f + bcast(5.0000001201e-1f);
-    p = p * f * f + f + bcast(1.0f);
-    vi e = ((ki + 1) + 127) << 23;                              /* 2^(k) as a float's exponent */
-    vf r = p * (vf)e;
-    return (vf)((vi)r & ~under);
-}
-
-/* Masked peak of a cost volume (rows r of (r, x, d) contiguous, n = D + 1 per pixel): over the
- * disparities d <= min(D, x) (larger ones look past the left border), best score, first argmax
- * and log-sum-exp.  A NaN anywhere in a pixel's range makes its best and lse NaN (as torch). */
+/* Masked peak of a cost volume (rows r of (r, x, d) contiguous, n = D + 1 per pixel), for the
+ * volumes the kernels above wrote: best score, first argmax and log-sum-exp per pixel. */
 int peak_scores(const float *vol, int r0, int r1, int W, int D, float *best, long *idx, float *lse) {
     const int n = D + 1;
-    for (int r = r0; r < r1; r++) {
+    for (int r = r0; r < r1; r++)
         for (int x = 0; x < W; x++) {
-            const float *s = vol + ((size_t)r * W + x) * n;
-            const int m = (x < D ? x : D) + 1;                  /* allowed: d < m */
-            /* max and NaN check 16 lanes at a time, then the first index holding the max */
-            vf vb = bcast(-INFINITY);
-            vi vnan = (vi){0};
-            int d = 0;
-            for (; d + VL <= m; d += VL) {
-                const vf v = *(const vfu *)(s + d);
-                vnan |= v != v;
-                vb = vmax(vb, v);
-            }
-            float b = -INFINITY;
-            int nan = 0;
-            for (int k = 0; k < VL; k++) {
-                b = vb[k] > b ? vb[k] : b;
-                nan |= vnan[k];
-            }
-            for (; d < m; d++) {
-                b = s[d] > b ? s[d] : b;
-                nan |= s[d] != s[d];
-            }
             const size_t o = (size_t)r * W + x;
-            if (nan) {
-                long first = 0;
-                while (s[first] == s[first]) first++;
-                best[o] = s[first]; idx[o] = first; lse[o] = s[first];
-                continue;
-            }
-            long bi = 0;
-            while (s[bi] != b) bi++;   /* terminates inside [0, m): b is the max of s[0..m), no NaN */
-            vf acc = bcast(0.f);
-            const vf B = bcast(b);
-            for (d = 0; d + VL <= m; d += VL) acc += vexp_nonpos(*(const vfu *)(s + d) - B);
-            float sum = 0.f;
-            for (int k = 0; k < VL; k++) sum += acc[k];
-            if (d < m) {
-                vf t = bcast(-INFINITY);
-                memcpy(&t, s + d, sizeof(float) * (size_t)(m - d));
-                vf e = vexp_nonpos(t - B);
-                for (int k = 0; k < m - d; k++) sum += e[k];
-            }
-            best[o] = b; idx[o] = bi; lse[o] = b + logf(sum);
+            pixel_peak(vol + o * n, (x < D ? x : D) + 1, best + o, idx + o, lse + o);
         }
-    }
     return 0;
 }

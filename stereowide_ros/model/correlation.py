@@ -89,9 +89,18 @@ def _chunk_rows(h: int, w: int, bytes_per_row: int, memory_budget_mb: float) -> 
     return max(1, min(h, max(1, _CHUNK_PIXELS // w), int(memory_budget_mb * 2**20 // bytes_per_row)))
 
 
+def _outputs(fl: torch.Tensor, b: int, h: int, w: int, D: int, peak: bool):
+    """The C paths' outputs: the (B, H, W, D+1) volume, or with ``peak`` the (B, H, W) best score,
+    argmax and logsumexp that the readout needs (no 400 MB volume at KITTI size)."""
+    if not peak:
+        return fl.new_empty((b, h, w, D + 1)), None
+    return None, (fl.new_empty((b, h, w)), torch.empty((b, h, w), dtype=torch.int64), fl.new_empty((b, h, w)))
+
+
 def _inner_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int,
-                  memory_budget_mb: float) -> torch.Tensor | None:
-    """inner_product through the C kernel, or None where it cannot run."""
+                  memory_budget_mb: float, peak: bool = False):
+    """inner_product through the C kernel, or None where it cannot run (``peak``: as in
+    _learned_native)."""
     native = _native_for(fl)
     if native is None:
         return None
@@ -100,7 +109,7 @@ def _inner_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int
     D = max_disp
     wc = w + D + native.PAD
     rows = _chunk_rows(h, w, c_in * fl.element_size() * (wc + w + wr), memory_budget_mb)
-    out = fl.new_empty((b, h, w, D + 1))
+    out, peaks = _outputs(fl, b, h, w, D, peak)
     c_buf = fl.new_empty((rows, c_in, wc))   # reused across chunks (see _learned_native)
     for bi in range(b):
         for y0 in range(0, h, rows):
@@ -112,8 +121,9 @@ def _inner_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int
             if j1 > j0:
                 native.to_channel_major(fr[bi, :, sl, j0 + offset - D:j1 + offset - D],
                                         c_t.transpose(0, 1)[:, :, j0:j1])
-            native.inner_scores(fl[bi, :, sl], c_t, out[bi, sl])
-    return out.permute(0, 3, 1, 2)
+            native.inner_scores(fl[bi, :, sl], c_t, None if peak else out[bi, sl],
+                                tuple(t[bi, sl] for t in peaks) if peak else None, D)
+    return peaks if peak else out.permute(0, 3, 1, 2)
 
 
 def inner_product(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int = 0,
@@ -309,8 +319,9 @@ def _weights(corr: LearnedCorrelation):
 
 
 def _learned_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation, offset: int,
-                    memory_budget_mb: float) -> torch.Tensor | None:
+                    memory_budget_mb: float, peak: bool = False):
     """learned_fast through the C kernel (model/corr_kernel.c), or None where it cannot run.
+    ``peak``: return only each pixel's masked peak (best, argmax, logsumexp), never the volume.
 
     Same factorised form as fast_parts, laid out for the kernel: the three psi_l terms come from one
     GEMM, the psi_r term c from one GEMM per tap, all written channel-major (the kernel runs along
@@ -328,7 +339,7 @@ def _learned_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Lea
     wcs = wc + 2             # row stride of the flat layout: a guard column either side (see below)
     # per row: the left projections and edge copies (3Hd x W + 2C x W) and c with its input (Hd + C) x wcs
     rows = _chunk_rows(h, w, fl.element_size() * ((3 * hd + 2 * c_in) * w + (hd + c_in) * wcs), memory_budget_mb)
-    out = fl.new_empty((b, h, w, D + 1))
+    out, peaks = _outputs(fl, b, h, w, D, peak)
     vc, b1c = v.contiguous(), b1.contiguous()
     b2f = float(b2)
     # one set of chunk buffers, reused: fresh 40 MB tensors per chunk cost a page fault per 4 kB
@@ -370,8 +381,9 @@ def _learned_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Lea
             a_all[hd:2 * hd].addmm_(WB[:hd], ef[0].view(c_in, n * w), alpha=-1.0)
             a_all[2 * hd:].addmm_(WB[2 * hd:], ef[1].view(c_in, n * w), alpha=-1.0)
             c_win = cf.view(hd, n, wcs)[:, :, 1:1 + wc]
-            native.learned_scores(a_all.view(3 * hd, n, w), b1c, c_win, vc, b2f, out[bi, sl])
-    return out.permute(0, 3, 1, 2)
+            native.learned_scores(a_all.view(3 * hd, n, w), b1c, c_win, vc, b2f, None if peak else out[bi, sl],
+                                  tuple(t[bi, sl] for t in peaks) if peak else None, D)
+    return peaks if peak else out.permute(0, 3, 1, 2)
 
 
 def learned_fast(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation, offset: int = 0,
@@ -423,6 +435,21 @@ def learned_fast(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Learne
         cw = p.c.unfold(2, max_disp + 1, 1).transpose(-1, -2)   # (B, h, W, D+1, Hd) view, i-order
         out[:, sl] = _scores_core(p.a_mid, p.a_0, p.a_D, cw, p.c_0, p.c_D, b1, v, b2)
     return out.permute(0, 3, 1, 2)
+
+
+def learned_peak(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation,
+                 memory_budget_mb: float = 512.0):
+    """The readout's peak of learned_fast's volume for whole images (offset 0): (best, argmax,
+    logsumexp) over d <= min(D, x), each (B, H, W), computed in the C kernel pixel by pixel without
+    storing the volume.  None where the C kernel cannot run (then: learned_fast + readout)."""
+    _check_pair(fl, fr, max_disp, 0)
+    return _learned_native(fl, fr, max_disp, corr, 0, memory_budget_mb, peak=True)
+
+
+def inner_product_peak(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, memory_budget_mb: float = 512.0):
+    """learned_peak for the inner product."""
+    _check_pair(fl, fr, max_disp, 0)
+    return _inner_native(fl, fr, max_disp, 0, memory_budget_mb, peak=True)
 
 
 def learned_sparse(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation,

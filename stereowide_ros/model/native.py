@@ -107,11 +107,11 @@ def library() -> ctypes.CDLL | None:
         lib = ctypes.CDLL(str(build()))
         f = lib.learned_scores
         p = ctypes.c_void_p
-        f.argtypes = [p, p, p, ctypes.c_long, p, p, ctypes.c_long, ctypes.c_long, p, ctypes.c_float, p] \
+        f.argtypes = [p, p, p, ctypes.c_long, p, p, ctypes.c_long, ctypes.c_long, p, ctypes.c_float, p, p, p, p] \
             + [ctypes.c_int] * 5
         f.restype = ctypes.c_int
         g = lib.inner_scores
-        g.argtypes = [p, ctypes.c_long, ctypes.c_long, ctypes.c_long, p, p] + [ctypes.c_int] * 6
+        g.argtypes = [p, ctypes.c_long, ctypes.c_long, ctypes.c_long, p, p, p, p, p] + [ctypes.c_int] * 6
         g.restype = ctypes.c_int
         t = lib.to_channel_major
         t.argtypes = [p, ctypes.c_long, ctypes.c_long, ctypes.c_long, p, ctypes.c_long, ctypes.c_long] + [ctypes.c_int] * 4
@@ -136,48 +136,66 @@ def _threads() -> ThreadPoolExecutor:
     return _pool
 
 
+def _targets(out: torch.Tensor | None, peak: tuple | None, max_disp: int | None) -> tuple[int, int, int, tuple]:
+    """(rows, W, D + 1, pointers) of the kernels' output: the volume ``out`` (R, W, D+1), or with
+    ``out`` None only the masked peak per pixel into ``peak`` = (best, idx, lse), each (R, W)."""
+    if out is not None:
+        if out.dtype != torch.float32 or out.device.type != "cpu" or not out.is_contiguous():
+            raise ValueError("native kernel needs a contiguous float32 CPU output")
+        rows, w, n = out.shape
+        return rows, w, n, (out.data_ptr(), None, None, None)
+    if peak is None or max_disp is None:
+        raise ValueError("native kernel: give the volume `out`, or `peak` tensors and `max_disp`")
+    best, idx, lse = peak
+    rows, w = best.shape
+    if any(t.shape != (rows, w) or t.device.type != "cpu" or not t.is_contiguous() for t in peak) \
+            or best.dtype != torch.float32 or lse.dtype != torch.float32 or idx.dtype != torch.int64:
+        raise ValueError("native kernel: peak tensors must be contiguous (R, W) float32 / int64 / float32 on the CPU")
+    return rows, w, max_disp + 1, (None, best.data_ptr(), idx.data_ptr(), lse.data_ptr())
+
+
 def learned_scores(a_all: torch.Tensor, b1: torch.Tensor, c: torch.Tensor, v: torch.Tensor, b2: float,
-                   out: torch.Tensor) -> None:
-    """Fill ``out`` (R, W, D+1) with scores; float32 CPU tensors, layouts as in corr_kernel.c:
-    a_all (3 Hd, R, W) = [a; a0; aD] (the edge terms with the dropped tap's right term already
-    subtracted), b1 (Hd,), c (Hd, R, >= W + D + PAD) in any channel and row strides with
-    contiguous columns, v (3, Hd)."""
+                   out: torch.Tensor | None, peak: tuple | None = None, max_disp: int | None = None) -> None:
+    """Fill ``out`` (R, W, D+1) with scores, or (``out`` None) ``peak`` = (best, idx, lse) with each
+    pixel's masked peak; float32 CPU tensors, layouts as in corr_kernel.c: a_all (3 Hd, R, W) =
+    [a; a0; aD] (the edge terms with the dropped tap's right term already subtracted), b1 (Hd,),
+    c (Hd, R, >= W + D + PAD) in any channel and row strides with contiguous columns, v (3, Hd)."""
     lib = library()
     if lib is None:
         raise RuntimeError("native kernel unavailable")
-    rows, w, n = out.shape
+    rows, w, n, targets = _targets(out, peak, max_disp)
     hd = c.shape[0]
-    tensors = (a_all, b1, v, out)
+    tensors = (a_all, b1, v)
     if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (*tensors, c)) \
             or not all(t.is_contiguous() for t in tensors) or c.stride(2) != 1:
         raise ValueError("native kernel needs float32 CPU tensors (c with contiguous columns, the rest contiguous)")
     if a_all.shape != (3 * hd, rows, w) or c.dim() != 3 or c.shape[1] != rows or v.shape != (3, hd) \
             or b1.shape != (hd,) or c.shape[2] < w + n - 1 + PAD:
         raise ValueError(f"native kernel: inconsistent shapes a{tuple(a_all.shape)} c{tuple(c.shape)} "
-                         f"v{tuple(v.shape)} out{tuple(out.shape)}")
+                         f"v{tuple(v.shape)} out{(rows, w, n)}")
     a_cs = rows * w
     pa = a_all.data_ptr()
     step = hd * a_cs * a_all.element_size()
     args = (pa, pa + step, pa + 2 * step, a_cs, b1.data_ptr(), c.data_ptr(), c.stride(0), c.stride(1), v.data_ptr(),
-            float(b2), out.data_ptr())
+            float(b2), *targets)
     _split_rows(rows, lambda r0, r1: lib.learned_scores(*args, r0, r1, w, hd, n - 1))
 
 
-def inner_scores(a: torch.Tensor, c: torch.Tensor, out: torch.Tensor) -> None:
-    """Inner-product scores into ``out`` (R, W, D+1): ``a`` (C, R, W) left features in any strides
-    (channels_last, cropped), ``c`` (R, C, Wc) the right
-    view, channel-major, zero outside the view, Wc >= W + D + PAD."""
+def inner_scores(a: torch.Tensor, c: torch.Tensor, out: torch.Tensor | None, peak: tuple | None = None,
+                 max_disp: int | None = None) -> None:
+    """Inner-product scores into ``out`` (R, W, D+1), or their masked peaks into ``peak`` (see
+    learned_scores): ``a`` (C, R, W) left features in any strides (channels_last, cropped), ``c``
+    (R, C, Wc) the right view, channel-major, zero outside the view, Wc >= W + D + PAD."""
     lib = library()
     if lib is None:
         raise RuntimeError("native kernel unavailable")
-    rows, w, n = out.shape
+    rows, w, n, targets = _targets(out, peak, max_disp)
     ch, wc = c.shape[1], c.shape[2]
-    if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (a, c, out)) \
-            or not (c.is_contiguous() and out.is_contiguous()):
-        raise ValueError("native kernel needs float32 CPU tensors (c, out contiguous)")
+    if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (a, c)) or not c.is_contiguous():
+        raise ValueError("native kernel needs float32 CPU tensors (c contiguous)")
     if a.shape != (ch, rows, w) or c.shape[0] != rows or wc < w + n - 1 + PAD:
-        raise ValueError(f"native kernel: inconsistent shapes a{tuple(a.shape)} c{tuple(c.shape)} out{tuple(out.shape)}")
-    args = (a.data_ptr(), a.stride(0), a.stride(1), a.stride(2), c.data_ptr(), out.data_ptr())
+        raise ValueError(f"native kernel: inconsistent shapes a{tuple(a.shape)} c{tuple(c.shape)} out{(rows, w, n)}")
+    args = (a.data_ptr(), a.stride(0), a.stride(1), a.stride(2), c.data_ptr(), *targets)
     _split_rows(rows, lambda r0, r1: lib.inner_scores(*args, r0, r1, w, ch, wc, n - 1))
 
 

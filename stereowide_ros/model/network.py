@@ -6,8 +6,8 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from .correlation import (LearnedCorrelation, inner_product, inner_product_sparse, learned_fast,
-                          learned_reference, learned_sparse)
+from .correlation import (LearnedCorrelation, inner_product, inner_product_peak, inner_product_sparse, learned_fast,
+                          learned_peak, learned_reference, learned_sparse)
 from .siamese import SiameseConfig, SiameseNet
 
 CORRELATIONS = ("inner", "learned")
@@ -74,6 +74,17 @@ class StereoNetwork(nn.Module):
             return learned_reference(fl, fr, max_disp, self.corr, offset)
         return learned_fast(fl, fr, max_disp, self.corr, offset, inference.memory_budget_mb, inference.use_compile,
                             inference.native_kernel)
+
+    def cost_peak(self, fl: torch.Tensor, fr: torch.Tensor, max_disp: int, inference: InferenceConfig | None = None):
+        """(best, argmax, logsumexp) of the masked volume per pixel, each (B, H, W), straight from the
+        C kernels without storing the volume; None where they cannot serve (not CPU float32
+        inference, ``native_kernel`` off, no compiler): then cost_volume + readout."""
+        inference = inference or InferenceConfig()
+        if not inference.native_kernel:
+            return None
+        if self.corr is None:
+            return inner_product_peak(fl, fr, max_disp, inference.memory_budget_mb)
+        return learned_peak(fl, fr, max_disp, self.corr, inference.memory_budget_mb)
 
     def sparse_scores(self, fl, fr, max_disp, bi, yi, xi, offset=0) -> torch.Tensor:
         if self.corr is None:
@@ -145,6 +156,15 @@ def readout(cost: torch.Tensor, config: ReadoutConfig | None = None, fused: bool
         except Exception:  # noqa: BLE001 - a compiler failure falls back to the eager pass, same result
             _peak_compile_failed = True
             best, idx, lse = _peak(cost)
+    return readout_from_peak(best, idx, lse, config, cost)
+
+
+def readout_from_peak(best: torch.Tensor, idx: torch.Tensor, lse: torch.Tensor, config: ReadoutConfig,
+                      cost: torch.Tensor | None = None) -> Readout:
+    """The readout from the masked peak (best score, argmax, logsumexp); sub-pixel and the
+    left-right check also need the volume ``cost``."""
+    if (config.subpixel or config.lr_check) and cost is None:
+        raise ValueError("sub-pixel refinement and the left-right check need the cost volume")
     disp = idx.float()
     conf = torch.exp(best - lse)
     masked = mask_left_border(cost) if (config.subpixel or config.lr_check) else None
