@@ -2,13 +2,16 @@
 
 A KITTI frame allocates a few GB in blocks of 50-450 MB: conv outputs, the cost volume.  glibc
 serves every block over 32 MB with a fresh mmap and returns it with munmap on free.  The next frame
-then page-faults its way through the same sizes again, one fault per 4 kB.  Measured with
-``benchmarks/bench_inference.py``, that is about a third of the feature extractor's time.
+then page-faults its way through the same sizes again, one fault per 4 kB.  Measured side by side by
+``benchmarks/bench_inference.py``: a KITTI frame's features take 1.14 s that way and 0.77-0.80 s
+with the setting.
 
 ``mallopt(M_MMAP_MAX, 0)`` sends those blocks to the heap, and a high trim threshold keeps the freed
-heap mapped, so frame n + 1 reuses frame n's pages.  The cost: the process keeps its peak heap
-(1.3-1.7 GB at KITTI size, against 1.1 GB without) instead of shrinking between frames.  A robot node
-holds that memory anyway.
+heap mapped.  After the first few frames (up to four in test_memory's probe: the heap grows until
+freed chunks fit the requests), each frame reuses earlier frames' pages without a single fault.
+The cost: the process keeps its peak heap instead of shrinking between frames, 1.5 GB at KITTI size
+against 1.1 GB without (``benchmarks/bench_memory.py``, three frames).  A robot node holds that
+memory anyway.
 
 This is a process-wide setting, so the library never applies it on its own.  The entry points call
 it: the node, the bag tool, evaluation, the demo and the benchmarks.  ``STEREOWIDE_MALLOC_TUNING=0``

@@ -8,17 +8,19 @@ import pytest
 
 from stereowide_ros import evaluate, node
 
-# Allocates, fills and frees a 256 MB tensor CYCLES + 1 times, as frames do, and prints the minor
-# page faults of the last CYCLES fills: ~65k per fill (one per 4 kB page) when each block went back
-# to the OS.  With the setting, glibc was measured to fault one of 4-5 cycles in again at most
-# (its bins' order varies between runs), so the bound below is for the total.
-CYCLES = 6
+# Allocates, fills and frees a 256 MB tensor WARMUP + CYCLES times, as frames do, and prints the
+# minor page faults of the last CYCLES fills: ~65k per fill (one per 4 kB page) when each block went
+# back to the OS.  With the setting, glibc was measured to place the first one to four blocks at
+# new addresses (the aligned request does not fit the freed chunk yet) and to reuse freed ones from
+# then on, with no faults at all: the steady state a stream of frames sees.
+WARMUP, CYCLES = 6, 4
 _PROBE = textwrap.dedent(f"""
     import resource, sys, torch
     from stereowide_ros.memory import reuse_freed_memory
     applied = reuse_freed_memory() if sys.argv[1] == "1" else False
     n = 64 * 2**20
-    x = torch.empty(n); x.fill_(1.0); del x
+    for _ in range({WARMUP}):
+        x = torch.empty(n); x.fill_(1.0); del x
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     for _ in range({CYCLES}):
         y = torch.empty(n); y.fill_(2.0); del y
@@ -40,7 +42,7 @@ def test_freed_blocks_are_reused():
     assert applied
     pages = 256 * 2**20 // 4096
     assert faults_default > CYCLES * pages // 2, "the probe must see glibc's mmap/munmap of large blocks by default"
-    assert faults <= 2 * pages + pages // 10
+    assert faults < pages // 4
 
 
 def test_opt_out_by_environment():
