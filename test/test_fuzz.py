@@ -121,6 +121,31 @@ def test_after_the_fuzz_a_valid_pair_still_works(fuzz_node):
     assert np.array_equal(disparity_array(m), np.where(r.valid, r.disparity, -1.0))
     assert m.f > 0
     assert node.proc.poll() is None
+    # one deterministic message per rejection reason on top of the fuzz, which draws them at random
+    # (under load the node also drops stale pairs unseen, so a reason could be missed by chance)
+    def img(h=8, w=8, step=8, enc="mono8", n=None):
+        m = Image(height=h, width=w, step=step, encoding=enc)
+        m.data = bytes(h * step if n is None else n)
+        return m
+
+    good = img()
+    bad_info = camera_info(stamp(0), 8, 8, right=False)
+    bad_info.p = [0.0] * 12
+    # the same hostile image on both sides: a left/right difference is refused before conversion
+    hostile = [img(enc="16UC3"), img(n=32), img(n=71), img(step=4), img(w=0, step=0),
+               img(h=100000, w=100000, step=100000, n=64)]
+    cases = [(m, m) for m in hostile] + [(good, img(h=16, w=16, step=16)), (bad_info, None)]
+    for i, (a, b) in enumerate(cases):
+        for m in (a, b):
+            if m is not None:
+                m.header.stamp = stamp(2 * 10**6 + i)
+        if b is None:
+            drv.left_info.publish(a)
+        else:
+            drv.left.publish(a)
+            drv.right.publish(b)
+        time.sleep(0.3)
+    time.sleep(1.0)
     out = node.output
     assert "Traceback" not in out
     # rejections are logged with their reason (throttled per reason, with running counts)
