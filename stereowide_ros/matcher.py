@@ -71,6 +71,8 @@ class DisparityResult:
     confidence: np.ndarray   # HxW float32 softmax peak probability
     max_disparity: int
     delta_d: float
+    # features_s (incl. grey conversion and checks), correlation_s (with the default readout the
+    # per-pixel peak is taken inside the C kernels: counted here), readout_s
     timings: dict[str, float] = field(default_factory=dict)
 
 

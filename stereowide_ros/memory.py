@@ -14,7 +14,8 @@ against 1.1 GB without (``benchmarks/bench_memory.py``, three frames).  A robot 
 memory anyway.
 
 This is a process-wide setting, so the library never applies it on its own.  The entry points call
-it: the node, the bag tool, evaluation, the demo and the benchmarks.  ``STEREOWIDE_MALLOC_TUNING=0``
+it: the node (and so the demo, which runs it), ``stereowide-bag process``, ``stereowide-eval`` and
+the benchmarks.  ``STEREOWIDE_MALLOC_TUNING=0``
 switches it off, and it does nothing where the C library is not glibc.
 """
 from __future__ import annotations

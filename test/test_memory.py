@@ -45,6 +45,7 @@ def test_freed_blocks_are_reused():
     assert faults < pages // 4
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc allocator setting")
 def test_opt_out_by_environment():
     applied, faults = _probe(True, {"STEREOWIDE_MALLOC_TUNING": "0"})
     assert not applied

@@ -117,11 +117,13 @@ def test_matcher_native_and_torch_paths_agree():
 def test_kernel_refuses_inconsistent_buffers():
     rows, w, hd, d = 2, 8, 4, 3
     a = torch.zeros(3 * hd, rows, w)
-    c = torch.zeros(rows, hd, w + d + native.PAD - 1)   # one column too few for the last vector
+    c = torch.zeros(hd, rows, w + d + native.PAD - 1)   # one column too few for the last vector
     v = torch.zeros(3, hd)
     out = torch.empty(rows, w, d + 1)
     with pytest.raises(ValueError, match="inconsistent shapes"):
         native.learned_scores(a, torch.zeros(hd), c, v, 0.0, out)
+    native.learned_scores(a, torch.zeros(hd), torch.zeros(hd, rows, w + d + native.PAD), v, 0.0, out)   # enough
+    assert torch.equal(out, torch.zeros_like(out))
     with pytest.raises(ValueError, match="float32"):
         native.learned_scores(a.double(), torch.zeros(hd), torch.zeros(rows, hd, w + d + native.PAD), v, 0.0, out)
 
@@ -182,14 +184,15 @@ def test_native_peak_matches_torch(max_disp, width):
     # the layout the C paths write: (B, H, W, D+1) contiguous, seen as (B, D+1, H, W); scores spread
     # over a wide range so the log-sum-exp sees both dominant and underflowing terms
     vol = (torch.randn(2, 3, width, max_disp + 1) * 30).permute(0, 3, 1, 2)
-    vol[0, :, 1, 2] = float("nan")                       # one broken pixel: invalid in both
+    vol[0, :, 1, 2] = float("nan")                       # broken pixels: invalid in both
+    vol[1, min(max_disp, width - 1) // 2, 2, width - 1] = float("nan")   # at the last x: the vector path
     with torch.no_grad():
         best, idx, lse = native.peak_scores(vol.permute(0, 2, 3, 1))
         rb, ri, rl = _peak(vol)
     finite = torch.isfinite(rb)
-    assert torch.equal(finite, torch.isfinite(best)) and not finite[0, 1, 2]
+    assert torch.equal(finite, torch.isfinite(best)) and not finite[0, 1, 2] and not finite[1, 2, width - 1]
     assert torch.equal(best[finite], rb[finite])
-    assert torch.equal(idx[finite], ri[finite])
+    assert torch.equal(idx, ri)   # NaN pixels too: the first NaN's index, as torch
     assert torch.allclose(lse[finite], rl[finite], rtol=1e-6, atol=1e-5)
     assert int(idx[..., 0].max()) == 0   # x = 0 sees d = 0 only
 
@@ -247,9 +250,18 @@ def test_matcher_default_readout_never_stores_the_volume(monkeypatch):
     with torch.no_grad():
         vol = m.cost_volume(left, right, 16)
         ref = __import__("stereowide_ros.model.network", fromlist=["readout"]).readout(vol, native=True)
-    monkeypatch.setattr(correlation, "_outputs", lambda *a: pytest.fail("volume allocated") if not a[-1] else
-                        (None, tuple(torch.empty(a[1:4], dtype=t) for t in (torch.float32, torch.int64, torch.float32))))
+    peak_calls = []
+    real = correlation._outputs
+
+    def outputs(*a):
+        if not a[-1]:
+            pytest.fail("volume allocated")
+        peak_calls.append(a[1:4])
+        return real(*a)
+
+    monkeypatch.setattr(correlation, "_outputs", outputs)
     res = m.compute(left, right, 16)
+    assert peak_calls == [(1, 24, 70)]
     assert np.array_equal(res.disparity, ref.disparity[0].numpy())
     assert np.array_equal(res.valid, ref.valid[0].numpy())
     assert np.allclose(res.confidence, ref.confidence[0].numpy(), atol=1e-6)

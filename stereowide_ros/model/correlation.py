@@ -47,22 +47,6 @@ def _shifted_right(fr: torch.Tensor, width: int, max_disp: int, offset: int) -> 
     return g * valid.to(fr.dtype)
 
 
-def _add_shifted(dst: torch.Tensor, src: torch.Tensor, s: int) -> None:
-    """dst[..., j] += src[..., j + s] wherever j + s indexes src (zero outside)."""
-    j0, j1 = max(0, -s), min(dst.shape[-1], src.shape[-1] - s)
-    if j1 > j0:
-        dst[..., j0:j1] += src[..., j0 + s:j1 + s]
-
-
-def _gemm_shifted(dst: torch.Tensor, wt: torch.Tensor, src: torch.Tensor, s: int, alpha: float = 1.0) -> None:
-    """dst[r, :, j] += alpha * wt @ src[r, :, j + s] wherever j + s indexes src; dst (R, M, L) and
-    src (R, K, Ls) may be strided views (BLAS takes the leading dimensions as they are)."""
-    j0, j1 = max(0, -s), min(dst.shape[-1], src.shape[-1] - s)
-    if j1 > j0:
-        d = dst[..., j0:j1]
-        d.baddbmm_(wt.expand(d.shape[0], -1, -1), src[..., j0 + s:j1 + s], alpha=alpha)
-
-
 # ----------------------------------------------------------------------------------------------
 # inner product
 # ----------------------------------------------------------------------------------------------
