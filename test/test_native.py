@@ -221,7 +221,7 @@ def test_readout_uses_native_peak(monkeypatch):
 
 
 @pytest.mark.parametrize("corr_kind", ["learned", "inner"])
-@pytest.mark.parametrize("max_disp,width", [(1, 9), (20, 37), (64, 50)])
+@pytest.mark.parametrize("max_disp,width", [(1, 9), (20, 37), (64, 50), (100, 130), (228, 300)])
 def test_peak_only_kernels_match_volume_peak(corr_kind, max_disp, width):
     from stereowide_ros.model.correlation import inner_product_peak, learned_peak
     corr = _corr(16)

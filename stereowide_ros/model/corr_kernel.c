@@ -219,17 +219,26 @@ int learned_scores(const float *a, const float *a0, const float *aD, long a_cs, 
             for (int ch = 0; ch < Hd; ch++)
                 for (int t = 0; t < 3; t++)
                     for (int p = 0; p < XG; p++) K[t * XG + p] += v[t * Hd + ch] * nA[ch * XG + p];
+            /* Peak mode (out == NULL) reads only d <= x, i.e. g at i >= D - x - 1 (the taps reach one
+             * further): a block wholly below that for a tile's last pixel is never read, skip it.
+             * That is the left D columns' invisible disparities, ~9 % of the work at KITTI size. */
+#define SKIP(nb, last) (!out && i0 + (nb) * VL < D - (x0 + (last)))
             int i0 = 0;
             for (; i0 + TILE_NB * VL <= npad; i0 += TILE_NB * VL) {
                 int p0 = 0;
-                for (; p0 + TILE_P <= xg; p0 += TILE_P) TILE(TILE_P, TILE_NB);
-                for (; p0 < xg; p0++) TILE(1, TILE_NB);
+                for (; p0 + TILE_P <= xg; p0 += TILE_P)
+                    if (!SKIP(TILE_NB, p0 + TILE_P - 1)) TILE(TILE_P, TILE_NB);
+                for (; p0 < xg; p0++)
+                    if (!SKIP(TILE_NB, p0)) TILE(1, TILE_NB);
             }
             for (; i0 < npad; i0 += VL) {
                 int p0 = 0;
-                for (; p0 + TILE_P <= xg; p0 += TILE_P) TILE(TILE_P, 1);
-                for (; p0 < xg; p0++) TILE(1, 1);
+                for (; p0 + TILE_P <= xg; p0 += TILE_P)
+                    if (!SKIP(1, p0 + TILE_P - 1)) TILE(TILE_P, 1);
+                for (; p0 < xg; p0++)
+                    if (!SKIP(1, p0)) TILE(1, 1);
             }
+#undef SKIP
             edge_products(a0, a_cs, b1, crow, c_cs, D, v, e0, rW, x0, xg, Hd);   /* i = D <-> d = 0 */
             edge_products(aD, a_cs, b1, crow, c_cs, 0, v, eD, rW, x0, xg, Hd);   /* i = 0 <-> d = D */
             for (int p = 0; p < xg; p++) {
@@ -262,13 +271,14 @@ int inner_scores(const float *a, long a_cs, long a_rs, long a_xs, const float *c
                  long *pidx, float *plse, int r0, int r1, int W, int C, int Wc, int D) {
     const int n = D + 1;
     const int npad = (n + VL - 1) / VL * VL;
-    float *g = (float *)malloc(sizeof(float) * 2 * (size_t)npad);
+    float *g = (float *)calloc(2 * (size_t)npad, sizeof(float));
     if (!g) return -1;
     for (int r = r0; r < r1; r++) {
         const float *crow = c + (size_t)r * C * Wc;
         for (int x = 0; x < W; x++) {
             const float *ap = a + (long)r * a_rs + (long)x * a_xs;
-            int i0 = 0;
+            /* peak mode reads only d <= x, i.e. i >= D - x: start at the block holding that */
+            int i0 = out || x >= D ? 0 : (D - x) / (4 * VL) * (4 * VL);
             for (; i0 + 4 * VL <= npad; i0 += 4 * VL) {
                 vf acc[4] = {bcast(0.f), bcast(0.f), bcast(0.f), bcast(0.f)};
                 for (int ch = 0; ch < C; ch++) {
