@@ -129,36 +129,28 @@ static void pixel_peak(const float *s, int m, float *best, long *idx, float *lse
 #define XG 48   /* pixels per group (a multiple of TILE_P): the slice of c and nA stay in L1 (see top) */
 #endif
 
-#ifndef TILE_NB
-#define TILE_NB 1
-#endif
-/* g[t][p][1 + i] for the P pixels p0 .. p0 + P - 1 of the group and i in [i0, i0 + NB * VL) */
-#define TILE(P, NB)                                                                          \
+/* g[t][p][1 + i] for the P pixels p0 .. p0 + P - 1 of the group and i in [i0, i0 + VL) */
+#define TILE(P)                                                                              \
     do {                                                                                     \
-        vf acc[P][NB][3];                                                                    \
+        vf acc[P][3];                                                                        \
         for (int q = 0; q < P; q++)                                                          \
-            for (int k = 0; k < NB; k++)                                                     \
-                for (int t = 0; t < 3; t++) acc[q][k][t] = bcast(-K[t * XG + p0 + q]);      \
+            for (int t = 0; t < 3; t++) acc[q][t] = bcast(-K[t * XG + p0 + q]);              \
         const float *cp = crow + x0 + p0 + i0;                                               \
         const float *np = nA + p0;                                                           \
         for (int ch = 0; ch < Hd; ch++) {                                                    \
             const vf V0 = bcast(v[ch]), V1 = bcast(v[Hd + ch]), V2 = bcast(v[2 * Hd + ch]);  \
             for (int q = 0; q < P; q++) {                                                    \
-                const vf N = bcast(np[q]);                                                   \
-                for (int k = 0; k < NB; k++) {                                               \
-                    vf m = vmax(*(const vfu *)(cp + q + k * VL), N);                         \
-                    acc[q][k][0] += V0 * m;                                                  \
-                    acc[q][k][1] += V1 * m;                                                  \
-                    acc[q][k][2] += V2 * m;                                                  \
-                }                                                                            \
+                vf m = vmax(*(const vfu *)(cp + q), bcast(np[q]));                           \
+                acc[q][0] += V0 * m;                                                         \
+                acc[q][1] += V1 * m;                                                         \
+                acc[q][2] += V2 * m;                                                         \
             }                                                                                \
             cp += c_cs;                                                                      \
             np += XG;                                                                        \
         }                                                                                    \
         for (int q = 0; q < P; q++)                                                          \
-            for (int k = 0; k < NB; k++)                                                     \
-                for (int t = 0; t < 3; t++)                                                  \
-                    memcpy(g + ((size_t)t * XG + p0 + q) * gs + 1 + i0 + k * VL, &acc[q][k][t], sizeof(vf)); \
+            for (int t = 0; t < 3; t++)                                                      \
+                memcpy(g + ((size_t)t * XG + p0 + q) * gs + 1 + i0, &acc[q][t], sizeof(vf)); \
     } while (0)
 
 /* the three tap products of the edge (left term aE, window column x + col) for the group's pixels,
@@ -222,21 +214,13 @@ int learned_scores(const float *a, const float *a0, const float *aD, long a_cs, 
             /* Peak mode (out == NULL) reads only d <= x, i.e. g at i >= D - x - 1 (the taps reach one
              * further): a block wholly below that for a tile's last pixel is never read, skip it.
              * That is the left D columns' invisible disparities, ~9 % of the work at KITTI size. */
-#define SKIP(nb, last) (!out && i0 + (nb) * VL < D - (x0 + (last)))
-            int i0 = 0;
-            for (; i0 + TILE_NB * VL <= npad; i0 += TILE_NB * VL) {
+#define SKIP(last) (!out && i0 + VL < D - (x0 + (last)))
+            for (int i0 = 0; i0 < npad; i0 += VL) {
                 int p0 = 0;
                 for (; p0 + TILE_P <= xg; p0 += TILE_P)
-                    if (!SKIP(TILE_NB, p0 + TILE_P - 1)) TILE(TILE_P, TILE_NB);
+                    if (!SKIP(p0 + TILE_P - 1)) TILE(TILE_P);
                 for (; p0 < xg; p0++)
-                    if (!SKIP(TILE_NB, p0)) TILE(1, TILE_NB);
-            }
-            for (; i0 < npad; i0 += VL) {
-                int p0 = 0;
-                for (; p0 + TILE_P <= xg; p0 += TILE_P)
-                    if (!SKIP(1, p0 + TILE_P - 1)) TILE(TILE_P, 1);
-                for (; p0 < xg; p0++)
-                    if (!SKIP(1, p0)) TILE(1, 1);
+                    if (!SKIP(p0)) TILE(1);
             }
 #undef SKIP
             edge_products(a0, a_cs, b1, crow, c_cs, D, v, e0, rW, x0, xg, Hd);   /* i = D <-> d = 0 */

@@ -71,7 +71,7 @@ def build(src: Path | None = None) -> Path:
         raise RuntimeError("no C compiler found (set CC or install gcc)")
     text = src.read_bytes()
     version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout
-    key = hashlib.sha256(b"\0".join([text, " ".join(CFLAGS).encode(), version.encode(),
+    key = hashlib.sha256(b"\0".join([text, " ".join(CFLAGS + LIBS).encode(), version.encode(),
                                      platform.machine().encode(), _cpu_signature().encode()])).hexdigest()[:16]
     out_dir = cache_dir()
     try:
