@@ -39,6 +39,8 @@ setup(
             "psutil",
             "rosbags",
             "colcon-common-extensions",
+            # the lint gate (test/test_lint.py, ruff.toml)
+            "ruff==0.17.7",  # pinned: the formatter's output changes between releases
         ],
     },
     entry_points={

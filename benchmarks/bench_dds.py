@@ -6,6 +6,7 @@ A child process publishes KITTI-size 32FC1 DisparityImages (1242x375, 1.9 MB: wh
 publishes) and bgr8 Images (1.4 MB: what a camera driver publishes) best-effort at --hz; this
 process subscribes best-effort and counts what arrives.  The child runs once with Fast DDS
 defaults and once with config/fastdds_large_images.xml (the node applies it to itself)."""
+
 from __future__ import annotations
 
 import argparse
@@ -15,12 +16,12 @@ import sys
 import time
 from pathlib import Path
 
-os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"   # DDS stays on this machine
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # DDS stays on this machine
 os.environ.setdefault("ROS_DOMAIN_ID", "88")
 
 PROFILE = Path(__file__).resolve().parent.parent / "config" / "fastdds_large_images.xml"
 
-CHILD = r'''
+CHILD = r"""
 import sys, time
 import numpy as np
 import rclpy
@@ -48,7 +49,7 @@ for i in range(frames):
     pub.publish(m)
     time.sleep(1.0 / hz)
 time.sleep(1.0)
-'''
+"""
 
 
 def run(kind: str, frames: int, hz: float, profile: bool) -> int:
@@ -56,17 +57,21 @@ def run(kind: str, frames: int, hz: float, profile: bool) -> int:
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import Image
     from stereo_msgs.msg import DisparityImage
+
     got: set[int] = set()
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     node = rclpy.create_node(f"bench_sub_{kind}_{int(profile)}", context=ctx)
     typ = DisparityImage if kind == "disparity" else Image
-    node.create_subscription(typ, "bench/" + kind, lambda m: got.add(m.header.stamp.sec), qos_profile_sensor_data)
+    node.create_subscription(
+        typ, "bench/" + kind, lambda m: got.add(m.header.stamp.sec), qos_profile_sensor_data
+    )
     env = {k: v for k, v in os.environ.items() if k != "FASTRTPS_DEFAULT_PROFILES_FILE"}
     if profile:
         env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(PROFILE)
     child = subprocess.Popen([sys.executable, "-c", CHILD, kind, str(frames), str(hz)], env=env)
     from rclpy.executors import SingleThreadedExecutor
+
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     while child.poll() is None:
@@ -81,15 +86,21 @@ def run(kind: str, frames: int, hz: float, profile: bool) -> int:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--frames", type=int, default=20, help="frames published per run")
     ap.add_argument("--hz", type=float, default=10.0, help="publishing rate")
     args = ap.parse_args()
     for kind in ("disparity", "bgr8"):
         for profile in (False, True):
             n = run(kind, args.frames, args.hz, profile)
-            print(f"{kind:9s} 1242x375 best-effort, {'shipped profile' if profile else 'Fast DDS defaults':17s}: "
-                  f"{n}/{args.frames} received ({100.0 * n / args.frames:.0f} %)", flush=True)
+            print(
+                f"{kind:9s} 1242x375 best-effort, "
+                f"{'shipped profile' if profile else 'Fast DDS defaults':17s}: "
+                f"{n}/{args.frames} received ({100.0 * n / args.frames:.0f} %)",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

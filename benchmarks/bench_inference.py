@@ -8,6 +8,7 @@ reference vs the fast path on a size the reference can run; FLOPs per frame, ach
 torch's fp32 matmul GFLOP/s (the practical ceiling); peak RSS; the node's overhead at VGA (message
 in to message out minus model time, real DDS, in-process node).  Untrained weights: speed does not
 depend on them.  The first call per shape (torch.compile) is a warm-up and not timed."""
+
 from __future__ import annotations
 
 import argparse
@@ -19,10 +20,18 @@ import time
 import numpy as np
 import torch
 
-os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"   # the node part must not leave the machine
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = (
+    "LOCALHOST"  # the node part must not leave the machine
+)
 os.environ.setdefault("ROS_DOMAIN_ID", "89")
 
-from stereowide_ros import InferenceConfig, NetworkConfig, ReadoutConfig, StereoMatcher, StereoNetwork  # noqa: E402
+from stereowide_ros import (
+    InferenceConfig,
+    NetworkConfig,
+    ReadoutConfig,
+    StereoMatcher,
+    StereoNetwork,
+)  # noqa: E402
 from stereowide_ros.memory import reuse_freed_memory  # noqa: E402
 from stereowide_ros.model.correlation import learned_fast, learned_reference  # noqa: E402
 from stereowide_ros.model.readout import readout  # noqa: E402
@@ -49,8 +58,8 @@ def correlation_flops(corr: str, h: int, w: int, d: int, theta: int = 64) -> flo
     if corr == "inner":
         return 2.0 * theta * n
     hd = 2 * theta
-    proj = 2.0 * h * w * theta * hd * 6           # 3 left + 3 right projections
-    return proj + n * hd * (3 + 6)                # add a, add b1, relu; 3 taps x (mul + add)
+    proj = 2.0 * h * w * theta * hd * 6  # 3 left + 3 right projections
+    return proj + n * hd * (3 + 6)  # add a, add b1, relu; 3 taps x (mul + add)
 
 
 def matmul_gflops(n: int = 2048, repeats: int = 10, dtype: torch.dtype = torch.float32) -> float:
@@ -64,12 +73,13 @@ def matmul_gflops(n: int = 2048, repeats: int = 10, dtype: torch.dtype = torch.f
         t = time.perf_counter()
         a @ b
         best = min(best, time.perf_counter() - t)
-    return 2 * n ** 3 / best / 1e9
+    return 2 * n**3 / best / 1e9
 
 
-def time_frame(matcher: StereoMatcher, left, right, d: int, repeats: int,
-               rc: ReadoutConfig | None = None) -> dict[str, float]:
-    matcher.compute(left, right, d, rc)          # warm-up / compile
+def time_frame(
+    matcher: StereoMatcher, left, right, d: int, repeats: int, rc: ReadoutConfig | None = None
+) -> dict[str, float]:
+    matcher.compute(left, right, d, rc)  # warm-up / compile
     runs = []
     for _ in range(repeats):
         t = time.perf_counter()
@@ -102,10 +112,15 @@ def node_overhead(matcher_cfg: InferenceConfig, frames: int = 10) -> tuple[float
     save_checkpoint(StereoNetwork(NetworkConfig()), wpath, 128)
     rclpy.init()
     from rclpy.parameter import Parameter
-    node = StereoWideNode(parameter_overrides=[Parameter("weights", value=wpath),
-                                               Parameter("use_compile", value=matcher_cfg.use_compile),
-                                               Parameter("native_kernel", value=matcher_cfg.native_kernel),
-                                               Parameter("max_disparity", value=128)])
+
+    node = StereoWideNode(
+        parameter_overrides=[
+            Parameter("weights", value=wpath),
+            Parameter("use_compile", value=matcher_cfg.use_compile),
+            Parameter("native_kernel", value=matcher_cfg.native_kernel),
+            Parameter("max_disparity", value=128),
+        ]
+    )
     drv = rclpy.create_node("bench_driver")
     pub_l = drv.create_publisher(Image, "stereo/left/image_rect", QoSProfile(depth=10))
     pub_r = drv.create_publisher(Image, "stereo/right/image_rect", QoSProfile(depth=10))
@@ -141,7 +156,7 @@ def node_overhead(matcher_cfg: InferenceConfig, frames: int = 10) -> tuple[float
         while i not in got and time.monotonic() < end:
             arrived.wait(timeout=1.0)
             arrived.clear()
-        if i > 0:   # frame 0 compiles
+        if i > 0:  # frame 0 compiles
             rt.append(got[i] - t0)
             model.append(node.last_model_s)
     ex.shutdown()
@@ -152,25 +167,44 @@ def node_overhead(matcher_cfg: InferenceConfig, frames: int = 10) -> tuple[float
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--repeats", type=int, default=2, help="timed runs per configuration (median)")
     ap.add_argument("--skip-node", action="store_true", help="skip the node overhead measurement")
     ap.add_argument("--quick", action="store_true", help="VGA only (skip KITTI size)")
     ap.add_argument("--eager", action="store_true", help="disable torch.compile")
-    ap.add_argument("--no-native", action="store_true", help="disable the C correlation kernel (torch paths only)")
+    ap.add_argument(
+        "--no-native",
+        action="store_true",
+        help="disable the C correlation kernel (torch paths only)",
+    )
     args = ap.parse_args()
     from stereowide_ros.model import native
+
     native_ok = not args.no_native and native.library() is not None
-    print(f"machine: {os.cpu_count()} CPUs, torch {torch.__version__}, {torch.get_num_threads()} threads, "
-          f"compile={not args.eager}, native C kernel={native_ok}")
+    print(
+        f"machine: {os.cpu_count()} CPUs, torch {torch.__version__}, {torch.get_num_threads()} "
+        "threads, "
+        f"compile={not args.eager}, native C kernel={native_ok}"
+    )
     ceiling = matmul_gflops()
     ceiling_bf16 = matmul_gflops(dtype=torch.bfloat16)
-    print(f"torch fp32 matmul 2048^3, best of 10: {ceiling:.1f} GFLOP/s (practical ceiling; measured again at the end)")
-    print(f"torch bf16 matmul 2048^3, best of 10: {ceiling_bf16:.1f} GFLOP/s (the bf16 features' ceiling)")
+    print(
+        f"torch fp32 matmul 2048^3, best of 10: {ceiling:.1f} GFLOP/s (practical ceiling; "
+        "measured again at the end)"
+    )
+    print(
+        f"torch bf16 matmul 2048^3, best of 10: {ceiling_bf16:.1f} GFLOP/s (the bf16 features' "
+        "ceiling)"
+    )
     torch.manual_seed(0)
     icfg = InferenceConfig(use_compile=not args.eager, native_kernel=native_ok, precision="fp32")
     bcfg = InferenceConfig(use_compile=not args.eager, native_kernel=native_ok, precision="bf16")
-    nets = {c: StereoMatcher(StereoNetwork(NetworkConfig(correlation=c)), inference=icfg) for c in ("inner", "learned")}
+    nets = {
+        c: StereoMatcher(StereoNetwork(NetworkConfig(correlation=c)), inference=icfg)
+        for c in ("inner", "learned")
+    }
     readouts = {}
     # the same networks with bf16 features, and with the regularisation (refine sgm), side by side
     nets["inner-bf16"] = StereoMatcher(nets["inner"].model, inference=bcfg)
@@ -180,9 +214,12 @@ def main() -> None:
     readouts["learned-bf16-sgm"] = readouts["learned-sgm"] = ReadoutConfig(refine="sgm")
     if native_ok:
         # the same learned network through the torch.compile kernel, to show what the C kernel buys
-        nets["learned-torch"] = StereoMatcher(nets["learned"].model,
-                                              inference=InferenceConfig(use_compile=not args.eager, native_kernel=False,
-                                                                        precision="fp32"))
+        nets["learned-torch"] = StereoMatcher(
+            nets["learned"].model,
+            inference=InferenceConfig(
+                use_compile=not args.eager, native_kernel=False, precision="fp32"
+            ),
+        )
     sizes = [("VGA", 480, 640, 128)] + ([] if args.quick else [("KITTI", 375, 1242, 228)])
     rng = np.random.default_rng(0)
     # the allocator setting the node applies (memory.py), side by side: glibc's default first (it
@@ -193,11 +230,15 @@ def main() -> None:
     before = time_frame(nets["learned"], left, right, d, args.repeats)
     applied = reuse_freed_memory()
     after = time_frame(nets["learned"], left, right, d, args.repeats)
-    print(f"allocator, {name} S7+learned: glibc default {before['total_s']:.2f} s (features {before['features_s']:.2f}) "
-          f"vs reuse_freed_memory {after['total_s']:.2f} s (features {after['features_s']:.2f}) = "
-          f"{before['total_s'] / after['total_s']:.2f}x{'' if applied else ' (NOT applied: not glibc?)'}")
-    # the default readout's peak computed inside the C kernels (no volume stored) vs the volume + the
-    # C readout pass over it (what sub-pixel / LR check need), side by side, interleaved
+    print(
+        f"allocator, {name} S7+learned: glibc default {before['total_s']:.2f} s (features "
+        f"{before['features_s']:.2f}) "
+        f"vs reuse_freed_memory {after['total_s']:.2f} s (features {after['features_s']:.2f}) = "
+        f"{before['total_s'] / after['total_s']:.2f}x"
+        f"{'' if applied else ' (NOT applied: not glibc?)'}"
+    )
+    # the default readout's peak computed inside the C kernels (no volume stored) vs the volume +
+    # the C readout pass over it (what sub-pixel / LR check need), side by side, interleaved
     vol_t, peak_t = [], []
     for _ in range(args.repeats):
         t = time.perf_counter()
@@ -209,8 +250,12 @@ def main() -> None:
         t = time.perf_counter()
         nets["learned"].compute(left, right, d)
         peak_t.append(time.perf_counter() - t)
-    print(f"readout, {name} S7+learned: volume + readout pass {statistics.median(vol_t):.2f} s vs peak inside the "
-          f"kernel (the default) {statistics.median(peak_t):.2f} s = {statistics.median(vol_t) / statistics.median(peak_t):.2f}x")
+    print(
+        f"readout, {name} S7+learned: volume + readout pass {statistics.median(vol_t):.2f} s vs "
+        "peak inside the "
+        f"kernel (the default) {statistics.median(peak_t):.2f} s = "
+        f"{statistics.median(vol_t) / statistics.median(peak_t):.2f}x"
+    )
     for name, h, w, d in sizes:
         left = rng.random((h, w)).astype(np.float32)
         right = np.roll(left, -10, axis=1)
@@ -220,31 +265,51 @@ def main() -> None:
             ff = 2 * feature_flops(m.model, h, w)
             cf = correlation_flops(c.split("-")[0], h, w, d)
             res[c] = t
-            # the features' ceiling is the bf16 matmul's when they run in bf16; the correlation stays fp32
+            # the features' ceiling is the bf16 matmul's when they run in bf16; the correlation
+            # stays fp32
             t_ceil = ff / (ceiling_bf16 if "bf16" in c else ceiling) / 1e9 + cf / ceiling / 1e9
             stage = "readout/SGM" if "sgm" in c else "readout"
-            print(f"{name} {w}x{h} D={d} S7+{c:16s}: total {t['total_s']:.2f} s = features {t['features_s']:.2f} + "
-                  f"correlation {t['correlation_s']:.2f} + {stage} {t['readout_s']:.2f} | "
-                  f"{(ff + cf) / 1e9:.0f} GFLOP ({ff / 1e9:.0f} features + {cf / 1e9:.0f} corr), "
-                  f"{(ff + cf) / t['total_s'] / 1e9:.1f} GFLOP/s achieved; at the matmul ceilings: "
-                  f"{t_ceil:.2f} s -> {t['total_s'] / t_ceil:.2f}x of it")
-        print(f"{name}: learned / inner time ratio = {res['learned']['total_s'] / res['inner']['total_s']:.2f}")
-        print(f"{name}: bf16 / fp32 features = {res['learned-bf16']['features_s'] / res['learned']['features_s']:.2f}; "
-              f"SGM adds {res['learned-sgm']['total_s'] - res['learned']['total_s']:+.2f} s (fp32), "
-              f"{res['learned-bf16-sgm']['total_s'] - res['learned-bf16']['total_s']:+.2f} s (bf16)")
+            print(
+                f"{name} {w}x{h} D={d} S7+{c:16s}: total {t['total_s']:.2f} s = features "
+                f"{t['features_s']:.2f} + "
+                f"correlation {t['correlation_s']:.2f} + {stage} {t['readout_s']:.2f} | "
+                f"{(ff + cf) / 1e9:.0f} GFLOP ({ff / 1e9:.0f} features + {cf / 1e9:.0f} corr), "
+                f"{(ff + cf) / t['total_s'] / 1e9:.1f} GFLOP/s achieved; at the matmul ceilings: "
+                f"{t_ceil:.2f} s -> {t['total_s'] / t_ceil:.2f}x of it"
+            )
+        print(
+            f"{name}: learned / inner time ratio = "
+            f"{res['learned']['total_s'] / res['inner']['total_s']:.2f}"
+        )
+        print(
+            f"{name}: bf16 / fp32 features = "
+            f"{res['learned-bf16']['features_s'] / res['learned']['features_s']:.2f}; "
+            f"SGM adds {res['learned-sgm']['total_s'] - res['learned']['total_s']:+.2f} s (fp32), "
+            f"{res['learned-bf16-sgm']['total_s'] - res['learned-bf16']['total_s']:+.2f} s (bf16)"
+        )
         if "learned-torch" in res:
-            print(f"{name}: learned correlation, C kernel vs torch.compile kernel: "
-                  f"{res['learned-torch']['correlation_s'] / res['learned']['correlation_s']:.2f}x faster")
+            print(
+                f"{name}: learned correlation, C kernel vs torch.compile kernel: "
+                f"{res['learned-torch']['correlation_s'] / res['learned']['correlation_s']:.2f}x "
+                "faster"
+            )
     again = matmul_gflops()
-    print(f"torch fp32 matmul 2048^3, best of 10, after the runs: {again:.1f} GFLOP/s; the ratios above use "
-          f"{ceiling:.1f}, the ratio to the larger would be x{max(again, ceiling) / ceiling:.2f} theirs")
+    print(
+        f"torch fp32 matmul 2048^3, best of 10, after the runs: {again:.1f} GFLOP/s; the ratios "
+        "above use "
+        f"{ceiling:.1f}, the ratio to the larger would be x{max(again, ceiling) / ceiling:.2f} "
+        "theirs"
+    )
     # the inference peak, before the reference below materialises its multi-GB Psi
-    print(f"peak RSS of the inference runs: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GB")
-    # reference (materialised Psi) vs fast on sizes the reference can still run (Psi + hidden layer:
-    # ~0.6 GB at 160x48 D=64, ~2.5 GB at 320x96 D=64, ~2.3 GB at 160x48 D=228).  The fast form's
-    # per-pixel projections cost as much as ~85 disparities of its per-(p, d) work, so its advantage
-    # grows with D: by the counts of correlation_flops and the reference's 2 (2 theta)^2 3 FLOPs per
-    # (p, d), the FLOP ratio is ~37x at D = 64 and ~62x at D = 228 (printed below)
+    print(
+        "peak RSS of the inference runs: "
+        f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GB"
+    )
+    # reference (materialised Psi) vs fast on sizes the reference can still run (Psi + hidden
+    # layer: ~0.6 GB at 160x48 D=64, ~2.5 GB at 320x96 D=64, ~2.3 GB at 160x48 D=228).  The fast
+    # form's per-pixel projections cost as much as ~85 disparities of its per-(p, d) work, so its
+    # advantage grows with D: by the counts of correlation_flops and the reference's 2 (2 theta)^2
+    # 3 FLOPs per (p, d), the FLOP ratio is ~37x at D = 64 and ~62x at D = 228 (printed below)
     corr = nets["learned"].model.corr
     for h, w, d in ((48, 160, 64), (96, 320, 64), (48, 160, 228)):
         fl, fr = torch.randn(1, 64, h, w), torch.randn(1, 64, h, w)
@@ -261,15 +326,25 @@ def main() -> None:
             t_fast = statistics.median(times)
         hd = 2 * 64
         ref_flops = h * w * (d + 1) * (2 * hd * hd * 3 + 2 * hd * 3)
-        print(f"reference Psi path (one run) vs fast path (median of 5), {w}x{h} D={d}: {t_ref:.3f} s vs "
-              f"{t_fast:.4f} s = {t_ref / t_fast:.0f}x (FLOP ratio {ref_flops / correlation_flops('learned', h, w, d):.0f}x; "
-              f"max |diff| {float((ref - fast).abs().max()):.1e})")
+        print(
+            f"reference Psi path (one run) vs fast path (median of 5), {w}x{h} D={d}: {t_ref:.3f} "
+            "s vs "
+            f"{t_fast:.4f} s = {t_ref / t_fast:.0f}x (FLOP ratio "
+            f"{ref_flops / correlation_flops('learned', h, w, d):.0f}x; "
+            f"max |diff| {float((ref - fast).abs().max()):.1e})"
+        )
         del ref
-    print(f"peak RSS including the reference runs: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GB")
+    print(
+        "peak RSS including the reference runs: "
+        f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GB"
+    )
     if not args.skip_node:
         r, m, o = node_overhead(icfg)
-        print(f"node at VGA (D=128, real DDS, in-process): message in -> out {r:.1f} ms, model {m:.1f} ms, "
-              f"overhead {o:.1f} ms")
+        print(
+            f"node at VGA (D=128, real DDS, in-process): message in -> out {r:.1f} ms, model "
+            f"{m:.1f} ms, "
+            f"overhead {o:.1f} ms"
+        )
 
 
 if __name__ == "__main__":

@@ -5,11 +5,12 @@
 Prints, side by side in one process (medians of --repeats after a warm-up): the raw readout (peak
 inside the C kernels, the volume never stored) against refine "sgm" (volume stored, SGM, left-right
 check, left band, filling), with the node's defaults (precision auto), split into features /
-correlation / readout; the SGM stages one by one
-on the same volume (costs, aggregation with 4 and 8 paths, readout, LR classification, filling), the
-numpy reference's aggregation time for the speed ratio, and OpenCV SGBM (tuned) on the same pair;
-then the peak RSS of one SGM frame in a fresh process.  Shipped weights on a real frame when the data
-folder is there, else random images (speed does not depend on the content)."""
+correlation / readout; the SGM stages one by one on the same volume (costs, aggregation with 4 and
+8 paths, readout, LR classification, filling), the numpy reference's aggregation time for the speed
+ratio, and OpenCV SGBM (tuned) on the same pair; then the peak RSS of one SGM frame in a fresh
+process.  Shipped weights on a real frame when the data folder is there, else random images (speed
+does not depend on the content)."""
+
 from __future__ import annotations
 
 import argparse
@@ -36,6 +37,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def _pair(data: Path, frame: str):
     from stereowide_ros.data.datasets import load_entry
+
     if (data / frame.split("/")[0]).is_dir():
         s = load_entry(data, frame)
         return s.left, s.right, frame
@@ -45,7 +47,7 @@ def _pair(data: Path, frame: str):
 
 
 def _median_runs(fn, repeats: int) -> dict[str, float]:
-    fn()   # warm-up: kernels built, pages mapped
+    fn()  # warm-up: kernels built, pages mapped
     runs = [fn() for _ in range(repeats)]
     return {k: statistics.median(r[k] for r in runs) for k in runs[0]}
 
@@ -58,8 +60,22 @@ def _timed(fn) -> float:
 
 def peak_rss_child(args) -> float:
     """Peak RSS (GB) of a fresh process that computes one SGM frame, as the node does."""
-    out = subprocess.run([sys.executable, __file__, "--one-frame", "--frame", args.frame, "--data", str(args.data),
-                          "--max-disparity", str(args.max_disparity)], capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [
+            sys.executable,
+            __file__,
+            "--one-frame",
+            "--frame",
+            args.frame,
+            "--data",
+            str(args.data),
+            "--max-disparity",
+            str(args.max_disparity),
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])["peak_rss_gb"]
 
 
@@ -72,13 +88,27 @@ def one_frame(args) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per configuration (median)")
-    ap.add_argument("--frame", default="kitti2015/000004", help="split entry to time (default kitti2015/000004)")
-    ap.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data", help="data folder")
+    ap.add_argument(
+        "--frame",
+        default="kitti2015/000004",
+        help="split entry to time (default kitti2015/000004)",
+    )
+    ap.add_argument(
+        "--data", type=Path, default=REPO.parent / "shared" / "data", help="data folder"
+    )
     ap.add_argument("--max-disparity", type=int, default=228, help="D (default 228, KITTI's)")
-    ap.add_argument("--one-frame", action="store_true",
-                    help="compute one SGM frame and print this process's peak RSS as JSON (what the RSS line runs)")
+    ap.add_argument(
+        "--one-frame",
+        action="store_true",
+        help=(
+            "compute one SGM frame and print this process's peak RSS as JSON (what the RSS line "
+            "runs)"
+        ),
+    )
     args = ap.parse_args()
     if args.one_frame:
         one_frame(args)
@@ -86,27 +116,40 @@ def main() -> None:
     reuse_freed_memory()
     left, right, what = _pair(args.data, args.frame)
     D = args.max_disparity
-    print(f"machine: {os.cpu_count()} CPUs, torch {torch.__version__}, {torch.get_num_threads()} threads; "
-          f"{what}, D = {D}; SGM kernels: {'C' if sgm.library() is not None else 'numpy reference'}")
+    print(
+        f"machine: {os.cpu_count()} CPUs, torch {torch.__version__}, {torch.get_num_threads()} "
+        "threads; "
+        f"{what}, D = {D}; SGM kernels: {'C' if sgm.library() is not None else 'numpy reference'}"
+    )
     m = StereoMatcher.from_checkpoint(inference=InferenceConfig(use_compile=False))
-    # refine sgm always runs its left-right check; the two differ only in publishing the filled holes
-    configs = {"raw (refine none)": ReadoutConfig(),
-               "sgm (the node's default)": ReadoutConfig(refine="sgm"),
-               "sgm, holes filled": ReadoutConfig(refine="sgm", sgm=SgmConfig(fill_holes=True))}
+    # refine sgm always runs its left-right check; the two differ only in publishing the filled
+    # holes
+    configs = {
+        "raw (refine none)": ReadoutConfig(),
+        "sgm (the node's default)": ReadoutConfig(refine="sgm"),
+        "sgm, holes filled": ReadoutConfig(refine="sgm", sgm=SgmConfig(fill_holes=True)),
+    }
     res = {}
     for name, rc in configs.items():
+
         def once(rc=rc):
             t = time.perf_counter()
             r = m.compute(left, right, D, rc)
             return {**r.timings, "total_s": time.perf_counter() - t}
+
         res[name] = _median_runs(once, args.repeats)
     for name, t in res.items():
-        print(f"{name:24s}: total {t['total_s']:.2f} s = features {t['features_s']:.2f} + correlation "
-              f"{t['correlation_s']:.2f} + readout {t['readout_s']:.2f}")
+        print(
+            f"{name:24s}: total {t['total_s']:.2f} s = features {t['features_s']:.2f} + "
+            "correlation "
+            f"{t['correlation_s']:.2f} + readout {t['readout_s']:.2f}"
+        )
     base = res["raw (refine none)"]["total_s"]
     for name in list(configs)[1:]:
-        print(f"added by {name}: {res[name]['total_s'] - base:+.2f} s per frame "
-              f"(readout stage {res[name]['readout_s']:.2f} s)")
+        print(
+            f"added by {name}: {res[name]['total_s'] - base:+.2f} s per frame "
+            f"(readout stage {res[name]['readout_s']:.2f} s)"
+        )
 
     # the stages on one volume
     with torch.inference_mode():
@@ -118,7 +161,9 @@ def main() -> None:
         t = time.perf_counter()
         cost, _best = sgm.costs(vol, cfg4.cost_cap)
         st.setdefault("costs", []).append(time.perf_counter() - t)
-        st.setdefault("aggregate 4 paths", []).append(_timed(lambda: sgm.aggregate(cost, gray, cfg4)))
+        st.setdefault("aggregate 4 paths", []).append(
+            _timed(lambda: sgm.aggregate(cost, gray, cfg4))
+        )
         t = time.perf_counter()
         S = sgm.aggregate(cost, gray, cfg8)
         st.setdefault("aggregate 8 paths", []).append(time.perf_counter() - t)
@@ -138,14 +183,23 @@ def main() -> None:
     g_crop = np.ascontiguousarray(gray[crop])
     t_ref = _timed(lambda: sgm.aggregate_reference(c_crop, g_crop, cfg4))
     t_c = statistics.median(_timed(lambda: sgm.aggregate(c_crop, g_crop, cfg4)) for _ in range(5))
-    print(f"  aggregation 400x64, 4 paths: numpy reference {t_ref:.3f} s vs C {t_c:.4f} s = {t_ref / t_c:.0f}x")
+    print(
+        f"  aggregation 400x64, 4 paths: numpy reference {t_ref:.3f} s vs C {t_c:.4f} s = "
+        f"{t_ref / t_c:.0f}x"
+    )
 
     import cv2  # noqa: F401  (OpenCV's own timing below)
     from stereowide_ros.sgbm import run_sgbm, tuned
+
     run_sgbm(left, right, tuned(), D)
-    t_sgbm = statistics.median(_timed(lambda: run_sgbm(left, right, tuned(), D)) for _ in range(args.repeats))
+    t_sgbm = statistics.median(
+        _timed(lambda: run_sgbm(left, right, tuned(), D)) for _ in range(args.repeats)
+    )
     print(f"OpenCV SGBM (tuned, 8 paths) on the same pair: {t_sgbm:.3f} s")
-    print(f"peak RSS of this process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GB")
+    print(
+        "peak RSS of this process: "
+        f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GB"
+    )
     print(f"peak RSS of one SGM frame in a fresh process: {peak_rss_child(args):.2f} GB")
 
 

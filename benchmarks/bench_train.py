@@ -1,8 +1,11 @@
 """Training throughput: the original training step and the current one, side by side in one run.
 
-    OMP_NUM_THREADS=1 nice -n 10 python benchmarks/bench_train.py              # new: strip 4, 64 px/patch
-    OMP_NUM_THREADS=1 python benchmarks/bench_train.py --new-strip 1            # same crops as old, fast head only
-    OMP_NUM_THREADS=1 python benchmarks/bench_train.py --new-pixels 256        # more loss pixels per patch
+    # new: strip 4, 64 px/patch
+    OMP_NUM_THREADS=1 nice -n 10 python benchmarks/bench_train.py
+    # same crops as old, fast head only
+    OMP_NUM_THREADS=1 python benchmarks/bench_train.py --new-strip 1
+    # more loss pixels per patch
+    OMP_NUM_THREADS=1 python benchmarks/bench_train.py --new-pixels 256
 
 Both steps do the same work per step apart from what the flags change: sample a batch of patches
 (28x28 for S7, 12 px context, D = 128), bf16 autocast towers (on AMX/AVX512-BF16 CPUs, as the
@@ -13,6 +16,7 @@ learned_sparse, 64 GT pixels per patch, one patch per crop); "new" is the traine
 alike; each prints the median over rounds of patches/s and GT pixels/s (loss terms per second).
 Sampling is timed too (it is part of a step).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,17 +32,35 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--split", default=str(ROOT.parent / "shared" / "data" / "splits" / "train.txt"))
-    ap.add_argument("--checkpoint", default=str(ROOT / "stereowide_ros" / "weights" / "s7_learned.pt"),
-                    help="weights to start from (realistic ReLU sparsity); 'none': random S7 + learned")
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--split", default=str(ROOT.parent / "shared" / "data" / "splits" / "train.txt")
+    )
+    ap.add_argument(
+        "--checkpoint",
+        default=str(ROOT / "stereowide_ros" / "weights" / "s7_learned.pt"),
+        help="weights to start from (realistic ReLU sparsity); 'none': random S7 + learned",
+    )
     ap.add_argument("--batch", type=int, default=16, help="patches per step (both steps)")
     ap.add_argument("--max-disp", type=int, default=128)
     ap.add_argument("--context", type=int, default=12)
-    ap.add_argument("--new-pixels", type=int, default=64, help="GT pixels per patch of the new step")
-    ap.add_argument("--new-strip", type=int, default=4, help="patches per crop of the new step (1: the same crops as old)")
-    ap.add_argument("--new-bf16-head", choices=["on", "off"], default="off",
-                    help="new step: the head's projection GEMMs in bf16 (the hidden layer stays fp32)")
+    ap.add_argument(
+        "--new-pixels", type=int, default=64, help="GT pixels per patch of the new step"
+    )
+    ap.add_argument(
+        "--new-strip",
+        type=int,
+        default=4,
+        help="patches per crop of the new step (1: the same crops as old)",
+    )
+    ap.add_argument(
+        "--new-bf16-head",
+        choices=["on", "off"],
+        default="off",
+        help="new step: the head's projection GEMMs in bf16 (the hidden layer stays fp32)",
+    )
     ap.add_argument("--steps", type=int, default=3, help="timed steps per round")
     ap.add_argument("--rounds", type=int, default=4)
     ap.add_argument("--threads", type=int, default=1)
@@ -56,6 +78,7 @@ def main(argv=None) -> int:
         samples = load_split(args.split)
     else:
         from stereowide_ros.data.synthetic import SyntheticConfig, make_dataset
+
         print(f"{args.split} not found: synthetic pairs instead")
         samples = make_dataset(8, SyntheticConfig(height=160, width=320, max_disp=100.0), seed=1)
     if args.checkpoint != "none":
@@ -67,15 +90,22 @@ def main(argv=None) -> int:
     D, m = args.max_disp, args.context
     bf16 = _use_bf16(TrainConfig(synthetic=1, bf16="auto"), torch.device("cpu"))
     rows = slice(m, m + P)
-    opt = torch.optim.Adam(net.parameters(), lr=1e-6)   # tiny lr: the weights stay realistic
+    opt = torch.optim.Adam(net.parameters(), lr=1e-6)  # tiny lr: the weights stay realistic
     if args.batch % args.new_strip:
         raise SystemExit("--batch must be a multiple of --new-strip")
     steps = {
-        "old": (_Forward(net, D, bf16, rows, fast=False), PatchSampler(samples, PatchConfig(P, D, m, 64, True), 1),
-                args.batch),
-        "new": (_Forward(net, D, bf16, rows, fast=True, bf16_head=args.new_bf16_head == "on"),
-                PatchSampler(samples, PatchConfig(P, D, m, args.new_pixels, True, strip=args.new_strip), 1),
-                args.batch // args.new_strip),
+        "old": (
+            _Forward(net, D, bf16, rows, fast=False),
+            PatchSampler(samples, PatchConfig(P, D, m, 64, True), 1),
+            args.batch,
+        ),
+        "new": (
+            _Forward(net, D, bf16, rows, fast=True, bf16_head=args.new_bf16_head == "on"),
+            PatchSampler(
+                samples, PatchConfig(P, D, m, args.new_pixels, True, strip=args.new_strip), 1
+            ),
+            args.batch // args.new_strip,
+        ),
     }
 
     def one(name):
@@ -91,7 +121,7 @@ def main(argv=None) -> int:
 
     rates = {k: [] for k in steps}
     pix = {k: [] for k in steps}
-    for name in steps:          # warm-up (oneDNN primitive creation)
+    for name in steps:  # warm-up (oneDNN primitive creation)
         one(name), one(name)
     for _ in range(args.rounds):
         for name in steps:
@@ -101,14 +131,26 @@ def main(argv=None) -> int:
                 t, n = t + dt, n + k
             rates[name].append(args.batch * args.steps / t)
             pix[name].append(n / t)
-    print(f"S7-learned, D = {D}, patch {P}, context {m}, batch {args.batch} patches, {args.threads} thread(s), "
-          f"bf16 towers {'on' if bf16 else 'off'}; new: {args.new_pixels} px/patch, strip {args.new_strip}, "
-          f"bf16 head {args.new_bf16_head}")
-    print(f"{'step':5s} {'patches/s':>10s} {'GT px/s':>9s}   (median of {args.rounds} rounds x {args.steps} steps)")
+    print(
+        f"S7-learned, D = {D}, patch {P}, context {m}, batch {args.batch} patches, {args.threads} "
+        "thread(s), "
+        f"bf16 towers {'on' if bf16 else 'off'}; new: {args.new_pixels} px/patch, strip "
+        f"{args.new_strip}, "
+        f"bf16 head {args.new_bf16_head}"
+    )
+    print(
+        f"{'step':5s} {'patches/s':>10s} {'GT px/s':>9s}   (median of {args.rounds} rounds x "
+        f"{args.steps} steps)"
+    )
     for name in steps:
-        print(f"{name:5s} {statistics.median(rates[name]):10.1f} {statistics.median(pix[name]):9.0f}")
-    print(f"speed-up new/old: {statistics.median(rates['new']) / statistics.median(rates['old']):.2f}x patches/s, "
-          f"{statistics.median(pix['new']) / statistics.median(pix['old']):.2f}x GT px/s")
+        print(
+            f"{name:5s} {statistics.median(rates[name]):10.1f} {statistics.median(pix[name]):9.0f}"
+        )
+    print(
+        "speed-up new/old: "
+        f"{statistics.median(rates['new']) / statistics.median(rates['old']):.2f}x patches/s, "
+        f"{statistics.median(pix['new']) / statistics.median(pix['old']):.2f}x GT px/s"
+    )
     return 0
 
 

@@ -1,4 +1,5 @@
-"""The node's accuracy with its default parameters, measured through the running node over real DDS.
+"""The node's accuracy with its default parameters, measured through the running node over real
+DDS.
 
     AMENT_PREFIX_PATH=.venv python benchmarks/eval_node.py --split ../shared/data/splits/val.txt
 
@@ -9,6 +10,7 @@ reliable, the shipped large-image Fast DDS profile), takes the DisparityImage th
 scores it like stereowide-eval (>3 px All raw and after KITTI background interpolation; invalid =
 `min_disparity - 1`).  With --compare RESULTS_JSON (a stereowide-eval results.json with SGBM rows),
 prints the ratio to tuned SGBM and the frames won."""
+
 from __future__ import annotations
 
 import argparse
@@ -19,11 +21,17 @@ from pathlib import Path
 
 import numpy as np
 
-os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"   # DDS stays on this machine
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # DDS stays on this machine
 os.environ.setdefault("ROS_DOMAIN_ID", "88")
 
 from stereowide_ros.data.datasets import load_split  # noqa: E402
-from stereowide_ros.demo import Client, NodeProcess, decode_disparity, ensure_ros_env, node_executable  # noqa: E402
+from stereowide_ros.demo import (
+    Client,
+    NodeProcess,
+    decode_disparity,
+    ensure_ros_env,
+    node_executable,
+)  # noqa: E402
 from stereowide_ros.evaluate import evaluate_prediction, search_range  # noqa: E402
 
 
@@ -32,6 +40,7 @@ def publish(client: Client, img_l: np.ndarray, img_r: np.ndarray, stamp_ns: int)
 
     from stereowide_ros.demo import stereo_camera_infos
     from stereowide_ros.image_msgs import numpy_to_image
+
     h, w = img_l.shape[:2]
     li, ri = stereo_camera_infos(stamp_ns, w, h, 0.8 * w, 0.12)
     client.pub["left/camera_info"].publish(li)
@@ -40,19 +49,37 @@ def publish(client: Client, img_l: np.ndarray, img_r: np.ndarray, stamp_ns: int)
     for side, img, info in (("left", img_l, li), ("right", img_r, ri)):
         hdr = Header()
         hdr.stamp, hdr.frame_id = info.header.stamp, info.header.frame_id
-        client.pub[f"{side}/image_rect"].publish(numpy_to_image(np.ascontiguousarray(img), enc, hdr))
+        client.pub[f"{side}/image_rect"].publish(
+            numpy_to_image(np.ascontiguousarray(img), enc, hdr)
+        )
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--split", required=True, help="split file (e.g. ../shared/data/splits/val.txt)")
-    ap.add_argument("--out", type=Path, default=Path("runs/eval_node"), help="folder for node logs and results.json")
-    ap.add_argument("--compare", type=Path, default=None,
-                    help="a stereowide-eval results.json of the same split with the SGBM rows, for the ratio")
-    ap.add_argument("--timeout", type=float, default=300.0, help="seconds to wait for each frame (default 300)")
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--split", required=True, help="split file (e.g. ../shared/data/splits/val.txt)"
+    )
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=Path("runs/eval_node"),
+        help="folder for node logs and results.json",
+    )
+    ap.add_argument(
+        "--compare",
+        type=Path,
+        default=None,
+        help="a stereowide-eval results.json of the same split with the SGBM rows, for the ratio",
+    )
+    ap.add_argument(
+        "--timeout", type=float, default=300.0, help="seconds to wait for each frame (default 300)"
+    )
     args = ap.parse_args()
     ensure_ros_env()
     from stereowide_ros.node import apply_dds_profile
+
     apply_dds_profile()
     samples = load_split(args.split)
     by_d: dict[int, list] = {}
@@ -62,7 +89,9 @@ def main() -> int:
     client = Client()
     try:
         for D, group in by_d.items():
-            node = NodeProcess(node_executable(), {"max_disparity": D}, args.out / f"node_D{D}.log")
+            node = NodeProcess(
+                node_executable(), {"max_disparity": D}, args.out / f"node_D{D}.log"
+            )
             node.start()
             try:
                 client.wait_for_node(node, 120.0)
@@ -71,28 +100,47 @@ def main() -> int:
                     publish(client, s.left, s.right, stamp)
                     got = client.wait_for(stamp, args.timeout)
                     if got is None:
-                        print(f"{s.name}: no DisparityImage within {args.timeout:g} s", file=sys.stderr)
+                        print(
+                            f"{s.name}: no DisparityImage within {args.timeout:g} s",
+                            file=sys.stderr,
+                        )
                         continue
                     pred = decode_disparity(got[0])
                     m = evaluate_prediction(pred, s)
-                    rows[s.name] = {"D": D, "raw": m["raw"][">3px all"], "interp": m["interp"][">3px all"],
-                                    "density": m["raw"]["density"]}
-                    print(f"{s.name} (D {D}): >3px All raw {rows[s.name]['raw']:.2f} / interpolated "
-                          f"{rows[s.name]['interp']:.2f}, density {rows[s.name]['density']:.1f} %", flush=True)
+                    rows[s.name] = {
+                        "D": D,
+                        "raw": m["raw"][">3px all"],
+                        "interp": m["interp"][">3px all"],
+                        "density": m["raw"]["density"],
+                    }
+                    print(
+                        f"{s.name} (D {D}): >3px All raw {rows[s.name]['raw']:.2f} / interpolated "
+                        f"{rows[s.name]['interp']:.2f}, density {rows[s.name]['density']:.1f} %",
+                        flush=True,
+                    )
             finally:
                 node.stop()
     finally:
         client.close()
     mean = float(np.mean([r["interp"] for r in rows.values()]))
-    print(f"mean over {len(rows)} frames, through the node with its defaults: >3px All interpolated {mean:.2f} %, "
-          f"raw {np.mean([r['raw'] for r in rows.values()]):.2f} %")
+    print(
+        f"mean over {len(rows)} frames, through the node with its defaults: >3px All interpolated "
+        f"{mean:.2f} %, "
+        f"raw {np.mean([r['raw'] for r in rows.values()]):.2f} %"
+    )
     if args.compare is not None:
         ev = json.loads(args.compare.read_text())
-        sg = {r["frame"]: r["interp"][">3px all"] for r in ev["per_frame"] if r["method"] == "SGBM (tuned)"}
+        sg = {
+            r["frame"]: r["interp"][">3px all"]
+            for r in ev["per_frame"]
+            if r["method"] == "SGBM (tuned)"
+        }
         won = [f for f in rows if f in sg and rows[f]["interp"] < sg[f]]
         sgm = float(np.mean([sg[f] for f in rows if f in sg]))
-        print(f"tuned SGBM (from {args.compare}): {sgm:.2f} %; node / SGBM = {mean / sgm:.2f}x; "
-              f"better on {len(won)} of {len(rows)} frames ({', '.join(won)})")
+        print(
+            f"tuned SGBM (from {args.compare}): {sgm:.2f} %; node / SGBM = {mean / sgm:.2f}x; "
+            f"better on {len(won)} of {len(rows)} frames ({', '.join(won)})"
+        )
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(rows, indent=2) + "\n")
     return 0 if len(rows) == len(samples) else 1

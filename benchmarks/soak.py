@@ -5,6 +5,7 @@ pairs, drop and count the rest, not grow (RSS) and not build a backlog (latency 
 
 The node runs as the installed executable (a separate process, real DDS); this process is the
 camera driver (best-effort-compatible reliable publisher, shipped DDS profile) and the consumer."""
+
 from __future__ import annotations
 
 import argparse
@@ -16,7 +17,7 @@ import threading
 import time
 from pathlib import Path
 
-os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"   # DDS stays on this machine
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # DDS stays on this machine
 os.environ.setdefault("ROS_DOMAIN_ID", "91")
 _profile = Path(__file__).resolve().parent.parent / "config" / "fastdds_large_images.xml"
 os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(_profile))
@@ -34,7 +35,9 @@ from stereowide_ros.image_msgs import numpy_to_image  # noqa: E402
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--seconds", type=float, default=60.0, help="duration of the load")
     ap.add_argument("--hz", type=float, default=30.0, help="pair rate")
     ap.add_argument("--weights", default="", help="checkpoint (default: shipped weights)")
@@ -43,22 +46,38 @@ def main() -> None:
     args = ap.parse_args()
     exe = Path(get_package_prefix("stereowide_ros")) / "lib" / "stereowide_ros" / "node"
     env = {k: v for k, v in os.environ.items() if k != "FASTRTPS_DEFAULT_PROFILES_FILE"}
-    cmd = [str(exe), "--ros-args", "-p", f"max_disparity:={args.max_disparity}", "-p", f"downscale:={args.downscale}"]
+    cmd = [
+        str(exe),
+        "--ros-args",
+        "-p",
+        f"max_disparity:={args.max_disparity}",
+        "-p",
+        f"downscale:={args.downscale}",
+    ]
     if args.weights:
         cmd += ["-p", f"weights:={args.weights}"]
-    node = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    node = subprocess.Popen(
+        cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
     log: list[str] = []
-    threading.Thread(target=lambda: log.extend(iter(node.stdout.readline, "")), daemon=True).start()
+    threading.Thread(
+        target=lambda: log.extend(iter(node.stdout.readline, "")), daemon=True
+    ).start()
     rclpy.init()
     drv = rclpy.create_node("soak_driver")
     qos = QoSProfile(depth=5)
     pl = drv.create_publisher(Image, "stereo/left/image_rect", qos)
     pr = drv.create_publisher(Image, "stereo/right/image_rect", qos)
-    lat: list[tuple[float, float]] = []   # (receive time, latency)
+    lat: list[tuple[float, float]] = []  # (receive time, latency)
     sent_at: dict[int, float] = {}
-    drv.create_subscription(DisparityImage, "stereo/disparity",
-                            lambda m: lat.append((time.monotonic(), time.monotonic() - sent_at.get(m.header.stamp.sec, np.nan))),
-                            QoSProfile(depth=10))
+    drv.create_subscription(
+        DisparityImage,
+        "stereo/disparity",
+        lambda m: lat.append(
+            (time.monotonic(), time.monotonic() - sent_at.get(m.header.stamp.sec, np.nan))
+        ),
+        QoSProfile(depth=10),
+    )
     ex = SingleThreadedExecutor()
     ex.add_node(drv)
     threading.Thread(target=ex.spin, daemon=True).start()
@@ -91,7 +110,11 @@ def main() -> None:
         if i % 30 == 0:
             rss_samples.append(proc.memory_info().rss)
         if i % 300 == 0:
-            print(f"  t = {i / args.hz:4.0f} s: node RSS {rss_samples[-1] / 2**20:.0f} MB, {len(lat)} received", flush=True)
+            print(
+                f"  t = {i / args.hz:4.0f} s: node RSS {rss_samples[-1] / 2**20:.0f} MB, "
+                f"{len(lat)} received",
+                flush=True,
+            )
         next_t += period
         time.sleep(max(0.0, next_t - time.monotonic()))
     # like with like: the warm-up figure is the idle node after a frame, so wait for the frame in
@@ -112,19 +135,38 @@ def main() -> None:
     got = len(lat)
     lats = [v for _, v in lat]
     half = len(lats) // 2
-    print(f"sent {sent} VGA pairs at {args.hz:.0f} Hz for {args.seconds:.0f} s; received {got} disparity images "
-          f"({got / args.seconds:.2f} Hz), the rest dropped by the node")
-    print("node:", summary[0].strip() if summary else "(no summary line: node did not shut down cleanly)")
+    print(
+        f"sent {sent} VGA pairs at {args.hz:.0f} Hz for {args.seconds:.0f} s; received {got} "
+        "disparity images "
+        f"({got / args.seconds:.2f} Hz), the rest dropped by the node"
+    )
+    print(
+        "node:",
+        summary[0].strip() if summary else "(no summary line: node did not shut down cleanly)",
+    )
     if lats:
-        print(f"latency publish->receive: median {statistics.median(lats):.2f} s, max {max(lats):.2f} s; "
-              f"first half median {statistics.median(lats[:half] or lats):.2f} s, second half {statistics.median(lats[half:]):.2f} s")
-        # a backlog would make latency grow with time (each frame waiting behind the previous ones);
-        # with newest-first processing it stays within about two frame times
+        print(
+            f"latency publish->receive: median {statistics.median(lats):.2f} s, max "
+            f"{max(lats):.2f} s; "
+            f"first half median {statistics.median(lats[:half] or lats):.2f} s, second half "
+            f"{statistics.median(lats[half:]):.2f} s"
+        )
+        # a backlog would make latency grow with time (each frame waiting behind the previous
+        # ones); with newest-first processing it stays within about two frame times
         frame_s = args.seconds / max(got, 1)
-        bounded = max(lats) <= 2.5 * frame_s and statistics.median(lats[half:]) <= 1.5 * statistics.median(lats[:half] or lats)
-        print(f"latency bounded (max <= 2.5 x the {frame_s:.1f} s frame period, no growth): {'yes' if bounded else 'NO'}")
-    print(f"node RSS after warm-up {rss0 / 2**20:.0f} MB, at the end {rss1 / 2**20:.0f} MB, growth {(rss1 - rss0) / 2**20:+.1f} MB "
-          f"(idle after a frame, both; goal < 50 MB); max during run (mid-frame) {max(rss_samples + [rss1]) / 2**20:.0f} MB; exit code {node.returncode}")
+        bounded = max(lats) <= 2.5 * frame_s and statistics.median(
+            lats[half:]
+        ) <= 1.5 * statistics.median(lats[:half] or lats)
+        print(
+            f"latency bounded (max <= 2.5 x the {frame_s:.1f} s frame period, no growth): "
+            f"{'yes' if bounded else 'NO'}"
+        )
+    print(
+        f"node RSS after warm-up {rss0 / 2**20:.0f} MB, at the end {rss1 / 2**20:.0f} MB, growth "
+        f"{(rss1 - rss0) / 2**20:+.1f} MB "
+        "(idle after a frame, both; goal < 50 MB); max during run (mid-frame) "
+        f"{max(rss_samples + [rss1]) / 2**20:.0f} MB; exit code {node.returncode}"
+    )
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ fields, plus lr=0/1 for the left-right check and subpixel=0/1) is run on every f
 with >3 px All after KITTI background interpolation, with the holes left empty (as the node
 publishes them by default) and with SGM's own filling.  Prints one line per config: the mean over
 all frames and over the real (non-synthetic) ones; --per-frame adds a table."""
+
 from __future__ import annotations
 
 import argparse
@@ -41,9 +42,15 @@ def parse_config(text: str) -> tuple[sgm.SgmConfig, bool, bool]:
         elif k == "subpixel":
             sub = v not in ("0", "false")
         elif k in types:
-            kw[k] = int(v) if types[k] in ("int", int) else (v in ("1", "true") if types[k] in ("bool", bool) else float(v))
+            kw[k] = (
+                int(v)
+                if types[k] in ("int", int)
+                else (v in ("1", "true") if types[k] in ("bool", bool) else float(v))
+            )
         else:
-            raise SystemExit(f"unknown setting {k!r}; SgmConfig fields: {sorted(types)}, lr, subpixel")
+            raise SystemExit(
+                f"unknown setting {k!r}; SgmConfig fields: {sorted(types)}, lr, subpixel"
+            )
     return sgm.SgmConfig(**kw), lr, sub
 
 
@@ -57,22 +64,60 @@ def cached_volumes(entries: list[str], data_root: Path, cache: Path):
             s = load_entry(data_root, e)
             D = search_range(e)
             with torch.inference_mode():
-                v = matcher.cost_volume(s.left, s.right, D)[0].permute(1, 2, 0).contiguous().numpy()
-            np.savez(path, vol=v.astype(np.float16), gray=to_gray(s.left), gt=s.disparity,
-                     nonocc=s.nonocc if s.nonocc is not None else np.zeros(0), D=D)
+                v = (
+                    matcher.cost_volume(s.left, s.right, D)[0]
+                    .permute(1, 2, 0)
+                    .contiguous()
+                    .numpy()
+                )
+            np.savez(
+                path,
+                vol=v.astype(np.float16),
+                gray=to_gray(s.left),
+                gt=s.disparity,
+                nonocc=s.nonocc if s.nonocc is not None else np.zeros(0),
+                D=D,
+            )
         yield e, path
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--split", required=True, help="split file (use the train split: val is for reporting only)")
-    ap.add_argument("--data-root", type=Path, default=None, help="data folder (default: the split folder's parent)")
-    ap.add_argument("--cache", type=Path, default=Path("runs/vol"), help="folder for the cached volumes (default runs/vol)")
-    ap.add_argument("--config", action="append", default=[], metavar="K=V,...",
-                    help="SGM settings to score (repeatable; default: the shipped SgmConfig())")
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--split",
+        required=True,
+        help="split file (use the train split: val is for reporting only)",
+    )
+    ap.add_argument(
+        "--data-root",
+        type=Path,
+        default=None,
+        help="data folder (default: the split folder's parent)",
+    )
+    ap.add_argument(
+        "--cache",
+        type=Path,
+        default=Path("runs/vol"),
+        help="folder for the cached volumes (default runs/vol)",
+    )
+    ap.add_argument(
+        "--config",
+        action="append",
+        default=[],
+        metavar="K=V,...",
+        help="SGM settings to score (repeatable; default: the shipped SgmConfig())",
+    )
     ap.add_argument("--per-frame", action="store_true", help="also print each frame's error")
-    ap.add_argument("--baselines", action="store_true",
-                    help="also score the raw argmax of the same volumes and tuned OpenCV SGBM on the same frames")
+    ap.add_argument(
+        "--baselines",
+        action="store_true",
+        help=(
+            "also score the raw argmax of the same volumes and tuned OpenCV SGBM on the same "
+            "frames"
+        ),
+    )
     args = ap.parse_args()
     if os.path.basename(args.split).startswith("val"):
         print("warning: scoring on a val split: use it to report, never to choose settings")
@@ -80,6 +125,7 @@ def main() -> None:
     frames = list(cached_volumes(read_split(args.split), root, args.cache))
     if args.baselines:
         from stereowide_ros.sgbm import run_sgbm, tuned
+
         base = {}
         for e, path in frames:
             z = np.load(path)
@@ -89,11 +135,17 @@ def main() -> None:
             s = load_entry(root, e)
             sg = run_sgbm(s.left, s.right, tuned(), int(z["D"]))
             noc = z["nonocc"] if z["nonocc"].size else None
-            base[e] = [evaluate_frame(interpolate_background(p), z["gt"], noc)[">3px all"] for p in (raw, sg)]
+            base[e] = [
+                evaluate_frame(interpolate_background(p), z["gt"], noc)[">3px all"]
+                for p in (raw, sg)
+            ]
         real = [e for e in base if not e.startswith(SYNTHETIC)]
         for i, name in enumerate(("raw argmax", "tuned SGBM")):
-            print(f"{name}: >3px All interpolated: all {len(base)} frames {np.mean([base[k][i] for k in base]):.2f}, "
-                  f"real {len(real)} frames {np.mean([base[k][i] for k in real]):.2f}")
+            print(
+                f"{name}: >3px All interpolated: all {len(base)} frames "
+                f"{np.mean([base[k][i] for k in base]):.2f}, "
+                f"real {len(real)} frames {np.mean([base[k][i] for k in real]):.2f}"
+            )
             if args.per_frame:
                 for e in base:
                     print(f"  {e}: {base[e][i]:.2f}")
@@ -107,11 +159,18 @@ def main() -> None:
             noc = z["nonocc"] if z["nonocc"].size else None
             holes = np.where(r.valid, r.disparity, np.nan)
             filled = np.where(r.valid | r.filled, r.disparity, np.nan)
-            res[e] = [evaluate_frame(interpolate_background(p), z["gt"], noc)[">3px all"] for p in (holes, filled)]
+            res[e] = [
+                evaluate_frame(interpolate_background(p), z["gt"], noc)[">3px all"]
+                for p in (holes, filled)
+            ]
         real = [e for e in res if not e.startswith(SYNTHETIC)]
         m = lambda keys, i: float(np.mean([res[k][i] for k in keys]))  # noqa: E731
-        print(f"{text or 'shipped defaults'}: >3px All interpolated, holes / filled: all {len(res)} frames "
-              f"{m(res, 0):.2f} / {m(res, 1):.2f}, real {len(real)} frames {m(real, 0):.2f} / {m(real, 1):.2f}")
+        print(
+            f"{text or 'shipped defaults'}: >3px All interpolated, holes / filled: all {len(res)} "
+            "frames "
+            f"{m(res, 0):.2f} / {m(res, 1):.2f}, real {len(real)} frames {m(real, 0):.2f} / "
+            f"{m(real, 1):.2f}"
+        )
         if args.per_frame:
             for e, (a, b) in res.items():
                 print(f"  {e}: {a:.2f} / {b:.2f}")

@@ -3,6 +3,7 @@
 Free of ROS imports on purpose: the evaluation script, the node and the bag tools all share it.
 Conventions follow ``metrics``: a disparity is float px, NaN or negative = no value.
 """
+
 from __future__ import annotations
 
 import os
@@ -14,8 +15,8 @@ import numpy as np
 # Turbo is perceptually ordered and keeps near/far distinguishable without jet's false bands.
 COLORMAP = cv2.COLORMAP_TURBO
 
-ERROR_OK_RGB = (40, 170, 60)         # |error| <= threshold
-ERROR_BAD_RGB = (230, 30, 30)        # |error| > threshold
+ERROR_OK_RGB = (40, 170, 60)  # |error| <= threshold
+ERROR_BAD_RGB = (230, 30, 30)  # |error| > threshold
 # A missing prediction is an error too (as in the metrics), drawn in a darker red so that holes
 # and wrong matches stay distinguishable in the same picture.
 ERROR_MISSING_RGB = (120, 0, 0)

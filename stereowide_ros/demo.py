@@ -7,6 +7,7 @@ and their camera_info one pair at a time, waits for each DisparityImage, then wr
 (disparity, and left | prediction | GT | error panels) and prints the measured error on
 non-occluded pixels and the end-to-end frame rate.  Every number printed comes from this run.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -45,12 +46,14 @@ class DemoConfig:
     height: int = 240
     width: int = 320
     max_disparity: int = 64
-    weights: Path | None = None     # None: the shipped weights
+    weights: Path | None = None  # None: the shipped weights
     out: Path = Path("out/demo")
-    timeout_s: float = 180.0        # node start-up, and the wait for each frame's disparity
-    compile: bool = False           # torch.compile in the node: faster frames after a slow first one
+    timeout_s: float = 180.0  # node start-up, and the wait for each frame's disparity
+    compile: bool = False  # torch.compile in the node: faster frames after a slow first one
     seed: int = 0
-    refine: str = "sgm"             # the node's readout: "sgm" (its default) or "none" (the paper's raw argmax)
+    refine: str = (
+        "sgm"  # the node's readout: "sgm" (its default) or "none" (the paper's raw argmax)
+    )
 
 
 @dataclass
@@ -67,7 +70,7 @@ class FrameResult:
 class RunResult:
     frames: list[FrameResult] = field(default_factory=list)
     missing: list[int] = field(default_factory=list)
-    wall_s: float = float("nan")    # first publish -> last disparity received
+    wall_s: float = float("nan")  # first publish -> last disparity received
     model: str = "?"
 
 
@@ -76,7 +79,9 @@ def ensure_ros_env() -> None:
     """Before rclpy.init and before starting the node (it inherits os.environ): DDS discovery stays
     on loopback, and the demo gets a domain of its own unless the caller chose one."""
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    os.environ.setdefault("ROS_DOMAIN_ID", str(20 + os.getpid() % 80))   # 20..99: safe Fast DDS ports
+    os.environ.setdefault(
+        "ROS_DOMAIN_ID", str(20 + os.getpid() % 80)
+    )  # 20..99: safe Fast DDS ports
     os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
 
 
@@ -84,15 +89,21 @@ def node_executable() -> Path:
     """Where ``ros2 run stereowide_ros node`` looks.  Run as ``python -m`` from a venv without
     AMENT_PREFIX_PATH, the venv pip installed into is the prefix: add it rather than fail."""
     from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+
     try:
         prefix = Path(get_package_prefix(PACKAGE))
     except PackageNotFoundError:
-        marker = Path(sys.prefix) / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE
+        marker = (
+            Path(sys.prefix) / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE
+        )
         if not marker.is_file():
-            raise DemoError(f"{PACKAGE} is not installed in an ament prefix (AMENT_PREFIX_PATH="
-                            f"{os.environ.get('AMENT_PREFIX_PATH', '')!r}); run `make install`") from None
+            raise DemoError(
+                f"{PACKAGE} is not installed in an ament prefix (AMENT_PREFIX_PATH="
+                f"{os.environ.get('AMENT_PREFIX_PATH', '')!r}); run `make install`"
+            ) from None
         os.environ["AMENT_PREFIX_PATH"] = os.pathsep.join(
-            p for p in (sys.prefix, os.environ.get("AMENT_PREFIX_PATH", "")) if p)
+            p for p in (sys.prefix, os.environ.get("AMENT_PREFIX_PATH", "")) if p
+        )
         prefix = Path(sys.prefix)
     exe = prefix / "lib" / PACKAGE / "node"
     if not (exe.is_file() and os.access(exe, os.X_OK)):
@@ -104,15 +115,18 @@ def resolve_weights(path: Path | None) -> Path:
     p = path if path is not None else default_weights_path()
     if not p.is_file():
         if path is None:
-            raise DemoError(f"the shipped weights {p} do not exist yet: train them with stereowide-train "
-                            "(see the README) or pass --weights PATH")
+            raise DemoError(
+                f"the shipped weights {p} do not exist yet: train them with stereowide-train "
+                "(see the README) or pass --weights PATH"
+            )
         raise DemoError(f"weights file not found: {p}")
     return p.resolve()
 
 
 # ------------------------------------------------------------------------------------ node process
 class NodeProcess:
-    """The installed node executable; output goes to a log file (a pipe nobody drains could block it)."""
+    """The installed node executable; output goes to a log file (a pipe nobody drains could block
+    it)."""
 
     def __init__(self, exe: Path, params: dict[str, object], log_path: Path) -> None:
         self.cmd = [str(exe), "--ros-args"]
@@ -125,7 +139,7 @@ class NodeProcess:
     def start(self) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = open(self.log_path, "w")
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}   # the ROS variables set above travel with it
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}  # the ROS variables set above travel with it
         self.proc = subprocess.Popen(self.cmd, stdout=self._log, stderr=subprocess.STDOUT, env=env)
 
     def alive(self) -> bool:
@@ -149,7 +163,8 @@ class NodeProcess:
     def stop(self, timeout_s: float = 40.0, maybe_signalled: bool = False) -> int | None:
         """SIGINT (the node's clean shutdown), then SIGKILL if it does not exit in time.  After a
         Ctrl-C the terminal has already sent the node its SIGINT: a second one would interrupt its
-        shutdown (it waits for the frame in progress), so first look whether it is shutting down."""
+        shutdown (it waits for the frame in progress), so first look whether it is shutting
+        down."""
         if self.proc is None:
             return None
         if self.proc.poll() is None:
@@ -179,17 +194,25 @@ class Client:
         from rclpy.signals import SignalHandlerOptions
 
         self.ctx = rclpy.Context()
-        # no rclpy SIGINT handler: it would shut the context down under a waiting demo; Ctrl-C stays a
-        # KeyboardInterrupt, so run_demo's cleanup (stop the node) runs
+        # no rclpy SIGINT handler: it would shut the context down under a waiting demo; Ctrl-C
+        # stays a KeyboardInterrupt, so run_demo's cleanup (stop the node) runs
         rclpy.init(context=self.ctx, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node("stereowide_demo", context=self.ctx)
         qos = QoSProfile(depth=10)
-        self.pub = {name: self.node.create_publisher(typ, f"stereo/{name}", qos)
-                    for name, typ in (("left/image_rect", Image), ("right/image_rect", Image),
-                                      ("left/camera_info", CameraInfo), ("right/camera_info", CameraInfo))}
+        self.pub = {
+            name: self.node.create_publisher(typ, f"stereo/{name}", qos)
+            for name, typ in (
+                ("left/image_rect", Image),
+                ("right/image_rect", Image),
+                ("left/camera_info", CameraInfo),
+                ("right/camera_info", CameraInfo),
+            )
+        }
         self._cv = threading.Condition()
-        self.received: dict[int, tuple[object, float]] = {}   # stamp ns -> (msg, monotonic arrival)
-        self.node.create_subscription(DisparityImage, "stereo/disparity", self._on_disparity, QoSProfile(depth=10))
+        self.received: dict[int, tuple[object, float]] = {}  # stamp ns -> (msg, monotonic arrival)
+        self.node.create_subscription(
+            DisparityImage, "stereo/disparity", self._on_disparity, QoSProfile(depth=10)
+        )
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
         self._thread = threading.Thread(target=self.executor.spin, name="demo-spin", daemon=True)
@@ -206,18 +229,24 @@ class Client:
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
             if not node.alive():
-                raise DemoError(f"the node exited with code {node.proc.returncode}:\n{node.log()[-3000:]}")
-            if all(self.pub[f"{s}/image_rect"].get_subscription_count() for s in ("left", "right")) \
-                    and self.node.count_publishers("stereo/disparity"):
-                time.sleep(0.5)   # let the remaining endpoint matches settle before the first frame
+                raise DemoError(
+                    f"the node exited with code {node.proc.returncode}:\n{node.log()[-3000:]}"
+                )
+            if all(
+                self.pub[f"{s}/image_rect"].get_subscription_count() for s in ("left", "right")
+            ) and self.node.count_publishers("stereo/disparity"):
+                time.sleep(0.5)  # let the remaining endpoint matches settle before the first frame
                 return
             time.sleep(0.1)
-        raise DemoError(f"the node did not subscribe within {timeout_s:g} s:\n{node.log()[-3000:]}")
+        raise DemoError(
+            f"the node did not subscribe within {timeout_s:g} s:\n{node.log()[-3000:]}"
+        )
 
     def publish(self, sample: StereoSample, stamp_ns: int, fx: float, baseline_m: float) -> None:
         from std_msgs.msg import Header
 
         from .image_msgs import numpy_to_image
+
         h, w = sample.left.shape[:2]
         li, ri = stereo_camera_infos(stamp_ns, w, h, fx, baseline_m)
         self.pub["left/camera_info"].publish(li)
@@ -234,6 +263,7 @@ class Client:
 
     def close(self) -> None:
         import rclpy
+
         self.executor.shutdown()
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.ctx)
@@ -242,31 +272,54 @@ class Client:
 # ------------------------------------------------------------------------------------ the run
 def make_frames(cfg: DemoConfig) -> list[StereoSample]:
     # GT up to 3/4 of D: every true disparity is inside the searched range
-    syn = SyntheticConfig(height=cfg.height, width=cfg.width, min_disp=2.0, max_disp=0.75 * cfg.max_disparity,
-                          n_objects=4)
-    return [make_pair(syn, seed=cfg.seed * 100003 + i, name=f"demo/{i}") for i in range(cfg.frames)]
+    syn = SyntheticConfig(
+        height=cfg.height,
+        width=cfg.width,
+        min_disp=2.0,
+        max_disp=0.75 * cfg.max_disparity,
+        n_objects=4,
+    )
+    return [
+        make_pair(syn, seed=cfg.seed * 100003 + i, name=f"demo/{i}") for i in range(cfg.frames)
+    ]
 
 
 def score(index: int, sample: StereoSample, pred: np.ndarray, latency_s: float) -> FrameResult:
     noc = sample.nonocc
-    return FrameResult(index, latency_s, bad_pixel_rate(pred, sample.disparity, 1.0, noc),
-                       bad_pixel_rate(pred, sample.disparity, 3.0, noc), epe(pred, sample.disparity, noc),
-                       density(pred))
+    return FrameResult(
+        index,
+        latency_s,
+        bad_pixel_rate(pred, sample.disparity, 1.0, noc),
+        bad_pixel_rate(pred, sample.disparity, 3.0, noc),
+        epe(pred, sample.disparity, noc),
+        density(pred),
+    )
 
 
-def save_pictures(out: Path, index: int, sample: StereoSample, pred: np.ndarray, max_disp: float) -> None:
-    gt_noc = np.where(sample.nonocc, sample.disparity, np.nan)   # occluded GT drawn black
+def save_pictures(
+    out: Path, index: int, sample: StereoSample, pred: np.ndarray, max_disp: float
+) -> None:
+    gt_noc = np.where(sample.nonocc, sample.disparity, np.nan)  # occluded GT drawn black
     pred_rgb = colorize_disparity(pred, max_disp)
     save_png(out / f"frame_{index:03d}_disparity.png", pred_rgb)
-    save_png(out / f"frame_{index:03d}_panel.png",
-             side_by_side(sample.left, pred_rgb, colorize_disparity(sample.disparity, max_disp),
-                          error_image(pred, gt_noc)))
+    save_png(
+        out / f"frame_{index:03d}_panel.png",
+        side_by_side(
+            sample.left,
+            pred_rgb,
+            colorize_disparity(sample.disparity, max_disp),
+            error_image(pred, gt_noc),
+        ),
+    )
 
 
-def run_frames(client: Client, frames: list[StereoSample], cfg: DemoConfig, start_ns: int) -> RunResult:
-    """Lock-step: publish a pair, wait for its DisparityImage, next.  The node keeps only the newest
-    pair, so pacing by its answers is what makes every frame count.  A pair is re-sent once if no
-    answer comes well after the slowest one so far (a best-effort sample lost in transport)."""
+def run_frames(
+    client: Client, frames: list[StereoSample], cfg: DemoConfig, start_ns: int
+) -> RunResult:
+    """Lock-step: publish a pair, wait for its DisparityImage, next.  The node keeps only the
+    newest pair, so pacing by its answers is what makes every frame count.  A pair is re-sent once
+    if no answer comes well after the slowest one so far (a best-effort sample lost in
+    transport)."""
     res = RunResult()
     fx, baseline = 0.8 * cfg.width, 0.12
     t_first = None
@@ -302,24 +355,39 @@ def _model_name(log: str) -> str:
 
 def report(cfg: DemoConfig, weights: Path, res: RunResult) -> str:
     n_ok = len(res.frames)
-    lines = [f"stereowide demo: {cfg.frames} synthetic frames {cfg.width}x{cfg.height}, D={cfg.max_disparity}, "
-             f"node {res.model}, refine {cfg.refine}, weights {weights}"]
+    lines = [
+        f"stereowide demo: {cfg.frames} synthetic frames {cfg.width}x{cfg.height}, "
+        f"D={cfg.max_disparity}, "
+        f"node {res.model}, refine {cfg.refine}, weights {weights}"
+    ]
     for f in res.frames:
-        lines.append(f"  frame {f.index}: >1px noc {f.bad1_noc:.2f} %, >3px noc {f.bad3_noc:.2f} %, "
-                     f"EPE noc {f.epe_noc:.3f} px, density {f.density:.1f} %, latency {1000 * f.latency_s:.0f} ms")
-    lines.append(f"frames: {n_ok}/{cfg.frames} received" + (f" (missing: {res.missing})" if res.missing else ""))
+        lines.append(
+            f"  frame {f.index}: >1px noc {f.bad1_noc:.2f} %, >3px noc {f.bad3_noc:.2f} %, "
+            f"EPE noc {f.epe_noc:.3f} px, density {f.density:.1f} %, latency "
+            f"{1000 * f.latency_s:.0f} ms"
+        )
+    lines.append(
+        f"frames: {n_ok}/{cfg.frames} received"
+        + (f" (missing: {res.missing})" if res.missing else "")
+    )
     if n_ok:
         mean = lambda k: float(np.mean([getattr(f, k) for f in res.frames]))  # noqa: E731
         lat = [f.latency_s for f in res.frames]
-        lines += [f">1px noc: {mean('bad1_noc'):.2f} %",
-                  f">3px noc: {mean('bad3_noc'):.2f} %",
-                  f"EPE noc: {mean('epe_noc'):.3f} px",
-                  f"density: {mean('density'):.1f} %",
-                  f"end-to-end: {n_ok / res.wall_s:.3f} frames/s over {res.wall_s:.2f} s "
-                  f"(lock-step publish -> DisparityImage received)",
-                  f"latency: median {1000 * statistics.median(lat):.0f} ms, first frame {1000 * lat[0]:.0f} ms "
-                  "(includes the model; the node publishes no separate model time)"]
-    lines.append(f"pictures: {cfg.out}/frame_*_disparity.png, frame_*_panel.png (left | prediction | GT | error > 3 px)")
+        lines += [
+            f">1px noc: {mean('bad1_noc'):.2f} %",
+            f">3px noc: {mean('bad3_noc'):.2f} %",
+            f"EPE noc: {mean('epe_noc'):.3f} px",
+            f"density: {mean('density'):.1f} %",
+            f"end-to-end: {n_ok / res.wall_s:.3f} frames/s over {res.wall_s:.2f} s "
+            f"(lock-step publish -> DisparityImage received)",
+            f"latency: median {1000 * statistics.median(lat):.0f} ms, first frame "
+            f"{1000 * lat[0]:.0f} ms "
+            "(includes the model; the node publishes no separate model time)",
+        ]
+    lines.append(
+        f"pictures: {cfg.out}/frame_*_disparity.png, frame_*_panel.png (left | prediction | GT | "
+        "error > 3 px)"
+    )
     return "\n".join(lines)
 
 
@@ -328,13 +396,22 @@ def run_demo(cfg: DemoConfig) -> int:
     weights = resolve_weights(cfg.weights)
     exe = node_executable()
     from .node import apply_dds_profile
-    apply_dds_profile()   # large images from this process too; the node inherits the same file
+
+    apply_dds_profile()  # large images from this process too; the node inherits the same file
     frames = make_frames(cfg)
     cfg.out.mkdir(parents=True, exist_ok=True)
     for old in cfg.out.glob("frame_*.png"):
-        old.unlink()   # pictures of an earlier, longer run would pass for this run's
-    node = NodeProcess(exe, {"weights": str(weights), "max_disparity": cfg.max_disparity,
-                             "use_compile": cfg.compile, "refine": cfg.refine}, cfg.out / "node.log")
+        old.unlink()  # pictures of an earlier, longer run would pass for this run's
+    node = NodeProcess(
+        exe,
+        {
+            "weights": str(weights),
+            "max_disparity": cfg.max_disparity,
+            "use_compile": cfg.compile,
+            "refine": cfg.refine,
+        },
+        cfg.out / "node.log",
+    )
     client = None
     interrupted = False
     try:
@@ -353,38 +430,95 @@ def run_demo(cfg: DemoConfig) -> int:
     res.model = _model_name(node.log())
     print(report(cfg, weights, res), flush=True)
     if code not in (0, None):
-        print(f"stereowide demo: warning: the node exited with code {code} (log: {node.log_path})", file=sys.stderr)
+        print(
+            f"stereowide demo: warning: the node exited with code {code} (log: {node.log_path})",
+            file=sys.stderr,
+        )
     return 0 if not res.missing else 1
 
 
 def build_parser() -> argparse.ArgumentParser:
     d = DemoConfig()
-    ap = argparse.ArgumentParser(prog="python -m stereowide_ros.demo", description="The installed stereowide node on a "
-                                 "synthetic stereo sequence with exact ground truth: PNGs, error and frame rate.")
-    ap.add_argument("--frames", type=int, default=d.frames, help=f"number of synthetic frames (default {d.frames})")
-    ap.add_argument("--height", type=int, default=d.height, help=f"image height, px (default {d.height})")
-    ap.add_argument("--width", type=int, default=d.width, help=f"image width, px (default {d.width})")
-    ap.add_argument("--max-disparity", type=int, default=d.max_disparity,
-                    help=f"the node's max_disparity D (default {d.max_disparity}; GT goes up to 3/4 of it)")
-    ap.add_argument("--weights", type=Path, default=None, help="checkpoint file (default: the shipped weights)")
-    ap.add_argument("--out", type=Path, default=d.out, help=f"folder for the PNGs and node.log (default {d.out})")
-    ap.add_argument("--timeout", type=float, default=d.timeout_s,
-                    help=f"seconds to wait for the node to start and for each frame (default {d.timeout_s:g})")
-    ap.add_argument("--compile", action="store_true", help="let the node torch.compile its kernel (slow first frame)")
-    ap.add_argument("--seed", type=int, default=d.seed, help="seed of the synthetic scenes (default 0)")
-    ap.add_argument("--refine", choices=REFINES, default=d.refine,
-                    help=f"the node's readout: sgm (regularised, the node's default) or none (raw argmax; default {d.refine})")
+    ap = argparse.ArgumentParser(
+        prog="python -m stereowide_ros.demo",
+        description="The installed stereowide node on a "
+        "synthetic stereo sequence with exact ground truth: PNGs, error and frame rate.",
+    )
+    ap.add_argument(
+        "--frames",
+        type=int,
+        default=d.frames,
+        help=f"number of synthetic frames (default {d.frames})",
+    )
+    ap.add_argument(
+        "--height", type=int, default=d.height, help=f"image height, px (default {d.height})"
+    )
+    ap.add_argument(
+        "--width", type=int, default=d.width, help=f"image width, px (default {d.width})"
+    )
+    ap.add_argument(
+        "--max-disparity",
+        type=int,
+        default=d.max_disparity,
+        help=f"the node's max_disparity D (default {d.max_disparity}; GT goes up to 3/4 of it)",
+    )
+    ap.add_argument(
+        "--weights", type=Path, default=None, help="checkpoint file (default: the shipped weights)"
+    )
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=d.out,
+        help=f"folder for the PNGs and node.log (default {d.out})",
+    )
+    ap.add_argument(
+        "--timeout",
+        type=float,
+        default=d.timeout_s,
+        help=f"seconds to wait for the node to start and for each frame (default {d.timeout_s:g})",
+    )
+    ap.add_argument(
+        "--compile",
+        action="store_true",
+        help="let the node torch.compile its kernel (slow first frame)",
+    )
+    ap.add_argument(
+        "--seed", type=int, default=d.seed, help="seed of the synthetic scenes (default 0)"
+    )
+    ap.add_argument(
+        "--refine",
+        choices=REFINES,
+        default=d.refine,
+        help=(
+            "the node's readout: sgm (regularised, the node's default) or none (raw argmax; "
+            f"default {d.refine})"
+        ),
+    )
     return ap
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     if a.frames < 1 or a.height < 8 or a.width < 8 or a.max_disparity < 1 or a.timeout <= 0:
-        print("stereowide demo: error: need --frames >= 1, --height/--width >= 8, --max-disparity >= 1, "
-              "--timeout > 0", file=sys.stderr)
+        print(
+            "stereowide demo: error: need --frames >= 1, --height/--width >= 8, --max-disparity "
+            ">= 1, "
+            "--timeout > 0",
+            file=sys.stderr,
+        )
         return 2
-    cfg = DemoConfig(a.frames, a.height, a.width, a.max_disparity, a.weights, a.out, a.timeout, a.compile, a.seed,
-                     a.refine)
+    cfg = DemoConfig(
+        a.frames,
+        a.height,
+        a.width,
+        a.max_disparity,
+        a.weights,
+        a.out,
+        a.timeout,
+        a.compile,
+        a.seed,
+        a.refine,
+    )
     try:
         return run_demo(cfg)
     except DemoError as exc:

@@ -1,6 +1,7 @@
 """The node's health as diagnostic_msgs/DiagnosticStatus content: counters and sliding-window
 rates, and the level rules.  Pure Python apart from building the message; thread-safe (the intake
 and the inference thread both report)."""
+
 from __future__ import annotations
 
 import threading
@@ -10,7 +11,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 OK, WARN, ERROR = 0, 1, 2
-RATE_WINDOW_S = 5.0   # rates and means are over the last 5 s (or since the start, if shorter)
+RATE_WINDOW_S = 5.0  # rates and means are over the last 5 s (or since the start, if shorter)
 
 
 @dataclass
@@ -36,15 +37,17 @@ class HealthMonitor:
         self.clock = clock
         self._lock = threading.Lock()
         self.start = clock()
-        self.images = Counter()                        # side -> images received
-        self.published = Counter()                     # output -> messages published
-        self.rejected = Counter()                      # reason -> pairs rejected
+        self.images = Counter()  # side -> images received
+        self.published = Counter()  # output -> messages published
+        self.rejected = Counter()  # reason -> pairs rejected
         self.rejected_infos = 0
         self.stale = 0
-        self.pairs = 0                                 # pairs the synchroniser produced
+        self.pairs = 0  # pairs the synchroniser produced
         self.last_model_s = float("nan")
         self.last_latency_s = float("nan")
-        self._events: dict[str, deque] = {k: deque() for k in ("left", "right", "disparity", "rejected")}
+        self._events: dict[str, deque] = {
+            k: deque() for k in ("left", "right", "disparity", "rejected")
+        }
         self._model: deque[tuple[float, float]] = deque()
         self._latency: deque[tuple[float, float]] = deque()
         self._last_publish: float | None = None
@@ -60,7 +63,9 @@ class HealthMonitor:
                 self._first_image_since_publish = now
             self._trim(now)
 
-    def output(self, kind: str, model_s: float | None = None, latency_s: float | None = None) -> None:
+    def output(
+        self, kind: str, model_s: float | None = None, latency_s: float | None = None
+    ) -> None:
         with self._lock:
             now = self.clock()
             self.published[kind] += 1
@@ -106,31 +111,57 @@ class HealthMonitor:
         return sum(1 for t in self._events[kind] if now - t <= window)
 
     def report(self, unmatched: int = 0, info: dict[str, str] | None = None) -> Report:
-        """``unmatched``: images the synchroniser discarded; ``info``: static key/values (device...)."""
+        """``unmatched``: images the synchroniser discarded; ``info``: static key/values
+        (device...)."""
         with self._lock:
             now = self.clock()
             self._trim(now)
             span = min(RATE_WINDOW_S, max(now - self.start, 1e-3))
-            rate = lambda k: self._count(k, now, RATE_WINDOW_S) / span   # noqa: E731
-            mean = lambda q: (sum(v for t, v in q if now - t <= RATE_WINDOW_S)             # noqa: E731
-                              / max(1, sum(1 for t, _ in q if now - t <= RATE_WINDOW_S)))
-            arriving = self._count("left", now, self.stall_s) + self._count("right", now, self.stall_s)
+
+            def rate(k):
+                return self._count(k, now, RATE_WINDOW_S) / span
+
+            def mean(q):
+                recent = [v for t, v in q if now - t <= RATE_WINDOW_S]
+                return sum(recent) / max(1, len(recent))
+
+            arriving = self._count("left", now, self.stall_s) + self._count(
+                "right", now, self.stall_s
+            )
             published = self._count("disparity", now, self.stall_s)
             rejected = self._count("rejected", now, self.stall_s)
             since = now - self._last_publish if self._last_publish is not None else None
-            waiting = (now - self._first_image_since_publish) if self._first_image_since_publish is not None else 0.0
+            waiting = (
+                (now - self._first_image_since_publish)
+                if self._first_image_since_publish is not None
+                else 0.0
+            )
             reasons = ", ".join(f"{n} x {r}" for r, n in self.rejected.most_common())
             if arriving and rejected and not published:
-                level, msg = ERROR, f"every pair rejected in the last {self.stall_s:g} s ({reasons})"
+                level, msg = (
+                    ERROR,
+                    f"every pair rejected in the last {self.stall_s:g} s ({reasons})",
+                )
             elif arriving and waiting >= self.stall_s:
-                level, msg = WARN, (f"images arrive but no disparity was published for {waiting:.1f} s "
-                                    f"({unmatched} unmatched image(s), {self.stale} stale pair(s) so far)")
+                level, msg = (
+                    WARN,
+                    (
+                        f"images arrive but no disparity was published for {waiting:.1f} s "
+                        f"({unmatched} unmatched image(s), {self.stale} stale pair(s) so far)"
+                    ),
+                )
             elif not arriving:
-                level, msg = OK, (f"idle: no images in the last {self.stall_s:g} s" if self.images
-                                  else "waiting for images")
+                level, msg = (
+                    OK,
+                    (
+                        f"idle: no images in the last {self.stall_s:g} s"
+                        if self.images
+                        else "waiting for images"
+                    ),
+                )
             else:
                 level, msg = OK, f"publishing at {rate('disparity'):.2f} Hz"
-            ms = lambda s: f"{s * 1e3:.1f}" if s == s else "nan"   # noqa: E731
+            ms = lambda s: f"{s * 1e3:.1f}" if s == s else "nan"  # noqa: E731
             values = [
                 ("left images received", str(self.images["left"])),
                 ("right images received", str(self.images["right"])),
@@ -159,6 +190,7 @@ class HealthMonitor:
 def diagnostic_array(report: Report, name: str, hardware_id: str, stamp):
     """diagnostic_msgs/DiagnosticArray with the one status."""
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
     st = DiagnosticStatus()
     st.level = bytes([report.level])
     st.name, st.message, st.hardware_id = name, report.message, hardware_id

@@ -1,4 +1,5 @@
-"""``stereowide-eval``: network checkpoints and OpenCV SGBM on a split, in the paper's table layout.
+"""``stereowide-eval``: network checkpoints and OpenCV SGBM on a split, in the paper's table
+layout.
 
 For every frame and method: run it (wall time), score it with ``metrics.evaluate_frame`` on the raw
 prediction and after KITTI-style background interpolation, optionally write a picture
@@ -6,6 +7,7 @@ prediction and after KITTI-style background interpolation, optionally write a pi
 
     stereowide-eval --split /work/shared/data/splits/val.txt --sgbm both --out runs/eval
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,11 +38,12 @@ from .model.sgm import REFINES
 from .sgbm import run_sgbm, stereo_image_proc_defaults, tuned
 
 log = logging.getLogger(__name__)
-_READOUT = ReadoutConfig()   # the node's raw-readout defaults (this module must not import rclpy)
+_READOUT = ReadoutConfig()  # the node's raw-readout defaults (this module must not import rclpy)
 
 
 class EvalError(ValueError):
     """A usage problem the command reports in one line (unknown dataset, nothing to evaluate)."""
+
 
 # Disparity search range D (disparities 0..D) per dataset, fixed from the datasets' published
 # ranges before any result was seen, never tuned on results:
@@ -63,12 +66,17 @@ SEARCH_RANGES: dict[str, int] = {
 }
 
 METRIC_COLUMNS: tuple[tuple[str, str], ...] = (
-    (">2px noc", ">2px Non-Occ"), (">2px all", ">2px All"),
-    (">3px noc", ">3px Non-Occ"), (">3px all", ">3px All"),
-    (">5px noc", ">5px Non-Occ"), (">5px all", ">5px All"),
-    ("D1 all", "D1 All"), ("density", "density %"), ("runtime_s", "runtime (s)"),
+    (">2px noc", ">2px Non-Occ"),
+    (">2px all", ">2px All"),
+    (">3px noc", ">3px Non-Occ"),
+    (">3px all", ">3px All"),
+    (">5px noc", ">5px Non-Occ"),
+    (">5px all", ">5px All"),
+    ("D1 all", "D1 All"),
+    ("density", "density %"),
+    ("runtime_s", "runtime (s)"),
 )
-VARIANTS = ("raw", "interp")   # raw prediction / after interpolate_background
+VARIANTS = ("raw", "interp")  # raw prediction / after interpolate_background
 SGBM_LABELS = {"defaults": "SGBM (stereo_image_proc defaults)", "tuned": "SGBM (tuned)"}
 
 
@@ -78,8 +86,10 @@ def search_range(frame: str) -> int:
     for key in (frame, folder):
         if key in SEARCH_RANGES:
             return SEARCH_RANGES[key]
-    raise EvalError(f"no search range known for {frame!r} (known: {sorted(SEARCH_RANGES)}); "
-                     "pass --max-disparity")
+    raise EvalError(
+        f"no search range known for {frame!r} (known: {sorted(SEARCH_RANGES)}); "
+        "pass --max-disparity"
+    )
 
 
 def slug(text: str) -> str:
@@ -92,17 +102,25 @@ def slug(text: str) -> str:
 class Method:
     label: str
     slug: str
-    kind: str                                          # "network" or "sgbm"
-    run: Callable[[StereoSample, int], np.ndarray]     # (sample, D) -> HxW float32, NaN = none
+    kind: str  # "network" or "sgbm"
+    run: Callable[[StereoSample, int], np.ndarray]  # (sample, D) -> HxW float32, NaN = none
     info: dict[str, Any] = field(default_factory=dict)
 
 
-def network_method(matcher: StereoMatcher, label: str, readout_config: ReadoutConfig,
-                   info: dict[str, Any], downscale: int = 1) -> Method:
+def network_method(
+    matcher: StereoMatcher,
+    label: str,
+    readout_config: ReadoutConfig,
+    info: dict[str, Any],
+    downscale: int = 1,
+) -> Method:
     def run(sample: StereoSample, max_disparity: int) -> np.ndarray:
-        r = matcher.compute_downscaled(sample.left, sample.right, max_disparity, downscale, readout_config)
+        r = matcher.compute_downscaled(
+            sample.left, sample.right, max_disparity, downscale, readout_config
+        )
         # the matcher marks invalid pixels with -1; the metrics want NaN = no prediction
         return np.where(r.valid, r.disparity, np.nan).astype(np.float32)
+
     return Method(label, slug(label), "network", run, info)
 
 
@@ -111,8 +129,12 @@ def sgbm_method(which: str) -> Method:
 
     def run(sample: StereoSample, max_disparity: int) -> np.ndarray:
         return run_sgbm(sample.left, sample.right, cfg, max_disparity)
-    info = {"preset": which, "config": asdict(cfg),
-            "note": "num_disparities is replaced per frame by the smallest multiple of 16 covering D"}
+
+    info = {
+        "preset": which,
+        "config": asdict(cfg),
+        "note": "num_disparities is replaced per frame by the smallest multiple of 16 covering D",
+    }
     return Method(SGBM_LABELS[which], f"sgbm_{which}", "sgbm", run, info)
 
 
@@ -147,20 +169,26 @@ def load_methods(args: argparse.Namespace) -> list[Method]:
     refines = REFINES if args.refine == "both" else (args.refine,)
     try:
         sgm = sgm_config(args)
-    except ValueError as exc:   # e.g. --sgm-p2 below --sgm-p1: one line, exit 2
+    except ValueError as exc:  # e.g. --sgm-p2 below --sgm-p1: one line, exit 2
         raise EvalError(str(exc)) from exc
     methods: list[Method] = []
     taken: set[str] = set()
     for path, label in specs:
         matcher = StereoMatcher.from_checkpoint(path, args.device, inference)
         for refine in refines:
-            readout_config = ReadoutConfig(subpixel=args.subpixel, lr_check=args.lr_check, refine=refine, sgm=sgm)
+            readout_config = ReadoutConfig(
+                subpixel=args.subpixel, lr_check=args.lr_check, refine=refine, sgm=sgm
+            )
             base = label or matcher.model.config.name
             name = _unique(base + (" + SGM" if refine == "sgm" else ""), taken, path)
             taken.add(name)
-            info = {"checkpoint": str(path), "architecture": matcher.model.config.name,
-                    "train_max_disp": matcher.meta.get("train_max_disp"),
-                    "readout": _jsonable(asdict(readout_config)), "device": str(matcher.device)}
+            info = {
+                "checkpoint": str(path),
+                "architecture": matcher.model.config.name,
+                "train_max_disp": matcher.meta.get("train_max_disp"),
+                "readout": _jsonable(asdict(readout_config)),
+                "device": str(matcher.device),
+            }
             info["downscale"] = args.downscale
             methods.append(network_method(matcher, name, readout_config, info, args.downscale))
     if args.sgbm in ("defaults", "both"):
@@ -172,15 +200,19 @@ def load_methods(args: argparse.Namespace) -> list[Method]:
 
 def evaluate_prediction(pred: np.ndarray, sample: StereoSample) -> dict[str, dict[str, float]]:
     """Metrics without and with KITTI-style background interpolation."""
-    return {"raw": evaluate_frame(pred, sample.disparity, sample.nonocc),
-            "interp": evaluate_frame(interpolate_background(pred), sample.disparity, sample.nonocc)}
+    return {
+        "raw": evaluate_frame(pred, sample.disparity, sample.nonocc),
+        "interp": evaluate_frame(interpolate_background(pred), sample.disparity, sample.nonocc),
+    }
 
 
 def frame_picture(sample: StereoSample, pred: np.ndarray, max_disparity: int) -> np.ndarray:
     # colour scale from the GT's largest value (as KITTI's devkit does), so every method's picture
     # of a frame uses the same scale; the search range only when there is no GT
     vmax = sample.max_gt if sample.max_gt > 0 else float(max_disparity)
-    return side_by_side(sample.left, colorize_disparity(pred, vmax), error_image(pred, sample.disparity))
+    return side_by_side(
+        sample.left, colorize_disparity(pred, vmax), error_image(pred, sample.disparity)
+    )
 
 
 def _nanmean(values: Sequence[float]) -> float:
@@ -200,12 +232,18 @@ def aggregate(per_frame: list[dict]) -> dict:
         by_method.setdefault(rec["method"], []).append(rec)
     out: dict[str, dict] = {}
     for method, recs in by_method.items():
-        agg: dict[str, Any] = {"frames": len(recs),
-                               "nonocc_frames": sum(1 for r in recs if math.isfinite(r["raw"].get(">3px noc", float("nan")))),
-                               "runtime_s": _nanmean([r["runtime_s"] for r in recs])}
+        agg: dict[str, Any] = {
+            "frames": len(recs),
+            "nonocc_frames": sum(
+                1 for r in recs if math.isfinite(r["raw"].get(">3px noc", float("nan")))
+            ),
+            "runtime_s": _nanmean([r["runtime_s"] for r in recs]),
+        }
         for variant in VARIANTS:
             keys = list(dict.fromkeys(k for r in recs for k in r[variant]))
-            agg[variant] = {k: _nanmean([r[variant].get(k, float("nan")) for r in recs]) for k in keys}
+            agg[variant] = {
+                k: _nanmean([r[variant].get(k, float("nan")) for r in recs]) for k in keys
+            }
         out[method] = agg
     return out
 
@@ -246,35 +284,70 @@ def format_per_frame(per_frame: list[dict], metric: str = ">3px all") -> str:
         cells = []
         for m in methods:
             r = cell.get((f, m))
-            cells.append("n/a" if r is None else
-                         f"{_fmt(r['raw'].get(metric), metric)} / {_fmt(r['interp'].get(metric), metric)}")
-        lines.append(f"| {f} | {d_of[f] if d_of[f] is not None else 'n/a'} | " + " | ".join(cells) + " |")
+            cells.append(
+                "n/a"
+                if r is None
+                else f"{_fmt(r['raw'].get(metric), metric)} / "
+                f"{_fmt(r['interp'].get(metric), metric)}"
+            )
+        lines.append(
+            f"| {f} | {d_of[f] if d_of[f] is not None else 'n/a'} | " + " | ".join(cells) + " |"
+        )
     return "\n".join(lines)
 
 
 def format_report(agg: dict, per_frame: list[dict], header: list[str]) -> str:
     any_m = next(iter(agg.values()), {"frames": 0, "nonocc_frames": 0})
-    no_mask = sorted({r["frame"] for r in per_frame if not math.isfinite(r["raw"].get(">3px noc", float("nan")))})
-    note = (f"Non-Occ columns are averaged only over the {any_m['nonocc_frames']} of {any_m['frames']} frames "
-            "that have a non-occluded mask" + (f" (none for: {', '.join(no_mask)})" if no_mask else "") + "; "
-            "All, D1 and density over all frames.  Error rates in % of GT pixels; a missing prediction "
-            "counts as an error.  Runtime: mean wall seconds per frame (one untimed warm-up run per "
-            "network excluded).")
-    parts = ["# stereowide-eval results", "", *header, "",
-             "## Raw (no post-processing)", "", format_table(table_rows(agg, "raw")), "",
-             "## With background interpolation", "",
-             "Missing predictions filled as in the KITTI devkit (each gap takes the smaller of its "
-             "bounding disparities along the row).", "",
-             format_table(table_rows(agg, "interp")), "",
-             f"Note: {note}", "",
-             "## Per frame: >3px All (raw / with background interpolation)", "",
-             format_per_frame(per_frame), ""]
+    no_mask = sorted(
+        {
+            r["frame"]
+            for r in per_frame
+            if not math.isfinite(r["raw"].get(">3px noc", float("nan")))
+        }
+    )
+    note = (
+        f"Non-Occ columns are averaged only over the {any_m['nonocc_frames']} of "
+        f"{any_m['frames']} frames "
+        "that have a non-occluded mask"
+        + (f" (none for: {', '.join(no_mask)})" if no_mask else "")
+        + "; "
+        "All, D1 and density over all frames.  Error rates in % of GT pixels; a missing "
+        "prediction "
+        "counts as an error.  Runtime: mean wall seconds per frame (one untimed warm-up run per "
+        "network excluded)."
+    )
+    parts = [
+        "# stereowide-eval results",
+        "",
+        *header,
+        "",
+        "## Raw (no post-processing)",
+        "",
+        format_table(table_rows(agg, "raw")),
+        "",
+        "## With background interpolation",
+        "",
+        "Missing predictions filled as in the KITTI devkit (each gap takes the smaller of its "
+        "bounding disparities along the row).",
+        "",
+        format_table(table_rows(agg, "interp")),
+        "",
+        f"Note: {note}",
+        "",
+        "## Per frame: >3px All (raw / with background interpolation)",
+        "",
+        format_per_frame(per_frame),
+        "",
+    ]
     return "\n".join(parts)
 
 
 def sgm_summary(args: argparse.Namespace) -> str:
-    return (f"P1 {args.sgm_p1:g}, P2 {args.sgm_p2:g}, {args.sgm_paths} paths, P2 gradient {args.sgm_p2_gradient:g}, "
-            f"fill_holes={args.fill_holes}")
+    return (
+        f"P1 {args.sgm_p1:g}, P2 {args.sgm_p2:g}, {args.sgm_paths} paths, P2 gradient "
+        f"{args.sgm_p2_gradient:g}, "
+        f"fill_holes={args.fill_holes}"
+    )
 
 
 def _jsonable(x: Any) -> Any:
@@ -294,34 +367,90 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="stereowide-eval",
         description="Evaluate network checkpoints and OpenCV SGBM on a split; writes results.md "
-                    "(the paper's table layout), results.json and per-frame pictures.")
-    p.add_argument("--split", required=True, help="split file listing <folder>/<frame or scene> entries")
-    p.add_argument("--data-root", default=None,
-                   help="data folder the split entries are relative to (default: the split folder's parent)")
-    p.add_argument("--checkpoint", action="append", default=[], metavar="PATH[:LABEL]",
-                   help="network checkpoint to evaluate (repeatable); LABEL defaults to its architecture, e.g. S7-learned")
-    p.add_argument("--no-default", action="store_true",
-                   help="without --checkpoint, do not evaluate the shipped default weights")
-    p.add_argument("--sgbm", choices=("none", "defaults", "tuned", "both"), default="both",
-                   help="OpenCV SGBM baselines: stereo_image_proc's defaults, a tuned setting, both or none (default: both)")
-    p.add_argument("--max-disparity", type=int, default=None,
-                   help="search range D for every frame (default: the dataset's published range, see SEARCH_RANGES)")
-    p.add_argument("--device", default="cpu", help="torch device for the networks: cpu, cuda, cuda:N or auto (default: cpu)")
-    p.add_argument("--out", default="runs/eval", help="output folder for results.md, results.json and pictures (default: runs/eval)")
-    p.add_argument("--subpixel", action="store_true", help="networks: parabola sub-pixel refinement")
-    p.add_argument("--lr-check", action=argparse.BooleanOptionalAction, default=_READOUT.lr_check,
-                   help=f"networks, raw readout (refine none): left-right consistency check, invalidating failures "
-                        f"(default {_READOUT.lr_check}, as the node; SGM always runs its own)")
-    p.add_argument("--refine", choices=(*REFINES, "both"), default="both",
-                   help="networks: raw argmax (none), semi-global matching on the network's cost (sgm), or both "
-                        "as two methods per checkpoint (default both)")
+        "(the paper's table layout), results.json and per-frame pictures.",
+    )
+    p.add_argument(
+        "--split", required=True, help="split file listing <folder>/<frame or scene> entries"
+    )
+    p.add_argument(
+        "--data-root",
+        default=None,
+        help="data folder the split entries are relative to (default: the split folder's parent)",
+    )
+    p.add_argument(
+        "--checkpoint",
+        action="append",
+        default=[],
+        metavar="PATH[:LABEL]",
+        help="network checkpoint to evaluate (repeatable); LABEL defaults to its architecture, "
+        "e.g. S7-learned",
+    )
+    p.add_argument(
+        "--no-default",
+        action="store_true",
+        help="without --checkpoint, do not evaluate the shipped default weights",
+    )
+    p.add_argument(
+        "--sgbm",
+        choices=("none", "defaults", "tuned", "both"),
+        default="both",
+        help="OpenCV SGBM baselines: stereo_image_proc's defaults, a tuned setting, both or none "
+        "(default: both)",
+    )
+    p.add_argument(
+        "--max-disparity",
+        type=int,
+        default=None,
+        help="search range D for every frame (default: the dataset's published range, see "
+        "SEARCH_RANGES)",
+    )
+    p.add_argument(
+        "--device",
+        default="cpu",
+        help="torch device for the networks: cpu, cuda, cuda:N or auto (default: cpu)",
+    )
+    p.add_argument(
+        "--out",
+        default="runs/eval",
+        help="output folder for results.md, results.json and pictures (default: runs/eval)",
+    )
+    p.add_argument(
+        "--subpixel", action="store_true", help="networks: parabola sub-pixel refinement"
+    )
+    p.add_argument(
+        "--lr-check",
+        action=argparse.BooleanOptionalAction,
+        default=_READOUT.lr_check,
+        help="networks, raw readout (refine none): left-right consistency check, invalidating "
+        "failures "
+        f"(default {_READOUT.lr_check}, as the node; SGM always runs its own)",
+    )
+    p.add_argument(
+        "--refine",
+        choices=(*REFINES, "both"),
+        default="both",
+        help="networks: raw argmax (none), semi-global matching on the network's cost (sgm), or "
+        "both "
+        "as two methods per checkpoint (default both)",
+    )
     add_sgm_arguments(p)
     add_precision_argument(p)
-    p.add_argument("--downscale", type=int, choices=range(1, 9), default=1, metavar="{1..8}",
-                   help="networks: match at 1/N resolution and scale back, as the node's downscale (default 1)")
+    p.add_argument(
+        "--downscale",
+        type=int,
+        choices=range(1, 9),
+        default=1,
+        metavar="{1..8}",
+        help="networks: match at 1/N resolution and scale back, as the node's downscale (default "
+        "1)",
+    )
     p.add_argument("--no-images", action="store_true", help="do not write per-frame pictures")
-    p.add_argument("--no-compile", action="store_true",
-                   help="networks: eager learned correlation instead of torch.compile (no compile wait; for small runs)")
+    p.add_argument(
+        "--no-compile",
+        action="store_true",
+        help="networks: eager learned correlation instead of torch.compile (no compile wait; for "
+        "small runs)",
+    )
     return p
 
 
@@ -331,13 +460,20 @@ def run(args: argparse.Namespace) -> tuple[dict, list[dict], str]:
     samples = load_split(args.split, args.data_root)
     methods = load_methods(args)
     if not methods:
-        raise EvalError("nothing to evaluate: no checkpoint (and no default weights) and --sgbm none")
+        raise EvalError(
+            "nothing to evaluate: no checkpoint (and no default weights) and --sgbm none"
+        )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     ranges = {s.name: args.max_disparity or search_range(s.name) for s in samples}
     for s in samples:
         if s.max_gt > ranges[s.name]:
-            log.warning("%s: GT reaches %.1f px, beyond the search range %d", s.name, s.max_gt, ranges[s.name])
+            log.warning(
+                "%s: GT reaches %.1f px, beyond the search range %d",
+                s.name,
+                s.max_gt,
+                ranges[s.name],
+            )
     # one untimed run per network first: torch.compile and allocator warm-up would otherwise be
     # charged to the first frame's runtime
     for m in methods:
@@ -350,23 +486,46 @@ def run(args: argparse.Namespace) -> tuple[dict, list[dict], str]:
             t0 = time.perf_counter()
             pred = m.run(s, d)
             dt = time.perf_counter() - t0
-            per_frame.append({"frame": s.name, "method": m.label, "max_disparity": d, "runtime_s": dt,
-                              "has_nonocc": s.nonocc is not None, **evaluate_prediction(pred, s)})
+            per_frame.append(
+                {
+                    "frame": s.name,
+                    "method": m.label,
+                    "max_disparity": d,
+                    "runtime_s": dt,
+                    "has_nonocc": s.nonocc is not None,
+                    **evaluate_prediction(pred, s),
+                }
+            )
             if not args.no_images:
                 save_png(out / m.slug / f"{slug(s.name)}.png", frame_picture(s, pred, d))
     agg = aggregate(per_frame)
-    header = [f"Split: `{args.split}` ({len(samples)} frames); device: `{args.device}`; precision: {args.precision}; "
-              f"downscale: {args.downscale}; "
-              f"network readout: subpixel={args.subpixel}, lr_check={args.lr_check}, refine={args.refine}"
-              + (f" (SGM: {sgm_summary(args)})" if args.refine != "none" else "") + ".",
-              "Search range D per frame: " + ", ".join(f"{k} {v}" for k, v in ranges.items()) + ".",
-              "Methods: " + "; ".join(f"{m.label} ({m.info.get('checkpoint', m.kind)})" for m in methods) + "."]
+    header = [
+        f"Split: `{args.split}` ({len(samples)} frames); device: `{args.device}`; precision: "
+        f"{args.precision}; "
+        f"downscale: {args.downscale}; "
+        f"network readout: subpixel={args.subpixel}, lr_check={args.lr_check}, "
+        f"refine={args.refine}"
+        + (f" (SGM: {sgm_summary(args)})" if args.refine != "none" else "")
+        + ".",
+        "Search range D per frame: " + ", ".join(f"{k} {v}" for k, v in ranges.items()) + ".",
+        "Methods: "
+        + "; ".join(f"{m.label} ({m.info.get('checkpoint', m.kind)})" for m in methods)
+        + ".",
+    ]
     report = format_report(agg, per_frame, header)
     (out / "results.md").write_text(report)
-    payload = {"split": str(args.split), "data_root": args.data_root, "device": args.device,
-               "max_disparity": ranges, "methods": {m.label: {"slug": m.slug, "kind": m.kind, **m.info} for m in methods},
-               "aggregate": agg, "per_frame": per_frame}
-    (out / "results.json").write_text(json.dumps(_jsonable(payload), indent=2, allow_nan=False) + "\n")
+    payload = {
+        "split": str(args.split),
+        "data_root": args.data_root,
+        "device": args.device,
+        "max_disparity": ranges,
+        "methods": {m.label: {"slug": m.slug, "kind": m.kind, **m.info} for m in methods},
+        "aggregate": agg,
+        "per_frame": per_frame,
+    }
+    (out / "results.json").write_text(
+        json.dumps(_jsonable(payload), indent=2, allow_nan=False) + "\n"
+    )
     return agg, per_frame, report
 
 
@@ -374,7 +533,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    reuse_freed_memory()   # frame n + 1 reuses frame n's pages (memory.py)
+    reuse_freed_memory()  # frame n + 1 reuses frame n's pages (memory.py)
     try:
         _, _, report = run(args)
     except (DatasetError, CheckpointError, EvalError, OSError) as exc:

@@ -1,9 +1,10 @@
 """The three-line public API::
 
-    from stereowide_ros import StereoMatcher
-    matcher = StereoMatcher.from_checkpoint()            # shipped S7 + learned weights
-    result = matcher.compute(left, right, max_disparity=128)   # result.disparity, result.confidence
+from stereowide_ros import StereoMatcher
+matcher = StereoMatcher.from_checkpoint()            # shipped S7 + learned weights
+result = matcher.compute(left, right, max_disparity=128)   # result.disparity, result.confidence
 """
+
 from __future__ import annotations
 
 import logging
@@ -17,8 +18,15 @@ import torch
 
 from .model.checkpoint import load_checkpoint
 from .model.network import InferenceConfig, StereoNetwork, autocast_dtype
-from .model.readout import (INVALID, SUBPIXEL_STEP, ReadoutConfig, mask_left_border, native_peak, readout,
-                            readout_from_peak)
+from .model.readout import (
+    INVALID,
+    SUBPIXEL_STEP,
+    ReadoutConfig,
+    mask_left_border,
+    native_peak,
+    readout,
+    readout_from_peak,
+)
 from .model.siamese import normalize_image
 
 log = logging.getLogger(__name__)
@@ -31,7 +39,9 @@ def resolve_device(name: str) -> torch.device:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda"):
         if not torch.cuda.is_available():
-            log.warning("device %r requested but CUDA is not available; falling back to the CPU", name)
+            log.warning(
+                "device %r requested but CUDA is not available; falling back to the CPU", name
+            )
             return torch.device("cpu")
         return torch.device(name)
     if name == "cpu":
@@ -69,9 +79,9 @@ def to_gray(img: np.ndarray) -> np.ndarray:
 
 @dataclass
 class DisparityResult:
-    disparity: np.ndarray    # HxW float32, pixels; INVALID (-1) where invalid
-    valid: np.ndarray        # HxW bool
-    confidence: np.ndarray   # HxW float32 softmax peak probability
+    disparity: np.ndarray  # HxW float32, pixels; INVALID (-1) where invalid
+    valid: np.ndarray  # HxW bool
+    confidence: np.ndarray  # HxW float32 softmax peak probability
     max_disparity: int
     delta_d: float
     # features_s (incl. grey conversion and checks), correlation_s (with the raw readout the
@@ -84,8 +94,13 @@ class DisparityResult:
 
 
 class StereoMatcher:
-    def __init__(self, model: StereoNetwork, device: str | torch.device = "cpu",
-                 inference: InferenceConfig | None = None, meta: dict | None = None) -> None:
+    def __init__(
+        self,
+        model: StereoNetwork,
+        device: str | torch.device = "cpu",
+        inference: InferenceConfig | None = None,
+        meta: dict | None = None,
+    ) -> None:
         self.device = device if isinstance(device, torch.device) else resolve_device(device)
         # channels_last: oneDNN's (and cuDNN's) preferred conv layout, ~1.5x faster features here
         self.model = model.to(self.device, memory_format=torch.channels_last).eval()
@@ -94,10 +109,16 @@ class StereoMatcher:
         self.last_timings: dict[str, float] = {}
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike | None = None, device: str = "cpu",
-                        inference: InferenceConfig | None = None) -> "StereoMatcher":
+    def from_checkpoint(
+        cls,
+        path: str | os.PathLike | None = None,
+        device: str = "cpu",
+        inference: InferenceConfig | None = None,
+    ) -> "StereoMatcher":
         model, ckpt = load_checkpoint(path)
-        return cls(model, device, inference, meta={k: v for k, v in ckpt.items() if k != "state_dict"})
+        return cls(
+            model, device, inference, meta={k: v for k, v in ckpt.items() if k != "state_dict"}
+        )
 
     def _features(self, left: np.ndarray, right: np.ndarray, max_disparity: int) -> torch.Tensor:
         gl, gr = to_gray(left), to_gray(right)
@@ -115,16 +136,31 @@ class StereoMatcher:
         # the correlation kernels take fp32: one cast of the rounded features
         return f.float().contiguous(memory_format=torch.channels_last)
 
-    def _scores(self, left: np.ndarray, right: np.ndarray, max_disparity: int, timings: dict[str, float] | None,
-                want_peak: bool):
+    def _scores(
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        max_disparity: int,
+        timings: dict[str, float] | None,
+        want_peak: bool,
+    ):
         """(peak, None) with the C kernels' per-pixel (best, argmax, logsumexp) when ``want_peak``
         and they can serve, else (None, the (1, D+1, H, W) volume)."""
         t0 = time.perf_counter()
         f = self._features(left, right, max_disparity)
         t1 = time.perf_counter()
-        peak = self.model.cost_peak(f[0:1], f[1:2], int(max_disparity), inference=self.inference) if want_peak else None
-        cost = None if peak is not None else \
-            self.model.cost_volume(f[0:1], f[1:2], int(max_disparity), inference=self.inference)
+        peak = (
+            self.model.cost_peak(f[0:1], f[1:2], int(max_disparity), inference=self.inference)
+            if want_peak
+            else None
+        )
+        cost = (
+            None
+            if peak is not None
+            else self.model.cost_volume(
+                f[0:1], f[1:2], int(max_disparity), inference=self.inference
+            )
+        )
         # freeing the features (~150 MB at VGA, an munmap of 10+ ms) is the model's work: inside
         # its timing, not left to the caller's return
         del f
@@ -135,12 +171,22 @@ class StereoMatcher:
         return peak, cost
 
     @torch.inference_mode()
-    def cost_volume(self, left: np.ndarray, right: np.ndarray, max_disparity: int,
-                    timings: dict[str, float] | None = None) -> torch.Tensor:
+    def cost_volume(
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        max_disparity: int,
+        timings: dict[str, float] | None = None,
+    ) -> torch.Tensor:
         return self._scores(left, right, max_disparity, timings, want_peak=False)[1]
 
-    def compute(self, left: np.ndarray, right: np.ndarray, max_disparity: int,
-                readout_config: ReadoutConfig | None = None) -> DisparityResult:
+    def compute(
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        max_disparity: int,
+        readout_config: ReadoutConfig | None = None,
+    ) -> DisparityResult:
         rc = readout_config or ReadoutConfig()
         timings: dict[str, float] = {}
         with torch.inference_mode():
@@ -154,26 +200,39 @@ class StereoMatcher:
                 res.timings = {**timings, "readout_s": time.perf_counter() - t0}
                 self.last_timings = res.timings
                 return res
-            peak, cost = self._scores(left, right, max_disparity, timings, want_peak=not (rc.subpixel or rc.lr_check))
+            peak, cost = self._scores(
+                left, right, max_disparity, timings, want_peak=not (rc.subpixel or rc.lr_check)
+            )
             t0 = time.perf_counter()
             if peak is not None:
                 r = readout_from_peak(*peak, rc)
             else:
-                r = readout(cost, rc, fused=self.inference.use_compile, native=self.inference.native_kernel)
-                del cost   # the volume's munmap belongs to the model's time too
+                r = readout(
+                    cost, rc, fused=self.inference.use_compile, native=self.inference.native_kernel
+                )
+                del cost  # the volume's munmap belongs to the model's time too
             disp = r.disparity[0].cpu().numpy()
             valid = r.valid[0].cpu().numpy()
             conf = r.confidence[0].cpu().numpy()
             timings["readout_s"] = time.perf_counter() - t0
         self.last_timings = timings
-        return DisparityResult(disp, valid, conf, int(max_disparity), SUBPIXEL_STEP if rc.subpixel else 1.0, timings)
+        return DisparityResult(
+            disp, valid, conf, int(max_disparity), SUBPIXEL_STEP if rc.subpixel else 1.0, timings
+        )
 
-    def compute_downscaled(self, left: np.ndarray, right: np.ndarray, max_disparity: int, downscale: int,
-                           readout_config: ReadoutConfig | None = None) -> DisparityResult:
+    def compute_downscaled(
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        max_disparity: int,
+        downscale: int,
+        readout_config: ReadoutConfig | None = None,
+    ) -> DisparityResult:
         """``compute`` at 1/downscale resolution (INTER_AREA), D = ceil(max_disparity / downscale),
         the result brought back to full size (nearest neighbour; disparities and delta_d times
         downscale, invalid pixels -1): what the node's ``downscale`` parameter does."""
         import cv2
+
         s = int(downscale)
         if s < 1:
             raise ValueError(f"downscale must be >= 1, got {downscale}")
@@ -182,25 +241,43 @@ class StereoMatcher:
         h, w = np.asarray(left).shape[:2]
         if h // s < 1 or w // s < 1:
             raise ValueError(f"image {w}x{h} too small for downscale {s}")
-        small = [cv2.resize(np.asarray(im), (w // s, h // s), interpolation=cv2.INTER_AREA) for im in (left, right)]
+        small = [
+            cv2.resize(np.asarray(im), (w // s, h // s), interpolation=cv2.INTER_AREA)
+            for im in (left, right)
+        ]
         d_eff = max(1, math.ceil(max_disparity / s))
         r = self.compute(small[0], small[1], d_eff, readout_config)
         up = lambda a: cv2.resize(a, (w, h), interpolation=cv2.INTER_NEAREST)  # noqa: E731
         valid = up(r.valid.astype(np.uint8)).astype(bool)
-        disp = np.where(valid, up(r.disparity) * np.float32(s), np.float32(INVALID)).astype(np.float32)
+        disp = np.where(valid, up(r.disparity) * np.float32(s), np.float32(INVALID)).astype(
+            np.float32
+        )
         filled = None if r.filled is None else up(r.filled.astype(np.uint8)).astype(bool)
-        return DisparityResult(disp, valid, up(r.confidence), d_eff * s, r.delta_d * s, r.timings, filled)
+        return DisparityResult(
+            disp, valid, up(r.confidence), d_eff * s, r.delta_d * s, r.timings, filled
+        )
 
-    def _regularised(self, cost: torch.Tensor, left: np.ndarray, rc: ReadoutConfig) -> DisparityResult:
+    def _regularised(
+        self, cost: torch.Tensor, left: np.ndarray, rc: ReadoutConfig
+    ) -> DisparityResult:
         """SGM on the (1, D+1, H, W) volume (model/sgm.py); the confidence of a pixel is the
         network's softmax probability of the disparity SGM chose (0 for filled pixels)."""
         from .model import sgm
-        vol = cost[0].permute(1, 2, 0).float().cpu().contiguous()   # (H, W, D+1): free for the C paths' layout
+
+        vol = (
+            cost[0].permute(1, 2, 0).float().cpu().contiguous()
+        )  # (H, W, D+1): free for the C paths' layout
         gray = np.rint(to_gray(left) * np.float32(255.0)).astype(np.uint8)
         # the SGM pipeline always classifies occlusions by its own left-right check (measured on
         # the train split: better than without, docs/accuracy.md); rc.lr_check is the raw readout's
-        r = sgm.regularise(vol.numpy(), gray, rc.sgm, subpixel=rc.subpixel, lr_check=True,
-                           lr_tolerance=rc.lr_tolerance)
+        r = sgm.regularise(
+            vol.numpy(),
+            gray,
+            rc.sgm,
+            subpixel=rc.subpixel,
+            lr_check=True,
+            lr_tolerance=rc.lr_tolerance,
+        )
         v4 = vol.unsqueeze(0).permute(0, 3, 1, 2)
         peak = native_peak(v4) if self.inference.native_kernel else None
         lse = peak[2][0] if peak is not None else torch.logsumexp(mask_left_border(v4), 1)[0]
@@ -213,8 +290,14 @@ class StereoMatcher:
         if rc.confidence_threshold > 0:
             valid &= conf >= rc.confidence_threshold
         disp = np.where(valid, r.disparity, np.float32(INVALID)).astype(np.float32)
-        return DisparityResult(disp, valid, conf, cost.shape[1] - 1, SUBPIXEL_STEP if rc.subpixel else 1.0,
-                               filled=r.filled)
+        return DisparityResult(
+            disp,
+            valid,
+            conf,
+            cost.shape[1] - 1,
+            SUBPIXEL_STEP if rc.subpixel else 1.0,
+            filled=r.filled,
+        )
 
 
 def _sync(device: torch.device) -> None:

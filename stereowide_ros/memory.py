@@ -2,22 +2,23 @@
 
 A KITTI frame allocates a few GB in blocks of 50-450 MB: conv outputs, the cost volume.  glibc
 serves every block over 32 MB with a fresh mmap and returns it with munmap on free.  The next frame
-then page-faults its way through the same sizes again, one fault per 4 kB.  Measured side by side by
-``benchmarks/bench_inference.py``: a KITTI frame's features take 1.14 s that way and 0.77-0.80 s
+then page-faults its way through the same sizes again, one fault per 4 kB.  Measured side by side
+by ``benchmarks/bench_inference.py``: a KITTI frame's features take 1.14 s that way and 0.77-0.80 s
 with the setting.
 
-``mallopt(M_MMAP_MAX, 0)`` sends those blocks to the heap, and a high trim threshold keeps the freed
-heap mapped.  After the first few frames (up to four in test_memory's probe: the heap grows until
-freed chunks fit the requests), each frame reuses earlier frames' pages without a single fault.
-The cost: the process keeps its peak heap instead of shrinking between frames, 1.5 GB at KITTI size
-against 1.1 GB without (``benchmarks/bench_memory.py``, three frames).  A robot node holds that
-memory anyway.
+``mallopt(M_MMAP_MAX, 0)`` sends those blocks to the heap, and a high trim threshold keeps the
+freed heap mapped.  After the first few frames (up to four in test_memory's probe: the heap grows
+until freed chunks fit the requests), each frame reuses earlier frames' pages without a single
+fault. The cost: the process keeps its peak heap instead of shrinking between frames, 1.5 GB at
+KITTI size against 1.1 GB without (``benchmarks/bench_memory.py``, three frames).  A robot node
+holds that memory anyway.
 
 This is a process-wide setting, so the library never applies it on its own.  The entry points call
 it: the node (and so the demo, which runs it), ``stereowide-bag process``, ``stereowide-eval`` and
 the benchmarks.  ``STEREOWIDE_MALLOC_TUNING=0``
 switches it off, and it does nothing where the C library is not glibc.
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -29,7 +30,7 @@ log = logging.getLogger(__name__)
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_MAX = -4
-_TRIM_THRESHOLD = 2**31 - 1   # mallopt takes an int: keep up to 2 GB of free heap mapped
+_TRIM_THRESHOLD = 2**31 - 1  # mallopt takes an int: keep up to 2 GB of free heap mapped
 _applied = False
 
 
@@ -43,7 +44,7 @@ def reuse_freed_memory() -> bool:
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
         mallopt = libc.mallopt
-    except (OSError, AttributeError):   # not glibc (musl, macOS): leave the allocator alone
+    except (OSError, AttributeError):  # not glibc (musl, macOS): leave the allocator alone
         return False
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int

@@ -1,6 +1,7 @@
 """Pure error metrics (numpy in, numbers out).  Conventions: ``gt`` is float px with NaN = no GT;
 ``pred`` is float px with NaN or a negative value = no prediction (counted as an error unless it is
 interpolated first, as KITTI's devkit does)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -25,7 +26,9 @@ def _abs_err(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     return np.where(np.isnan(p), np.inf, np.abs(p - np.nan_to_num(gt)))
 
 
-def bad_pixel_rate(pred: np.ndarray, gt: np.ndarray, threshold: float, mask: np.ndarray | None = None) -> float:
+def bad_pixel_rate(
+    pred: np.ndarray, gt: np.ndarray, threshold: float, mask: np.ndarray | None = None
+) -> float:
     """% of GT pixels (in mask) with |pred - gt| > threshold.  NaN when no pixel is evaluated."""
     m = _mask(gt, mask)
     n = int(m.sum())
@@ -73,7 +76,7 @@ def interpolate_background(pred: np.ndarray) -> np.ndarray:
             row[:] = np.nan
             continue
         x = np.arange(row.size)
-        nxt = np.searchsorted(good, x)                 # first valid index >= x
+        nxt = np.searchsorted(good, x)  # first valid index >= x
         left_i = good[np.clip(nxt - 1, 0, good.size - 1)]
         right_i = good[np.clip(nxt, 0, good.size - 1)]
         has_l = nxt > 0
@@ -85,12 +88,16 @@ def interpolate_background(pred: np.ndarray) -> np.ndarray:
     return out
 
 
-def evaluate_frame(pred: np.ndarray, gt: np.ndarray, nonocc: np.ndarray | None) -> dict[str, float]:
+def evaluate_frame(
+    pred: np.ndarray, gt: np.ndarray, nonocc: np.ndarray | None
+) -> dict[str, float]:
     """All metrics of the README's table for one frame (Non-Occ ones NaN without a mask)."""
     res: dict[str, float] = {}
     for t in THRESHOLDS:
         res[f">{t:g}px all"] = bad_pixel_rate(pred, gt, t)
-        res[f">{t:g}px noc"] = bad_pixel_rate(pred, gt, t, nonocc) if nonocc is not None else float("nan")
+        res[f">{t:g}px noc"] = (
+            bad_pixel_rate(pred, gt, t, nonocc) if nonocc is not None else float("nan")
+        )
     res["D1 all"] = d1_error(pred, gt)
     res["EPE all"] = epe(pred, gt)
     res["density"] = density(pred)

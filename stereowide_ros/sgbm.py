@@ -4,6 +4,7 @@ Two presets: what ROS users get out of the box (``stereo_image_proc_defaults``) 
 set-up SGBM (``tuned``), so the network is compared against both the common and a strong classical
 baseline.  Output convention as in ``metrics``: float32 px, NaN = no prediction.
 """
+
 from __future__ import annotations
 
 import math
@@ -15,9 +16,9 @@ import numpy as np
 DISP_SCALE = 16  # OpenCV returns fixed-point disparities, 16 x the value in pixels
 
 MODES = {
-    "sgbm": cv2.STEREO_SGBM_MODE_SGBM,        # 5 directions, single pass
-    "hh": cv2.STEREO_SGBM_MODE_HH,            # full 8-direction dynamic programming (Hirschmueller)
-    "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,   # faster, multithreaded approximation
+    "sgbm": cv2.STEREO_SGBM_MODE_SGBM,  # 5 directions, single pass
+    "hh": cv2.STEREO_SGBM_MODE_HH,  # full 8-direction dynamic programming (Hirschmueller)
+    "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,  # faster, multithreaded approximation
     "hh4": cv2.STEREO_SGBM_MODE_HH4,
 }
 
@@ -25,21 +26,24 @@ MODES = {
 @dataclass(frozen=True)
 class SGBMConfig:
     """Parameters of ``cv2.StereoSGBM`` (names follow OpenCV)."""
+
     min_disparity: int = 0
-    num_disparities: int = 64       # search range width; a multiple of 16
-    block_size: int = 5             # matched block size (odd)
-    p1: int = 200                   # penalty for a +-1 disparity change between neighbours
-    p2: int = 800                   # penalty for larger changes (OpenCV needs p2 > p1)
-    disp12_max_diff: int = 1        # left-right check tolerance in px (< 0 disables it)
-    pre_filter_cap: int = 63        # clip of the x-derivative prefilter
-    uniqueness_ratio: int = 10      # % margin the best cost must win by
+    num_disparities: int = 64  # search range width; a multiple of 16
+    block_size: int = 5  # matched block size (odd)
+    p1: int = 200  # penalty for a +-1 disparity change between neighbours
+    p2: int = 800  # penalty for larger changes (OpenCV needs p2 > p1)
+    disp12_max_diff: int = 1  # left-right check tolerance in px (< 0 disables it)
+    pre_filter_cap: int = 63  # clip of the x-derivative prefilter
+    uniqueness_ratio: int = 10  # % margin the best cost must win by
     speckle_window_size: int = 100  # connected regions smaller than this are removed (0 = off)
-    speckle_range: int = 2          # max disparity variation inside a region, px
+    speckle_range: int = 2  # max disparity variation inside a region, px
     mode: str = "hh"
 
     def __post_init__(self) -> None:
         if self.num_disparities <= 0 or self.num_disparities % 16:
-            raise ValueError(f"num_disparities must be a positive multiple of 16, got {self.num_disparities}")
+            raise ValueError(
+                f"num_disparities must be a positive multiple of 16, got {self.num_disparities}"
+            )
         if self.block_size < 1 or self.block_size % 2 == 0:
             raise ValueError(f"block_size must be odd and >= 1, got {self.block_size}")
         if not 0 <= self.p1 < self.p2:
@@ -47,7 +51,9 @@ class SGBMConfig:
         if not 1 <= self.pre_filter_cap <= 63:
             raise ValueError(f"pre_filter_cap must be in [1, 63], got {self.pre_filter_cap}")
         if self.uniqueness_ratio < 0 or self.speckle_window_size < 0 or self.speckle_range < 0:
-            raise ValueError("uniqueness_ratio, speckle_window_size and speckle_range must be >= 0")
+            raise ValueError(
+                "uniqueness_ratio, speckle_window_size and speckle_range must be >= 0"
+            )
         if self.mode not in MODES:
             raise ValueError(f"unknown SGBM mode {self.mode!r}; expected one of {sorted(MODES)}")
 
@@ -66,21 +72,40 @@ def stereo_image_proc_defaults() -> SGBMConfig:
     speckle_range 4, disp12_max_diff 0, P1 200, P2 400 (absolute, not scaled by the block size),
     full_dp false (-> MODE_SGBM).  prefilter_size 9 and texture_threshold 10 are StereoBM-only
     settings there and do not reach SGBM, so they have no field here."""
-    return SGBMConfig(min_disparity=0, num_disparities=64, block_size=15, p1=200, p2=400,
-                      disp12_max_diff=0, pre_filter_cap=31, uniqueness_ratio=15,
-                      speckle_window_size=100, speckle_range=4, mode="sgbm")
+    return SGBMConfig(
+        min_disparity=0,
+        num_disparities=64,
+        block_size=15,
+        p1=200,
+        p2=400,
+        disp12_max_diff=0,
+        pre_filter_cap=31,
+        uniqueness_ratio=15,
+        speckle_window_size=100,
+        speckle_range=4,
+        mode="sgbm",
+    )
 
 
 def tuned(num_disparities: int = 64) -> SGBMConfig:
     """A well set-up SGBM, following OpenCV's documented recommendations (not fitted to our data):
     small 5x5 blocks, P1 = 8 cn bs^2 and P2 = 32 cn bs^2 (cn = 1: matching is on gray images),
-    uniqueness 10 %, speckle filter 100 px / 2 px, a 1 px left-right check, the full prefilter range
-    and full 8-direction dynamic programming (MODE_HH, the most accurate mode)."""
+    uniqueness 10 %, speckle filter 100 px / 2 px, a 1 px left-right check, the full prefilter
+    range and full 8-direction dynamic programming (MODE_HH, the most accurate mode)."""
     bs, cn = 5, 1
-    return SGBMConfig(min_disparity=0, num_disparities=num_disparities, block_size=bs,
-                      p1=8 * cn * bs * bs, p2=32 * cn * bs * bs, disp12_max_diff=1,
-                      pre_filter_cap=63, uniqueness_ratio=10, speckle_window_size=100,
-                      speckle_range=2, mode="hh")
+    return SGBMConfig(
+        min_disparity=0,
+        num_disparities=num_disparities,
+        block_size=bs,
+        p1=8 * cn * bs * bs,
+        p2=32 * cn * bs * bs,
+        disp12_max_diff=1,
+        pre_filter_cap=63,
+        uniqueness_ratio=10,
+        speckle_window_size=100,
+        speckle_range=2,
+        mode="hh",
+    )
 
 
 def num_disparities_for(max_disparity: int, min_disparity: int = 0) -> int:
@@ -108,14 +133,23 @@ def _gray_u8(img: np.ndarray, name: str) -> np.ndarray:
 
 def create_matcher(cfg: SGBMConfig) -> cv2.StereoSGBM:
     return cv2.StereoSGBM_create(
-        minDisparity=cfg.min_disparity, numDisparities=cfg.num_disparities, blockSize=cfg.block_size,
-        P1=cfg.p1, P2=cfg.p2, disp12MaxDiff=cfg.disp12_max_diff, preFilterCap=cfg.pre_filter_cap,
-        uniquenessRatio=cfg.uniqueness_ratio, speckleWindowSize=cfg.speckle_window_size,
-        speckleRange=cfg.speckle_range, mode=MODES[cfg.mode])
+        minDisparity=cfg.min_disparity,
+        numDisparities=cfg.num_disparities,
+        blockSize=cfg.block_size,
+        P1=cfg.p1,
+        P2=cfg.p2,
+        disp12MaxDiff=cfg.disp12_max_diff,
+        preFilterCap=cfg.pre_filter_cap,
+        uniquenessRatio=cfg.uniqueness_ratio,
+        speckleWindowSize=cfg.speckle_window_size,
+        speckleRange=cfg.speckle_range,
+        mode=MODES[cfg.mode],
+    )
 
 
-def run_sgbm(left: np.ndarray, right: np.ndarray, cfg: SGBMConfig,
-             max_disparity: int | None = None) -> np.ndarray:
+def run_sgbm(
+    left: np.ndarray, right: np.ndarray, cfg: SGBMConfig, max_disparity: int | None = None
+) -> np.ndarray:
     """Disparity of the left view, HxW float32 px, NaN where SGBM gives none.
 
     ``max_disparity``: the frame's search range; numDisparities becomes the smallest multiple of 16
@@ -125,7 +159,9 @@ def run_sgbm(left: np.ndarray, right: np.ndarray, cfg: SGBMConfig,
     if gl.shape != gr.shape:
         raise ValueError(f"left and right images differ in size: {gl.shape} vs {gr.shape}")
     if max_disparity is not None:
-        cfg = replace(cfg, num_disparities=num_disparities_for(int(max_disparity), cfg.min_disparity))
+        cfg = replace(
+            cfg, num_disparities=num_disparities_for(int(max_disparity), cfg.min_disparity)
+        )
     raw = create_matcher(cfg).compute(gl, gr)
     disp = raw.astype(np.float32) / DISP_SCALE
     # OpenCV marks invalid pixels (failed uniqueness / LR check, speckles, the left border that

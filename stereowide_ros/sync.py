@@ -1,6 +1,7 @@
 """Stereo pair matching by stamp (message_filters is not installable here): exact stamps by
 default, message_filters' ApproximateTime policy on request, bounded queues, counted drops.  Pure
 Python: it sees (stamp in ns, item) and knows nothing of ROS."""
+
 from __future__ import annotations
 
 import threading
@@ -16,7 +17,7 @@ SIDES = ("left", "right")
 @dataclass(frozen=True)
 class SyncConfig:
     approximate: bool = False
-    tolerance_ns: int = 0      # approximate only: the largest interval (max - min stamp) of a pair
+    tolerance_ns: int = 0  # approximate only: the largest interval (max - min stamp) of a pair
     queue_size: int = 5
 
     def __post_init__(self) -> None:
@@ -40,16 +41,24 @@ class ApproximateTimeSync:
     period) when even optimistic "virtual" future messages cannot beat it.  Consequently a set is
     usually emitted when a later message arrives, not when its last member does.
 
-    * ``queue_size``: messages kept per topic (queued + set aside); the oldest is dropped beyond it,
+    * ``queue_size``: messages kept per topic (queued + set aside); the oldest is dropped beyond
+      it,
       and a topic that dropped a message cannot become pivot until the others caught up.
     * ``max_interval_ns`` (``setMaxIntervalDuration``): sets spanning more are never emitted.
-    * ``lower_bounds_ns`` (``setInterMessageLowerBound``): known minimum period per topic, 0 = none.
+    * ``lower_bounds_ns`` (``setInterMessageLowerBound``): known minimum period per topic, 0 =
+      none.
     * Every message is emitted at most once; messages older than an emitted or a better set are
       discarded (counted in ``dropped``).
     """
 
-    def __init__(self, n: int, queue_size: int, max_interval_ns: int | None = None, age_penalty: float = 0.1,
-                 lower_bounds_ns: Sequence[int] | None = None) -> None:
+    def __init__(
+        self,
+        n: int,
+        queue_size: int,
+        max_interval_ns: int | None = None,
+        age_penalty: float = 0.1,
+        lower_bounds_ns: Sequence[int] | None = None,
+    ) -> None:
         if n < 2 or queue_size < 1:
             raise ValueError(f"need n >= 2 topics and queue_size >= 1, got {n}, {queue_size}")
         if age_penalty < 0 or (max_interval_ns is not None and max_interval_ns < 0):
@@ -67,8 +76,10 @@ class ApproximateTimeSync:
         self._pivot_time = self._cand_start = self._cand_end = 0
         self._has_dropped = [False] * n
         self.added = 0
-        self.emitted = 0      # sets
-        self.out_of_order = 0   # messages older than their topic's previous one (message_filters warns)
+        self.emitted = 0  # sets
+        self.out_of_order = (
+            0  # messages older than their topic's previous one (message_filters warns)
+        )
         self._last_stamp: list[int | None] = [None] * n
 
     # -------------------------------------------------------------------- public
@@ -114,7 +125,7 @@ class ApproximateTimeSync:
 
     # -------------------------------------------------------------------- the policy
     def _age(self, dt: int) -> int:
-        return int(dt * (1.0 + self.age_penalty))   # rclcpp::Duration * double truncates to ns
+        return int(dt * (1.0 + self.age_penalty))  # rclcpp::Duration * double truncates to ns
 
     def _boundaries(self, times: list[int]) -> tuple[int, int, int, int]:
         """(start index, start time, end index, end time): the first oldest and the last newest."""
@@ -131,7 +142,7 @@ class ApproximateTimeSync:
         for k in range(self.n):
             if self._q[k]:
                 times.append(self._q[k][0][0])
-            else:   # the earliest a next message can be: past the last one by the period bound
+            else:  # the earliest a next message can be: past the last one by the period bound
                 times.append(max(self._past[k][-1][0] + self.lower_bounds_ns[k], self._pivot_time))
         return times
 
@@ -144,7 +155,7 @@ class ApproximateTimeSync:
     def _make_candidate(self, start: int, end: int) -> None:
         self._candidate = tuple(q[0] for q in self._q)
         for p in self._past:
-            p.clear()   # older than the new candidate: never usable again
+            p.clear()  # older than the new candidate: never usable again
         self._cand_start, self._cand_end = start, end
 
     def _recover(self, k: int, count: int | None = None) -> None:
@@ -161,7 +172,7 @@ class ApproximateTimeSync:
         out.append(self._candidate)
         self.emitted += 1
         self._candidate, self._pivot = None, None
-        for k in range(self.n):   # put the set-aside messages back, minus the emitted one
+        for k in range(self.n):  # put the set-aside messages back, minus the emitted one
             self._recover(k)
             self._q[k].popleft()
 
@@ -174,24 +185,24 @@ class ApproximateTimeSync:
                     self._has_dropped[k] = False
             if self._pivot is None:
                 if self.max_interval_ns is not None and end - start > self.max_interval_ns:
-                    self._delete_front(s)   # too wide to be a candidate
+                    self._delete_front(s)  # too wide to be a candidate
                     continue
                 if self._has_dropped[e]:
-                    self._delete_front(s)   # a topic that dropped messages is no good pivot
+                    self._delete_front(s)  # a topic that dropped messages is no good pivot
                     continue
                 self._make_candidate(start, end)
                 self._pivot, self._pivot_time = e, end
                 self._move_front_to_past(s)
             else:
                 if self._age(end - self._cand_end) >= start - self._cand_start:
-                    self._move_front_to_past(s)   # not better
+                    self._move_front_to_past(s)  # not better
                 else:
-                    self._make_candidate(start, end)   # better; same pivot
+                    self._make_candidate(start, end)  # better; same pivot
                     self._move_front_to_past(s)
             if s == self._pivot:
-                self._publish(out)   # every candidate for this pivot was seen
+                self._publish(out)  # every candidate for this pivot was seen
             elif self._age(end - self._cand_end) >= self._pivot_time - self._cand_start:
-                self._publish(out)   # any later set must span [pivot, end]: already too big
+                self._publish(out)  # any later set must span [pivot, end]: already too big
             elif not all(self._q):
                 self._virtual_search(out)
 
@@ -201,10 +212,10 @@ class ApproximateTimeSync:
         while True:
             s, start, _, end = self._boundaries(self._virtual_times())
             if self._age(end - self._cand_end) >= self._pivot_time - self._cand_start:
-                self._publish(out)   # proved optimal (the publish undoes the virtual moves)
+                self._publish(out)  # proved optimal (the publish undoes the virtual moves)
                 return
             if self._age(end - self._cand_end) < start - self._cand_start:
-                for k in range(self.n):   # an optimistic future set would be better: undo, wait
+                for k in range(self.n):  # an optimistic future set would be better: undo, wait
                     self._recover(k, moves[k])
                 return
             self._move_front_to_past(s)
@@ -226,8 +237,11 @@ class PairSynchronizer(Generic[T]):
         self._q: dict[str, OrderedDict[int, T]] = {"left": OrderedDict(), "right": OrderedDict()}
         self._dropped = 0
         self._lock = threading.Lock()
-        self._approx = (ApproximateTimeSync(2, config.queue_size, config.tolerance_ns)
-                        if config.approximate else None)
+        self._approx = (
+            ApproximateTimeSync(2, config.queue_size, config.tolerance_ns)
+            if config.approximate
+            else None
+        )
 
     @property
     def dropped(self) -> int:
@@ -246,7 +260,9 @@ class PairSynchronizer(Generic[T]):
     def flush(self) -> list[tuple[T, T, int]]:
         """End of input: the approximate policy's pending best pair (exact sync holds none)."""
         with self._lock:
-            return [self._pair(s) for s in self._approx.flush()] if self._approx is not None else []
+            return (
+                [self._pair(s) for s in self._approx.flush()] if self._approx is not None else []
+            )
 
     @staticmethod
     def _pair(s) -> tuple[T, T, int]:
@@ -259,7 +275,7 @@ class PairSynchronizer(Generic[T]):
         if match is None:
             q = self._q[side]
             if stamp_ns in q:
-                self._dropped += 1          # a duplicate stamp replaces the earlier message
+                self._dropped += 1  # a duplicate stamp replaces the earlier message
                 del q[stamp_ns]
             q[stamp_ns] = item
             while len(q) > self.config.queue_size:

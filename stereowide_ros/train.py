@@ -1,12 +1,13 @@
 """``stereowide-train``: patch-based training of S4/S7/S9 + inner product / learned correlation.
 
-    stereowide-train --variant S7 --correlation learned --train-split ../shared/data/splits/train.txt \
-        --iterations 20000 --out runs/s7_learned
+    stereowide-train --variant S7 --correlation learned \
+        --train-split ../shared/data/splits/train.txt --iterations 20000 --out runs/s7_learned
     torchrun --nproc_per_node 2 -m stereowide_ros.train ...     # DistributedDataParallel
 
-Softmax cross-entropy over the D+1 disparities (Luo et al.'s smoothed target by default), Adam
-(lr 1e-3, the paper's), checkpoints written atomically every ``--checkpoint-every`` steps and at the
-end, ``--resume`` continues from ``<out>/last.pt`` with its step count, optimizer and sampler state.
+Softmax cross-entropy over the D+1 disparities (Luo et al.'s smoothed target by default), Adam (lr
+1e-3, the paper's), checkpoints written atomically every ``--checkpoint-every`` steps and at the
+end, ``--resume`` continues from ``<out>/last.pt`` with its step count, optimizer and sampler
+state.
 
 The learned correlation trains through learned_sparse_train (the same function as
 model.correlation.learned_sparse, computed where the loss needs it); ``--strip K`` puts K patches
@@ -14,6 +15,7 @@ side by side in one crop; ``--init`` fine-tunes a checkpoint; scale / jitter / p
 hard-pixel / per-frame-weight options of the sampler are described in docs/training.md, with the
 measurements behind them.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -46,42 +48,50 @@ log = logging.getLogger("stereowide.train")
 class TrainConfig:
     variant: str = "S7"
     correlation: str = "learned"
-    patch: int | None = None            # None: the paper's size for the variant (10 / 28 / 56)
-    max_disp: int = 128                 # training D (inference may use any D)
+    patch: int | None = None  # None: the paper's size for the variant (10 / 28 / 56)
+    max_disp: int = 128  # training D (inference may use any D)
     context: int = 12
     pixels_per_patch: int = 64
     batch: int = 16
     iterations: int = 1000
     lr: float = 1e-3
-    lr_drops: tuple[float, ...] = (0.6, 0.85)   # fractions of the run where lr is divided by 5
+    lr_drops: tuple[float, ...] = (0.6, 0.85)  # fractions of the run where lr is divided by 5
     seed: int = 0
     data_root: str | None = None
     train_split: str | None = None
     val_split: str | None = None
-    synthetic: int = 0                  # number of synthetic pairs to generate
-    synthetic_fraction: float = 0.0     # share of each batch drawn from them (1.0 if no real data)
+    synthetic: int = 0  # number of synthetic pairs to generate
+    synthetic_fraction: float = 0.0  # share of each batch drawn from them (1.0 if no real data)
     val_every: int = 500
     val_batches: int = 8
     checkpoint_every: int = 500
     out: str = "runs/train"
     resume: bool = False
     device: str = "auto"
-    bf16: str = "auto"                  # bf16 autocast of the siamese pass: auto / on / off
+    bf16: str = "auto"  # bf16 autocast of the siamese pass: auto / on / off
     threads: int | None = None
     augment: bool = True
     smooth_targets: bool = True
-    init_features: str | None = None    # checkpoint whose siamese towers start this run (head starts fresh)
-    head_warmup: int = 0                # first N steps train only the correlation head (towers frozen)
-    init: str | None = None             # checkpoint whose whole network starts this run (fine-tuning)
-    fast_head: bool = True              # learned correlation through learned_sparse_train (same function, faster)
-    bf16_head: bool = False             # with bf16 on: the head's projection GEMMs in bf16 too (measured: no faster)
-    strip: int = 1                      # patches side by side per crop (batch counts patches)
-    scale: tuple[float, float] = (1.0, 1.0)   # scale augmentation range, e.g. (0.5, 1.2)
+    init_features: str | None = (
+        None  # checkpoint whose siamese towers start this run (head starts fresh)
+    )
+    head_warmup: int = 0  # first N steps train only the correlation head (towers frozen)
+    init: str | None = None  # checkpoint whose whole network starts this run (fine-tuning)
+    fast_head: bool = (
+        True  # learned correlation through learned_sparse_train (same function, faster)
+    )
+    bf16_head: bool = (
+        False  # with bf16 on: the head's projection GEMMs in bf16 too (measured: no faster)
+    )
+    strip: int = 1  # patches side by side per crop (batch counts patches)
+    scale: tuple[float, float] = (1.0, 1.0)  # scale augmentation range, e.g. (0.5, 1.2)
     scale_prob: float = 1.0
-    v_jitter: float = 0.0               # px, right view only
-    photometric: str = "basic"          # basic / strong (asymmetric: + ramp, blur per view)
-    hard_fraction: float = 0.0          # share of crops centred on textureless / large-d / x < D pixels
-    frame_weights: str = ""             # "prefix=w,...": sampling weight of frames whose name starts with prefix
+    v_jitter: float = 0.0  # px, right view only
+    photometric: str = "basic"  # basic / strong (asymmetric: + ramp, blur per view)
+    hard_fraction: float = 0.0  # share of crops centred on textureless / large-d / x < D pixels
+    frame_weights: str = (
+        ""  # "prefix=w,...": sampling weight of frames whose name starts with prefix
+    )
 
     def __post_init__(self) -> None:
         if self.patch is None:
@@ -98,11 +108,11 @@ class TrainConfig:
             raise ValueError("head_warmup must be >= 0")
         if self.strip < 1 or self.batch % self.strip:
             raise ValueError("batch must be a multiple of strip")
-        parse_frame_weights(self.frame_weights)   # raises on a bad spec
+        parse_frame_weights(self.frame_weights)  # raises on a bad spec
 
 
 def parse_frame_weights(spec: str) -> list[tuple[str, float]]:
-    """"flyingthings3d=0.3,middlebury=2" -> [("flyingthings3d", 0.3), ("middlebury", 2.0)]."""
+    """ "flyingthings3d=0.3,middlebury=2" -> [("flyingthings3d", 0.3), ("middlebury", 2.0)]."""
     out = []
     for part in filter(None, (p.strip() for p in spec.split(","))):
         name, sep, w = part.partition("=")
@@ -195,10 +205,10 @@ class _RightTerm(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, wb):
         hd = wb.shape[0] // 3
-        e = x @ wb.t()                                                  # (R, Wr, 3Hd)
-        c = e[..., hd:2 * hd].to(torch.promote_types(e.dtype, torch.float32))
+        e = x @ wb.t()  # (R, Wr, 3Hd)
+        c = e[..., hd : 2 * hd].to(torch.promote_types(e.dtype, torch.float32))
         c[:, :-1] += e[:, 1:, :hd]
-        c[:, 1:] += e[:, :-1, 2 * hd:]
+        c[:, 1:] += e[:, :-1, 2 * hd :]
         ctx.save_for_backward(x, wb)
         return c
 
@@ -207,52 +217,66 @@ class _RightTerm(torch.autograd.Function):
         x, wb = ctx.saved_tensors
         r, wr, hd = dc.shape
         de = x.new_empty((r, wr, 3 * hd))
-        de[..., hd:2 * hd] = dc
+        de[..., hd : 2 * hd] = dc
         de[:, 1:, :hd] = dc[:, :-1]
         de[:, 0, :hd] = 0
-        de[:, :-1, 2 * hd:] = dc[:, 1:]
-        de[:, -1, 2 * hd:] = 0
+        de[:, :-1, 2 * hd :] = dc[:, 1:]
+        de[:, -1, 2 * hd :] = 0
         de2 = de.view(-1, 3 * hd)
         dx = (de2 @ wb).view_as(x) if ctx.needs_input_grad[0] else None
         dwb = de2.t() @ x.reshape(-1, x.shape[-1]) if ctx.needs_input_grad[1] else None
         return dx, dwb
 
 
-def learned_sparse_train(net: StereoNetwork, fl: torch.Tensor, fr: torch.Tensor, max_disp: int, bi: torch.Tensor,
-                         yi: torch.Tensor, xi: torch.Tensor, chunk: int = 32) -> torch.Tensor:
-    """learned_sparse(..., offset=max_disp) for training crops (the right crop is D columns wider than
-    the left one), the same function to float rounding, computed where the loss needs it:
+def learned_sparse_train(
+    net: StereoNetwork,
+    fl: torch.Tensor,
+    fr: torch.Tensor,
+    max_disp: int,
+    bi: torch.Tensor,
+    yi: torch.Tensor,
+    xi: torch.Tensor,
+    chunk: int = 32,
+) -> torch.Tensor:
+    """learned_sparse(..., offset=max_disp) for training crops (the right crop is D columns wider
+    than the left one), the same function to float rounding, computed where the loss needs it:
 
       * the left projections only at the loss pixels (not at every crop pixel);
       * the right projections once per right pixel of the given rows, the three taps as one GEMM,
         c(j) = e_-1(j + 1) + e_0(j) + e_+1(j - 1) by slicing (no pads, whose backward zero-fills);
       * the hidden layer through _SparseHidden (chunked, recomputed in the backward).
 
-    fl (B, C, H, W), fr (B, C, H, W + D) features of the rows that hold loss pixels (yi indexes them)."""
+    fl (B, C, H, W), fr (B, C, H, W + D) features of the rows that hold loss pixels (yi indexes
+    them)."""
     corr = net.corr
     b, c_in, h, w = fl.shape
     D = max_disp
     if fr.shape[-1] != w + D:
-        raise ValueError(f"right features must be D = {D} columns wider than the left ones: {fr.shape} vs {fl.shape}")
+        raise ValueError(
+            f"right features must be D = {D} columns wider than the left ones: {fr.shape} vs "
+            f"{fl.shape}"
+        )
     hd = corr.hidden.out_channels
     WA, WB = _projection_weights(corr, c_in)
     b1, v, b2 = _weights(corr)
     wr = w + D
-    ft = torch.promote_types(fr.dtype, torch.float32)                  # the hidden layer's dtype
-    left = fl.permute(0, 2, 3, 1)[bi, yi, xi]                         # (N, C)
+    ft = torch.promote_types(fr.dtype, torch.float32)  # the hidden layer's dtype
+    left = fl.permute(0, 2, 3, 1)[bi, yi, xi]  # (N, C)
     a_mid, a_0, a_D = (left @ WA.t().to(left.dtype)).split(hd, 1)
     frp = fr.permute(0, 2, 3, 1).reshape(b * h, wr, c_in)
-    c = _RightTerm.apply(frp, WB.to(fr.dtype)).view(-1, hd)           # rows of the flat (B H Wr) layout
-    rowpix = (bi * h + yi) * wr + xi                                   # j = x in that layout
+    c = _RightTerm.apply(frp, WB.to(fr.dtype)).view(-1, hd)  # rows of the flat (B H Wr) layout
+    rowpix = (bi * h + yi) * wr + xi  # j = x in that layout
     win = rowpix[:, None] + torch.arange(D + 1, device=xi.device)[None, :]
     g = _SparseHidden.apply((a_mid.to(ft) + b1).contiguous(), c, win, v.to(ft), chunk)
-    # the edges, where one tap is invalid: c_0 = e_0(x + D) + e_+1(x + D - 1) (d = 0), c_D = e_-1(x + 1)
-    # + e_0(x) (d = D); one gather of the four psi_r columns, four small projections
+    # the edges, where one tap is invalid: c_0 = e_0(x + D) + e_+1(x + D - 1) (d = 0), c_D = e_-1(x
+    # + 1) + e_0(x) (d = D); one gather of the four psi_r columns, four small projections
     n = len(xi)
-    r = frp.reshape(-1, c_in).index_select(0, torch.cat([rowpix + D, rowpix + D - 1, rowpix + 1, rowpix]))
+    r = frp.reshape(-1, c_in).index_select(
+        0, torch.cat([rowpix + D, rowpix + D - 1, rowpix + 1, rowpix])
+    )
     WB, a_0, a_D = WB.to(r.dtype), a_0.to(ft), a_D.to(ft)
-    c_0 = r[:n] @ WB[hd:2 * hd].t() + r[n:2 * n] @ WB[2 * hd:].t()
-    c_D = r[2 * n:3 * n] @ WB[:hd].t() + r[3 * n:] @ WB[hd:2 * hd].t()
+    c_0 = r[:n] @ WB[hd : 2 * hd].t() + r[n : 2 * n] @ WB[2 * hd :].t()
+    c_D = r[2 * n : 3 * n] @ WB[:hd].t() + r[3 * n :] @ WB[hd : 2 * hd].t()
     g0 = torch.relu(a_0 + c_0.to(ft) + b1) @ v.t()
     gd = torch.relu(a_D + c_D.to(ft) + b1) @ v.t()
     return _combine(g, g0, gd, b2)
@@ -266,14 +290,23 @@ class _Forward(torch.nn.Module):
     benchmark's side-by-side and as a fallback.  ``bf16_head``: the head's projections under the
     same autocast as the towers (the hidden layer stays fp32)."""
 
-    def __init__(self, net: StereoNetwork, max_disp: int, bf16: bool, rows: slice, fast: bool = True,
-                 bf16_head: bool = False) -> None:
+    def __init__(
+        self,
+        net: StereoNetwork,
+        max_disp: int,
+        bf16: bool,
+        rows: slice,
+        fast: bool = True,
+        bf16_head: bool = False,
+    ) -> None:
         super().__init__()
         self.net, self.max_disp, self.bf16, self.rows = net, max_disp, bf16, rows
         self.fast, self.bf16_head = fast, bf16_head
 
     def forward(self, left, right, bi, yi, xi):
-        ctx = torch.autocast(left.device.type, dtype=torch.bfloat16) if self.bf16 else nullcontext()
+        ctx = (
+            torch.autocast(left.device.type, dtype=torch.bfloat16) if self.bf16 else nullcontext()
+        )
         with ctx:
             # two passes: the left crop is D columns narrower, so sharing one pass would waste most
             # of the left's compute; channels_last is what oneDNN's convolutions prefer
@@ -282,17 +315,30 @@ class _Forward(torch.nn.Module):
         # only the patch rows carry targets: project just those (the context rows fed the convs)
         fl, fr = fl[:, :, self.rows], fr[:, :, self.rows]
         if self.fast and self.net.corr is not None:
-            hctx = torch.autocast(left.device.type, dtype=torch.bfloat16) if self.bf16 and self.bf16_head \
+            hctx = (
+                torch.autocast(left.device.type, dtype=torch.bfloat16)
+                if self.bf16 and self.bf16_head
                 else nullcontext()
+            )
             with hctx:
-                return learned_sparse_train(self.net, fl if self.bf16_head else fl.float(),
-                                            fr if self.bf16_head else fr.float(), self.max_disp, bi,
-                                            yi - self.rows.start, xi).float()
+                return learned_sparse_train(
+                    self.net,
+                    fl if self.bf16_head else fl.float(),
+                    fr if self.bf16_head else fr.float(),
+                    self.max_disp,
+                    bi,
+                    yi - self.rows.start,
+                    xi,
+                ).float()
         fl, fr = fl.float(), fr.float()
-        return self.net.sparse_scores(fl, fr, self.max_disp, bi, yi - self.rows.start, xi, offset=self.max_disp)
+        return self.net.sparse_scores(
+            fl, fr, self.max_disp, bi, yi - self.rows.start, xi, offset=self.max_disp
+        )
 
 
-def masked_loss(scores: torch.Tensor, batch: PatchBatch, smooth: bool) -> tuple[torch.Tensor, torch.Tensor]:
+def masked_loss(
+    scores: torch.Tensor, batch: PatchBatch, smooth: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Cross-entropy over the allowed disparities (d <= x in the image), and the >3 px errors."""
     d = torch.arange(scores.shape[1], device=scores.device)
     allowed = d[None, :] <= batch.x_image.to(scores.device)[:, None]
@@ -301,7 +347,7 @@ def masked_loss(scores: torch.Tensor, batch: PatchBatch, smooth: bool) -> tuple[
     t = soft_targets(batch.disparity, scores.shape[1], smooth).to(scores.device) * allowed
     t = t / t.sum(1, keepdim=True).clamp_min(1e-12)
     loss = -(t * logp).sum(1).mean()
-    bad = ((s.argmax(1).float() - batch.disparity.to(scores.device)).abs() > 3.0)
+    bad = (s.argmax(1).float() - batch.disparity.to(scores.device)).abs() > 3.0
     return loss, bad
 
 
@@ -310,10 +356,16 @@ def _merge(batches: list[PatchBatch]) -> PatchBatch:
         return batches[0]
     n = [b.batch_size for b in batches]
     offs = np.cumsum([0] + n[:-1])
-    return PatchBatch(torch.cat([b.left for b in batches]), torch.cat([b.right for b in batches]), torch.cat([b.bi + o for b, o in zip(batches, offs)]),
-                      torch.cat([b.yi for b in batches]), torch.cat([b.xi for b in batches]),
-                      torch.cat([b.x_image for b in batches]), torch.cat([b.y_image for b in batches]),
-                      torch.cat([b.disparity for b in batches]))
+    return PatchBatch(
+        torch.cat([b.left for b in batches]),
+        torch.cat([b.right for b in batches]),
+        torch.cat([b.bi + o for b, o in zip(batches, offs)]),
+        torch.cat([b.yi for b in batches]),
+        torch.cat([b.xi for b in batches]),
+        torch.cat([b.x_image for b in batches]),
+        torch.cat([b.y_image for b in batches]),
+        torch.cat([b.disparity for b in batches]),
+    )
 
 
 def _use_bf16(cfg: TrainConfig, device: torch.device) -> bool:
@@ -348,21 +400,31 @@ def init_features_from(net: StereoNetwork, path: str | os.PathLike) -> int:
     ck = read_checkpoint(path)
     want = asdict(net.config.siamese)
     got = ck["config"].get("siamese", {})
-    diffs = [f"{k}: checkpoint has {got.get(k)!r}, this run has {v!r}" for k, v in want.items() if got.get(k) != v]
+    diffs = [
+        f"{k}: checkpoint has {got.get(k)!r}, this run has {v!r}"
+        for k, v in want.items()
+        if got.get(k) != v
+    ]
     if diffs:
         raise CheckpointError(f"{path}: towers do not fit this run: " + "; ".join(diffs))
-    towers = {k[len("features."):]: v for k, v in ck["state_dict"].items() if k.startswith("features.")}
+    towers = {
+        k[len("features.") :]: v for k, v in ck["state_dict"].items() if k.startswith("features.")
+    }
     try:
         net.features.load_state_dict(towers, strict=True)
     except RuntimeError as exc:
-        raise CheckpointError(f"{path}: towers do not fit this run: {str(exc).splitlines()[0]}") from exc
+        raise CheckpointError(
+            f"{path}: towers do not fit this run: {str(exc).splitlines()[0]}"
+        ) from exc
     return len(towers)
 
 
 def _plot(history: list[dict], path: Path) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     if not history:
         return
     steps = [h["step"] for h in history]
@@ -381,7 +443,9 @@ def _plot(history: list[dict], path: Path) -> None:
     os.replace(tmp, path)
 
 
-def _samples(cfg: TrainConfig) -> tuple[list[StereoSample], list[StereoSample], list[StereoSample]]:
+def _samples(
+    cfg: TrainConfig,
+) -> tuple[list[StereoSample], list[StereoSample], list[StereoSample]]:
     real = load_split(cfg.train_split, cfg.data_root) if cfg.train_split else []
     val = load_split(cfg.val_split, cfg.data_root) if cfg.val_split else []
     syn = []
@@ -397,6 +461,7 @@ def train(cfg: TrainConfig) -> TrainResult:
     device = resolve_device(cfg.device)
     if world > 1:
         import torch.distributed as dist
+
         if device.type == "cuda":
             device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
             torch.cuda.set_device(device)
@@ -407,29 +472,57 @@ def train(cfg: TrainConfig) -> TrainResult:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     real, val, syn = _samples(cfg)
-    pcfg = PatchConfig(cfg.patch, cfg.max_disp, cfg.context, cfg.pixels_per_patch, cfg.augment, strip=cfg.strip,
-                       scale=tuple(cfg.scale), scale_prob=cfg.scale_prob, v_jitter=cfg.v_jitter,
-                       photometric=cfg.photometric, hard_fraction=cfg.hard_fraction)
+    pcfg = PatchConfig(
+        cfg.patch,
+        cfg.max_disp,
+        cfg.context,
+        cfg.pixels_per_patch,
+        cfg.augment,
+        strip=cfg.strip,
+        scale=tuple(cfg.scale),
+        scale_prob=cfg.scale_prob,
+        v_jitter=cfg.v_jitter,
+        photometric=cfg.photometric,
+        hard_fraction=cfg.hard_fraction,
+    )
     seed = cfg.seed * 7919 + 1000 * rank
     samplers: list[tuple[PatchSampler, int]] = []
     frac = cfg.synthetic_fraction if real else 1.0
     crops = cfg.batch // cfg.strip
     n_syn = int(round(crops * frac)) if syn else 0
     if real and crops - n_syn > 0:
-        samplers.append((PatchSampler(real, pcfg, seed, frame_weights([s.name for s in real], cfg.frame_weights)),
-                         crops - n_syn))
+        samplers.append(
+            (
+                PatchSampler(
+                    real, pcfg, seed, frame_weights([s.name for s in real], cfg.frame_weights)
+                ),
+                crops - n_syn,
+            )
+        )
     if n_syn:
         samplers.append((PatchSampler(syn, pcfg, seed + 1), n_syn))
     val_batches = []
     if val:
-        vs = PatchSampler(val, PatchConfig(cfg.patch, cfg.max_disp, cfg.context, cfg.pixels_per_patch, False), 12345)
+        vs = PatchSampler(
+            val,
+            PatchConfig(cfg.patch, cfg.max_disp, cfg.context, cfg.pixels_per_patch, False),
+            12345,
+        )
         val_batches = [vs.sample(cfg.batch) for _ in range(cfg.val_batches)]
 
-    net = StereoNetwork(NetworkConfig(SiameseConfig(variant=cfg.variant), cfg.correlation)).to(device)
+    net = StereoNetwork(NetworkConfig(SiameseConfig(variant=cfg.variant), cfg.correlation)).to(
+        device
+    )
     net = net.to(memory_format=torch.channels_last)
     bf16 = _use_bf16(cfg, device)
-    fwd = _Forward(net, cfg.max_disp, bf16, slice(cfg.context, cfg.context + cfg.patch), fast=cfg.fast_head,
-                   bf16_head=cfg.bf16_head)
+    fwd = _Forward(
+        net,
+        cfg.max_disp,
+        bf16,
+        slice(cfg.context, cfg.context + cfg.patch),
+        fast=cfg.fast_head,
+        bf16_head=cfg.bf16_head,
+    )
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     step, history = 0, []
     last = out / "last.pt"
@@ -447,8 +540,10 @@ def train(cfg: TrainConfig) -> TrainResult:
             log.info("resumed from %s at step %d", last, step)
     elif cfg.init:
         ck = read_checkpoint(cfg.init)
-        if ck["config"].get("siamese", {}).get("variant") != cfg.variant or \
-                ck["config"].get("correlation", cfg.correlation) != cfg.correlation:
+        if (
+            ck["config"].get("siamese", {}).get("variant") != cfg.variant
+            or ck["config"].get("correlation", cfg.correlation) != cfg.correlation
+        ):
             raise CheckpointError(f"{cfg.init}: not an {cfg.variant}-{cfg.correlation} checkpoint")
         net.load_state_dict(ck["state_dict"])
         if rank == 0:
@@ -456,25 +551,40 @@ def train(cfg: TrainConfig) -> TrainResult:
     elif cfg.init_features:
         n = init_features_from(net, cfg.init_features)
         if rank == 0:
-            log.info("siamese towers initialised from %s (%d tensors); correlation head starts fresh", cfg.init_features, n)
+            log.info(
+                "siamese towers initialised from %s (%d tensors); correlation head starts fresh",
+                cfg.init_features,
+                n,
+            )
     model = fwd
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel as DDP
+
         model = DDP(fwd, device_ids=[device.index] if device.type == "cuda" else None)
 
     def save() -> None:
         if rank != 0:
             return
-        extra = {"step": step, "optimizer": opt.state_dict(), "history": history, "train_config": _jsonable(cfg),
-                 "sampler_states": [json.dumps(s.rng.bit_generator.state) for s, _ in samplers],
-                 "bf16_features": bf16}
+        extra = {
+            "step": step,
+            "optimizer": opt.state_dict(),
+            "history": history,
+            "train_config": _jsonable(cfg),
+            "sampler_states": [json.dumps(s.rng.bit_generator.state) for s, _ in samplers],
+            "bf16_features": bf16,
+        }
         save_checkpoint(net, last, cfg.max_disp, extra)
         (out / "history.json").write_text(json.dumps(history))
         _plot(history, out / "curves.png")
 
     run_loss, run_bad, run_n = 0.0, 0, 0
-    bar = tqdm(total=cfg.iterations, initial=step, disable=rank != 0, desc=f"{cfg.variant}-{cfg.correlation}",
-               mininterval=2.0)
+    bar = tqdm(
+        total=cfg.iterations,
+        initial=step,
+        disable=rank != 0,
+        desc=f"{cfg.variant}-{cfg.correlation}",
+        mininterval=2.0,
+    )
     t0 = time.perf_counter()
     towers_frozen = False
     while step < cfg.iterations:
@@ -488,8 +598,13 @@ def train(cfg: TrainConfig) -> TrainResult:
             for prm in net.features.parameters():
                 prm.requires_grad_(not towers_frozen)
         batch = _merge([s.sample(n) for s, n in samplers])
-        scores = model(batch.left.to(device), batch.right.to(device), batch.bi.to(device), batch.yi.to(device),
-                       batch.xi.to(device))
+        scores = model(
+            batch.left.to(device),
+            batch.right.to(device),
+            batch.bi.to(device),
+            batch.yi.to(device),
+            batch.xi.to(device),
+        )
         loss, bad = masked_loss(scores, batch, cfg.smooth_targets)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -501,15 +616,23 @@ def train(cfg: TrainConfig) -> TrainResult:
         bar.update(1)
         log_now = step % 50 == 0 or step == cfg.iterations
         if log_now:
-            rec = {"step": step, "loss": run_loss / run_n, "err3": 100.0 * run_bad / run_n, "lr": _lr_at(cfg, step - 1),
-                   "s_per_step": (time.perf_counter() - t0) / 50}
+            rec = {
+                "step": step,
+                "loss": run_loss / run_n,
+                "err3": 100.0 * run_bad / run_n,
+                "lr": _lr_at(cfg, step - 1),
+                "s_per_step": (time.perf_counter() - t0) / 50,
+            }
             t0 = time.perf_counter()
             run_loss, run_bad, run_n = 0.0, 0, 0
             if val_batches and (step % cfg.val_every == 0 or step == cfg.iterations):
                 rec["val_err3"] = validate(net, val_batches, cfg.max_disp, device)
             history.append(rec)
-            bar.set_postfix(loss=f"{rec['loss']:.3f}", err3=f"{rec['err3']:.1f}%",
-                            **({"val3": f"{rec['val_err3']:.1f}%"} if "val_err3" in rec else {}))
+            bar.set_postfix(
+                loss=f"{rec['loss']:.3f}",
+                err3=f"{rec['err3']:.1f}%",
+                **({"val3": f"{rec['val_err3']:.1f}%"} if "val_err3" in rec else {}),
+            )
         if step % cfg.checkpoint_every == 0 or step == cfg.iterations:
             save()
     bar.close()
@@ -517,25 +640,31 @@ def train(cfg: TrainConfig) -> TrainResult:
         # DDP syncs gradients, but each rank's BN running statistics follow its own batches: hand
         # every rank rank 0's (the ones its checkpoint holds)
         import torch.distributed as dist
+
         for buf in net.buffers():
             dist.broadcast(buf, 0)
     digest = params_digest(net)
     print(f"rank {rank} weights sha256 {digest}", flush=True)
     if world > 1:
         import torch.distributed as dist
+
         dist.destroy_process_group()
     return TrainResult(step, history, str(last))
 
 
 @torch.no_grad()
-def validate(net: StereoNetwork, batches: list[PatchBatch], max_disp: int, device: torch.device) -> float:
+def validate(
+    net: StereoNetwork, batches: list[PatchBatch], max_disp: int, device: torch.device
+) -> float:
     """>3 px error (%) on fixed validation crops, BN in eval mode as at inference."""
     was = net.training
     net.eval()
     bad = n = 0
     for b in batches:
         fl, fr = net.features(b.left.to(device)), net.features(b.right.to(device))
-        s = net.sparse_scores(fl, fr, max_disp, b.bi.to(device), b.yi.to(device), b.xi.to(device), offset=max_disp)
+        s = net.sparse_scores(
+            fl, fr, max_disp, b.bi.to(device), b.yi.to(device), b.xi.to(device), offset=max_disp
+        )
         _, e = masked_loss(s, b, False)
         bad += int(e.sum())
         n += len(e)
@@ -551,77 +680,232 @@ def _jsonable(cfg: TrainConfig) -> dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="stereowide-train", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="stereowide-train",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     d = TrainConfig.__dataclass_fields__
-    ap.add_argument("--variant", choices=["S4", "S7", "S9"], default=d["variant"].default, help="siamese architecture")
-    ap.add_argument("--correlation", choices=["inner", "learned"], default=d["correlation"].default, help="correlation layer")
-    ap.add_argument("--patch", type=int, default=None, help="left patch size (default: 10/28/56 for S4/S7/S9)")
-    ap.add_argument("--max-disp", type=int, default=d["max_disp"].default, help="training max disparity D")
-    ap.add_argument("--context", type=int, default=d["context"].default, help="real-image margin around each crop (px)")
-    ap.add_argument("--pixels-per-patch", type=int, default=d["pixels_per_patch"].default, help="GT pixels per patch in the loss")
-    ap.add_argument("--batch", type=int, default=d["batch"].default, help="patches per step (per process)")
-    ap.add_argument("--iterations", type=int, default=d["iterations"].default, help="training steps")
-    ap.add_argument("--lr", type=float, default=d["lr"].default, help="Adam learning rate (paper: 1e-3)")
-    ap.add_argument("--lr-drops", type=float, nargs="*", default=[0.6, 0.85],
-                    help="fractions of the run at which the lr is divided by 5")
+    ap.add_argument(
+        "--variant",
+        choices=["S4", "S7", "S9"],
+        default=d["variant"].default,
+        help="siamese architecture",
+    )
+    ap.add_argument(
+        "--correlation",
+        choices=["inner", "learned"],
+        default=d["correlation"].default,
+        help="correlation layer",
+    )
+    ap.add_argument(
+        "--patch", type=int, default=None, help="left patch size (default: 10/28/56 for S4/S7/S9)"
+    )
+    ap.add_argument(
+        "--max-disp", type=int, default=d["max_disp"].default, help="training max disparity D"
+    )
+    ap.add_argument(
+        "--context",
+        type=int,
+        default=d["context"].default,
+        help="real-image margin around each crop (px)",
+    )
+    ap.add_argument(
+        "--pixels-per-patch",
+        type=int,
+        default=d["pixels_per_patch"].default,
+        help="GT pixels per patch in the loss",
+    )
+    ap.add_argument(
+        "--batch", type=int, default=d["batch"].default, help="patches per step (per process)"
+    )
+    ap.add_argument(
+        "--iterations", type=int, default=d["iterations"].default, help="training steps"
+    )
+    ap.add_argument(
+        "--lr", type=float, default=d["lr"].default, help="Adam learning rate (paper: 1e-3)"
+    )
+    ap.add_argument(
+        "--lr-drops",
+        type=float,
+        nargs="*",
+        default=[0.6, 0.85],
+        help="fractions of the run at which the lr is divided by 5",
+    )
     ap.add_argument("--seed", type=int, default=d["seed"].default, help="random seed")
-    ap.add_argument("--data-root", default=None, help="dataset root (default: the split file's parent folder's parent)")
-    ap.add_argument("--train-split", default=None, help="split file of training frames (e.g. splits/train.txt)")
-    ap.add_argument("--val-split", default=None, help="split file for periodic validation (monitoring only)")
-    ap.add_argument("--synthetic", type=int, default=0, help="number of synthetic pairs to generate and mix in")
-    ap.add_argument("--synthetic-fraction", type=float, default=0.0, help="share of each batch from synthetic pairs")
-    ap.add_argument("--val-every", type=int, default=d["val_every"].default, help="validate every N steps")
-    ap.add_argument("--val-batches", type=int, default=d["val_batches"].default, help="validation batches (fixed crops)")
-    ap.add_argument("--checkpoint-every", type=int, default=d["checkpoint_every"].default, help="checkpoint every N steps")
-    ap.add_argument("--out", default=d["out"].default, help="output folder (last.pt, history.json, curves.png)")
+    ap.add_argument(
+        "--data-root",
+        default=None,
+        help="dataset root (default: the split file's parent folder's parent)",
+    )
+    ap.add_argument(
+        "--train-split", default=None, help="split file of training frames (e.g. splits/train.txt)"
+    )
+    ap.add_argument(
+        "--val-split", default=None, help="split file for periodic validation (monitoring only)"
+    )
+    ap.add_argument(
+        "--synthetic", type=int, default=0, help="number of synthetic pairs to generate and mix in"
+    )
+    ap.add_argument(
+        "--synthetic-fraction",
+        type=float,
+        default=0.0,
+        help="share of each batch from synthetic pairs",
+    )
+    ap.add_argument(
+        "--val-every", type=int, default=d["val_every"].default, help="validate every N steps"
+    )
+    ap.add_argument(
+        "--val-batches",
+        type=int,
+        default=d["val_batches"].default,
+        help="validation batches (fixed crops)",
+    )
+    ap.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=d["checkpoint_every"].default,
+        help="checkpoint every N steps",
+    )
+    ap.add_argument(
+        "--out", default=d["out"].default, help="output folder (last.pt, history.json, curves.png)"
+    )
     ap.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
     ap.add_argument("--device", default=d["device"].default, help="cpu, cuda, cuda:N or auto")
-    ap.add_argument("--bf16", choices=["auto", "on", "off"], default="auto", help="bf16 autocast of the siamese pass")
+    ap.add_argument(
+        "--bf16",
+        choices=["auto", "on", "off"],
+        default="auto",
+        help="bf16 autocast of the siamese pass",
+    )
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
-    ap.add_argument("--no-augment", action="store_true", help="disable photometric/flip augmentation")
-    ap.add_argument("--hard-targets", action="store_true", help="one-hot targets instead of Luo et al.'s smoothed ones")
-    ap.add_argument("--init-features", default=None, metavar="CKPT",
-                    help="start the siamese towers from this checkpoint (same variant; e.g. an inner-product run)")
-    ap.add_argument("--head-warmup", type=int, default=0, metavar="N",
-                    help="train only the correlation head for the first N steps (with --init-features)")
-    ap.add_argument("--init", default=None, metavar="CKPT",
-                    help="start the whole network from this checkpoint (fine-tuning; same variant and correlation)")
-    ap.add_argument("--slow-head", action="store_true",
-                    help="the original learned-correlation training path (model.correlation.learned_sparse)")
-    ap.add_argument("--bf16-head", choices=["on", "off"], default="off",
-                    help="with bf16 on: the correlation head's projection GEMMs in bf16 as well (measured no faster: "
-                         "the fp32 hidden layer dominates)")
-    ap.add_argument("--strip", type=int, default=1, help="patches side by side per crop (sharing context and range)")
-    ap.add_argument("--scale", type=float, nargs=2, default=[1.0, 1.0], metavar=("MIN", "MAX"),
-                    help="scale augmentation range (both views and the GT disparity), e.g. 0.5 1.2")
-    ap.add_argument("--scale-prob", type=float, default=1.0, help="share of crops drawn at a random scale")
-    ap.add_argument("--v-jitter", type=float, default=0.0, help="max vertical shift of the right view (px)")
-    ap.add_argument("--photometric", choices=["basic", "strong"], default="basic",
-                    help="per-view photometric augmentation; strong adds a brightness ramp and blur")
-    ap.add_argument("--hard-fraction", type=float, default=0.0,
-                    help="share of crops centred on textureless, large-disparity or x < D pixels")
-    ap.add_argument("--frame-weights", default="", metavar="PREFIX=W,...",
-                    help="sampling weights of frames by name prefix, e.g. flyingthings3d=0.3")
+    ap.add_argument(
+        "--no-augment", action="store_true", help="disable photometric/flip augmentation"
+    )
+    ap.add_argument(
+        "--hard-targets",
+        action="store_true",
+        help="one-hot targets instead of Luo et al.'s smoothed ones",
+    )
+    ap.add_argument(
+        "--init-features",
+        default=None,
+        metavar="CKPT",
+        help="start the siamese towers from this checkpoint (same variant; e.g. an inner-product "
+        "run)",
+    )
+    ap.add_argument(
+        "--head-warmup",
+        type=int,
+        default=0,
+        metavar="N",
+        help="train only the correlation head for the first N steps (with --init-features)",
+    )
+    ap.add_argument(
+        "--init",
+        default=None,
+        metavar="CKPT",
+        help="start the whole network from this checkpoint (fine-tuning; same variant and "
+        "correlation)",
+    )
+    ap.add_argument(
+        "--slow-head",
+        action="store_true",
+        help="the original learned-correlation training path (model.correlation.learned_sparse)",
+    )
+    ap.add_argument(
+        "--bf16-head",
+        choices=["on", "off"],
+        default="off",
+        help="with bf16 on: the correlation head's projection GEMMs in bf16 as well (measured no "
+        "faster: "
+        "the fp32 hidden layer dominates)",
+    )
+    ap.add_argument(
+        "--strip",
+        type=int,
+        default=1,
+        help="patches side by side per crop (sharing context and range)",
+    )
+    ap.add_argument(
+        "--scale",
+        type=float,
+        nargs=2,
+        default=[1.0, 1.0],
+        metavar=("MIN", "MAX"),
+        help="scale augmentation range (both views and the GT disparity), e.g. 0.5 1.2",
+    )
+    ap.add_argument(
+        "--scale-prob", type=float, default=1.0, help="share of crops drawn at a random scale"
+    )
+    ap.add_argument(
+        "--v-jitter", type=float, default=0.0, help="max vertical shift of the right view (px)"
+    )
+    ap.add_argument(
+        "--photometric",
+        choices=["basic", "strong"],
+        default="basic",
+        help="per-view photometric augmentation; strong adds a brightness ramp and blur",
+    )
+    ap.add_argument(
+        "--hard-fraction",
+        type=float,
+        default=0.0,
+        help="share of crops centred on textureless, large-disparity or x < D pixels",
+    )
+    ap.add_argument(
+        "--frame-weights",
+        default="",
+        metavar="PREFIX=W,...",
+        help="sampling weights of frames by name prefix, e.g. flyingthings3d=0.3",
+    )
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    cfg = TrainConfig(variant=args.variant, correlation=args.correlation, patch=args.patch, max_disp=args.max_disp,
-                      context=args.context, pixels_per_patch=args.pixels_per_patch, batch=args.batch,
-                      iterations=args.iterations, lr=args.lr, lr_drops=tuple(args.lr_drops), seed=args.seed,
-                      data_root=args.data_root, train_split=args.train_split, val_split=args.val_split,
-                      synthetic=args.synthetic, synthetic_fraction=args.synthetic_fraction, val_every=args.val_every,
-                      val_batches=args.val_batches, checkpoint_every=args.checkpoint_every, out=args.out,
-                      resume=args.resume, device=args.device, bf16=args.bf16, threads=args.threads,
-                      augment=not args.no_augment, smooth_targets=not args.hard_targets,
-                      init_features=args.init_features, head_warmup=args.head_warmup, init=args.init,
-                      fast_head=not args.slow_head, bf16_head=args.bf16_head == "on", strip=args.strip,
-                      scale=tuple(args.scale), scale_prob=args.scale_prob, v_jitter=args.v_jitter,
-                      photometric=args.photometric, hard_fraction=args.hard_fraction,
-                      frame_weights=args.frame_weights)
+    cfg = TrainConfig(
+        variant=args.variant,
+        correlation=args.correlation,
+        patch=args.patch,
+        max_disp=args.max_disp,
+        context=args.context,
+        pixels_per_patch=args.pixels_per_patch,
+        batch=args.batch,
+        iterations=args.iterations,
+        lr=args.lr,
+        lr_drops=tuple(args.lr_drops),
+        seed=args.seed,
+        data_root=args.data_root,
+        train_split=args.train_split,
+        val_split=args.val_split,
+        synthetic=args.synthetic,
+        synthetic_fraction=args.synthetic_fraction,
+        val_every=args.val_every,
+        val_batches=args.val_batches,
+        checkpoint_every=args.checkpoint_every,
+        out=args.out,
+        resume=args.resume,
+        device=args.device,
+        bf16=args.bf16,
+        threads=args.threads,
+        augment=not args.no_augment,
+        smooth_targets=not args.hard_targets,
+        init_features=args.init_features,
+        head_warmup=args.head_warmup,
+        init=args.init,
+        fast_head=not args.slow_head,
+        bf16_head=args.bf16_head == "on",
+        strip=args.strip,
+        scale=tuple(args.scale),
+        scale_prob=args.scale_prob,
+        v_jitter=args.v_jitter,
+        photometric=args.photometric,
+        hard_fraction=args.hard_fraction,
+        frame_weights=args.frame_weights,
+    )
     try:
         res = train(cfg)
     except CheckpointError as exc:

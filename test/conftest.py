@@ -9,7 +9,11 @@ os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
 
 # The tests' own publishers play camera driver and bag player: like the README tells driver users,
 # they use the shipped large-image Fast DDS profile (benchmarks/bench_dds.py measures the defaults)
-_profile = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "config", "fastdds_large_images.xml")
+_profile = os.path.join(
+    os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+    "config",
+    "fastdds_large_images.xml",
+)
 os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", _profile)
 
 
@@ -25,7 +29,10 @@ def weights(tmp_path_factory) -> str:
     from stereowide_ros.model.checkpoint import save_checkpoint
     from stereowide_ros.model.network import NetworkConfig, StereoNetwork
     from stereowide_ros.model.siamese import SiameseConfig
+
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("w") / "s4.pt"
-    save_checkpoint(StereoNetwork(NetworkConfig(siamese=SiameseConfig(variant="S4"))), path, train_max_disp=16)
+    save_checkpoint(
+        StereoNetwork(NetworkConfig(siamese=SiameseConfig(variant="S4"))), path, train_max_disp=16
+    )
     return str(path)

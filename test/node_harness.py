@@ -1,5 +1,6 @@
 """Test helpers: the installed node executable as a real process, and an rclpy driver node that
 plays camera driver / consumer over real DDS."""
+
 from __future__ import annotations
 
 import os
@@ -33,9 +34,16 @@ def node_executable() -> str:
 
 
 class NodeProcess:
-    """``with NodeProcess({'max_disparity': 32}) as node:`` - the real executable, output captured."""
+    """``with NodeProcess({'max_disparity': 32}) as node:`` - the real executable, output
+    captured."""
 
-    def __init__(self, params: dict, ns: str | None = None, env: dict | None = None, args: list[str] | None = None) -> None:
+    def __init__(
+        self,
+        params: dict,
+        ns: str | None = None,
+        env: dict | None = None,
+        args: list[str] | None = None,
+    ) -> None:
         cmd = [node_executable(), "--ros-args"]
         for k, v in params.items():
             v = str(v).lower() if isinstance(v, bool) else v
@@ -51,7 +59,9 @@ class NodeProcess:
         self.proc: subprocess.Popen | None = None
 
     def __enter__(self) -> "NodeProcess":
-        self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=self.env)
+        self.proc = subprocess.Popen(
+            self.cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=self.env
+        )
         threading.Thread(target=self._read, daemon=True).start()
         return self
 
@@ -94,8 +104,9 @@ def stamp(sec: int, nanosec: int = 0) -> TimeMsg:
     return TimeMsg(sec=sec, nanosec=nanosec)
 
 
-def camera_info(st: TimeMsg, width: int, height: int, right: bool, frame: str = "cam",
-                cx: float = CX) -> CameraInfo:
+def camera_info(
+    st: TimeMsg, width: int, height: int, right: bool, frame: str = "cam", cx: float = CX
+) -> CameraInfo:
     m = CameraInfo()
     m.header.stamp, m.header.frame_id = st, frame
     m.width, m.height = width, height
@@ -107,8 +118,13 @@ def camera_info(st: TimeMsg, width: int, height: int, right: bool, frame: str = 
 class Driver:
     """Publishes stereo input and collects the node's output, spinning in a background thread."""
 
-    def __init__(self, ns: str = "", reliable_input: bool = True, name: str = "test_driver",
-                 best_effort_output: bool = False) -> None:
+    def __init__(
+        self,
+        ns: str = "",
+        reliable_input: bool = True,
+        name: str = "test_driver",
+        best_effort_output: bool = False,
+    ) -> None:
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx)
         self.node = rclpy.create_node(name, context=self.ctx, namespace=ns or "/")
@@ -116,19 +132,35 @@ class Driver:
         if not reliable_input:
             qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
         p = lambda t, typ: self.node.create_publisher(typ, t, qos)  # noqa: E731
-        self.left, self.right = p("stereo/left/image_rect", Image), p("stereo/right/image_rect", Image)
-        self.left_info, self.right_info = p("stereo/left/camera_info", CameraInfo), p("stereo/right/camera_info", CameraInfo)
+        self.left, self.right = (
+            p("stereo/left/image_rect", Image),
+            p("stereo/right/image_rect", Image),
+        )
+        self.left_info, self.right_info = (
+            p("stereo/left/camera_info", CameraInfo),
+            p("stereo/right/camera_info", CameraInfo),
+        )
         self.received: list[DisparityImage] = []
         self.confidence: list[Image] = []
         out_qos = qos_profile_sensor_data if best_effort_output else QoSProfile(depth=50)
-        self.node.create_subscription(DisparityImage, "stereo/disparity", self.received.append, out_qos)
-        self.node.create_subscription(Image, "stereo/disparity/confidence", self.confidence.append, QoSProfile(depth=50))
+        self.node.create_subscription(
+            DisparityImage, "stereo/disparity", self.received.append, out_qos
+        )
+        self.node.create_subscription(
+            Image, "stereo/disparity/confidence", self.confidence.append, QoSProfile(depth=50)
+        )
         self.depth: list[Image] = []
         self.points: list[PointCloud2] = []
         self.diagnostics: list[DiagnosticArray] = []
-        self.node.create_subscription(Image, "stereo/depth", self.depth.append, QoSProfile(depth=50))
-        self.node.create_subscription(PointCloud2, "stereo/points2", self.points.append, QoSProfile(depth=50))
-        self.node.create_subscription(DiagnosticArray, "/diagnostics", self.diagnostics.append, QoSProfile(depth=50))
+        self.node.create_subscription(
+            Image, "stereo/depth", self.depth.append, QoSProfile(depth=50)
+        )
+        self.node.create_subscription(
+            PointCloud2, "stereo/points2", self.points.append, QoSProfile(depth=50)
+        )
+        self.node.create_subscription(
+            DiagnosticArray, "/diagnostics", self.diagnostics.append, QoSProfile(depth=50)
+        )
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
         self._thread = threading.Thread(target=self.executor.spin, daemon=True)
@@ -137,15 +169,26 @@ class Driver:
     def wait_for_node(self, timeout: float = 60.0) -> None:
         end = time.monotonic() + timeout
         while time.monotonic() < end:
-            if self.left.get_subscription_count() and self.right.get_subscription_count() \
-                    and self.node.count_publishers("stereo/disparity"):
+            if (
+                self.left.get_subscription_count()
+                and self.right.get_subscription_count()
+                and self.node.count_publishers("stereo/disparity")
+            ):
                 time.sleep(0.3)
                 return
             time.sleep(0.1)
         raise TimeoutError("the node never subscribed to the input topics")
 
-    def publish_pair(self, left: np.ndarray, right: np.ndarray, st: TimeMsg, encoding: str = "mono8",
-                     right_stamp: TimeMsg | None = None, info: bool = True, right_cx: float = CX) -> None:
+    def publish_pair(
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        st: TimeMsg,
+        encoding: str = "mono8",
+        right_stamp: TimeMsg | None = None,
+        info: bool = True,
+        right_cx: float = CX,
+    ) -> None:
         h, w = left.shape[:2]
         rs = right_stamp or st
         if info:
@@ -167,7 +210,9 @@ class Driver:
             time.sleep(0.05)
         return len(self.received) >= n
 
-    def publish_image(self, side: str, img: np.ndarray, st: TimeMsg, encoding: str = "mono8") -> None:
+    def publish_image(
+        self, side: str, img: np.ndarray, st: TimeMsg, encoding: str = "mono8"
+    ) -> None:
         """One image on one side (no camera_info): for sync tests."""
         m = numpy_to_image(img, encoding)
         m.header.stamp, m.header.frame_id = st, f"cam_{side}_optical"
@@ -215,8 +260,12 @@ class ParamClient:
         assert self.cli.wait_for_service(timeout_sec=20)
 
     def set(self, **params):
-        req = SetParameters.Request(parameters=[Parameter(name=k, value=v if isinstance(v, ParameterValue)
-                                                          else param_value(v)) for k, v in params.items()])
+        req = SetParameters.Request(
+            parameters=[
+                Parameter(name=k, value=v if isinstance(v, ParameterValue) else param_value(v))
+                for k, v in params.items()
+            ]
+        )
         fut = self.cli.call_async(req)
         end = time.monotonic() + 20
         while not fut.done() and time.monotonic() < end:
@@ -228,4 +277,4 @@ class ParamClient:
 def disparity_array(msg: DisparityImage) -> np.ndarray:
     im = msg.image
     assert im.encoding == "32FC1"
-    return np.frombuffer(im.data, dtype="<f4").reshape(im.height, im.step // 4)[:, :im.width]
+    return np.frombuffer(im.data, dtype="<f4").reshape(im.height, im.step // 4)[:, : im.width]

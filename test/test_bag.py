@@ -1,5 +1,6 @@
 """stereowide-bag: bag in -> DisparityImage bag out (equal to the node's computation), refusals,
 and a bag replayed through the running node with use_sim_time."""
+
 import os
 import subprocess
 import sys
@@ -20,8 +21,16 @@ from sensor_msgs.msg import CameraInfo, Image
 from stereo_msgs.msg import DisparityImage
 
 from stereowide_ros import InferenceConfig, StereoMatcher
-from stereowide_ros.bag import (BAG_VERSION, IMAGE_TYPE, STORAGES, BagTopics, bag_storage, decode_disparity, main,
-                                write_synthetic_bag)
+from stereowide_ros.bag import (
+    BAG_VERSION,
+    IMAGE_TYPE,
+    STORAGES,
+    BagTopics,
+    bag_storage,
+    decode_disparity,
+    main,
+    write_synthetic_bag,
+)
 from stereowide_ros.image_msgs import numpy_to_image
 from stereowide_ros.node import Calibration, NodeParams, compute_disparity_msg
 
@@ -42,8 +51,20 @@ def ament_env(monkeypatch):
 
 
 def _process(inp, out, weights, *extra):
-    return main(["process", str(inp), str(out), "--weights", weights, "--no-compile", "--max-disparity", str(D),
-                 "--no-progress", *extra])
+    return main(
+        [
+            "process",
+            str(inp),
+            str(out),
+            "--weights",
+            weights,
+            "--no-compile",
+            "--max-disparity",
+            str(D),
+            "--no-progress",
+            *extra,
+        ]
+    )
 
 
 def _messages(path, topic):
@@ -59,18 +80,23 @@ def _stamp(h):
 
 @pytest.mark.parametrize("storage,encoding", [("sqlite3", "mono8"), ("mcap", "rgb8")])
 def test_process_writes_what_the_node_computes(tmp_path, weights, storage, encoding):
-    bag = write_synthetic_bag(tmp_path / "in", 3, storage=storage, height=64, width=96, max_disp=12,
-                              encoding=encoding)
+    bag = write_synthetic_bag(
+        tmp_path / "in", 3, storage=storage, height=64, width=96, max_disp=12, encoding=encoding
+    )
     out = tmp_path / "out"
-    assert _process(bag.path, out, weights, "--png-dir", str(tmp_path / "png"), "--confidence") == 0
-    assert bag_storage(out) == storage                       # default: the input's storage
+    assert (
+        _process(bag.path, out, weights, "--png-dir", str(tmp_path / "png"), "--confidence") == 0
+    )
+    assert bag_storage(out) == storage  # default: the input's storage
     assert len(list(out.glob("*.mcap" if storage == "mcap" else "*.db3"))) == 1
 
     conn, msgs = _messages(out, "/stereo/disparity")
     assert conn.msgtype == "stereo_msgs/msg/DisparityImage"
-    assert "float32 min_disparity" in conn.msgdef.data        # type definition registered for ROS readers
+    assert (
+        "float32 min_disparity" in conn.msgdef.data
+    )  # type definition registered for ROS readers
     assert conn.digest == TS.hash_rihs01("stereo_msgs/msg/DisparityImage")
-    assert [ts for ts, _ in msgs] == bag.bag_stamps_ns       # bag time = the left image's bag time
+    assert [ts for ts, _ in msgs] == bag.bag_stamps_ns  # bag time = the left image's bag time
     _, conf = _messages(out, "/stereo/disparity/confidence")
     assert [ts for ts, _ in conf] == bag.bag_stamps_ns
     assert len(list((tmp_path / "png").glob("*.png"))) == 3
@@ -82,33 +108,55 @@ def test_process_writes_what_the_node_computes(tmp_path, weights, storage, encod
     matcher = StereoMatcher.from_checkpoint(weights, inference=InferenceConfig(use_compile=False))
     params = NodeParams(max_disparity=D, weights=weights, use_compile=False)
     for i, (_, raw) in enumerate(msgs):
-        ros = deserialize_message(raw, DisparityImage)       # rclpy reads it ...
-        rb = TS.deserialize_cdr(raw, "stereo_msgs/msg/DisparityImage")   # ... and so does rosbags
+        ros = deserialize_message(raw, DisparityImage)  # rclpy reads it ...
+        rb = TS.deserialize_cdr(raw, "stereo_msgs/msg/DisparityImage")  # ... and so does rosbags
         assert _stamp(ros.header) == _stamp(rb.header) == bag.stamps_ns[i]
         assert ros.header.frame_id == "stereo_left_optical"
         assert ros.f == pytest.approx(bag.fx) and ros.t == pytest.approx(bag.baseline_m)
         lm, rm = (deserialize_message(x[i][1], Image) for x in (left, right))
-        calib = Calibration.from_infos(deserialize_message(linfo[i][1], CameraInfo),
-                                       deserialize_message(rinfo[i][1], CameraInfo))
+        calib = Calibration.from_infos(
+            deserialize_message(linfo[i][1], CameraInfo),
+            deserialize_message(rinfo[i][1], CameraInfo),
+        )
         want, _ = compute_disparity_msg(matcher, lm, rm, calib, params)
         # field for field the node's message (through CDR both ways: float32 fields rounded alike;
         # bytes cannot be compared, CDR padding is not zeroed)
         assert deserialize_message(serialize_message(want), DisparityImage) == ros
         # and the library API's numbers (principal points equal: no cx shift)
         sample = bag.samples[i]
-        lib = matcher.compute(sample.left, sample.right, D, params.readout_config())   # the node's defaults
+        lib = matcher.compute(
+            sample.left, sample.right, D, params.readout_config()
+        )  # the node's defaults
         got = decode_disparity(rb)
         assert np.array_equal(np.isnan(got), ~lib.valid)
-        assert np.array_equal(np.nan_to_num(got, nan=-1.0), np.where(lib.valid, lib.disparity, -1.0))
+        assert np.array_equal(
+            np.nan_to_num(got, nan=-1.0), np.where(lib.valid, lib.disparity, -1.0)
+        )
 
 
 def test_storage_conversion_and_approximate_sync(tmp_path, weights):
-    bag = write_synthetic_bag(tmp_path / "in", 2, storage="sqlite3", height=32, width=64, max_disp=8)
+    bag = write_synthetic_bag(
+        tmp_path / "in", 2, storage="sqlite3", height=32, width=64, max_disp=8
+    )
     out = tmp_path / "out"
-    assert _process(bag.path, out, weights, "--storage", "mcap", "--approximate-sync", "--tolerance", "0.01") == 0
+    assert (
+        _process(
+            bag.path,
+            out,
+            weights,
+            "--storage",
+            "mcap",
+            "--approximate-sync",
+            "--tolerance",
+            "0.01",
+        )
+        == 0
+    )
     assert bag_storage(out) == "mcap"
     _, msgs = _messages(out, "/stereo/disparity")
-    assert [_stamp(deserialize_message(raw, DisparityImage).header) for _, raw in msgs] == bag.stamps_ns
+    assert [
+        _stamp(deserialize_message(raw, DisparityImage).header) for _, raw in msgs
+    ] == bag.stamps_ns
 
 
 def test_refuses_to_overwrite(tmp_path, weights, capsys):
@@ -129,7 +177,9 @@ def test_missing_topic_is_named(tmp_path, weights, capsys):
     bag = write_synthetic_bag(tmp_path / "in", 1, height=32, width=48, max_disp=8)
     assert _process(bag.path, tmp_path / "out", weights, "--right-topic", "/cam/right/image") == 2
     err = capsys.readouterr().err
-    assert "/cam/right/image" in err and "/stereo/right/image_rect" in err   # the missing one, and those present
+    assert (
+        "/cam/right/image" in err and "/stereo/right/image_rect" in err
+    )  # the missing one, and those present
     assert not (tmp_path / "out").exists()
 
 
@@ -137,7 +187,10 @@ def _write_pairs(path, pairs, storage="sqlite3"):
     """A bag of hand-made image pairs (no camera_info) at 10 Hz."""
     t = BagTopics()
     with Writer(path, version=BAG_VERSION, storage_plugin=STORAGES[storage]) as w:
-        conns = [w.add_connection(topic, IMAGE_TYPE, typestore=TS) for topic in (t.left_image, t.right_image)]
+        conns = [
+            w.add_connection(topic, IMAGE_TYPE, typestore=TS)
+            for topic in (t.left_image, t.right_image)
+        ]
         for i, pair in enumerate(pairs):
             for conn, msg in zip(conns, pair):
                 msg.header.stamp.sec, msg.header.stamp.nanosec = 500, i * 100_000_000
@@ -156,9 +209,12 @@ def test_bad_pair_is_skipped_and_reported(tmp_path, weights, capsys):
     rng = np.random.default_rng(0)
     pairs = []
     for i in range(3):
-        left, right = (numpy_to_image(rng.integers(0, 255, (24, 40), dtype=np.uint8), "mono8") for _ in range(2))
+        left, right = (
+            numpy_to_image(rng.integers(0, 255, (24, 40), dtype=np.uint8), "mono8")
+            for _ in range(2)
+        )
         if i == 1:
-            right.data = bytes(right.data)[:-7]   # truncated in transport
+            right.data = bytes(right.data)[:-7]  # truncated in transport
         pairs.append((left, right))
     _write_pairs(tmp_path / "in", pairs)
     assert _process(tmp_path / "in", tmp_path / "out", weights) == 0
@@ -166,8 +222,10 @@ def test_bad_pair_is_skipped_and_reported(tmp_path, weights, capsys):
     assert "skipped 1 pair(s): 1 x image: truncated data" in cap.out
     assert "without camera_info" in cap.out and "camera_info" in cap.err
     _, msgs = _messages(tmp_path / "out", "/stereo/disparity")
-    assert [_stamp(deserialize_message(raw, DisparityImage).header) for _, raw in msgs] == \
-        [500 * 10**9, 500 * 10**9 + 200_000_000]
+    assert [_stamp(deserialize_message(raw, DisparityImage).header) for _, raw in msgs] == [
+        500 * 10**9,
+        500 * 10**9 + 200_000_000,
+    ]
 
 
 class _Listener:
@@ -179,9 +237,15 @@ class _Listener:
         self.node = rclpy.create_node("bag_test_listener", context=self.ctx)
         self.disparities: list[DisparityImage] = []
         self.clock: list[int] = []
-        self.node.create_subscription(DisparityImage, "/stereo/disparity", self.disparities.append, QoSProfile(depth=50))
-        self.node.create_subscription(Clock, "/clock", lambda m: self.clock.append(m.clock.sec * 10**9 + m.clock.nanosec),
-                                      QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT))
+        self.node.create_subscription(
+            DisparityImage, "/stereo/disparity", self.disparities.append, QoSProfile(depth=50)
+        )
+        self.node.create_subscription(
+            Clock,
+            "/clock",
+            lambda m: self.clock.append(m.clock.sec * 10**9 + m.clock.nanosec),
+            QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT),
+        )
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
         threading.Thread(target=self.executor.spin, daemon=True).start()
@@ -203,19 +267,46 @@ def _wait(cond, timeout):
 
 def test_replay_through_the_running_node_with_sim_time(tmp_path, weights, ament_env):
     bag = write_synthetic_bag(tmp_path / "in", 3, storage="mcap", height=48, width=64, max_disp=10)
-    assert abs(bag.stamps_ns[0] - time.time_ns()) > 10 * 365 * 86400 * 10**9   # bag time is not "now"
+    assert (
+        abs(bag.stamps_ns[0] - time.time_ns()) > 10 * 365 * 86400 * 10**9
+    )  # bag time is not "now"
     listener = _Listener()
     try:
-        params = {"weights": weights, "use_compile": False, "max_disparity": D, "use_sim_time": True}
+        params = {
+            "weights": weights,
+            "use_compile": False,
+            "max_disparity": D,
+            "use_sim_time": True,
+        }
         with NodeProcess(params) as node:
-            assert _wait(lambda: listener.node.count_publishers("/stereo/disparity") > 0, 60), node.output
+            assert _wait(lambda: listener.node.count_publishers("/stereo/disparity") > 0, 60), (
+                node.output
+            )
             # slow playback: the node keeps only the newest pair, and this must not depend on speed
             # --delay: /clock (at the start time) for 3 s before the first message, so this
             # listener's /clock subscription is matched even when discovery is slow under load
-            play = subprocess.run([sys.executable, "-m", "stereowide_ros.bag", "play", str(bag.path), "--clock",
-                                   "--rate", "0.25", "--delay", "3", "--wait-for-subscribers", "1",
-                                   "--wait-timeout", "60"],
-                                  cwd=REPO, capture_output=True, text=True, timeout=120)
+            play = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "stereowide_ros.bag",
+                    "play",
+                    str(bag.path),
+                    "--clock",
+                    "--rate",
+                    "0.25",
+                    "--delay",
+                    "3",
+                    "--wait-for-subscribers",
+                    "1",
+                    "--wait-timeout",
+                    "60",
+                ],
+                cwd=REPO,
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
             assert play.returncode == 0, play.stdout + play.stderr
             assert "published 12 message(s)" in play.stdout
             assert _wait(lambda: len(listener.disparities) >= 3, 30), node.output
@@ -225,7 +316,7 @@ def test_replay_through_the_running_node_with_sim_time(tmp_path, weights, ament_
         # /clock carried bag time, from the first message's bag time to the last one's
         start, end = min(bag.bag_stamps_ns), max(bag.bag_stamps_ns)
         assert all(start <= c <= end for c in listener.clock), (listener.clock, start, end)
-        assert max(listener.clock) - min(listener.clock) > (end - start) // 2   # and it ran
+        assert max(listener.clock) - min(listener.clock) > (end - start) // 2  # and it ran
         assert listener.clock == sorted(listener.clock)
     finally:
         listener.close()
@@ -238,14 +329,22 @@ def test_process_writes_depth_and_points(tmp_path, weights, capsys):
 
     from stereowide_ros.node import compute_3d_msgs
     from stereowide_ros.pointcloud import cloud_arrays, unpack_rgb
+
     bag = write_synthetic_bag(tmp_path / "in", 2, height=48, width=64, max_disp=8, encoding="rgb8")
     out = tmp_path / "out"
-    assert _process(bag.path, out, weights, "--depth", "--points", "--max-range", "5", "--storage", "mcap") == 0
+    assert (
+        _process(
+            bag.path, out, weights, "--depth", "--points", "--max-range", "5", "--storage", "mcap"
+        )
+        == 0
+    )
     assert "wrote 2 depth image(s) and 2 point cloud(s)" in capsys.readouterr().out
     _, disp = _messages(out, "/stereo/disparity")
     dconn, depth = _messages(out, "/stereo/depth")
     pconn, points = _messages(out, "/stereo/points2")
-    assert pconn.msgtype == "sensor_msgs/msg/PointCloud2" and pconn.digest == TS.hash_rihs01("sensor_msgs/msg/PointCloud2")
+    assert pconn.msgtype == "sensor_msgs/msg/PointCloud2" and pconn.digest == TS.hash_rihs01(
+        "sensor_msgs/msg/PointCloud2"
+    )
     assert dconn.msgtype == IMAGE_TYPE
     assert [ts for ts, _ in depth] == [ts for ts, _ in points] == bag.bag_stamps_ns
     _, left = _messages(bag.path, "/stereo/left/image_rect")
@@ -255,8 +354,10 @@ def test_process_writes_depth_and_points(tmp_path, weights, capsys):
     for i in range(2):
         dmsg = deserialize_message(disp[i][1], DisparityImage)
         lm = deserialize_message(left[i][1], Image)
-        calib = Calibration.from_infos(deserialize_message(linfo[i][1], CameraInfo),
-                                       deserialize_message(rinfo[i][1], CameraInfo))
+        calib = Calibration.from_infos(
+            deserialize_message(linfo[i][1], CameraInfo),
+            deserialize_message(rinfo[i][1], CameraInfo),
+        )
         want_d, want_p = compute_3d_msgs(dmsg, lm, calib.geometry, params, True, True)
         got_d = deserialize_message(depth[i][1], Image)
         got_p = deserialize_message(points[i][1], PointCloud2)
@@ -265,13 +366,20 @@ def test_process_writes_depth_and_points(tmp_path, weights, capsys):
         a = cloud_arrays(got_p)
         assert np.array_equal(unpack_rgb(a["rgb"]), bag.samples[i].left)
         assert np.nanmax(a["z"]) <= 5.0
-        TS.deserialize_cdr(points[i][1], "sensor_msgs/msg/PointCloud2")   # rosbags reads it too
+        TS.deserialize_cdr(points[i][1], "sensor_msgs/msg/PointCloud2")  # rosbags reads it too
     # no camera_info (an info topic that is not in the bag): disparities only, the reason printed
     out2 = tmp_path / "out2"
-    assert _process(bag.path, out2, weights, "--depth", "--points", "--left-info-topic", "/none") == 0
+    assert (
+        _process(bag.path, out2, weights, "--depth", "--points", "--left-info-topic", "/none") == 0
+    )
     text = capsys.readouterr().out
     assert "2 pair(s) without a usable camera_info pair" in text
     with Reader(out2) as r:
-        assert {c.topic: r.topics[c.topic].msgcount for c in r.connections} == \
-            {"/stereo/disparity": 2, "/stereo/depth": 0, "/stereo/points2": 0}
-    assert _process(bag.path, tmp_path / "out3", weights, "--max-range", "5") == 2   # needs --points
+        assert {c.topic: r.topics[c.topic].msgcount for c in r.connections} == {
+            "/stereo/disparity": 2,
+            "/stereo/depth": 0,
+            "/stereo/points2": 0,
+        }
+    assert (
+        _process(bag.path, tmp_path / "out3", weights, "--max-range", "5") == 2
+    )  # needs --points

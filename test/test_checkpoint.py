@@ -40,7 +40,7 @@ def test_weights_that_do_not_fit(tmp_path):
     path = tmp_path / "w.pt"
     save_checkpoint(net, path, 16)
     ck = torch.load(path, weights_only=True)
-    ck["config"]["siamese"]["variant"] = "S7"      # metadata lies about the weights
+    ck["config"]["siamese"]["variant"] = "S7"  # metadata lies about the weights
     torch.save(ck, path)
     with pytest.raises(CheckpointError, match="do not fit S7-learned"):
         load_checkpoint(path)
@@ -72,13 +72,17 @@ class _Exploit:
 def test_pickle_exploit_is_refused(tmp_path):
     target = tmp_path / "pwned"
     path = tmp_path / "evil.pt"
-    torch.save({"format_version": 1, "config": {}, "state_dict": {}, "x": _Exploit(str(target))}, path)
+    torch.save(
+        {"format_version": 1, "config": {}, "state_dict": {}, "x": _Exploit(str(target))}, path
+    )
     with pytest.raises(CheckpointError, match="cannot load"):
         load_checkpoint(path)
     assert not target.exists()
 
 
-# --- hostile metadata: every shape field bounded and checked against the weights before allocating ---
+# --- hostile metadata: every shape field bounded and checked against the weights before allocating
+# ---
+
 
 @pytest.fixture(scope="module")
 def s4_ckpt(tmp_path_factory):
@@ -90,6 +94,7 @@ def s4_ckpt(tmp_path_factory):
 
 def _hostile(tmp_path, ck, edit):
     import copy
+
     ck = copy.deepcopy(ck)
     edit(ck)
     path = tmp_path / "hostile.pt"
@@ -102,8 +107,8 @@ def _sia(**kw):
 
 
 HOSTILE = [
-    (_sia(theta=10 ** 9), r"theta = 1000000000 is out of range \[1, 1024\]"),
-    (_sia(channels=10 ** 12), r"channels = 1000000000000 is out of range"),
+    (_sia(theta=10**9), r"theta = 1000000000 is out of range \[1, 1024\]"),
+    (_sia(channels=10**12), r"channels = 1000000000000 is out of range"),
     (_sia(channels=1025), r"channels = 1025 is out of range \[1, 1024\]"),
     (_sia(theta=0), r"theta = 0 is out of range"),
     (_sia(channels=-64), r"channels = -64 is out of range"),
@@ -119,21 +124,37 @@ HOSTILE = [
     (lambda ck: ck["config"].update(siamese=[1, 2]), r"config.siamese must be a dict"),
     (lambda ck: ck["config"].update(correlation=None), r"correlation must be one of"),
     (lambda ck: ck.update(config="S4"), r"config must be a dict"),
-    (lambda ck: ck.update(train_max_disp=10 ** 9), r"train_max_disp = 1000000000 is out of range"),
+    (lambda ck: ck.update(train_max_disp=10**9), r"train_max_disp = 1000000000 is out of range"),
     (lambda ck: ck.update(train_max_disp="16"), r"train_max_disp must be an integer"),
     (lambda ck: ck.pop("train_max_disp"), r"train_max_disp must be an integer, got NoneType"),
     (lambda ck: ck.update(extra=[1]), r"extra a dict"),
     # fields in range that the tensors contradict: caught before the network is built
-    (_sia(channels=1024, theta=1024), r"weights do not fit S4-learned: features.layers.0.0.weight has shape "
-                                      r"\(64, 1, 3, 3\), S4-learned needs \(1024, 1, 3, 3\)"),
-    (_sia(theta=32), r"features.layers.5.weight has shape \(64, 64, 3, 3\), S4-learned needs \(64, 32, 3, 3\)"),
-    (lambda ck: ck["state_dict"].update({"corr.hidden.weight": torch.zeros(128, 128, 1, 5)}),
-     r"corr.hidden.weight has shape \(128, 128, 1, 5\), S4-learned needs \(128, 128, 1, 3\)"),
-    (lambda ck: ck["state_dict"].update({"corr.out.bias": [0.0]}), r"corr.out.bias is a list, not a tensor"),
-    (lambda ck: ck["state_dict"].update({"corr.out.bias": torch.zeros(1, dtype=torch.int32)}),
-     r"corr.out.bias is torch.int32"),
+    (
+        _sia(channels=1024, theta=1024),
+        r"weights do not fit S4-learned: features.layers.0.0.weight has shape "
+        r"\(64, 1, 3, 3\), S4-learned needs \(1024, 1, 3, 3\)",
+    ),
+    (
+        _sia(theta=32),
+        r"features.layers.5.weight has shape \(64, 64, 3, 3\), S4-learned needs \(64, 32, 3, 3\)",
+    ),
+    (
+        lambda ck: ck["state_dict"].update({"corr.hidden.weight": torch.zeros(128, 128, 1, 5)}),
+        r"corr.hidden.weight has shape \(128, 128, 1, 5\), S4-learned needs \(128, 128, 1, 3\)",
+    ),
+    (
+        lambda ck: ck["state_dict"].update({"corr.out.bias": [0.0]}),
+        r"corr.out.bias is a list, not a tensor",
+    ),
+    (
+        lambda ck: ck["state_dict"].update({"corr.out.bias": torch.zeros(1, dtype=torch.int32)}),
+        r"corr.out.bias is torch.int32",
+    ),
     (lambda ck: ck["state_dict"].pop("corr.out.bias"), r"missing \['corr.out.bias'\]"),
-    (lambda ck: ck["state_dict"].update({"corr.huge": torch.zeros(1)}), r"unexpected \['corr.huge'\]"),
+    (
+        lambda ck: ck["state_dict"].update({"corr.huge": torch.zeros(1)}),
+        r"unexpected \['corr.huge'\]",
+    ),
     (lambda ck: ck.update(state_dict=[1, 2]), r"state_dict is a list"),
 ]
 
@@ -149,13 +170,20 @@ def test_hostile_metadata_is_a_clean_checkpoint_error(tmp_path, s4_ckpt, edit, m
 
 def test_hostile_checkpoint_cli_exits_2_with_a_message(tmp_path, s4_ckpt, capsys):
     from stereowide_ros.model.checkpoint import main
-    path = _hostile(tmp_path, s4_ckpt, _sia(theta=10 ** 9))
+
+    path = _hostile(tmp_path, s4_ckpt, _sia(theta=10**9))
     assert main(["info", str(path)]) == 2
     assert main(["export", str(path), str(tmp_path / "out.pt")]) == 2
     out = capsys.readouterr().out
-    assert out.count("error: ") == 2 and "theta = 1000000000 is out of range" in out and "Traceback" not in out
+    assert (
+        out.count("error: ") == 2
+        and "theta = 1000000000 is out of range" in out
+        and "Traceback" not in out
+    )
     assert not (tmp_path / "out.pt").exists()
-    assert main(["info", str(_hostile(tmp_path, s4_ckpt, lambda ck: None))]) == 0   # the untouched file is fine
+    assert (
+        main(["info", str(_hostile(tmp_path, s4_ckpt, lambda ck: None))]) == 0
+    )  # the untouched file is fine
 
 
 MEASURE = """
@@ -179,13 +207,20 @@ def test_hostile_shapes_allocate_nothing(tmp_path, s4_ckpt):
     import subprocess
     import sys
     import textwrap
+
     paths = []
-    for i, edit in enumerate([_sia(variant="S9", channels=1024, theta=1024), _sia(channels=1024, theta=1024)]):
+    for i, edit in enumerate(
+        [_sia(variant="S9", channels=1024, theta=1024), _sia(channels=1024, theta=1024)]
+    ):
         p = _hostile(tmp_path, s4_ckpt, edit)
         paths.append(str(p.rename(tmp_path / f"h{i}.pt")))
-    r = subprocess.run([sys.executable, "-c", textwrap.dedent(MEASURE), *paths], capture_output=True, text=True,
-                       timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(MEASURE), *paths],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     assert r.stdout.count("refused:") == 2, r.stdout
     growth_kb = int(r.stdout.rsplit("peak growth kB", 1)[1])
-    assert growth_kb < 60_000, r.stdout   # the networks alone would be ~400 MB and ~50 MB
+    assert growth_kb < 60_000, r.stdout  # the networks alone would be ~400 MB and ~50 MB

@@ -1,4 +1,5 @@
 """`colcon build` of the repository in a fresh workspace, then the node run as `ros2 run` would."""
+
 import os
 import shutil
 import subprocess
@@ -14,8 +15,19 @@ from stereowide_ros.model.siamese import SiameseConfig
 from node_harness import Driver, NodeProcess, stamp
 
 REPO = Path(__file__).resolve().parent.parent
-IGNORE = shutil.ignore_patterns(".git", ".venv", "runs", "out", "build", "install", "log", "__pycache__",
-                                "*.egg-info", ".pytest_cache", ".hypothesis")
+IGNORE = shutil.ignore_patterns(
+    ".git",
+    ".venv",
+    "runs",
+    "out",
+    "build",
+    "install",
+    "log",
+    "__pycache__",
+    "*.egg-info",
+    ".pytest_cache",
+    ".hypothesis",
+)
 
 
 def test_colcon_build_and_run(tmp_path):
@@ -24,20 +36,35 @@ def test_colcon_build_and_run(tmp_path):
     ws = tmp_path / "ws"
     shutil.copytree(REPO, ws / "src" / "stereowide_ros", ignore=IGNORE)
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
-    r = subprocess.run([str(colcon), "build"], cwd=ws, env=env, capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [str(colcon), "build"], cwd=ws, env=env, capture_output=True, text=True, timeout=300
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     exe = ws / "install" / "stereowide_ros" / "lib" / "stereowide_ros" / "node"
     assert exe.is_file() and os.access(exe, os.X_OK)
-    assert (ws / "install" / "stereowide_ros" / "share" / "stereowide_ros" / "config" / "params.yaml").is_file()
-    assert (ws / "install" / "stereowide_ros" / "share" / "ament_index" / "resource_index" / "packages" / "stereowide_ros").is_file()
+    assert (
+        ws / "install" / "stereowide_ros" / "share" / "stereowide_ros" / "config" / "params.yaml"
+    ).is_file()
+    assert (
+        ws
+        / "install"
+        / "stereowide_ros"
+        / "share"
+        / "ament_index"
+        / "resource_index"
+        / "packages"
+        / "stereowide_ros"
+    ).is_file()
 
     # what `source install/setup.bash && ros2 run stereowide_ros node` does, minus the ros2 CLI
     weights = tmp_path / "s4.pt"
     save_checkpoint(StereoNetwork(NetworkConfig(siamese=SiameseConfig(variant="S4"))), weights, 16)
     env.pop("AMENT_PREFIX_PATH", None)
     env.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
-    script = f"source {ws}/install/setup.bash && exec {exe} \"$@\""
-    node = NodeProcess({"weights": weights, "use_compile": False, "max_disparity": 16}, ns="/colcon", env=env)
+    script = f'source {ws}/install/setup.bash && exec {exe} "$@"'
+    node = NodeProcess(
+        {"weights": weights, "use_compile": False, "max_disparity": 16}, ns="/colcon", env=env
+    )
     node.cmd = ["bash", "-c", script, "node"] + node.cmd[1:]
     pair = make_pair(SyntheticConfig(height=48, width=64, max_disp=12, n_objects=1), seed=1)
     drv = Driver(ns="/colcon")

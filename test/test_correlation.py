@@ -1,8 +1,15 @@
 import pytest
 import torch
 
-from stereowide_ros.model.correlation import (LearnedCorrelation, inner_product, inner_product_reference,
-                                              inner_product_sparse, learned_fast, learned_reference, learned_sparse)
+from stereowide_ros.model.correlation import (
+    LearnedCorrelation,
+    inner_product,
+    inner_product_reference,
+    inner_product_sparse,
+    learned_fast,
+    learned_reference,
+    learned_sparse,
+)
 
 
 def _random_corr(theta, seed=0):
@@ -14,7 +21,7 @@ def _random_corr(theta, seed=0):
 
 
 @pytest.mark.parametrize("max_disp", [1, 7, 64])
-@pytest.mark.parametrize("width", [5, 90])   # narrower and wider than D (except D=1/7 vs 5)
+@pytest.mark.parametrize("width", [5, 90])  # narrower and wider than D (except D=1/7 vs 5)
 def test_fast_learned_matches_reference_values_and_gradients(max_disp, width):
     theta = 16
     corr = _random_corr(theta)
@@ -29,7 +36,9 @@ def test_fast_learned_matches_reference_values_and_gradients(max_disp, width):
     # the edges of the d axis and the left border, singled out (a global max could hide them)
     for d in (0, max_disp):
         assert torch.allclose(fast[:, d], ref[:, d], atol=1e-4)
-    assert torch.allclose(fast[..., :min(width, max_disp + 1)], ref[..., :min(width, max_disp + 1)], atol=1e-4)
+    assert torch.allclose(
+        fast[..., : min(width, max_disp + 1)], ref[..., : min(width, max_disp + 1)], atol=1e-4
+    )
     g = torch.randn_like(ref)
     params = [fl, fr, corr.hidden.weight, corr.hidden.bias, corr.out.weight, corr.out.bias]
     gref = torch.autograd.grad((ref * g).sum(), params)
@@ -75,10 +84,14 @@ def test_fast_learned_with_offset_and_sparse_match_reference():
     theta, D, w = 8, 10, 12
     corr = _random_corr(theta)
     fl = torch.randn(2, theta, 4, w)
-    fr = torch.randn(2, theta, 4, w + D)   # training crops: the right view starts D columns earlier
+    fr = torch.randn(2, theta, 4, w + D)  # training crops: the right view starts D columns earlier
     ref = learned_reference(fl, fr, D, corr, offset=D)
     assert torch.allclose(learned_fast(fl, fr, D, corr, offset=D), ref, atol=1e-4)
-    bi, yi, xi = torch.tensor([0, 1, 1, 0]), torch.tensor([0, 3, 2, 1]), torch.tensor([0, w - 1, 5, 2])
+    bi, yi, xi = (
+        torch.tensor([0, 1, 1, 0]),
+        torch.tensor([0, 3, 2, 1]),
+        torch.tensor([0, w - 1, 5, 2]),
+    )
     sparse = learned_sparse(fl, fr, D, corr, bi, yi, xi, offset=D)
     assert torch.allclose(sparse, ref[bi, :, yi, xi], atol=1e-4)
 
@@ -90,11 +103,15 @@ def test_inner_product_implementations_agree(offset):
     ref = inner_product_reference(fl, fr, 6, offset)
     assert torch.allclose(inner_product(fl, fr, 6, offset), ref, atol=1e-5)
     # by hand: left x, disparity d -> right column x + offset - d, zero outside
-    assert torch.allclose(ref[1, 2, 1, 9], (fl[1, :, 1, 9] * fr[1, :, 1, 9 + offset - 2]).sum(), atol=1e-5)
+    assert torch.allclose(
+        ref[1, 2, 1, 9], (fl[1, :, 1, 9] * fr[1, :, 1, 9 + offset - 2]).sum(), atol=1e-5
+    )
     if offset == 0:
         assert torch.all(ref[:, 5, :, :5] == 0)
     bi, yi, xi = torch.tensor([0, 1]), torch.tensor([2, 0]), torch.tensor([1, 19])
-    assert torch.allclose(inner_product_sparse(fl, fr, 6, bi, yi, xi, offset), ref[bi, :, yi, xi], atol=1e-5)
+    assert torch.allclose(
+        inner_product_sparse(fl, fr, 6, bi, yi, xi, offset), ref[bi, :, yi, xi], atol=1e-5
+    )
 
 
 def test_any_max_disparity_same_weights():
@@ -111,7 +128,7 @@ def test_compiled_path_matches_eager():
     corr = _random_corr(8)
     fl, fr = torch.randn(1, 8, 3, 40), torch.randn(1, 8, 3, 40)
     eager = learned_fast(fl, fr, 12, corr)
-    with torch.no_grad():   # the compiled kernel serves inference; training stays eager (autograd)
+    with torch.no_grad():  # the compiled kernel serves inference; training stays eager (autograd)
         compiled = learned_fast(fl, fr, 12, corr, use_compile=True, memory_budget_mb=1.0)
     assert torch.allclose(eager, compiled, atol=1e-4)
 

@@ -1,4 +1,5 @@
 """diagnostics.py in isolation, on a fake clock: counts, rates, the level rules."""
+
 from stereowide_ros.diagnostics import ERROR, OK, WARN, HealthMonitor, diagnostic_array
 
 
@@ -14,13 +15,13 @@ def test_levels_and_counts():
     m = HealthMonitor(stall_s=2.0, clock=c)
     r = m.report()
     assert r.level == OK and r.message == "waiting for images"
-    for i in range(10):   # 10 Hz pairs, all published
+    for i in range(10):  # 10 Hz pairs, all published
         c.t += 0.1
         m.image("left"), m.image("right")
         m.output("disparity", model_s=0.02, latency_s=0.05)
     r = m.report(unmatched=3, info={"device": "cpu"})
     assert r.level == OK and r.message.startswith("publishing at")
-    assert abs(float(r.value("output rate (Hz)")) - 10.0) < 0.1    # 10 in the 1 s since the start
+    assert abs(float(r.value("output rate (Hz)")) - 10.0) < 0.1  # 10 in the 1 s since the start
     assert r.value("left images received") == "10" and r.value("disparity published") == "10"
     assert r.value("model time (ms)") == "20.0" and r.value("latency mean (ms)") == "50.0"
     assert r.value("dropped unmatched images") == "3" and r.value("device") == "cpu"
@@ -50,14 +51,14 @@ def test_levels_and_counts():
 def test_rates_over_the_window():
     c = Clock()
     m = HealthMonitor(stall_s=1.0, clock=c)
-    for i in range(50):   # 10 Hz for 5 s
+    for i in range(50):  # 10 Hz for 5 s
         c.t += 0.1
         m.image("left")
         m.output("disparity")
     r = m.report()
     assert abs(float(r.value("left input rate (Hz)")) - 10.0) < 0.3
     assert abs(float(r.value("output rate (Hz)")) - 10.0) < 0.3
-    c.t += 2.5   # half the window later: half the rate
+    c.t += 2.5  # half the window later: half the rate
     assert abs(float(m.report().value("output rate (Hz)")) - 5.0) < 0.3
 
 
@@ -67,8 +68,15 @@ def test_message():
     m.stale_pair(2)
     m.reject_info()
     from builtin_interfaces.msg import Time
+
     arr = diagnostic_array(m.report(), "/ns/stereowide: disparity", "cpu", Time(sec=3))
     st = arr.status[0]
-    assert st.level == b"\x00" and st.name == "/ns/stereowide: disparity" and st.hardware_id == "cpu"
+    assert (
+        st.level == b"\x00" and st.name == "/ns/stereowide: disparity" and st.hardware_id == "cpu"
+    )
     kv = {k.key: k.value for k in st.values}
-    assert kv["dropped stale pairs"] == "2" and kv["rejected camera_info"] == "1" and arr.header.stamp.sec == 3
+    assert (
+        kv["dropped stale pairs"] == "2"
+        and kv["rejected camera_info"] == "1"
+        and arr.header.stamp.sec == 3
+    )

@@ -1,4 +1,6 @@
-"""SGBM baseline, visualisation, aggregation/table formatting and an end-to-end stereowide-eval run."""
+"""SGBM baseline, visualisation, aggregation/table formatting and an end-to-end stereowide-eval
+run."""
+
 from __future__ import annotations
 
 import json
@@ -10,30 +12,45 @@ import numpy as np
 import pytest
 
 from stereowide_ros import evaluate
-from stereowide_ros.colorize import (ERROR_BAD_RGB, ERROR_MISSING_RGB, ERROR_OK_RGB, colorize_disparity,
-                                     error_image, save_png, side_by_side)
+from stereowide_ros.colorize import (
+    ERROR_BAD_RGB,
+    ERROR_MISSING_RGB,
+    ERROR_OK_RGB,
+    colorize_disparity,
+    error_image,
+    save_png,
+    side_by_side,
+)
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
 from stereowide_ros.metrics import bad_pixel_rate, interpolate_background
 from stereowide_ros.model.checkpoint import save_checkpoint
 from stereowide_ros.model.network import NetworkConfig, StereoNetwork
 from stereowide_ros.model.siamese import SiameseConfig
-from stereowide_ros.sgbm import (SGBMConfig, num_disparities_for, run_sgbm, stereo_image_proc_defaults,
-                                 tuned)
+from stereowide_ros.sgbm import (
+    SGBMConfig,
+    num_disparities_for,
+    run_sgbm,
+    stereo_image_proc_defaults,
+    tuned,
+)
 
 NAN = float("nan")
 
 
 # ---------------------------------------------------------------- SGBM
 
-@pytest.mark.parametrize("d, expected", [(1, 16), (15, 16), (16, 32), (20, 32), (64, 80), (228, 240)])
+
+@pytest.mark.parametrize(
+    "d, expected", [(1, 16), (15, 16), (16, 32), (20, 32), (64, 80), (228, 240)]
+)
 def test_num_disparities_covers_max_disparity(d, expected):
     n = num_disparities_for(d)
     assert n == expected
-    assert n % 16 == 0 and n - 1 >= d          # search 0..n-1 includes d
+    assert n % 16 == 0 and n - 1 >= d  # search 0..n-1 includes d
 
 
 def test_num_disparities_with_min_disparity():
-    assert num_disparities_for(20, min_disparity=8) == 16   # 8..23 covers 20
+    assert num_disparities_for(20, min_disparity=8) == 16  # 8..23 covers 20
     with pytest.raises(ValueError):
         num_disparities_for(3, min_disparity=8)
 
@@ -52,14 +69,19 @@ def test_config_rejects_bad_values():
 def test_stereo_image_proc_defaults_are_the_nodes_defaults():
     c = stereo_image_proc_defaults()
     assert (c.block_size, c.pre_filter_cap, c.min_disparity, c.num_disparities) == (15, 31, 0, 64)
-    assert (c.uniqueness_ratio, c.speckle_window_size, c.speckle_range, c.disp12_max_diff) == (15, 100, 4, 0)
+    assert (c.uniqueness_ratio, c.speckle_window_size, c.speckle_range, c.disp12_max_diff) == (
+        15,
+        100,
+        4,
+        0,
+    )
     assert (c.p1, c.p2, c.mode) == (200, 400, "sgbm")
 
 
 def test_tuned_penalties_scale_with_block_size():
     c = tuned(96)
     assert c.num_disparities == 96
-    assert c.p1 == 8 * c.block_size ** 2 and c.p2 == 32 * c.block_size ** 2
+    assert c.p1 == 8 * c.block_size**2 and c.p2 == 32 * c.block_size**2
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -81,7 +103,9 @@ def test_tuned_sgbm_is_accurate_on_synthetic_pair(seed):
 def test_sgbm_rgb_input_is_converted_to_gray():
     s = make_pair(SyntheticConfig(height=48, width=96, max_disp=12), 3)
     gray = run_sgbm(s.left, s.right, tuned(), 12)
-    rgb = run_sgbm(np.repeat(s.left[..., None], 3, 2), np.repeat(s.right[..., None], 3, 2), tuned(), 12)
+    rgb = run_sgbm(
+        np.repeat(s.left[..., None], 3, 2), np.repeat(s.right[..., None], 3, 2), tuned(), 12
+    )
     np.testing.assert_array_equal(np.isnan(gray), np.isnan(rgb))
     np.testing.assert_array_equal(np.nan_to_num(gray), np.nan_to_num(rgb))
     with pytest.raises(ValueError):
@@ -92,12 +116,13 @@ def test_sgbm_rgb_input_is_converted_to_gray():
 
 # ---------------------------------------------------------------- colorize
 
+
 def test_colorize_disparity_shape_dtype_and_invalid_black():
     d = np.array([[0.0, 5.0, 10.0, 20.0], [np.nan, -1.0, 2.5, 7.5]], np.float32)
     rgb = colorize_disparity(d, 10.0)
     assert rgb.shape == (2, 4, 3) and rgb.dtype == np.uint8
     assert (rgb[1, 0] == 0).all() and (rgb[1, 1] == 0).all()
-    assert (rgb[0].sum(axis=1) > 0).all()               # valid pixels, even d = 0, are not black
+    assert (rgb[0].sum(axis=1) > 0).all()  # valid pixels, even d = 0, are not black
     np.testing.assert_array_equal(rgb[0, 2], rgb[0, 3])  # above max_disp is clipped to max_disp
     assert not np.array_equal(rgb[0, 0], rgb[0, 2])
     with pytest.raises(ValueError):
@@ -113,16 +138,16 @@ def test_error_image_classes():
     assert e.shape == (1, 4, 3) and e.dtype == np.uint8
     assert tuple(e[0, 0]) == ERROR_OK_RGB
     assert tuple(e[0, 1]) == ERROR_BAD_RGB
-    assert tuple(e[0, 2]) == ERROR_MISSING_RGB        # a missing prediction is an error (red family)
+    assert tuple(e[0, 2]) == ERROR_MISSING_RGB  # a missing prediction is an error (red family)
     assert e[0, 2, 0] > e[0, 2, 1] and e[0, 1, 0] > e[0, 1, 1]
-    assert (e[0, 3] == 0).all()                        # no GT -> black
+    assert (e[0, 3] == 0).all()  # no GT -> black
     neg = error_image(np.array([[-1.0]], np.float32), np.array([[1.0]], np.float32))
     assert tuple(neg[0, 0]) == ERROR_MISSING_RGB
 
 
 def test_save_png_round_trip_keeps_rgb_order(tmp_path):
     img = np.zeros((4, 6, 3), np.uint8)
-    img[..., 0] = 200                                  # pure red in RGB
+    img[..., 0] = 200  # pure red in RGB
     p = tmp_path / "sub" / "x.png"
     save_png(p, side_by_side(img, np.full((4, 2), 7, np.uint8)))
     back = cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB)
@@ -133,23 +158,55 @@ def test_save_png_round_trip_keeps_rgb_order(tmp_path):
 
 # ---------------------------------------------------------------- aggregate / tables
 
+
 def _metrics(all3: float, noc3: float) -> dict[str, float]:
-    return {">2px all": all3 + 1, ">2px noc": noc3 + 1 if math.isfinite(noc3) else NAN,
-            ">3px all": all3, ">3px noc": noc3, ">5px all": all3 - 1,
-            ">5px noc": noc3 - 1 if math.isfinite(noc3) else NAN,
-            "D1 all": all3 / 2, "EPE all": 1.0, "density": 80.0}
+    return {
+        ">2px all": all3 + 1,
+        ">2px noc": noc3 + 1 if math.isfinite(noc3) else NAN,
+        ">3px all": all3,
+        ">3px noc": noc3,
+        ">5px all": all3 - 1,
+        ">5px noc": noc3 - 1 if math.isfinite(noc3) else NAN,
+        "D1 all": all3 / 2,
+        "EPE all": 1.0,
+        "density": 80.0,
+    }
 
 
 def _records() -> list[dict]:
     return [
-        {"frame": "a", "method": "net", "max_disparity": 16, "runtime_s": 1.0,
-         "raw": _metrics(10.0, 4.0), "interp": _metrics(8.0, 2.0)},
-        {"frame": "a", "method": "sgbm", "max_disparity": 16, "runtime_s": 0.1,
-         "raw": _metrics(30.0, 20.0), "interp": _metrics(12.0, 6.0)},
-        {"frame": "b", "method": "net", "max_disparity": 32, "runtime_s": 3.0,
-         "raw": _metrics(20.0, NAN), "interp": _metrics(16.0, NAN)},
-        {"frame": "b", "method": "sgbm", "max_disparity": 32, "runtime_s": 0.3,
-         "raw": _metrics(50.0, NAN), "interp": _metrics(20.0, NAN)},
+        {
+            "frame": "a",
+            "method": "net",
+            "max_disparity": 16,
+            "runtime_s": 1.0,
+            "raw": _metrics(10.0, 4.0),
+            "interp": _metrics(8.0, 2.0),
+        },
+        {
+            "frame": "a",
+            "method": "sgbm",
+            "max_disparity": 16,
+            "runtime_s": 0.1,
+            "raw": _metrics(30.0, 20.0),
+            "interp": _metrics(12.0, 6.0),
+        },
+        {
+            "frame": "b",
+            "method": "net",
+            "max_disparity": 32,
+            "runtime_s": 3.0,
+            "raw": _metrics(20.0, NAN),
+            "interp": _metrics(16.0, NAN),
+        },
+        {
+            "frame": "b",
+            "method": "sgbm",
+            "max_disparity": 32,
+            "runtime_s": 0.3,
+            "raw": _metrics(50.0, NAN),
+            "interp": _metrics(20.0, NAN),
+        },
     ]
 
 
@@ -160,7 +217,7 @@ def test_aggregate_means_and_nonocc_only_over_frames_with_mask():
     assert net["frames"] == 2 and net["nonocc_frames"] == 1
     assert net["runtime_s"] == pytest.approx(2.0)
     assert net["raw"][">3px all"] == pytest.approx(15.0)
-    assert net["raw"][">3px noc"] == pytest.approx(4.0)     # frame b has no mask: not averaged in
+    assert net["raw"][">3px noc"] == pytest.approx(4.0)  # frame b has no mask: not averaged in
     assert net["raw"][">5px noc"] == pytest.approx(3.0)
     assert net["interp"][">3px all"] == pytest.approx(12.0)
     assert agg["sgbm"]["raw"]["D1 all"] == pytest.approx(20.0)
@@ -181,10 +238,14 @@ def test_format_table_layout_and_nan():
     rows["empty"] = {">3px all": NAN}
     table = evaluate.format_table(rows)
     lines = table.splitlines()
-    assert lines[0] == ("| method | >2px Non-Occ | >2px All | >3px Non-Occ | >3px All | >5px Non-Occ | "
-                        ">5px All | D1 All | density % | runtime (s) |")
+    assert lines[0] == (
+        "| method | >2px Non-Occ | >2px All | >3px Non-Occ | >3px All | >5px Non-Occ | "
+        ">5px All | D1 All | density % | runtime (s) |"
+    )
     assert lines[1].startswith("|---|") and lines[1].count("---:") == 9
-    assert lines[2] == "| net | 5.00 | 16.00 | 4.00 | 15.00 | 3.00 | 14.00 | 7.50 | 80.00 | 2.000 |"
+    assert (
+        lines[2] == "| net | 5.00 | 16.00 | 4.00 | 15.00 | 3.00 | 14.00 | 7.50 | 80.00 | 2.000 |"
+    )
     assert lines[3].startswith("| sgbm | 21.00 | 41.00 | 20.00 | 40.00 |")
     assert lines[4] == "| empty | " + " | ".join(["n/a"] * 9) + " |"
     assert len(lines) == 5
@@ -206,21 +267,28 @@ def test_search_ranges_and_checkpoint_specs(tmp_path):
         evaluate.search_range("sceneflow/0001")
     assert evaluate.parse_checkpoint_spec("a/b.pt:mine") == (Path("a/b.pt"), "mine")
     assert evaluate.parse_checkpoint_spec("a/b.pt") == (Path("a/b.pt"), None)
-    odd = tmp_path / "w:1.pt"                 # an existing path is never split at its colon
+    odd = tmp_path / "w:1.pt"  # an existing path is never split at its colon
     odd.write_bytes(b"")
     assert evaluate.parse_checkpoint_spec(str(odd)) == (odd, None)
 
 
 # ---------------------------------------------------------------- end to end
 
-def _write_middlebury_scene(root: Path, scene: str, scale: int, seed: int, with_nonocc: bool) -> None:
-    s = make_pair(SyntheticConfig(height=40, width=72, min_disp=2.0, max_disp=14.0, n_objects=2), seed)
+
+def _write_middlebury_scene(
+    root: Path, scene: str, scale: int, seed: int, with_nonocc: bool
+) -> None:
+    s = make_pair(
+        SyntheticConfig(height=40, width=72, min_disp=2.0, max_disp=14.0, n_objects=2), seed
+    )
     d = root / "middlebury" / scene
     d.mkdir(parents=True)
-    assert s.max_gt * scale <= 255                   # GT must fit the 8-bit PNG encoding
+    assert s.max_gt * scale <= 255  # GT must fit the 8-bit PNG encoding
     cv2.imwrite(str(d / "im0.png"), s.left)
     cv2.imwrite(str(d / "im1.png"), s.right)
-    cv2.imwrite(str(d / "disp0.png"), np.clip(np.round(s.disparity * scale), 1, 255).astype(np.uint8))
+    cv2.imwrite(
+        str(d / "disp0.png"), np.clip(np.round(s.disparity * scale), 1, 255).astype(np.uint8)
+    )
     if with_nonocc:
         cv2.imwrite(str(d / "nonocc.png"), np.where(s.nonocc, 255, 0).astype(np.uint8))
 
@@ -234,15 +302,32 @@ def tiny_split(tmp_path) -> tuple[Path, Path]:
     split = data / "splits" / "tiny.txt"
     split.write_text("# two synthetic scenes\nmiddlebury/tsukuba\nmiddlebury/venus\n")
     ckpt = tmp_path / "s4.pt"
-    save_checkpoint(StereoNetwork(NetworkConfig(siamese=SiameseConfig(variant="S4"))), ckpt, train_max_disp=16)
+    save_checkpoint(
+        StereoNetwork(NetworkConfig(siamese=SiameseConfig(variant="S4"))), ckpt, train_max_disp=16
+    )
     return split, ckpt
 
 
 def test_end_to_end(tiny_split, tmp_path, capsys):
     split, ckpt = tiny_split
     out = tmp_path / "eval"
-    rc = evaluate.main(["--split", str(split), "--checkpoint", str(ckpt), "--checkpoint", f"{ckpt}:untrained",
-                        "--sgbm", "both", "--out", str(out), "--no-compile", "--refine", "none"])
+    rc = evaluate.main(
+        [
+            "--split",
+            str(split),
+            "--checkpoint",
+            str(ckpt),
+            "--checkpoint",
+            f"{ckpt}:untrained",
+            "--sgbm",
+            "both",
+            "--out",
+            str(out),
+            "--no-compile",
+            "--refine",
+            "none",
+        ]
+    )
     assert rc == 0
     printed = capsys.readouterr().out
     md = (out / "results.md").read_text()
@@ -250,7 +335,9 @@ def test_end_to_end(tiny_split, tmp_path, capsys):
     labels = ["S4-learned", "untrained", "SGBM (stereo_image_proc defaults)", "SGBM (tuned)"]
     rows = [ln for ln in md.splitlines() if ln.startswith("| ")]
     for label in labels:
-        assert sum(ln.startswith(f"| {label} |") for ln in rows) == 2   # raw and interpolated tables
+        assert (
+            sum(ln.startswith(f"| {label} |") for ln in rows) == 2
+        )  # raw and interpolated tables
     assert "1 of 2 frames" in md and "middlebury/venus" in md
     res = json.loads((out / "results.json").read_text())
     assert list(res["aggregate"]) == labels
@@ -261,19 +348,32 @@ def test_end_to_end(tiny_split, tmp_path, capsys):
         assert a["frames"] == 2 and a["nonocc_frames"] == 1
         assert 0 <= a["raw"][">3px all"] <= 100 and a["runtime_s"] > 0
         assert a["interp"]["density"] >= a["raw"]["density"]
-    # the same checkpoint under two labels: evaluated twice, the same numbers (only the time differs)
-    strip = lambda a: {k: v for k, v in a.items() if k != "runtime_s"}  # noqa: E731
+
+    # the same checkpoint under two labels: evaluated twice, the same numbers (only the time
+    # differs)
+    def strip(a):
+        return {k: v for k, v in a.items() if k != "runtime_s"}
+
     assert strip(res["aggregate"]["S4-learned"]) == strip(res["aggregate"]["untrained"])
-    rows_of = lambda label: [strip({k: v for k, v in r.items() if k != "method"})  # noqa: E731
-                             for r in res["per_frame"] if r["method"] == label]
+
+    def rows_of(label):
+        return [
+            strip({k: v for k, v in r.items() if k != "method"})
+            for r in res["per_frame"]
+            if r["method"] == label
+        ]
+
     assert rows_of("S4-learned") == rows_of("untrained") and len(rows_of("S4-learned")) == 2
+
     # and the same table rows (raw and interpolated) but for the runtime, the last column
-    cells = lambda label: [ln.split(" | ")[1:-1] for ln in rows if ln.startswith(f"| {label} |")]  # noqa: E731
+    def cells(label):
+        return [ln.split(" | ")[1:-1] for ln in rows if ln.startswith(f"| {label} |")]
+
     assert len(cells("S4-learned")) == 2 and cells("S4-learned") == cells("untrained")
     venus = [r for r in res["per_frame"] if r["frame"] == "middlebury/venus"]
-    assert all(r["raw"][">3px noc"] is None for r in venus)      # NaN written as null
+    assert all(r["raw"][">3px noc"] is None for r in venus)  # NaN written as null
     tuned_agg = res["aggregate"]["SGBM (tuned)"]["interp"][">3px all"]
-    assert tuned_agg < 30.0                                        # the baseline works on these scenes
+    assert tuned_agg < 30.0  # the baseline works on these scenes
     for slug in ("S4-learned", "untrained", "sgbm_defaults", "sgbm_tuned"):
         for frame in ("middlebury_tsukuba", "middlebury_venus"):
             img = cv2.imread(str(out / slug / f"{frame}.png"))
@@ -283,13 +383,40 @@ def test_end_to_end(tiny_split, tmp_path, capsys):
 def test_no_images_and_usage_errors(tiny_split, tmp_path):
     split, _ = tiny_split
     out = tmp_path / "eval"
-    assert evaluate.main(["--split", str(split), "--no-default", "--sgbm", "tuned", "--out", str(out),
-                          "--no-images", "--max-disparity", "24"]) == 0
+    assert (
+        evaluate.main(
+            [
+                "--split",
+                str(split),
+                "--no-default",
+                "--sgbm",
+                "tuned",
+                "--out",
+                str(out),
+                "--no-images",
+                "--max-disparity",
+                "24",
+            ]
+        )
+        == 0
+    )
     res = json.loads((out / "results.json").read_text())
     assert list(res["aggregate"]) == ["SGBM (tuned)"]
     assert set(res["max_disparity"].values()) == {24}
     assert not (out / "sgbm_tuned").exists()
-    assert evaluate.main(["--split", str(split), "--no-default", "--sgbm", "none", "--out", str(out)]) == 2
-    assert evaluate.main(["--split", str(tmp_path / "missing.txt"), "--sgbm", "tuned", "--out", str(out)]) == 2
-    assert evaluate.main(["--split", str(split), "--checkpoint", str(tmp_path / "nope.pt"),
-                          "--out", str(out)]) == 2
+    assert (
+        evaluate.main(["--split", str(split), "--no-default", "--sgbm", "none", "--out", str(out)])
+        == 2
+    )
+    assert (
+        evaluate.main(
+            ["--split", str(tmp_path / "missing.txt"), "--sgbm", "tuned", "--out", str(out)]
+        )
+        == 2
+    )
+    assert (
+        evaluate.main(
+            ["--split", str(split), "--checkpoint", str(tmp_path / "nope.pt"), "--out", str(out)]
+        )
+        == 2
+    )

@@ -1,4 +1,5 @@
 """The allocator setting of memory.py: freed large blocks are reused, not faulted in again."""
+
 import os
 import subprocess
 import sys
@@ -9,10 +10,10 @@ import pytest
 from stereowide_ros import evaluate, node
 
 # Allocates, fills and frees a 256 MB tensor WARMUP + CYCLES times, as frames do, and prints the
-# minor page faults of the last CYCLES fills: ~65k per fill (one per 4 kB page) when each block went
-# back to the OS.  With the setting, glibc was measured to place the first one to four blocks at
-# new addresses (the aligned request does not fit the freed chunk yet) and to reuse freed ones from
-# then on, with no faults at all: the steady state a stream of frames sees.
+# minor page faults of the last CYCLES fills: ~65k per fill (one per 4 kB page) when each block
+# went back to the OS.  With the setting, glibc was measured to place the first one to four blocks
+# at new addresses (the aligned request does not fit the freed chunk yet) and to reuse freed ones
+# from then on, with no faults at all: the steady state a stream of frames sees.
 WARMUP, CYCLES = 6, 4
 _PROBE = textwrap.dedent(f"""
     import resource, sys, torch
@@ -30,8 +31,14 @@ _PROBE = textwrap.dedent(f"""
 
 def _probe(apply: bool, env_extra: dict | None = None) -> tuple[bool, int]:
     env = dict(os.environ, **(env_extra or {}))
-    out = subprocess.run([sys.executable, "-c", _PROBE, "1" if apply else "0"], capture_output=True, text=True,
-                         env=env, timeout=120, check=True).stdout.split()
+    out = subprocess.run(
+        [sys.executable, "-c", _PROBE, "1" if apply else "0"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+        check=True,
+    ).stdout.split()
     return out[0] == "True", int(out[1])
 
 
@@ -41,7 +48,9 @@ def test_freed_blocks_are_reused():
     _, faults_default = _probe(False)
     assert applied
     pages = 256 * 2**20 // 4096
-    assert faults_default > CYCLES * pages // 2, "the probe must see glibc's mmap/munmap of large blocks by default"
+    assert faults_default > CYCLES * pages // 2, (
+        "the probe must see glibc's mmap/munmap of large blocks by default"
+    )
     assert faults < pages // 4
 
 
@@ -63,7 +72,7 @@ def _stop(*_a, **_k):
 def test_entry_points_apply_it(monkeypatch, tmp_path):
     calls = []
     monkeypatch.setattr(node, "reuse_freed_memory", lambda: calls.append("node"))
-    monkeypatch.setattr(node, "apply_dds_profile", _stop)   # stop right after, before rclpy starts
+    monkeypatch.setattr(node, "apply_dds_profile", _stop)  # stop right after, before rclpy starts
     with pytest.raises(_Stop):
         node.main([])
     monkeypatch.setattr(evaluate, "reuse_freed_memory", lambda: calls.append("eval"))

@@ -3,7 +3,14 @@ import math
 import numpy as np
 import pytest
 
-from stereowide_ros.metrics import bad_pixel_rate, d1_error, density, epe, evaluate_frame, interpolate_background
+from stereowide_ros.metrics import (
+    bad_pixel_rate,
+    d1_error,
+    density,
+    epe,
+    evaluate_frame,
+    interpolate_background,
+)
 
 NAN = np.nan
 
@@ -30,7 +37,8 @@ def test_missing_predictions_count_as_errors():
 def test_d1_five_percent_clause():
     gt = np.array([[100.0, 100.0, 20.0, 20.0]])
     pred = np.array([[104.0, 106.0, 24.0, 22.0]])
-    # 4 px at 100 is > 3 px but only 4 % -> ok; 6 px > 5 % -> bad; 4 px at 20 = 20 % -> bad; 2 px ok
+    # 4 px at 100 is > 3 px but only 4 % -> ok; 6 px > 5 % -> bad; 4 px at 20 = 20 % -> bad; 2 px
+    # ok
     assert d1_error(pred, gt) == pytest.approx(50.0)
 
 

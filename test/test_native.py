@@ -1,4 +1,5 @@
 """The C learned-correlation kernel against the materialised-Psi reference, and its fallbacks."""
+
 import os
 import shutil
 import subprocess
@@ -11,8 +12,13 @@ import torch
 
 from stereowide_ros import InferenceConfig, NetworkConfig, StereoMatcher, StereoNetwork
 from stereowide_ros.model import native
-from stereowide_ros.model.correlation import (LearnedCorrelation, inner_product, inner_product_reference, learned_fast,
-                                              learned_reference)
+from stereowide_ros.model.correlation import (
+    LearnedCorrelation,
+    inner_product,
+    inner_product_reference,
+    learned_fast,
+    learned_reference,
+)
 from stereowide_ros.model.siamese import SiameseConfig
 
 
@@ -50,9 +56,11 @@ def test_native_matches_reference(max_disp, width, offset, budget):
         fast = learned_fast(fl, fr, max_disp, corr, offset, memory_budget_mb=budget, native=True)
     assert fast.shape == ref.shape
     assert (fast - ref).abs().max().item() <= 1e-4
-    for d in (0, max_disp):   # the one-tap-fewer edges, singled out
+    for d in (0, max_disp):  # the one-tap-fewer edges, singled out
         assert torch.allclose(fast[:, d], ref[:, d], atol=1e-4)
-    assert torch.allclose(fast[..., :min(width, max_disp + 1)], ref[..., :min(width, max_disp + 1)], atol=1e-4)
+    assert torch.allclose(
+        fast[..., : min(width, max_disp + 1)], ref[..., : min(width, max_disp + 1)], atol=1e-4
+    )
 
 
 @pytest.mark.parametrize("max_disp", [1, 7, 100])
@@ -63,7 +71,10 @@ def test_native_inner_product_matches_reference(max_disp, width, offset, channel
     torch.manual_seed(2)
     fl, fr = torch.randn(2, 16, 5, width), torch.randn(2, 16, 5, width + offset)
     if channels_last:
-        fl, fr = fl.contiguous(memory_format=torch.channels_last), fr.contiguous(memory_format=torch.channels_last)
+        fl, fr = (
+            fl.contiguous(memory_format=torch.channels_last),
+            fr.contiguous(memory_format=torch.channels_last),
+        )
     with torch.no_grad():
         fast = inner_product(fl, fr, max_disp, offset, memory_budget_mb=1e-4, native=True)
     ref = inner_product_reference(fl, fr, max_disp, offset)
@@ -77,20 +88,24 @@ def test_native_reads_channels_last_features_and_is_really_used(monkeypatch):
     fr = torch.randn(1, 64, 19, 70).contiguous(memory_format=torch.channels_last)
     calls = []
     real = native.learned_scores
-    monkeypatch.setattr(native, "learned_scores", lambda *a, **k: (calls.append(a[5].shape), real(*a, **k))[1])
+    monkeypatch.setattr(
+        native, "learned_scores", lambda *a, **k: (calls.append(a[5].shape), real(*a, **k))[1]
+    )
     with torch.no_grad():
         fast = learned_fast(fl, fr, 40, corr, native=True)
         assert calls, "the native kernel was not called"
         n = len(calls)
         torch_path = learned_fast(fl, fr, 40, corr, native=False)
-        assert len(calls) == n   # native=False never touches it
+        assert len(calls) == n  # native=False never touches it
     assert torch.allclose(fast, learned_reference(fl, fr, 40, corr), atol=1e-4)
     assert torch.allclose(fast, torch_path, atol=1e-4)
 
 
 def test_training_never_uses_the_native_kernel(monkeypatch):
     """The kernel has no backward: with autograd on, the differentiable torch form must run."""
-    monkeypatch.setattr(native, "learned_scores", lambda *a: pytest.fail("native kernel used with grad enabled"))
+    monkeypatch.setattr(
+        native, "learned_scores", lambda *a: pytest.fail("native kernel used with grad enabled")
+    )
     corr = _corr(8)
     fl = torch.randn(1, 8, 2, 20, requires_grad=True)
     out = learned_fast(fl, torch.randn(1, 8, 2, 20), 6, corr, native=True)
@@ -111,45 +126,59 @@ def test_matcher_native_and_torch_paths_agree():
     inner = StereoNetwork(NetworkConfig(SiameseConfig(variant="S4"), correlation="inner"))
     a = StereoMatcher(inner, inference=InferenceConfig(use_compile=False, native_kernel=True))
     b = StereoMatcher(inner, inference=InferenceConfig(use_compile=False, native_kernel=False))
-    assert torch.allclose(a.cost_volume(left, right, 20), b.cost_volume(left, right, 20), atol=1e-3)
+    assert torch.allclose(
+        a.cost_volume(left, right, 20), b.cost_volume(left, right, 20), atol=1e-3
+    )
 
 
 def test_kernel_refuses_inconsistent_buffers():
     rows, w, hd, d = 2, 8, 4, 3
     a = torch.zeros(3 * hd, rows, w)
-    c = torch.zeros(hd, rows, w + d + native.PAD - 1)   # one column too few for the last vector
+    c = torch.zeros(hd, rows, w + d + native.PAD - 1)  # one column too few for the last vector
     v = torch.zeros(3, hd)
     out = torch.empty(rows, w, d + 1)
     with pytest.raises(ValueError, match="inconsistent shapes"):
         native.learned_scores(a, torch.zeros(hd), c, v, 0.0, out)
-    native.learned_scores(a, torch.zeros(hd), torch.zeros(hd, rows, w + d + native.PAD), v, 0.0, out)   # enough
+    native.learned_scores(
+        a, torch.zeros(hd), torch.zeros(hd, rows, w + d + native.PAD), v, 0.0, out
+    )  # enough
     assert torch.equal(out, torch.zeros_like(out))
     with pytest.raises(ValueError, match="float32"):
-        native.learned_scores(a.double(), torch.zeros(hd), torch.zeros(rows, hd, w + d + native.PAD), v, 0.0, out)
+        native.learned_scores(
+            a.double(), torch.zeros(hd), torch.zeros(rows, hd, w + d + native.PAD), v, 0.0, out
+        )
 
 
 def test_build_is_cached_per_source(tmp_path, monkeypatch):
     monkeypatch.setenv("STEREOWIDE_CACHE", str(tmp_path))
     so = native.build()
     mtime = so.stat().st_mtime_ns
-    assert native.build() == so and so.stat().st_mtime_ns == mtime   # second call: no rebuild
+    assert native.build() == so and so.stat().st_mtime_ns == mtime  # second call: no rebuild
     src = tmp_path / "k.c"
-    src.write_text(native.Path(str(native.resources.files("stereowide_ros.model") / native.SOURCE)).read_text()
-                   + "\n/* changed */\n")
-    assert native.build(src) != so   # another source, another library
+    src.write_text(
+        native.Path(
+            str(native.resources.files("stereowide_ros.model") / native.SOURCE)
+        ).read_text()
+        + "\n/* changed */\n"
+    )
+    assert native.build(src) != so  # another source, another library
 
 
 def _run(code: str, **env) -> subprocess.CompletedProcess:
     full = {**os.environ, **env}
-    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, env=full,
-                          timeout=300)
+    return subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)],
+        capture_output=True,
+        text=True,
+        env=full,
+        timeout=300,
+    )
 
 
 FALLBACK = """
-    import logging, torch
-    logging.basicConfig(level=logging.WARNING)
-    from stereowide_ros.model import native
-    from stereowide_ros.model.correlation import (LearnedCorrelation, inner_product, inner_product_reference, learned_fast,
+    import logging, torch logging.basicConfig(level=logging.WARNING) from stereowide_ros.model
+    import native from stereowide_ros.model.correlation import (LearnedCorrelation, inner_product,
+    inner_product_reference, learned_fast,
                                               learned_reference)
     assert native.library() is None
     torch.manual_seed(0)
@@ -173,35 +202,49 @@ def test_native_can_be_switched_off_by_environment(tmp_path):
     r = _run(FALLBACK, STEREOWIDE_NATIVE="0", STEREOWIDE_CACHE=str(tmp_path / "cache"))
     assert r.returncode == 0, r.stderr
     assert "fallback ok" in r.stdout
-    assert not (tmp_path / "cache").exists()   # nothing was built
+    assert not (tmp_path / "cache").exists()  # nothing was built
 
 
 @pytest.mark.parametrize("max_disp", [1, 16, 64, 228])
 @pytest.mark.parametrize("width", [5, 40, 300])
 def test_native_peak_matches_torch(max_disp, width):
     from stereowide_ros.model.readout import _peak
+
     torch.manual_seed(3)
-    # the layout the C paths write: (B, H, W, D+1) contiguous, seen as (B, D+1, H, W); scores spread
-    # over a wide range so the log-sum-exp sees both dominant and underflowing terms
+    # the layout the C paths write: (B, H, W, D+1) contiguous, seen as (B, D+1, H, W); scores
+    # spread over a wide range so the log-sum-exp sees both dominant and underflowing terms
     vol = (torch.randn(2, 3, width, max_disp + 1) * 30).permute(0, 3, 1, 2)
-    vol[0, :, 1, 2] = float("nan")                       # broken pixels: invalid in both
-    vol[1, min(max_disp, width - 1) // 2, 2, width - 1] = float("nan")   # at the last x: the vector path
+    vol[0, :, 1, 2] = float("nan")  # broken pixels: invalid in both
+    vol[1, min(max_disp, width - 1) // 2, 2, width - 1] = float(
+        "nan"
+    )  # at the last x: the vector path
     with torch.no_grad():
         best, idx, lse = native.peak_scores(vol.permute(0, 2, 3, 1))
         rb, ri, rl = _peak(vol)
     finite = torch.isfinite(rb)
-    assert torch.equal(finite, torch.isfinite(best)) and not finite[0, 1, 2] and not finite[1, 2, width - 1]
+    assert (
+        torch.equal(finite, torch.isfinite(best))
+        and not finite[0, 1, 2]
+        and not finite[1, 2, width - 1]
+    )
     assert torch.equal(best[finite], rb[finite])
-    assert torch.equal(idx, ri)   # NaN pixels too: the first NaN's index, as torch
+    assert torch.equal(idx, ri)  # NaN pixels too: the first NaN's index, as torch
     assert torch.allclose(lse[finite], rl[finite], rtol=1e-6, atol=1e-5)
-    assert int(idx[..., 0].max()) == 0   # x = 0 sees d = 0 only
+    assert int(idx[..., 0].max()) == 0  # x = 0 sees d = 0 only
 
 
 def test_readout_native_equals_torch_readout():
     from stereowide_ros.model.readout import ReadoutConfig, readout
+
     torch.manual_seed(4)
-    vol = (torch.randn(1, 6, 50, 41) * 5).permute(0, 3, 1, 2)   # (B, H, W, D+1) memory, as the C paths write
-    for cfg in (ReadoutConfig(), ReadoutConfig(confidence_threshold=0.3), ReadoutConfig(subpixel=True, lr_check=True)):
+    vol = (torch.randn(1, 6, 50, 41) * 5).permute(
+        0, 3, 1, 2
+    )  # (B, H, W, D+1) memory, as the C paths write
+    for cfg in (
+        ReadoutConfig(),
+        ReadoutConfig(confidence_threshold=0.3),
+        ReadoutConfig(subpixel=True, lr_check=True),
+    ):
         with torch.no_grad():
             a, b = readout(vol, cfg, native=True), readout(vol, cfg, native=False)
         assert torch.equal(a.disparity, b.disparity) and torch.equal(a.valid, b.valid)
@@ -210,13 +253,16 @@ def test_readout_native_equals_torch_readout():
 
 def test_readout_uses_native_peak(monkeypatch):
     from stereowide_ros.model import readout as readout_module
+
     calls = []
     real = native.peak_scores
     monkeypatch.setattr(native, "peak_scores", lambda v: (calls.append(v.shape), real(v))[1])
     vol = torch.randn(1, 7, 9, 11).permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)
     with torch.no_grad():
         readout_module.readout(vol, native=True)
-        readout_module.readout(vol.contiguous(), native=True)   # another layout: the torch pass serves it
+        readout_module.readout(
+            vol.contiguous(), native=True
+        )  # another layout: the torch pass serves it
     assert calls == [(1, 9, 11, 7)]
 
 
@@ -224,6 +270,7 @@ def test_readout_uses_native_peak(monkeypatch):
 @pytest.mark.parametrize("max_disp,width", [(1, 9), (20, 37), (64, 50), (100, 130), (228, 300)])
 def test_peak_only_kernels_match_volume_peak(corr_kind, max_disp, width):
     from stereowide_ros.model.correlation import inner_product_peak, learned_peak
+
     corr = _corr(16)
     torch.manual_seed(5)
     fl, fr = torch.randn(2, 16, 4, width), torch.randn(2, 16, 4, width)
@@ -236,12 +283,13 @@ def test_peak_only_kernels_match_volume_peak(corr_kind, max_disp, width):
             got = inner_product_peak(fl, fr, max_disp)
         want = native.peak_scores(vol.permute(0, 2, 3, 1))
     assert got is not None
-    for g, w_ in zip(got, want):   # the same scores, the same per-pixel routine: identical
+    for g, w_ in zip(got, want):  # the same scores, the same per-pixel routine: identical
         assert torch.equal(g, w_)
 
 
 def test_matcher_default_readout_never_stores_the_volume(monkeypatch):
     from stereowide_ros.model import correlation
+
     torch.manual_seed(0)
     m = StereoMatcher(StereoNetwork(NetworkConfig()), inference=InferenceConfig(use_compile=False))
     rng = np.random.default_rng(0)
@@ -249,7 +297,9 @@ def test_matcher_default_readout_never_stores_the_volume(monkeypatch):
     right = np.roll(left, -4, axis=1)
     with torch.no_grad():
         vol = m.cost_volume(left, right, 16)
-        ref = __import__("stereowide_ros.model.readout", fromlist=["readout"]).readout(vol, native=True)
+        ref = __import__("stereowide_ros.model.readout", fromlist=["readout"]).readout(
+            vol, native=True
+        )
     peak_calls = []
     real = correlation._outputs
 
@@ -267,7 +317,8 @@ def test_matcher_default_readout_never_stores_the_volume(monkeypatch):
     assert np.allclose(res.confidence, ref.confidence[0].numpy(), atol=1e-6)
 
 
-# --- the kernel cache: another local user must not get a library of theirs loaded into the node ---
+# --- the kernel cache: another local user must not get a library of theirs loaded into the node
+# ---
 
 PLANTED = b"not a library: planted by another user\n"
 
@@ -276,7 +327,10 @@ PLANTED = b"not a library: planted by another user\n"
 def so_name(tmp_path_factory):
     """The file name build() gives the kernel on this machine (what an attacker can compute)."""
     import unittest.mock
-    with unittest.mock.patch.dict(os.environ, {"STEREOWIDE_CACHE": str(tmp_path_factory.mktemp("keycache"))}):
+
+    with unittest.mock.patch.dict(
+        os.environ, {"STEREOWIDE_CACHE": str(tmp_path_factory.mktemp("keycache"))}
+    ):
         return native.build().name
 
 
@@ -284,6 +338,7 @@ def so_name(tmp_path_factory):
 def cache(tmp_path, monkeypatch):
     """STEREOWIDE_CACHE and the temp folder (the /tmp fallback, mkdtemp) inside tmp_path."""
     import tempfile
+
     (tmp_path / "tmp").mkdir()
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
     monkeypatch.setattr(native, "_fresh", None, raising=False)
@@ -294,11 +349,12 @@ def cache(tmp_path, monkeypatch):
 def _assert_private_kernel(so, uid=None):
     import ctypes
     import stat as st_
+
     st = os.lstat(so)
     assert st_.S_ISREG(st.st_mode) and st.st_uid == (os.geteuid() if uid is None else uid)
     assert st.st_mode & 0o022 == 0, oct(st.st_mode)
     assert so.read_bytes() != PLANTED
-    assert ctypes.CDLL(str(so)).learned_scores   # a real, loadable build
+    assert ctypes.CDLL(str(so)).learned_scores  # a real, loadable build
     d = os.stat(so.parent)
     assert d.st_uid == os.geteuid() and d.st_mode & 0o077 == 0, oct(d.st_mode)
 
@@ -311,7 +367,9 @@ def test_cache_dir_is_created_private(cache):
 
 
 def test_tmp_fallback_is_created_private(cache):
-    (cache / "home").write_text("a file where the cache folder's parent should be")   # ~/.cache cannot be created
+    (cache / "home").write_text(
+        "a file where the cache folder's parent should be"
+    )  # ~/.cache cannot be created
     so = native.build()
     assert so.parent == cache / "tmp" / f"stereowide_ros-{os.getuid()}"
     assert so.parent.stat().st_mode & 0o777 == 0o700
@@ -326,14 +384,18 @@ def test_world_writable_cache_dir_is_refused(cache, so_name, where, caplog):
     else:
         d = cache / "home" / "stereowide_ros"
     d.mkdir(parents=True)
-    d.chmod(0o777)   # anyone may have planted or may swap files here
+    d.chmod(0o777)  # anyone may have planted or may swap files here
     (d / so_name).write_bytes(PLANTED)
     (d / so_name).chmod(0o755)
     with caplog.at_level("WARNING", logger=native.__name__):
         so = native.build()
-    assert so.parent != d and so.parent.parent == cache / "tmp" and so.parent.name.startswith("stereowide_ros-")
+    assert (
+        so.parent != d
+        and so.parent.parent == cache / "tmp"
+        and so.parent.name.startswith("stereowide_ros-")
+    )
     assert "refusing kernel cache" in caplog.text and "writable" in caplog.text
-    assert (d / so_name).read_bytes() == PLANTED   # the refused folder is not even written to
+    assert (d / so_name).read_bytes() == PLANTED  # the refused folder is not even written to
     assert sorted(p.name for p in d.iterdir()) == [so_name]
     _assert_private_kernel(so)
 
@@ -346,7 +408,7 @@ def test_cache_dir_of_another_owner_is_refused(cache, so_name, monkeypatch):
     if os.geteuid() == 0:
         os.chown(d / so_name, 12345, -1)
         os.chown(d, 12345, -1)
-    else:   # play the folder's other owner by changing who we are
+    else:  # play the folder's other owner by changing who we are
         me = os.geteuid()
         monkeypatch.setattr(native, "_uid", lambda: me + 1)
     so = native.build()
@@ -373,20 +435,22 @@ def test_planted_library_is_not_loaded_but_rebuilt(cache, so_name, plant, tmp_pa
             os.chown(target, 12345, -1)
     with caplog.at_level("WARNING", logger=native.__name__):
         so = native.build()
-    assert so == target   # rebuilt in place, in the (private) cache
+    assert so == target  # rebuilt in place, in the (private) cache
     assert "not loading cached kernel" in caplog.text
     _assert_private_kernel(so)
     if plant == "symlink":
-        assert elsewhere.read_bytes() == PLANTED   # the link was replaced, its target left alone
+        assert elsewhere.read_bytes() == PLANTED  # the link was replaced, its target left alone
     mtime = so.stat().st_mtime_ns
-    assert native.build() == so and so.stat().st_mtime_ns == mtime   # the rebuilt one is trusted: no rebuild
+    assert (
+        native.build() == so and so.stat().st_mtime_ns == mtime
+    )  # the rebuilt one is trusted: no rebuild
 
 
 def test_symlinked_tmp_cache_of_another_user_is_refused(cache, so_name):
     if os.geteuid() != 0:
         pytest.skip("a symlink of another user needs root to make")
     (cache / "home").write_text("blocks the cache folder")
-    mine = cache / "mine"            # a folder of ours the attacker points us at
+    mine = cache / "mine"  # a folder of ours the attacker points us at
     mine.mkdir(mode=0o700)
     link = cache / "tmp" / f"stereowide_ros-{os.getuid()}"
     link.symlink_to(mine)
@@ -397,17 +461,14 @@ def test_symlinked_tmp_cache_of_another_user_is_refused(cache, so_name):
 
 
 SQUATTED = """
-    import os, logging, tempfile, torch
-    logging.basicConfig(level=logging.WARNING)
-    from stereowide_ros.model import native
-    from stereowide_ros.model.correlation import LearnedCorrelation, learned_fast, learned_reference
-    lib = native.library()
-    assert lib is not None, "the kernel must still be built, in a private folder"
-    torch.manual_seed(0)
-    corr = LearnedCorrelation(8)
-    fl, fr = torch.randn(1, 8, 3, 30), torch.randn(1, 8, 3, 30)
-    with torch.no_grad():
-        assert torch.allclose(learned_fast(fl, fr, 9, corr, native=True), learned_reference(fl, fr, 9, corr), atol=1e-4)
+    import os, logging, tempfile, torch logging.basicConfig(level=logging.WARNING) from
+    stereowide_ros.model import native from stereowide_ros.model.correlation import
+    LearnedCorrelation, learned_fast, learned_reference lib = native.library() assert lib is not
+    None, "the kernel must still be built, in a private folder" torch.manual_seed(0) corr =
+    LearnedCorrelation(8) fl, fr = torch.randn(1, 8, 3, 30), torch.randn(1, 8, 3, 30) with
+    torch.no_grad():
+        assert torch.allclose(learned_fast(fl, fr, 9, corr, native=True), learned_reference(fl, fr,
+        9, corr), atol=1e-4)
     print("kernel ok", lib._name)
 """
 
@@ -424,20 +485,25 @@ def test_squatted_tmp_cache_still_gives_a_working_kernel(tmp_path, so_name):
     r = _run(SQUATTED, STEREOWIDE_CACHE=str(tmp_path / "home"), TMPDIR=str(tmp))
     assert r.returncode == 0, r.stderr
     assert "kernel ok" in r.stdout and "refusing kernel cache" in r.stderr
-    # a path *inside* d (mkdtemp's private folder may share d's name as a prefix: stereowide_ros-0xyz)
+    # a path *inside* d (mkdtemp's private folder may share d's name as a prefix:
+    # stereowide_ros-0xyz)
     assert f"{d}{os.sep}" not in r.stdout.split("kernel ok", 1)[1]
-    assert list(tmp.iterdir()) == [d]   # the private build folder was removed at exit
+    assert list(tmp.iterdir()) == [d]  # the private build folder was removed at exit
 
 
 @pytest.mark.parametrize("native_peak", [True, False])
 def test_subpixel_lands_on_the_sixteenth_grid(native_peak):
     """The parabola through (1, -1), (2, 0), (3, -2) peaks at 2 - 1/6 = 1.8333...: published as
-    29/16 = 1.8125 (delta_d = 1/16), so dropping the quantisation, or rounding to another step, fails."""
+    29/16 = 1.8125 (delta_d = 1/16), so dropping the quantisation, or rounding to another step,
+    fails."""
     from stereowide_ros.model.readout import ReadoutConfig, readout
+
     cost = torch.full((1, 6, 1, 8), -10.0)
-    cost[0, 1:4, 0, 6] = torch.tensor([-1.0, 0.0, -2.0])    # d = 2 peak, off-grid vertex
-    cost[0, 3:6, 0, 7] = torch.tensor([-2.0, 0.0, -1.0])    # d = 4 peak, the other side: 4 + 1/6 -> 67/16
-    vol = cost.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)   # the C paths' layout
+    cost[0, 1:4, 0, 6] = torch.tensor([-1.0, 0.0, -2.0])  # d = 2 peak, off-grid vertex
+    cost[0, 3:6, 0, 7] = torch.tensor(
+        [-2.0, 0.0, -1.0]
+    )  # d = 4 peak, the other side: 4 + 1/6 -> 67/16
+    vol = cost.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)  # the C paths' layout
     with torch.no_grad():
         r = readout(vol, ReadoutConfig(subpixel=True), native=native_peak)
     assert r.disparity[0, 0, 6].item() == 29 / 16 and r.disparity[0, 0, 7].item() == 67 / 16

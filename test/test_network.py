@@ -2,8 +2,21 @@ import numpy as np
 import pytest
 import torch
 
-from stereowide_ros import InferenceConfig, NetworkConfig, ReadoutConfig, SiameseConfig, StereoMatcher, StereoNetwork
-from stereowide_ros.model.readout import INVALID, lr_consistent, mask_left_border, readout, right_disparity
+from stereowide_ros import (
+    InferenceConfig,
+    NetworkConfig,
+    ReadoutConfig,
+    SiameseConfig,
+    StereoMatcher,
+    StereoNetwork,
+)
+from stereowide_ros.model.readout import (
+    INVALID,
+    lr_consistent,
+    mask_left_border,
+    readout,
+    right_disparity,
+)
 from stereowide_ros.model.siamese import SiameseNet
 
 
@@ -47,7 +60,7 @@ def test_folded_batchnorm_matches_layers_in_eval(variant):
         folded = net.forward_folded(x)
         assert torch.allclose(folded, ref, rtol=1e-4, atol=1e-4)
         assert torch.allclose(net(x), ref, atol=1e-4)
-    net.train()   # training keeps the real BatchNorm (batch statistics), not the fold
+    net.train()  # training keeps the real BatchNorm (batch statistics), not the fold
     with torch.no_grad():
         assert torch.allclose(net(x), net.layers(x))
         assert not torch.allclose(net(x), folded, atol=1e-2)
@@ -87,8 +100,8 @@ def test_network_costs_independent_of_d_range():
 
 def test_readout_argmax_masking_and_confidence():
     cost = torch.zeros(1, 4, 1, 5)
-    cost[0, 3] = 10.0          # d=3 wins where allowed (x >= 3)
-    cost[0, 1, 0, :3] = 1.0    # elsewhere d=1 is the best allowed, but not by much
+    cost[0, 3] = 10.0  # d=3 wins where allowed (x >= 3)
+    cost[0, 1, 0, :3] = 1.0  # elsewhere d=1 is the best allowed, but not by much
     r = readout(cost)
     assert r.disparity.tolist() == [[[0.0, 1.0, 1.0, 3.0, 3.0]]]
     masked = mask_left_border(cost)
@@ -112,8 +125,8 @@ def test_lr_check_from_same_volume():
     d_true, w = 2, 12
     cost = torch.zeros(1, 5, 1, w)
     cost[0, d_true] = 1.0
-    cost[0, 4, 0, 7] = 5.0     # pixel 7 claims d=4 (right pixel 3) ...
-    cost[0, 1, 0, 4] = 10.0    # ... but right pixel 3's best is C_L(4, 1): d=1 -> inconsistent
+    cost[0, 4, 0, 7] = 5.0  # pixel 7 claims d=4 (right pixel 3) ...
+    cost[0, 1, 0, 4] = 10.0  # ... but right pixel 3's best is C_L(4, 1): d=1 -> inconsistent
     masked = mask_left_border(cost)
     idx = masked.argmax(1)
     ok = lr_consistent(masked, idx, 1.0)
@@ -147,4 +160,6 @@ def test_fused_readout_matches_eager():
     torch.manual_seed(0)
     cost = torch.randn(1, 9, 5, 14)
     a, b = readout(cost), readout(cost, fused=True)
-    assert torch.equal(a.disparity, b.disparity) and torch.allclose(a.confidence, b.confidence, atol=1e-6)
+    assert torch.equal(a.disparity, b.disparity) and torch.allclose(
+        a.confidence, b.confidence, atol=1e-6
+    )

@@ -1,4 +1,5 @@
 """The node as users run it: the installed executable, real DDS, a separate publisher process."""
+
 import hashlib
 import re
 import signal
@@ -29,6 +30,7 @@ def _node_default_readout():
     """The readout the node runs with its default parameters (refinement included), as the
     library's ReadoutConfig: the node must publish exactly what the library computes with it."""
     from stereowide_ros.node import NodeParams
+
     return NodeParams().readout_config()
 
 
@@ -55,10 +57,11 @@ def test_publishes_disparity_as_the_library_computes(weights, pair):
     vw = m.valid_window
     assert (vw.x_offset, vw.y_offset, vw.width, vw.height) == (24, 0, 96 - 24, 64)
     d = disparity_array(m)
-    expected = StereoMatcher.from_checkpoint(weights, inference=InferenceConfig(use_compile=False)) \
-        .compute(pair.left, pair.right, 24, _node_default_readout())
+    expected = StereoMatcher.from_checkpoint(
+        weights, inference=InferenceConfig(use_compile=False)
+    ).compute(pair.left, pair.right, 24, _node_default_readout())
     want = np.where(expected.valid, expected.disparity, -1.0)
-    assert np.array_equal(d, want)   # the node adds no error of its own
+    assert np.array_equal(d, want)  # the node adds no error of its own
     assert d.min() >= -1.0 and d.max() <= 24.0
 
 
@@ -95,7 +98,7 @@ def test_sync_policies(weights, pair, approximate):
     params = _base(weights, approximate_sync=approximate, approximate_sync_tolerance_seconds=0.01)
     drv = Driver(ns=ns)
 
-    def send(sec, offset_ns):   # pairs a second apart: no cross-pairing between them
+    def send(sec, offset_ns):  # pairs a second apart: no cross-pairing between them
         drv.publish_pair(pair.left, pair.right, stamp(sec), right_stamp=stamp(sec, offset_ns))
         time.sleep(0.3)
 
@@ -103,11 +106,11 @@ def test_sync_policies(weights, pair, approximate):
         with NodeProcess(params, ns=ns) as node:
             drv.wait_for_node()
             for i in range(3):
-                send(10 + i, 5_000_000 if not approximate else 30_000_000)   # must not pair
+                send(10 + i, 5_000_000 if not approximate else 30_000_000)  # must not pair
             time.sleep(3.0)
             unpaired = [m.header.stamp.sec for m in drv.received]
-            send(20, 5_000_000 if approximate else 0)                        # must pair
-            lone = numpy_to_image(pair.left, "mono8")                         # never pairs itself
+            send(20, 5_000_000 if approximate else 0)  # must pair
+            lone = numpy_to_image(pair.left, "mono8")  # never pairs itself
             lone.header.stamp = stamp(21)
             drv.left.publish(lone)
             got = drv.wait_for(1, 30)
@@ -117,7 +120,9 @@ def test_sync_policies(weights, pair, approximate):
         drv.close()
     assert unpaired == [], f"paired stamps outside the policy: {unpaired}"
     assert got, out
-    assert [(m.header.stamp.sec, m.header.stamp.nanosec) for m in drv.received] == [(20, 0)]   # the left stamp
+    assert [(m.header.stamp.sec, m.header.stamp.nanosec) for m in drv.received] == [
+        (20, 0)
+    ]  # the left stamp
 
 
 @pytest.mark.parametrize("reliable", [True, False])
@@ -170,9 +175,10 @@ def test_confidence_and_no_camera_info(weights, pair):
     assert c.encoding == "32FC1" and c.header.stamp == m.header.stamp
     assert (c.width, c.height, c.step) == (96, 64, 96 * 4)
     conf = np.frombuffer(c.data, "<f4").reshape(64, 96)
-    expected = StereoMatcher.from_checkpoint(weights, inference=InferenceConfig(use_compile=False)) \
-        .compute(pair.left, pair.right, 24, _node_default_readout())
-    assert np.array_equal(conf, expected.confidence)   # the library's softmax peak, bit for bit
+    expected = StereoMatcher.from_checkpoint(
+        weights, inference=InferenceConfig(use_compile=False)
+    ).compute(pair.left, pair.right, 24, _node_default_readout())
+    assert np.array_equal(conf, expected.confidence)  # the library's softmax peak, bit for bit
 
 
 def test_bad_weights_exit_nonzero(tmp_path):
@@ -199,8 +205,11 @@ def test_kitti_size_disparity_reaches_best_effort_subscriber(weights):
                 drv.publish_pair(left, right, stamp(50 + i))
                 time.sleep(0.3)
             time.sleep(2.0)
-            # the success line only ("shipped Fast DDS profile not found/not applied" must not pass)
-            prof = re.search(r"\]: Fast DDS profile (/\S+/fastdds_large_images\.xml)$", node.output, re.M)
+            # the success line only ("shipped Fast DDS profile not found/not applied" must not
+            # pass)
+            prof = re.search(
+                r"\]: Fast DDS profile (/\S+/fastdds_large_images\.xml)$", node.output, re.M
+            )
             assert prof and Path(prof.group(1)).is_file(), node.output
             node.stop()
             published = int(node.output.split("shutting down: ")[1].split(" ")[0])
@@ -215,11 +224,17 @@ def test_kitti_size_disparity_reaches_best_effort_subscriber(weights):
 def test_params_file_and_invalid_start_values(weights, pair, tmp_path):
     cfg = tmp_path / "p.yaml"
     text = (Path(__file__).resolve().parent.parent / "config" / "params.yaml").read_text()
-    cfg.write_text(text.replace("max_disparity: 128", "max_disparity: 20").replace("use_compile: true", "use_compile: false"))
+    cfg.write_text(
+        text.replace("max_disparity: 128", "max_disparity: 20").replace(
+            "use_compile: true", "use_compile: false"
+        )
+    )
     drv = Driver(ns="/t8")
     try:
         # a later -p overrides the file (weights: "" there means the shipped checkpoint)
-        with NodeProcess({}, ns="/t8", args=["--params-file", str(cfg), "-p", f"weights:={weights}"]) as node:
+        with NodeProcess(
+            {}, ns="/t8", args=["--params-file", str(cfg), "-p", f"weights:={weights}"]
+        ) as node:
             drv.wait_for_node()
             drv.publish_pair(pair.left, pair.right, stamp(60))
             assert drv.wait_for(1, 30), node.output
@@ -242,7 +257,9 @@ def test_cuda_fallback_and_clean_shutdown(weights, pair, sig):
     ns = f"/t9{int(sig)}"
     drv = Driver(ns=ns)
     try:
-        with NodeProcess(_base(weights, device="cuda"), ns=ns, env={"CUDA_VISIBLE_DEVICES": ""}) as node:
+        with NodeProcess(
+            _base(weights, device="cuda"), ns=ns, env={"CUDA_VISIBLE_DEVICES": ""}
+        ) as node:
             drv.wait_for_node()
             drv.publish_pair(pair.left, pair.right, stamp(70))
             assert drv.wait_for(1, 30), node.output
@@ -266,21 +283,34 @@ def test_runtime_invalid_values_keep_the_old_ones(weights, pair):
             def setp(name, pv):
                 return params.set(**{name: pv})[0]
 
-            r1 = setp("max_disparity", ParameterValue(type=ParameterType.PARAMETER_STRING, string_value="big"))
-            r2 = setp("confidence_threshold", ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=1.5))
-            r3 = setp("approximate_sync", ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=True))
-            r4 = setp("weights", ParameterValue(type=ParameterType.PARAMETER_STRING, string_value="/x.pt"))
+            r1 = setp(
+                "max_disparity",
+                ParameterValue(type=ParameterType.PARAMETER_STRING, string_value="big"),
+            )
+            r2 = setp(
+                "confidence_threshold",
+                ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=1.5),
+            )
+            r3 = setp(
+                "approximate_sync",
+                ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=True),
+            )
+            r4 = setp(
+                "weights",
+                ParameterValue(type=ParameterType.PARAMETER_STRING, string_value="/x.pt"),
+            )
             drv.publish_pair(pair.left, pair.right, stamp(80))
             assert drv.wait_for(1, 30), node.output
     finally:
         drv.close()
     for r in (r1, r2, r3, r4):
         assert not r.successful and r.reason
-    assert "tolerance" in r3.reason     # approximate sync needs a tolerance > 0
+    assert "tolerance" in r3.reason  # approximate sync needs a tolerance > 0
     assert drv.received[0].max_disparity == 24
 
 
-SHIPPED_SHA256 = "fe9bce2c866d6d8dad043a10e2304dae235db85ea12e36ff94cf5056fd60ae7a"   # s7_learned.pt, commit cb75005
+# s7_learned.pt, commit cb75005
+SHIPPED_SHA256 = "fe9bce2c866d6d8dad043a10e2304dae235db85ea12e36ff94cf5056fd60ae7a"
 
 
 @pytest.fixture(scope="module")
@@ -288,12 +318,19 @@ def untrained_s7(tmp_path_factory):
     """Randomly initialised weights of the shipped architecture: what the floor must tell apart."""
     import torch
 
-    from stereowide_ros.model.checkpoint import default_weights_path, read_checkpoint, save_checkpoint
+    from stereowide_ros.model.checkpoint import (
+        default_weights_path,
+        read_checkpoint,
+        save_checkpoint,
+    )
     from stereowide_ros.model.network import NetworkConfig, StereoNetwork
     from stereowide_ros.model.siamese import SiameseConfig
+
     ck = read_checkpoint(default_weights_path())
     torch.manual_seed(0)
-    net = StereoNetwork(NetworkConfig(SiameseConfig(**ck["config"]["siamese"]), ck["config"]["correlation"]))
+    net = StereoNetwork(
+        NetworkConfig(SiameseConfig(**ck["config"]["siamese"]), ck["config"]["correlation"])
+    )
     path = tmp_path_factory.mktemp("u") / "untrained_s7.pt"
     save_checkpoint(net, path, ck["train_max_disp"])
     return str(path)
@@ -302,16 +339,22 @@ def untrained_s7(tmp_path_factory):
 @pytest.mark.parametrize("which", ["shipped", "untrained"])
 def test_shipped_weights_are_accurate_through_the_node(which, untrained_s7):
     """Default weights (no `weights` parameter): textured fronto-parallel planes at two depths,
-    within 1 px of the truth on >= 75 % of the textured, non-occluded pixels.  Measured on this pair
-    (library API): shipped S7 + learned 81.5 %, untrained weights 4.0 %.  (The previous, from-scratch
-    default reached 94.9 % here but 17.0 % > 3 px on the real val frames against 12.7 % now; the
-    real frames decide what ships.)  The floor must measure these weights: their sha256 is pinned,
-    and the same check with untrained weights of the same architecture must fail it."""
+    within 1 px of the truth on >= 75 % of the textured, non-occluded pixels.  Measured on this
+    pair (library API): shipped S7 + learned 81.5 %, untrained weights 4.0 %.  (The previous,
+    from-scratch default reached 94.9 % here but 17.0 % > 3 px on the real val frames against 12.7
+    % now; the real frames decide what ships.)  The floor must measure these weights: their sha256
+    is pinned, and the same check with untrained weights of the same architecture must fail it."""
     from stereowide_ros.model.checkpoint import default_weights_path
+
     if which == "shipped":
         digest = hashlib.sha256(default_weights_path().read_bytes()).hexdigest()
-        assert digest == SHIPPED_SHA256, "the shipped weights changed: re-measure the floor and update the pin"
-    s = make_pair(SyntheticConfig(height=120, width=200, min_disp=6, max_disp=30, n_objects=1, slant=False), seed=11)
+        assert digest == SHIPPED_SHA256, (
+            "the shipped weights changed: re-measure the floor and update the pin"
+        )
+    s = make_pair(
+        SyntheticConfig(height=120, width=200, min_disp=6, max_disp=30, n_objects=1, slant=False),
+        seed=11,
+    )
     ns = f"/t11{which[0]}"
     drv = Driver(ns=ns)
     params = {"use_compile": False, "max_disparity": 48}
@@ -325,15 +368,21 @@ def test_shipped_weights_are_accurate_through_the_node(which, untrained_s7):
     finally:
         drv.close()
     d = disparity_array(drv.received[0])
-    m = s.nonocc & (np.arange(200)[None, :] >= 48)   # left of x = D the match may be outside the view
+    m = s.nonocc & (
+        np.arange(200)[None, :] >= 48
+    )  # left of x = D the match may be outside the view
     ok = np.abs(d - s.disparity)[m] <= 1.0
     if which == "shipped":
         assert ok.mean() >= 0.75, ok.mean()
     else:
-        assert ok.mean() < 0.75, f"untrained weights pass the floor ({ok.mean():.3f}): it measures nothing"
+        assert ok.mean() < 0.75, (
+            f"untrained weights pass the floor ({ok.mean():.3f}): it measures nothing"
+        )
 
 
-# --- the readout parameters and the input encodings, through one node over real DDS ---------------
+# --- the readout parameters and the input encodings, through one node over real DDS
+# ---------------
+
 
 class ReadoutRig:
     """One node (refine none: the paper's readout that the library's ReadoutConfig describes),
@@ -341,8 +390,11 @@ class ReadoutRig:
 
     def __init__(self, weights):
         self.drv = Driver(ns="/t12")
-        # `refine` is passed so the node runs the readout under test whatever its default refinement
-        self.node = NodeProcess(_base(weights, publish_confidence=True, refine="none"), ns="/t12").__enter__()
+        # `refine` is passed so the node runs the readout under test whatever its default
+        # refinement
+        self.node = NodeProcess(
+            _base(weights, publish_confidence=True, refine="none"), ns="/t12"
+        ).__enter__()
         self.drv.wait_for_node()
         self.params = ParamClient(self.drv, "/t12/stereowide")
         self.sec = 500
@@ -354,9 +406,10 @@ class ReadoutRig:
     def frame(self, left, right, encoding="mono8", right_cx=None, messages=None):
         """Publish one pair; returns (DisparityImage, confidence Image or None) with its stamp."""
         from node_harness import camera_info
+
         self.sec += 1
         st = stamp(self.sec)
-        if right_cx is not None:   # a principal point shift cx_l - cx_r
+        if right_cx is not None:  # a principal point shift cx_l - cx_r
             h, w = left.shape[:2]
             li, ri = camera_info(st, w, h, False), camera_info(st, w, h, True)
             p = list(ri.p)
@@ -382,7 +435,7 @@ class ReadoutRig:
             disp = next((m for m in self.drv.received if m.header.stamp.sec == self.sec), None)
             time.sleep(0.05)
         assert disp is not None, self.node.output[-3000:]
-        end = time.monotonic() + 1.5   # the confidence is published right after the disparity
+        end = time.monotonic() + 1.5  # the confidence is published right after the disparity
         conf = None
         while time.monotonic() < end and conf is None:
             conf = next((m for m in self.drv.confidence if m.header.stamp.sec == self.sec), None)
@@ -415,6 +468,7 @@ def _expected(library, left, right, d, rc, scale=1):
     """What the node must publish: the library's result on the (INTER_AREA-downscaled) pair,
     scaled back (nearest neighbour, disparities x scale), invalid = -1 (equal cx)."""
     import cv2
+
     h, w = left.shape[:2]
     if scale > 1:
         left = cv2.resize(left, (w // scale, h // scale), interpolation=cv2.INTER_AREA)
@@ -423,20 +477,22 @@ def _expected(library, left, right, d, rc, scale=1):
     disp, valid, conf = r.disparity, r.valid, r.confidence
     if scale > 1:
         disp = cv2.resize(disp, (w, h), interpolation=cv2.INTER_NEAREST) * float(scale)
-        valid = cv2.resize(valid.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
+        valid = cv2.resize(valid.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).astype(
+            bool
+        )
         conf = cv2.resize(conf, (w, h), interpolation=cv2.INTER_NEAREST)
     return np.where(valid, disp, -1.0).astype(np.float32), valid, conf, r
 
 
-READOUTS = {   # name -> node parameters (the rest at their defaults)
+READOUTS = {  # name -> node parameters (the rest at their defaults)
     "raw": {},
     "subpixel": {"subpixel": True},
     "lr_check": {"lr_check": True},
-    "confidence_threshold": {"confidence_threshold": None},   # set from the library's confidences
+    "confidence_threshold": {"confidence_threshold": None},  # set from the library's confidences
     "subpixel+lr_check": {"subpixel": True, "lr_check": True},
     "downscale 2": {"downscale": 2},
     "downscale 2 + subpixel": {"downscale": 2, "subpixel": True},
-    "downscale 3": {"downscale": 3},   # 96x64 -> 32x21: not a 2x2 box, so the resize method shows
+    "downscale 3": {"downscale": 3},  # 96x64 -> 32x21: not a 2x2 box, so the resize method shows
 }
 DEFAULTS = {"subpixel": False, "lr_check": False, "confidence_threshold": 0.0, "downscale": 1}
 
@@ -444,32 +500,41 @@ DEFAULTS = {"subpixel": False, "lr_check": False, "confidence_threshold": 0.0, "
 @pytest.mark.parametrize("name", list(READOUTS))
 def test_readout_parameters_through_the_node_equal_the_library(rig, library, pair, name):
     params = dict(READOUTS[name])
-    if "confidence_threshold" in params:   # a threshold that invalidates about half of the pixels
+    if "confidence_threshold" in params:  # a threshold that invalidates about half of the pixels
         raw = library.compute(pair.left, pair.right, 24, ReadoutConfig())
         params["confidence_threshold"] = float(np.median(raw.confidence))
     scale = params.get("downscale", 1)
-    rc = ReadoutConfig(subpixel=params.get("subpixel", False), lr_check=params.get("lr_check", False),
-                       confidence_threshold=params.get("confidence_threshold", 0.0))
+    rc = ReadoutConfig(
+        subpixel=params.get("subpixel", False),
+        lr_check=params.get("lr_check", False),
+        confidence_threshold=params.get("confidence_threshold", 0.0),
+    )
     want, valid, conf, res = _expected(library, pair.left, pair.right, 24, rc, scale)
     rig.set(**{**DEFAULTS, **params})
     m, c = rig.frame(pair.left, pair.right)
     d = disparity_array(m)
     assert np.array_equal(d, want), f"{np.sum(d != want)} pixels differ from the library"
-    assert np.array_equal(d != -1.0, valid)   # invalid exactly where the library's `valid` is false
+    assert np.array_equal(d != -1.0, valid)  # invalid exactly where the library's `valid` is false
     assert np.array_equal(_conf(c), conf)
     assert m.delta_d == (1.0 / 16 if rc.subpixel else 1.0) * scale
     assert m.max_disparity == 24.0 and m.min_disparity == 0.0
     # the features are really on: each changes the result against the raw readout
     raw_want = _expected(library, pair.left, pair.right, 24, ReadoutConfig())[0]
     if name != "raw":
-        assert not np.array_equal(want, raw_want), f"{name} changes nothing on this pair: a useless check"
+        assert not np.array_equal(want, raw_want), (
+            f"{name} changes nothing on this pair: a useless check"
+        )
     if rc.subpixel:
         q = d[valid] * 16 / scale
-        assert np.array_equal(q, np.round(q)) and (q % 16 != 0).any()   # on the 1/16 grid, not only integers
+        assert (
+            np.array_equal(q, np.round(q)) and (q % 16 != 0).any()
+        )  # on the 1/16 grid, not only integers
     if rc.lr_check or rc.confidence_threshold > 0:
         assert 0.05 < 1 - valid.mean() < 0.95, valid.mean()
     if scale > 1 and not rc.subpixel:
-        assert np.all(d[valid] % scale == 0)   # integer disparities at 1/scale resolution, scaled back
+        assert np.all(
+            d[valid] % scale == 0
+        )  # integer disparities at 1/scale resolution, scaled back
 
 
 def test_confidence_is_not_published_when_off(rig, pair):
@@ -485,8 +550,9 @@ def test_confidence_is_not_published_when_off(rig, pair):
 def test_principal_point_shift_is_applied(rig, library, pair):
     """stereo_image_proc's convention: disparities and their range shifted by cx_l - cx_r."""
     from node_harness import CX
+
     rig.set(**DEFAULTS)
-    m, _ = rig.frame(pair.left, pair.right, right_cx=CX - 3.0)   # dcx = 3
+    m, _ = rig.frame(pair.left, pair.right, right_cx=CX - 3.0)  # dcx = 3
     want, valid, _, _ = _expected(library, pair.left, pair.right, 24, ReadoutConfig())
     assert m.min_disparity == -3.0 and m.max_disparity == 21.0
     assert np.array_equal(disparity_array(m), np.where(valid, want - 3.0, -4.0).astype(np.float32))
@@ -496,8 +562,12 @@ def _colour(pair):
     """A colour version of the pair whose three channels differ (so an RGB/BGR mix-up shows)."""
     rng = np.random.default_rng(3)
     gains = rng.uniform(0.4, 1.0, 3)
-    return [np.clip(im[..., None] * gains[None, None, :] + rng.integers(0, 40, 3), 0, 255).astype(np.uint8)
-            for im in (pair.left, pair.right)]
+    return [
+        np.clip(im[..., None] * gains[None, None, :] + rng.integers(0, 40, 3), 0, 255).astype(
+            np.uint8
+        )
+        for im in (pair.left, pair.right)
+    ]
 
 
 @pytest.mark.parametrize("encoding", ["mono8", "rgb8", "bgr8", "rgba8", "bgra8"])
@@ -510,32 +580,57 @@ def test_8bit_encodings_equal_the_library(rig, library, pair, encoding):
         sent = (left, right)
     else:
         left, right = _colour(pair)
-        order = {"rgb8": [0, 1, 2], "bgr8": [2, 1, 0], "rgba8": [0, 1, 2, 3], "bgra8": [2, 1, 0, 3]}[encoding]
+        order = {
+            "rgb8": [0, 1, 2],
+            "bgr8": [2, 1, 0],
+            "rgba8": [0, 1, 2, 3],
+            "bgra8": [2, 1, 0, 3],
+        }[encoding]
         if len(order) == 4:
-            left, right = (np.concatenate([a, np.full(a.shape[:2] + (1,), 255, np.uint8)], 2) for a in (left, right))
+            left, right = (
+                np.concatenate([a, np.full(a.shape[:2] + (1,), 255, np.uint8)], 2)
+                for a in (left, right)
+            )
         sent = (left[..., order], right[..., order])
     m, _ = rig.frame(*sent, encoding=encoding)
     want = _expected(library, left, right, 24, ReadoutConfig())[0]
     assert np.array_equal(disparity_array(m), want)
-    if encoding != "mono8":   # the colour pair really is another input than the grey one
-        assert not np.array_equal(want, _expected(library, pair.left, pair.right, 24, ReadoutConfig())[0])
+    if encoding != "mono8":  # the colour pair really is another input than the grey one
+        assert not np.array_equal(
+            want, _expected(library, pair.left, pair.right, 24, ReadoutConfig())[0]
+        )
 
 
-@pytest.mark.parametrize("encoding,bigendian", [("mono16", False), ("mono16", True), ("16UC1", True)])
+@pytest.mark.parametrize(
+    "encoding,bigendian", [("mono16", False), ("mono16", True), ("16UC1", True)]
+)
 def test_16bit_padded_and_big_endian_images(rig, library, pair, encoding, bigendian):
     """16-bit images with a padded row `step` and either byte order: the node reads each row's
     pixels, not the padding, in the declared order."""
     from sensor_msgs.msg import Image
+
     rig.set(**DEFAULTS)
     rng = np.random.default_rng(4)
-    arrays = [(im.astype(np.uint16) * 257 + rng.integers(0, 200, im.shape)).astype(np.uint16)
-              for im in (pair.left, pair.right)]
+    arrays = [
+        (im.astype(np.uint16) * 257 + rng.integers(0, 200, im.shape)).astype(np.uint16)
+        for im in (pair.left, pair.right)
+    ]
     msgs = []
     h, w = arrays[0].shape
     for a in arrays:
         rows = a.astype(">u2" if bigendian else "<u2").view(np.uint8).reshape(h, 2 * w)
-        padded = np.concatenate([rows, np.full((h, 6), 0xAB, np.uint8)], 1)   # 3 pixels of garbage per row
-        msgs.append(Image(height=h, width=w, encoding=encoding, is_bigendian=bigendian, step=2 * w + 6,
-                          data=padded.tobytes()))
+        padded = np.concatenate(
+            [rows, np.full((h, 6), 0xAB, np.uint8)], 1
+        )  # 3 pixels of garbage per row
+        msgs.append(
+            Image(
+                height=h,
+                width=w,
+                encoding=encoding,
+                is_bigendian=bigendian,
+                step=2 * w + 6,
+                data=padded.tobytes(),
+            )
+        )
     m, _ = rig.frame(None, None, messages=msgs)
     assert np.array_equal(disparity_array(m), _expected(library, *arrays, 24, ReadoutConfig())[0])

@@ -1,4 +1,6 @@
-"""Depth, point cloud, /diagnostics and approximate sync through the installed node over real DDS."""
+"""Depth, point cloud, /diagnostics and approximate sync through the installed node over real
+DDS."""
+
 import time
 
 import cv2
@@ -9,7 +11,17 @@ from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
 from stereowide_ros.model.network import cpu_has_bf16
 from stereowide_ros.pointcloud import cloud_arrays
 
-from node_harness import BASELINE, CX, CY, FX, Driver, NodeProcess, camera_info, disparity_array, stamp
+from node_harness import (
+    BASELINE,
+    CX,
+    CY,
+    FX,
+    Driver,
+    NodeProcess,
+    camera_info,
+    disparity_array,
+    stamp,
+)
 
 
 def _base(weights, **kw):
@@ -18,15 +30,23 @@ def _base(weights, **kw):
 
 def _depth_array(msg):
     assert msg.encoding == "32FC1" and not msg.is_bigendian
-    return np.frombuffer(msg.data, "<f4").reshape(msg.height, msg.step // 4)[:, :msg.width]
+    return np.frombuffer(msg.data, "<f4").reshape(msg.height, msg.step // 4)[:, : msg.width]
 
 
 def _outputs(drv, sec, timeout=60.0, depth=True, points=True):
     """The disparity, depth and cloud published for stamp ``sec``."""
+
     def find(lst):
         return next((m for m in list(lst) if m.header.stamp.sec == sec), None)
-    ok = drv.wait_until(lambda: find(drv.received) is not None and (not depth or find(drv.depth) is not None)
-                        and (not points or find(drv.points) is not None), timeout)
+
+    ok = drv.wait_until(
+        lambda: (
+            find(drv.received) is not None
+            and (not depth or find(drv.depth) is not None)
+            and (not points or find(drv.points) is not None)
+        ),
+        timeout,
+    )
     assert ok, f"outputs for {sec} missing"
     return find(drv.received), find(drv.depth), find(drv.points)
 
@@ -46,12 +66,19 @@ def test_plane_at_a_known_distance(tmp_path):
     rng = np.random.default_rng(0)
     tex = cv2.GaussianBlur(rng.uniform(0, 255, (h, w + 40)).astype(np.float32), (0, 0), 1.5)
     tex = cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
-    left = np.ascontiguousarray(tex[:, 20:20 + w])
-    right = np.ascontiguousarray(tex[:, 20 + d_img:20 + d_img + w])   # x_r = x_l - 19
+    left = np.ascontiguousarray(tex[:, 20 : 20 + w])
+    right = np.ascontiguousarray(tex[:, 20 + d_img : 20 + d_img + w])  # x_r = x_l - 19
     drv = Driver(ns="/o1")
     try:
-        with NodeProcess({"use_compile": False, "max_disparity": 32, "publish_depth": True, "publish_points": True},
-                         ns="/o1") as node:
+        with NodeProcess(
+            {
+                "use_compile": False,
+                "max_disparity": 32,
+                "publish_depth": True,
+                "publish_points": True,
+            },
+            ns="/o1",
+        ) as node:
             drv.wait_for_node()
             drv.publish_pair(left, right, stamp(7, 11), right_cx=CX - dcx)
             disp, depth, cloud = _outputs(drv, 7, 120)
@@ -64,7 +91,7 @@ def test_plane_at_a_known_distance(tmp_path):
     # depth: the disparity's header, f * B / d, NaN where unknown
     assert depth.header == disp.header and (depth.width, depth.height) == (w, h)
     z = _depth_array(depth)
-    known = valid & (d > 0)   # d <= 0 (raw disparity <= cx_l - cx_r) has no depth
+    known = valid & (d > 0)  # d <= 0 (raw disparity <= cx_l - cx_r) has no depth
     assert np.array_equal(np.isnan(z), ~known)
     assert np.allclose(z[known], FX * BASELINE / d[known], rtol=1e-6)
     # the cloud: organised, left image header, x y z only for mono8, is_dense false
@@ -73,10 +100,12 @@ def test_plane_at_a_known_distance(tmp_path):
     assert [f.name for f in cloud.fields] == ["x", "y", "z"]
     xyz, _ = _xyz(cloud)
     assert np.array_equal(np.isnan(xyz[..., 2]), ~known)
-    assert np.allclose(xyz[..., 2], z, rtol=1e-5, equal_nan=True)   # the cloud's z is the depth image
+    assert np.allclose(
+        xyz[..., 2], z, rtol=1e-5, equal_nan=True
+    )  # the cloud's z is the depth image
     # the plane: away from the network's top/bottom border rows and the x < D band
     inner = np.zeros((h, w), bool)
-    inner[12:h - 12, 32:] = True
+    inner[12 : h - 12, 32:] = True
     pz = xyz[..., 2][inner]
     good = np.abs(pz - z_true) <= 0.01 * z_true
     assert abs(np.nanmedian(pz) - z_true) <= 0.01 * z_true, np.nanmedian(pz)
@@ -96,8 +125,12 @@ def pair():
 def _colour(pair):
     rng = np.random.default_rng(3)
     gains = rng.uniform(0.4, 1.0, 3)
-    return [np.clip(im[..., None] * gains[None, None, :] + rng.integers(0, 40, 3), 0, 255).astype(np.uint8)
-            for im in (pair.left, pair.right)]
+    return [
+        np.clip(im[..., None] * gains[None, None, :] + rng.integers(0, 40, 3), 0, 255).astype(
+            np.uint8
+        )
+        for im in (pair.left, pair.right)
+    ]
 
 
 def test_colour_max_range_and_mono(weights, pair):
@@ -107,12 +140,22 @@ def test_colour_max_range_and_mono(weights, pair):
     drv = Driver(ns="/o2")
     left, right = _colour(pair)
     try:
-        with NodeProcess(_base(weights, publish_depth=True, publish_points=True, max_range=max_range, refine="none"),
-                         ns="/o2") as node:
+        with NodeProcess(
+            _base(
+                weights,
+                publish_depth=True,
+                publish_points=True,
+                max_range=max_range,
+                refine="none",
+            ),
+            ns="/o2",
+        ) as node:
             drv.wait_for_node()
             drv.publish_pair(left, right, stamp(1), encoding="rgb8")
             d1, z1, c1 = _outputs(drv, 1)
-            drv.publish_pair(left[..., ::-1].copy(), right[..., ::-1].copy(), stamp(2), encoding="bgr8")
+            drv.publish_pair(
+                left[..., ::-1].copy(), right[..., ::-1].copy(), stamp(2), encoding="bgr8"
+            )
             d2, z2, c2 = _outputs(drv, 2)
             drv.publish_pair(pair.left, pair.right, stamp(3))
             d3, z3, c3 = _outputs(drv, 3)
@@ -120,24 +163,34 @@ def test_colour_max_range_and_mono(weights, pair):
     finally:
         drv.close()
     from stereowide_ros.pointcloud import unpack_rgb
+
     for disp, depth, cloud in ((d1, z1, c1), (d2, z2, c2)):
-        assert [(f.name, f.offset) for f in cloud.fields] == [("x", 0), ("y", 4), ("z", 8), ("rgb", 16)]
+        assert [(f.name, f.offset) for f in cloud.fields] == [
+            ("x", 0),
+            ("y", 4),
+            ("z", 8),
+            ("rgb", 16),
+        ]
         assert cloud.point_step == 32 and cloud.row_step == 32 * 96
         xyz, a = _xyz(cloud)
         assert np.array_equal(unpack_rgb(a["rgb"]), left)
         d = disparity_array(disp)
         z = _depth_array(depth)
         known = (d >= disp.min_disparity) & (d > 0)
-        assert np.array_equal(np.isnan(z), ~known)                       # no range limit on depth
+        assert np.array_equal(np.isnan(z), ~known)  # no range limit on depth
         assert np.array_equal(np.isnan(xyz[..., 2]), ~known | (z > max_range))
-        assert (z[known] > max_range).any() and (z[known] <= max_range).any()   # the limit did something
+        assert (z[known] > max_range).any() and (
+            z[known] <= max_range
+        ).any()  # the limit did something
     assert [f.name for f in c3.fields] == ["x", "y", "z"] and c3.point_step == 16
 
 
 def test_nothing_3d_without_camera_info(weights, pair):
     drv = Driver(ns="/o3")
     try:
-        with NodeProcess(_base(weights, publish_depth=True, publish_points=True), ns="/o3") as node:
+        with NodeProcess(
+            _base(weights, publish_depth=True, publish_points=True), ns="/o3"
+        ) as node:
             drv.wait_for_node()
             for i in range(2):
                 drv.publish_pair(pair.left, pair.right, stamp(10 + i), info=False)
@@ -148,7 +201,9 @@ def test_nothing_3d_without_camera_info(weights, pair):
     finally:
         drv.close()
     assert drv.depth == [] and drv.points == []
-    assert out.count("nothing published on stereo/depth or stereo/points2") == 1   # one-time warning
+    assert (
+        out.count("nothing published on stereo/depth or stereo/points2") == 1
+    )  # one-time warning
     assert drv.received[0].f == 0.0
 
 
@@ -168,39 +223,62 @@ def test_diagnostics_counts_and_levels(weights, pair):
             assert drv.wait_until(lambda: drv.status(name) is not None, 10), node.output
             first = drv.status(name)
             assert first.level == b"\x00" and first.message == "waiting for images"
-            assert _values(first)["device"] == "cpu" and _values(first)["precision"] == f"auto ({'bf16' if cpu_has_bf16() else 'fp32'})"
+            assert (
+                _values(first)["device"] == "cpu"
+                and _values(first)["precision"] == f"auto ({'bf16' if cpu_has_bf16() else 'fp32'})"
+            )
             sec = 100
-            for _ in range(2):                                  # 2 published
+            for _ in range(2):  # 2 published
                 sec += 1
                 drv.publish_pair(pair.left, pair.right, stamp(sec))
                 time.sleep(0.5)
-            for _ in range(3):                                  # 3 rejected
+            for _ in range(3):  # 3 rejected
                 sec += 1
                 drv.publish_pair(f32, f32, stamp(sec), encoding="32FC1")
                 time.sleep(0.5)
             sec += 1
-            drv.publish_image("left", pair.left, stamp(sec))    # unmatched: pruned by the next pair
+            drv.publish_image("left", pair.left, stamp(sec))  # unmatched: pruned by the next pair
             time.sleep(0.3)
             sec += 1
             drv.publish_pair(pair.left, pair.right, stamp(sec))  # published
             bad = camera_info(stamp(sec), 96, 64, False)
             bad.p = [0.0] * 12
-            drv.left_info.publish(bad)                          # rejected camera_info
+            drv.left_info.publish(bad)  # rejected camera_info
             assert drv.wait_for(3, 30), node.output
             time.sleep(2.5)
             st = drv.status(name)
             v = _values(st)
-            counts = {k: v[k] for k in ("left images received", "right images received", "pairs matched",
-                                        "disparity published",
-                                        "rejected pairs", "rejected: unsupported encoding", "dropped unmatched images",
-                                        "rejected camera_info", "dropped stale pairs", "depth published")}
-            assert counts == {"left images received": "7", "right images received": "6", "pairs matched": "6",
-                              "disparity published": "3",
-                              "rejected pairs": "3", "rejected: unsupported encoding": "3",
-                              "dropped unmatched images": "1", "rejected camera_info": "1", "dropped stale pairs": "0",
-                              "depth published": "0"}, node.output[-2000:]
-            assert float(v["model time (ms)"]) > 0 and float(v["latency (ms)"]) >= float(v["model time (ms)"])
-            assert st.level == b"\x00"                          # idle now
+            counts = {
+                k: v[k]
+                for k in (
+                    "left images received",
+                    "right images received",
+                    "pairs matched",
+                    "disparity published",
+                    "rejected pairs",
+                    "rejected: unsupported encoding",
+                    "dropped unmatched images",
+                    "rejected camera_info",
+                    "dropped stale pairs",
+                    "depth published",
+                )
+            }
+            assert counts == {
+                "left images received": "7",
+                "right images received": "6",
+                "pairs matched": "6",
+                "disparity published": "3",
+                "rejected pairs": "3",
+                "rejected: unsupported encoding": "3",
+                "dropped unmatched images": "1",
+                "rejected camera_info": "1",
+                "dropped stale pairs": "0",
+                "depth published": "0",
+            }, node.output[-2000:]
+            assert float(v["model time (ms)"]) > 0 and float(v["latency (ms)"]) >= float(
+                v["model time (ms)"]
+            )
+            assert st.level == b"\x00"  # idle now
             # every pair rejected: ERROR
             t_end = time.monotonic() + 3.0
             while time.monotonic() < t_end:
@@ -218,7 +296,9 @@ def test_diagnostics_counts_and_levels(weights, pair):
             st = drv.status(name)
             assert st.level == b"\x01" and "no disparity was published" in st.message, st.message
             # a burst faster than inference: every matched pair is published, stale or rejected
-            big = make_pair(SyntheticConfig(height=240, width=320, max_disp=20, n_objects=2), seed=1)
+            big = make_pair(
+                SyntheticConfig(height=240, width=320, max_disp=20, n_objects=2), seed=1
+            )
             before = int(_values(st)["pairs matched"])
             for i in range(6):
                 sec += 1
@@ -226,8 +306,10 @@ def test_diagnostics_counts_and_levels(weights, pair):
                 time.sleep(0.03)
 
             def accounted(v):
-                return (int(v["disparity published"]) + int(v["dropped stale pairs"]) + int(v["rejected pairs"])
-                        == int(v["pairs matched"]))
+                return int(v["disparity published"]) + int(v["dropped stale pairs"]) + int(
+                    v["rejected pairs"]
+                ) == int(v["pairs matched"])
+
             time.sleep(2.0)
             assert drv.wait_until(lambda: accounted(_values(drv.status(name))), 60)
             v = _values(drv.status(name))
@@ -244,10 +326,19 @@ def test_approximate_sync_over_dds(weights, pair):
     left a.xb..c. / right .A...B.C -> (a, A) and (c, B); a greedy matcher would pair (b, B)."""
     ns = "/o5"
     drv = Driver(ns=ns)
-    events = [("left", 0), ("right", 1), ("left", 2), ("left", 3), ("right", 5), ("left", 6), ("right", 7)]
+    events = [
+        ("left", 0),
+        ("right", 1),
+        ("left", 2),
+        ("left", 3),
+        ("right", 5),
+        ("left", 6),
+        ("right", 7),
+    ]
     try:
-        with NodeProcess(_base(weights, approximate_sync=True, approximate_sync_tolerance_seconds=0.025),
-                         ns=ns) as node:
+        with NodeProcess(
+            _base(weights, approximate_sync=True, approximate_sync_tolerance_seconds=0.025), ns=ns
+        ) as node:
             drv.wait_for_node()
             for side, k in events:
                 st = stamp(50, k * 10_000_000)
@@ -262,4 +353,4 @@ def test_approximate_sync_over_dds(weights, pair):
     finally:
         drv.close()
     got = [m.header.stamp.nanosec // 10_000_000 for m in drv.received]
-    assert got == [0, 6]   # stamped with the left image: a, then c (paired with B)
+    assert got == [0, 6]  # stamped with the left image: a, then c (paired with B)

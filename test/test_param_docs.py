@@ -1,6 +1,7 @@
-"""Every node parameter is described once in node.py (NodeParams + its descriptor) and the user-facing
-copies agree with it: config/params.yaml and the README's parameter table list every parameter
-with the node's default, and the bag tool's flags default to the node's values."""
+"""Every node parameter is described once in node.py (NodeParams + its descriptor) and the
+user-facing copies agree with it: config/params.yaml and the README's parameter table list every
+parameter with the node's default, and the bag tool's flags default to the node's values."""
+
 import re
 from pathlib import Path
 
@@ -24,7 +25,7 @@ def _yaml_values() -> dict[str, str]:
 
 def _readme_defaults() -> dict[str, str]:
     text = (REPO / "README.md").read_text()
-    section = text[text.index("### Parameters"):]
+    section = text[text.index("### Parameters") :]
     out = {}
     for line in section.splitlines():
         m = re.match(r"^\| `(\w+)` \| ([^|]*) \|", line)

@@ -1,5 +1,6 @@
 """pointcloud.py in isolation: depth and points from published (cx-adjusted) disparities against
 exact geometry, stereo_image_proc's Q, NaN rules, the PointCloud2 layout."""
+
 import math
 
 import cv2
@@ -8,8 +9,18 @@ import pytest
 from std_msgs.msg import Header
 
 from stereowide_ros.image_msgs import float_image
-from stereowide_ros.pointcloud import (XYZ_STEP, XYZRGB_STEP, StereoGeometry, cloud_arrays, depth_from_disparity,
-                                       disparity_values, pack_rgb, point_cloud2, points_from_disparity, unpack_rgb)
+from stereowide_ros.pointcloud import (
+    XYZ_STEP,
+    XYZRGB_STEP,
+    StereoGeometry,
+    cloud_arrays,
+    depth_from_disparity,
+    disparity_values,
+    pack_rgb,
+    point_cloud2,
+    points_from_disparity,
+    unpack_rgb,
+)
 
 H, W = 24, 40
 
@@ -28,7 +39,7 @@ def scene(pl, pr, z):
     v = np.arange(H, dtype=np.float64)[:, None].repeat(W, 1)
     x = (u - pl[2]) * z / pl[0]
     y = (v - pl[6]) * z / pl[5]
-    u_r = (pr[0] * x + pr[2] * z + pr[3]) / z      # right P applied to (x, y, z, 1)
+    u_r = (pr[0] * x + pr[2] * z + pr[3]) / z  # right P applied to (x, y, z, 1)
     return np.stack([x, y, z], -1), (u - u_r) - (pl[2] - pr[2])
 
 
@@ -37,7 +48,7 @@ def test_fronto_parallel_plane(cx_r):
     pl, pr = projections(cx_r=cx_r)
     g = StereoGeometry.from_projections(pl, pr)
     xyz, d = scene(pl, pr, np.full((H, W), 2.5))
-    assert np.allclose(d, 400 * 0.12 / 2.5)          # the published d is f T / Z whatever the cx
+    assert np.allclose(d, 400 * 0.12 / 2.5)  # the published d is f T / Z whatever the cx
     valid = np.ones((H, W), bool)
     pts = points_from_disparity(d.astype(np.float32), valid, g)
     assert np.allclose(pts[..., 2], 2.5, rtol=1e-5)
@@ -68,7 +79,9 @@ def test_equals_stereo_image_procs_q_on_raw_disparities():
     raw = (d + g.dcx).astype(np.float32)
     cv = cv2.reprojectImageTo3D(raw, g.q_matrix().astype(np.float32))
     ours = points_from_disparity(d, np.ones((H, W), bool), g)
-    assert np.allclose(cv, ours, rtol=1e-4, atol=1e-5) and np.allclose(ours, xyz, rtol=1e-5, atol=1e-6)
+    assert np.allclose(cv, ours, rtol=1e-4, atol=1e-5) and np.allclose(
+        ours, xyz, rtol=1e-5, atol=1e-6
+    )
     doubled = cv2.reprojectImageTo3D(d.astype(np.float32), g.q_matrix().astype(np.float32))
     assert not np.allclose(doubled[..., 2], xyz[..., 2], rtol=0.01)
 
@@ -76,27 +89,31 @@ def test_equals_stereo_image_procs_q_on_raw_disparities():
 def test_invalid_nonpositive_and_far_pixels_are_nan():
     pl, pr = projections()
     g = StereoGeometry.from_projections(pl, pr)
-    d = np.full((H, W), 9.6, np.float32)              # Z = 400 * 0.12 / 9.6 = 5 m
+    d = np.full((H, W), 9.6, np.float32)  # Z = 400 * 0.12 / 9.6 = 5 m
     valid = np.ones((H, W), bool)
     valid[0, :5] = False
     d[1, 0], d[1, 1], d[1, 2], d[1, 3] = 0.0, -2.0, np.nan, np.inf
-    d[2, 0] = 4.8                                     # 10 m
+    d[2, 0] = 4.8  # 10 m
     pts = points_from_disparity(d, valid, g)
     z = depth_from_disparity(d, valid, g.f, g.baseline)
     bad = ~valid
     bad[1, :4] = True
-    assert np.array_equal(np.isnan(pts).any(-1), bad) and np.array_equal(np.isnan(pts).all(-1), bad)
+    assert np.array_equal(np.isnan(pts).any(-1), bad) and np.array_equal(
+        np.isnan(pts).all(-1), bad
+    )
     assert np.array_equal(np.isnan(z), bad)
     assert z[2, 0] == pytest.approx(10.0) and z[5, 5] == pytest.approx(5.0)
     near = points_from_disparity(d, valid, g, max_range=6.0)
     assert np.isnan(near[2, 0]).all() and near[5, 5, 2] == pytest.approx(5.0)
-    assert np.array_equal(np.isnan(near).all(-1), bad | (np.arange(H)[:, None] == 2) & (np.arange(W) == 0))
+    assert np.array_equal(
+        np.isnan(near).all(-1), bad | (np.arange(H)[:, None] == 2) & (np.arange(W) == 0)
+    )
 
 
 def test_geometry_refuses_unusable_projections():
     pl, pr = projections()
     assert StereoGeometry.from_projections(pl, pr) is not None
-    assert StereoGeometry.from_projections(pl, pl) is None                 # zero baseline
+    assert StereoGeometry.from_projections(pl, pl) is None  # zero baseline
     assert StereoGeometry.from_projections([0.0] * 12, pr) is None
     bad = list(pr)
     bad[3] = math.nan
@@ -105,7 +122,8 @@ def test_geometry_refuses_unusable_projections():
 
 
 def test_disparity_values_follow_the_node_convention():
-    """min_disparity = -(cx_l - cx_r), invalid = min_disparity - 1, valid values >= min_disparity."""
+    """min_disparity = -(cx_l - cx_r), invalid = min_disparity - 1, valid values >=
+    min_disparity."""
     dcx = 3.0
     vals = np.array([[5.0 - dcx, -dcx, -dcx - 1.0, np.nan]], np.float32)
     img = float_image(vals)
@@ -121,7 +139,7 @@ def test_rgb_packing():
     packed = pack_rgb(rgb)
     assert packed.dtype == np.float32
     assert packed.view("<u4").tolist() == [[0x010203, 0xFF8000]]
-    assert packed[0, :1].tobytes() == bytes([3, 2, 1, 0])                  # b, g, r, 0 in memory
+    assert packed[0, :1].tobytes() == bytes([3, 2, 1, 0])  # b, g, r, 0 in memory
     assert np.array_equal(unpack_rgb(packed), rgb)
 
 
@@ -136,12 +154,16 @@ def test_point_cloud2_layout(colour):
     assert (m.height, m.width, m.is_dense, m.is_bigendian) == (H, W, False, False)
     assert m.header.frame_id == "cam_left_optical"
     names = [(f.name, f.offset, f.datatype, f.count) for f in m.fields]
-    want = [("x", 0, 7, 1), ("y", 4, 7, 1), ("z", 8, 7, 1)] + ([("rgb", 16, 7, 1)] if colour else [])
+    want = [("x", 0, 7, 1), ("y", 4, 7, 1), ("z", 8, 7, 1)] + (
+        [("rgb", 16, 7, 1)] if colour else []
+    )
     assert names == want
     assert m.point_step == (XYZRGB_STEP if colour else XYZ_STEP) and m.row_step == m.point_step * W
     assert len(m.data) == m.row_step * H
     a = cloud_arrays(m)
     got = np.stack([a["x"], a["y"], a["z"]], -1)
-    assert np.array_equal(np.isnan(got), np.isnan(xyz)) and np.allclose(got[~np.isnan(xyz)], xyz[~np.isnan(xyz)])
+    assert np.array_equal(np.isnan(got), np.isnan(xyz)) and np.allclose(
+        got[~np.isnan(xyz)], xyz[~np.isnan(xyz)]
+    )
     if colour:
         assert np.array_equal(unpack_rgb(a["rgb"]), rgb)

@@ -1,5 +1,7 @@
 """The features' precision (InferenceConfig.precision): bf16 changes the errors on a real frame by
-no more than the stated 0.15 percentage points, raw and regularised; auto resolves as documented."""
+no more than the stated 0.15 percentage points, raw and regularised; auto resolves as
+documented."""
+
 from pathlib import Path
 
 import numpy as np
@@ -33,15 +35,30 @@ def tsukuba():
 
 @pytest.mark.parametrize("refine", ["none", "sgm"])
 def test_bf16_keeps_the_errors_on_a_real_frame(tsukuba, refine):
-    fp32 = StereoMatcher.from_checkpoint(inference=InferenceConfig(use_compile=False, precision="fp32"))
-    bf16 = StereoMatcher(fp32.model, inference=InferenceConfig(use_compile=False, precision="bf16"))
+    fp32 = StereoMatcher.from_checkpoint(
+        inference=InferenceConfig(use_compile=False, precision="fp32")
+    )
+    bf16 = StereoMatcher(
+        fp32.model, inference=InferenceConfig(use_compile=False, precision="bf16")
+    )
     rc = ReadoutConfig(refine=refine)
     rows, results = [], [m.compute(tsukuba.left, tsukuba.right, 16, rc) for m in (fp32, bf16)]
     for r in results:
         pred = np.where(r.valid, r.disparity, np.nan)
-        rows.append({**{f"raw {k}": v for k, v in evaluate_frame(pred, tsukuba.disparity, tsukuba.nonocc).items()},
-                     **{f"interp {k}": v for k, v in
-                        evaluate_frame(interpolate_background(pred), tsukuba.disparity, tsukuba.nonocc).items()}})
+        rows.append(
+            {
+                **{
+                    f"raw {k}": v
+                    for k, v in evaluate_frame(pred, tsukuba.disparity, tsukuba.nonocc).items()
+                },
+                **{
+                    f"interp {k}": v
+                    for k, v in evaluate_frame(
+                        interpolate_background(pred), tsukuba.disparity, tsukuba.nonocc
+                    ).items()
+                },
+            }
+        )
     changed = float((results[1].disparity != results[0].disparity).mean())
     for k in rows[0]:
         if k.endswith("EPE all"):

@@ -1,5 +1,7 @@
 """The regularisation parameters through the running node over real DDS: the default output is the
-library's SGM output bit for bit, runtime changes apply to the next frame, bad values are refused."""
+library's SGM output bit for bit, runtime changes apply to the next frame, bad values are
+refused."""
+
 import time
 
 import numpy as np
@@ -26,14 +28,25 @@ def test_sgm_is_the_default_and_runtime_changes_apply(weights, pair):
     ns = "/sgm1"
     drv = Driver(ns=ns)
     try:
-        with NodeProcess({"weights": weights, "use_compile": False, "max_disparity": 24,
-                          "publish_confidence": True}, ns=ns) as node:
+        with NodeProcess(
+            {
+                "weights": weights,
+                "use_compile": False,
+                "max_disparity": 24,
+                "publish_confidence": True,
+            },
+            ns=ns,
+        ) as node:
             drv.wait_for_node()
             setp = ParamClient(drv, f"{ns}/stereowide").set
             drv.publish_pair(pair.left, pair.right, stamp(1))
             assert drv.wait_for(1, 30), node.output
-            refused = [setp(sgm_paths=6)[0], setp(sgm_p2=5.0)[0], setp(refine="median")[0],
-                       setp(sgm_p2=1e6)[0]]
+            refused = [
+                setp(sgm_paths=6)[0],
+                setp(sgm_p2=5.0)[0],
+                setp(refine="median")[0],
+                setp(sgm_p2=1e6)[0],
+            ]
             ok = setp(sgm_paths=8, sgm_p1=2.0, sgm_p2=24.0, lr_check=True, fill_holes=True)
             assert all(r.successful for r in ok), [r.reason for r in ok]
             drv.publish_pair(pair.left, pair.right, stamp(2))
@@ -51,11 +64,12 @@ def test_sgm_is_the_default_and_runtime_changes_apply(weights, pair):
     first, second, third = drv.received[:3]
     want1, lib1 = _library(weights, pair, ReadoutConfig(refine="sgm"))
     assert np.array_equal(disparity_array(first), want1)
-    dense_cfg = ReadoutConfig(lr_check=True, refine="sgm",
-                              sgm=SgmConfig(p1=2.0, p2=24.0, paths=8, fill_holes=True))
+    dense_cfg = ReadoutConfig(
+        lr_check=True, refine="sgm", sgm=SgmConfig(p1=2.0, p2=24.0, paths=8, fill_holes=True)
+    )
     want2, lib2 = _library(weights, pair, dense_cfg)
     assert np.array_equal(disparity_array(second), want2)
-    assert lib2.filled.any()    # the LR check found holes, and the node published them filled
+    assert lib2.filled.any()  # the LR check found holes, and the node published them filled
     want3, _ = _library(weights, pair, ReadoutConfig(lr_check=True))
     assert np.array_equal(disparity_array(third), want3)
     assert not np.array_equal(want1, want3)

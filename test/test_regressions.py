@@ -1,6 +1,7 @@
 """Claims that had no test: runtime memory_budget_mb / precision reach the matcher, every shipped
 checkpoint loads and runs, the bag tool refuses an output inside its input, and the bag tool's
 readout flags give the library's numbers."""
+
 import time
 
 import numpy as np
@@ -23,23 +24,32 @@ def test_runtime_memory_budget_and_precision_reach_the_matcher(weights):
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     try:
-        node = StereoWideNode(context=ctx, parameter_overrides=[
-            Parameter("weights", value=weights), Parameter("use_compile", value=False)])
+        node = StereoWideNode(
+            context=ctx,
+            parameter_overrides=[
+                Parameter("weights", value=weights),
+                Parameter("use_compile", value=False),
+            ],
+        )
         try:
             assert node.matcher.inference.memory_budget_mb == 512.0
-            res = node.set_parameters([Parameter("memory_budget_mb", value=64.0),
-                                       Parameter("precision", value="fp32")])
+            res = node.set_parameters(
+                [Parameter("memory_budget_mb", value=64.0), Parameter("precision", value="fp32")]
+            )
             assert all(r.successful for r in res), [r.reason for r in res]
             assert node.matcher.inference.memory_budget_mb == 64.0
             assert node.matcher.inference.precision == "fp32"
             bad = node.set_parameters([Parameter("precision", value="fp8")])[0]
             assert not bad.successful and "precision" in bad.reason
             assert node.matcher.inference.precision == "fp32"
-            # and a frame computed after the change runs with it: a tiny budget forces one-row chunks
+            # and a frame computed after the change runs with it: a tiny budget forces one-row
+            # chunks
             s = make_pair(SyntheticConfig(height=24, width=40, max_disp=6), seed=1)
             node.set_parameters([Parameter("memory_budget_mb", value=16.0)])
             r = node.matcher.compute(s.left, s.right, 8)
-            ref = StereoMatcher(node.matcher.model, inference=InferenceConfig(use_compile=False, precision="fp32"))
+            ref = StereoMatcher(
+                node.matcher.model, inference=InferenceConfig(use_compile=False, precision="fp32")
+            )
             assert np.array_equal(r.disparity, ref.compute(s.left, s.right, 8).disparity)
         finally:
             node.shutdown()
@@ -48,15 +58,25 @@ def test_runtime_memory_budget_and_precision_reach_the_matcher(weights):
         rclpy.try_shutdown(context=ctx)
 
 
-@pytest.mark.parametrize("name,label", [("s7_learned.pt", "S7-learned"), ("s7_inner.pt", "S7-inner"),
-                                        ("s4_learned.pt", "S4-learned")])
+@pytest.mark.parametrize(
+    "name,label",
+    [
+        ("s7_learned.pt", "S7-learned"),
+        ("s7_inner.pt", "S7-inner"),
+        ("s4_learned.pt", "S4-learned"),
+    ],
+)
 def test_every_shipped_checkpoint_loads_and_matches(name, label):
     """Each file in weights/ loads as what it says it is and matches a textured synthetic pair
     (measured > 70 % within 1 px on this pair for all three; an untrained network gives ~5 %)."""
     path = default_weights_path().parent / name
-    m = StereoMatcher.from_checkpoint(path, inference=InferenceConfig(use_compile=False, precision="fp32"))
+    m = StereoMatcher.from_checkpoint(
+        path, inference=InferenceConfig(use_compile=False, precision="fp32")
+    )
     assert m.model.config.name == label
-    s = make_pair(SyntheticConfig(height=96, width=128, max_disp=16, n_objects=2, slant=False), seed=4)
+    s = make_pair(
+        SyntheticConfig(height=96, width=128, max_disp=16, n_objects=2, slant=False), seed=4
+    )
     r = m.compute(s.left, s.right, 24, ReadoutConfig(refine="sgm"))
     good = np.isfinite(s.disparity) & s.nonocc & (np.arange(128)[None, :] >= 24)
     ok = (np.abs(r.disparity - s.disparity) <= 1.0) & r.valid
@@ -66,32 +86,70 @@ def test_every_shipped_checkpoint_loads_and_matches(name, label):
 def test_bag_output_inside_the_input_is_refused(tmp_path, weights, capsys):
     bag = write_synthetic_bag(tmp_path / "in", 1, height=32, width=48, max_disp=8)
     before = sorted(p.name for p in bag.path.iterdir())
-    assert main(["process", str(bag.path), str(bag.path / "out"), "--weights", weights, "--no-compile",
-                 "--no-progress"]) == 2
+    assert (
+        main(
+            [
+                "process",
+                str(bag.path),
+                str(bag.path / "out"),
+                "--weights",
+                weights,
+                "--no-compile",
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
     assert "inside" in capsys.readouterr().err
     assert sorted(p.name for p in bag.path.iterdir()) == before
 
 
-@pytest.mark.parametrize("flags,rc,downscale", [
-    (["--refine", "none", "--subpixel"], ReadoutConfig(subpixel=True), 1),
-    (["--refine", "none", "--lr-check", "--confidence-threshold", "0.2"],
-     ReadoutConfig(lr_check=True, confidence_threshold=0.2), 1),
-    (["--refine", "sgm", "--fill-holes"], None, 1),
-    (["--refine", "none", "--downscale", "2"], ReadoutConfig(), 2),
-])
+@pytest.mark.parametrize(
+    "flags,rc,downscale",
+    [
+        (["--refine", "none", "--subpixel"], ReadoutConfig(subpixel=True), 1),
+        (
+            ["--refine", "none", "--lr-check", "--confidence-threshold", "0.2"],
+            ReadoutConfig(lr_check=True, confidence_threshold=0.2),
+            1,
+        ),
+        (["--refine", "sgm", "--fill-holes"], None, 1),
+        (["--refine", "none", "--downscale", "2"], ReadoutConfig(), 2),
+    ],
+)
 def test_bag_process_readout_flags_equal_the_library(tmp_path, weights, flags, rc, downscale):
     from stereowide_ros import SgmConfig
+
     rc = rc or ReadoutConfig(refine="sgm", sgm=SgmConfig(fill_holes=True))
     bag = write_synthetic_bag(tmp_path / "in", 1, height=48, width=64, max_disp=10)
     out = tmp_path / "out"
-    assert main(["process", str(bag.path), str(out), "--weights", weights, "--no-compile", "--no-progress",
-                 "--max-disparity", "16", "--precision", "fp32", *flags]) == 0
+    assert (
+        main(
+            [
+                "process",
+                str(bag.path),
+                str(out),
+                "--weights",
+                weights,
+                "--no-compile",
+                "--no-progress",
+                "--max-disparity",
+                "16",
+                "--precision",
+                "fp32",
+                *flags,
+            ]
+        )
+        == 0
+    )
     _, msgs = _messages(out, "/stereo/disparity")
     assert len(msgs) == 1
     msg = TS.deserialize_cdr(msgs[0][1], "stereo_msgs/msg/DisparityImage")
     got = decode_disparity(msg)
     s = bag.samples[0]
-    lib = StereoMatcher.from_checkpoint(weights, inference=InferenceConfig(use_compile=False, precision="fp32"))
+    lib = StereoMatcher.from_checkpoint(
+        weights, inference=InferenceConfig(use_compile=False, precision="fp32")
+    )
     want = lib.compute_downscaled(s.left, s.right, 16, downscale, rc)
     assert np.array_equal(np.where(want.valid, want.disparity, np.nan), got, equal_nan=True)
     assert msg.delta_d == want.delta_d
@@ -100,22 +158,28 @@ def test_bag_process_readout_flags_equal_the_library(tmp_path, weights, flags, r
 def test_newest_pair_first_and_queue_size_through_the_node(weights):
     """Inference slower than the input: of four pairs sent while the first is being computed, the
     node computes only the newest, and counts the three in between as stale.  Exact sync keeps
-    queue_size unmatched images per side: a left image pushed out by five newer ones never pairs."""
+    queue_size unmatched images per side: a left image pushed out by five newer ones never
+    pairs."""
     from node_harness import Driver, NodeProcess, stamp
+
     big = make_pair(SyntheticConfig(height=360, width=480, max_disp=20), seed=3)
     small = make_pair(SyntheticConfig(height=32, width=48, max_disp=6), seed=3)
     drv = Driver(ns="/reg1")
     try:
-        with NodeProcess({"weights": weights, "use_compile": False, "max_disparity": 160, "queue_size": 5},
-                         ns="/reg1") as node:
+        with NodeProcess(
+            {"weights": weights, "use_compile": False, "max_disparity": 160, "queue_size": 5},
+            ns="/reg1",
+        ) as node:
             drv.wait_for_node()
             drv.publish_pair(big.left, big.right, stamp(1), info=False)
-            time.sleep(0.15)   # the worker has taken pair 1 (its inference takes well over a second here)
+            time.sleep(
+                0.15
+            )  # the worker has taken pair 1 (its inference takes well over a second here)
             for sec in range(2, 6):
                 drv.publish_pair(big.left, big.right, stamp(sec), info=False)
             assert drv.wait_for(2, 120), node.output
-            time.sleep(1.0)   # nothing else may come
-            for sec in range(10, 16):   # six left images: with queue_size 5, stamp 10 is pushed out
+            time.sleep(1.0)  # nothing else may come
+            for sec in range(10, 16):  # six left images: with queue_size 5, stamp 10 is pushed out
                 drv.publish_image("left", small.left, stamp(sec))
             time.sleep(0.5)
             drv.publish_image("right", small.right, stamp(10))

@@ -1,5 +1,6 @@
 """Semi-global matching (model/sgm.py): the C kernels against the numpy reference, bit for bit, and
 what the regularisation is for (textureless regions, the left band, holes)."""
+
 import numpy as np
 import pytest
 
@@ -12,18 +13,18 @@ from stereowide_ros.model.sgm import MISMATCH, OCCLUDED, VALID, SgmConfig
 def _volume(rng, h, w, D, nan_frac=0.05):
     vol = (rng.normal(size=(h, w, D + 1)) * 5).astype(np.float32)
     vol[rng.random(vol.shape) < nan_frac] = np.nan
-    vol[0, 0, :] = np.nan          # a pixel without any usable score
-    vol[-1, -1, :] = np.inf        # and one of +inf: not finite either
+    vol[0, 0, :] = np.nan  # a pixel without any usable score
+    vol[-1, -1, :] = np.inf  # and one of +inf: not finite either
     return vol
 
 
 CASES = [  # (H, W, D, paths, P2 gradient)
     (7, 9, 4, 4, 0.0),
-    (13, 17, 1, 8, 0.0),     # D = 1: every d is an edge of the disparity axis
-    (20, 31, 12, 8, 3.0),    # adaptive P2
-    (5, 40, 30, 4, 1.0),     # D close to W: most pixels are in the left band
-    (1, 1, 3, 8, 0.0),       # a single pixel
-    (9, 3, 6, 8, 0.5),       # taller than wide, D > W
+    (13, 17, 1, 8, 0.0),  # D = 1: every d is an edge of the disparity axis
+    (20, 31, 12, 8, 3.0),  # adaptive P2
+    (5, 40, 30, 4, 1.0),  # D close to W: most pixels are in the left band
+    (1, 1, 3, 8, 0.0),  # a single pixel
+    (9, 3, 6, 8, 0.5),  # taller than wide, D > W
 ]
 
 
@@ -44,7 +45,9 @@ def test_kernels_match_the_reference(h, w, D, paths, grad):
     for got, want in zip(sgm.readout_native(S_ref), sgm.readout_reference(S_ref)):
         assert np.array_equal(got, want)
     dl, _, dr = sgm.readout_reference(S_ref)
-    assert np.array_equal(sgm.occlusion_kind(dl, dr, 1.0, D), sgm.occlusion_kind_reference(dl, dr, 1.0, D))
+    assert np.array_equal(
+        sgm.occlusion_kind(dl, dr, 1.0, D), sgm.occlusion_kind_reference(dl, dr, 1.0, D)
+    )
     for subpixel in (False, True):
         fast = sgm.regularise(vol, gray, cfg, subpixel=subpixel, lr_check=True)
         ref = sgm.regularise(vol, gray, cfg, subpixel=subpixel, lr_check=True, reference=True)
@@ -53,8 +56,9 @@ def test_kernels_match_the_reference(h, w, D, paths, grad):
 
 
 def test_reference_recursion_by_hand():
-    """One row, left-to-right only: L(x, d) = C(x, d) + min(L', L'(d -+ 1) + P1, min L' + P2) - min L'."""
-    cost = np.array([[[0, 5, 9], [7, 0, 7], [9, 9, 0]]], dtype=np.uint16)   # (1, 3, 3)
+    """One row, left-to-right only: L(x, d) = C(x, d) + min(L', L'(d -+ 1) + P1, min L' + P2) - min
+    L'."""
+    cost = np.array([[[0, 5, 9], [7, 0, 7], [9, 9, 0]]], dtype=np.uint16)  # (1, 3, 3)
     L = sgm.aggregate_direction_reference(cost, np.zeros((1, 3), np.uint8), 0, 1, p1=2, p2=4, kq=0)
     # x = 0: L = C; x = 1: prev (0, 5, 9), min 0 -> (7 + 0, 0 + 2, 7 + 4); x = 2: prev (7, 2, 11),
     # min 2 -> (9 + 4 - 2, 9 + 2 - 2, 0 + 4 - 2)
@@ -64,7 +68,7 @@ def test_reference_recursion_by_hand():
 def test_quantised_bounds_fit_uint16():
     cfg = SgmConfig(p1=sgm.MAX_P1, p2=sgm.MAX_P2, paths=8, cost_cap=sgm.MAX_CAP)
     cap, p1, p2, _ = cfg.quantised()
-    assert 8 * (cap + p2) < 2 ** 16
+    assert 8 * (cap + p2) < 2**16
     # the worst case really reaches the bound without wrapping: alternating best disparities
     h, w, D = 3, 64, 7
     cost = np.full((h, w, D + 1), cap, dtype=np.uint16)
@@ -74,11 +78,16 @@ def test_quantised_bounds_fit_uint16():
     assert np.array_equal(S, sgm.aggregate_reference(cost, np.zeros((h, w), np.uint8), cfg))
 
 
-@pytest.mark.parametrize("kw,match", [
-    ({"paths": 6}, "paths must be 4 or 8"), ({"p1": 5.0, "p2": 2.0}, "must be >= p1"),
-    ({"p2": 1e9}, "p2 must be in"), ({"cost_cap": float("nan")}, "cost_cap must be in"),
-    ({"p1": -1.0}, "p1 must be in"),
-])
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        ({"paths": 6}, "paths must be 4 or 8"),
+        ({"p1": 5.0, "p2": 2.0}, "must be >= p1"),
+        ({"p2": 1e9}, "p2 must be in"),
+        ({"cost_cap": float("nan")}, "cost_cap must be in"),
+        ({"p1": -1.0}, "p1 must be in"),
+    ],
+)
 def test_config_refuses_bad_values(kw, match):
     with pytest.raises(ValueError, match=match):
         SgmConfig(**kw)
@@ -115,7 +124,9 @@ def test_left_band_policy_and_fill():
     # band's end x = D - 1 = 19
     assert (r.kind[:, :20] == OCCLUDED).all() and (r.kind[:, 20:] == VALID).all()
     assert r.filled[:, :20].all() and (r.disparity == true_d).all()
-    off = sgm.regularise(vol, np.zeros((h, w), np.uint8), SgmConfig(band_margin=-1), lr_check=False)
+    off = sgm.regularise(
+        vol, np.zeros((h, w), np.uint8), SgmConfig(band_margin=-1), lr_check=False
+    )
     assert off.valid.all() and (off.disparity[:, :15] == np.arange(15)).all()
 
 
@@ -135,6 +146,7 @@ def test_mismatch_takes_the_median_of_16_directions():
 @pytest.fixture(scope="module")
 def shipped():
     from stereowide_ros import InferenceConfig
+
     return StereoMatcher.from_checkpoint(inference=InferenceConfig(use_compile=False))
 
 
@@ -146,9 +158,16 @@ def test_matcher_sgm_end_to_end(shipped):
     raw = shipped.compute(s.left, s.right, 24, ReadoutConfig())
     reg = shipped.compute(s.left, s.right, 24, ReadoutConfig(refine="sgm", lr_check=True))
     m = np.isfinite(s.disparity)
-    err = lambda r: float(((np.abs(r.disparity - s.disparity) > 1) | ~r.valid)[m].mean())  # noqa: E731
-    dense = shipped.compute(s.left, s.right, 24, ReadoutConfig(refine="sgm", lr_check=True,
-                                                               sgm=SgmConfig(fill_holes=True)))
+
+    def err(r):
+        return float(((np.abs(r.disparity - s.disparity) > 1) | ~r.valid)[m].mean())
+
+    dense = shipped.compute(
+        s.left,
+        s.right,
+        24,
+        ReadoutConfig(refine="sgm", lr_check=True, sgm=SgmConfig(fill_holes=True)),
+    )
     assert reg.filled is not None and reg.filled.any()
     assert not reg.valid[reg.filled].any() and dense.valid[reg.filled].all()
     assert (reg.confidence[reg.filled] == 0).all() and (reg.confidence[reg.valid] > 0).all()
@@ -159,10 +178,13 @@ def test_matcher_sgm_end_to_end(shipped):
 
 
 def test_refine_none_is_the_raw_readout(shipped):
-    """refine "none" (the default ReadoutConfig) takes the C peak path exactly as before SGM existed."""
+    """refine "none" (the default ReadoutConfig) takes the C peak path exactly as before SGM
+    existed."""
     s = make_pair(SyntheticConfig(height=48, width=80, max_disp=12), seed=2)
     a = shipped.compute(s.left, s.right, 16, ReadoutConfig())
-    b = shipped.compute(s.left, s.right, 16, ReadoutConfig(refine="none", sgm=SgmConfig(p1=3.0, p2=40.0)))
+    b = shipped.compute(
+        s.left, s.right, 16, ReadoutConfig(refine="none", sgm=SgmConfig(p1=3.0, p2=40.0))
+    )
     assert a.filled is None and np.array_equal(a.disparity, b.disparity)
     assert np.array_equal(a.confidence, b.confidence)
 
@@ -173,5 +195,5 @@ def test_sgm_confidence_is_that_of_the_chosen_disparity(shipped):
     s = make_pair(SyntheticConfig(height=48, width=80, max_disp=12), seed=5)
     a = shipped.compute(s.left, s.right, 16, ReadoutConfig(refine="sgm"))
     b = shipped.compute(s.left, s.right, 16, ReadoutConfig(refine="sgm", subpixel=True))
-    assert (b.disparity[b.valid] != np.round(b.disparity[b.valid])).any()   # offsets were applied
+    assert (b.disparity[b.valid] != np.round(b.disparity[b.valid])).any()  # offsets were applied
     assert np.array_equal(a.valid, b.valid) and np.array_equal(a.confidence, b.confidence)

@@ -1,4 +1,6 @@
-"""Training on self-generated synthetic data: it learns, resumes, survives SIGKILL, runs under DDP."""
+"""Training on self-generated synthetic data: it learns, resumes, survives SIGKILL, runs under
+DDP."""
+
 import os
 import re
 import signal
@@ -16,8 +18,20 @@ from stereowide_ros.metrics import bad_pixel_rate
 from stereowide_ros.model.checkpoint import read_checkpoint
 from stereowide_ros.train import TrainConfig, params_digest, train
 
-SMALL = dict(variant="S4", correlation="learned", max_disp=24, context=6, pixels_per_patch=32, batch=8,
-             synthetic=12, val_every=100, checkpoint_every=100, bf16="off", threads=2, seed=3)
+SMALL = dict(
+    variant="S4",
+    correlation="learned",
+    max_disp=24,
+    context=6,
+    pixels_per_patch=32,
+    batch=8,
+    synthetic=12,
+    val_every=100,
+    checkpoint_every=100,
+    bf16="off",
+    threads=2,
+    seed=3,
+)
 
 
 def _err3(ckpt: str, pairs) -> float:
@@ -25,14 +39,19 @@ def _err3(ckpt: str, pairs) -> float:
     errs = []
     for s in pairs:
         r = m.compute(s.left, s.right, 24)
-        errs.append(bad_pixel_rate(np.where(r.valid, r.disparity, np.nan), s.disparity, 3.0, s.nonocc))
+        errs.append(
+            bad_pixel_rate(np.where(r.valid, r.disparity, np.nan), s.disparity, 3.0, s.nonocc)
+        )
     return float(np.mean(errs))
 
 
 def test_short_training_learns_and_resumes(tmp_path):
     out = tmp_path / "run"
     res = train(TrainConfig(iterations=1, out=str(out), **SMALL))
-    untrained = _err3(res.checkpoint, held := [make_pair(SyntheticConfig(96, 160, max_disp=20), 900 + i) for i in range(2)])
+    untrained = _err3(
+        res.checkpoint,
+        held := [make_pair(SyntheticConfig(96, 160, max_disp=20), 900 + i) for i in range(2)],
+    )
     res = train(TrainConfig(iterations=300, out=str(out), resume=True, **SMALL))
     assert res.step == 300
     losses = [h["loss"] for h in res.history]
@@ -53,11 +72,9 @@ def test_short_training_learns_and_resumes(tmp_path):
 
 
 _KILL_MID_WRITE = r"""
-import os, signal, sys
-import torch
-import stereowide_ros.model.checkpoint as ck
-from stereowide_ros.train import TrainConfig, train
-cfg = dict(variant="S4", synthetic=4, batch=2, max_disp=16, context=4, pixels_per_patch=8, bf16="off",
+import os, signal, sys import torch import stereowide_ros.model.checkpoint as ck from
+stereowide_ros.train import TrainConfig, train cfg = dict(variant="S4", synthetic=4, batch=2,
+max_disp=16, context=4, pixels_per_patch=8, bf16="off",
            checkpoint_every=1, threads=1)
 train(TrainConfig(iterations=3, out=sys.argv[1], **cfg))
 real_save = torch.save
@@ -72,22 +89,71 @@ train(TrainConfig(iterations=5, out=sys.argv[1], resume=True, **cfg))
 
 def test_sigkill_mid_checkpoint_write_resumes_from_last_complete(tmp_path):
     out = tmp_path / "run"
-    p = subprocess.run([sys.executable, "-c", _KILL_MID_WRITE, str(out)], capture_output=True, text=True, timeout=300)
+    p = subprocess.run(
+        [sys.executable, "-c", _KILL_MID_WRITE, str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert p.returncode == -signal.SIGKILL, p.stderr[-2000:]
-    ck = read_checkpoint(out / "last.pt")          # still the complete step-3 checkpoint
+    ck = read_checkpoint(out / "last.pt")  # still the complete step-3 checkpoint
     assert ck["extra"]["step"] == 3
-    res = train(TrainConfig(variant="S4", synthetic=4, batch=2, max_disp=16, context=4, pixels_per_patch=8, bf16="off",
-                            checkpoint_every=1, threads=1, iterations=5, out=str(out), resume=True))
+    res = train(
+        TrainConfig(
+            variant="S4",
+            synthetic=4,
+            batch=2,
+            max_disp=16,
+            context=4,
+            pixels_per_patch=8,
+            bf16="off",
+            checkpoint_every=1,
+            threads=1,
+            iterations=5,
+            out=str(out),
+            resume=True,
+        )
+    )
     assert res.step == 5 and read_checkpoint(out / "last.pt")["extra"]["step"] == 5
 
 
 def test_torchrun_two_processes_identical_weights(tmp_path):
     torchrun = Path(sys.executable).parent / "torchrun"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    p = subprocess.run([str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "stereowide_ros.train",
-                        "--variant", "S4", "--synthetic", "4", "--iterations", "6", "--batch", "2", "--max-disp", "16",
-                        "--context", "4", "--pixels-per-patch", "8", "--bf16", "off", "--threads", "1",
-                        "--out", str(tmp_path / "ddp")], capture_output=True, text=True, timeout=300, env=env)
+    p = subprocess.run(
+        [
+            str(torchrun),
+            "--standalone",
+            "--nproc_per_node",
+            "2",
+            "-m",
+            "stereowide_ros.train",
+            "--variant",
+            "S4",
+            "--synthetic",
+            "4",
+            "--iterations",
+            "6",
+            "--batch",
+            "2",
+            "--max-disp",
+            "16",
+            "--context",
+            "4",
+            "--pixels-per-patch",
+            "8",
+            "--bf16",
+            "off",
+            "--threads",
+            "1",
+            "--out",
+            str(tmp_path / "ddp"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
     # both ranks write to the same pipe: their lines may interleave, so match the pattern anywhere
     digests = dict(re.findall(r"rank (\d+) weights sha256 ([0-9a-f]{64})", p.stdout))
@@ -96,8 +162,11 @@ def test_torchrun_two_processes_identical_weights(tmp_path):
     # and they did train: the weights differ from the seed-initialised ones
     from stereowide_ros.model.network import NetworkConfig, StereoNetwork
     from stereowide_ros.model.siamese import SiameseConfig
+
     torch.manual_seed(0)
-    init = StereoNetwork(NetworkConfig(SiameseConfig(variant="S4"), "learned")).to(memory_format=torch.channels_last)
+    init = StereoNetwork(NetworkConfig(SiameseConfig(variant="S4"), "learned")).to(
+        memory_format=torch.channels_last
+    )
     assert params_digest(init) != digests["0"]
 
 
@@ -110,47 +179,85 @@ def test_config_errors():
 
 def test_init_features_copies_towers_and_head_warmup_freezes_them(tmp_path):
     from stereowide_ros.model.checkpoint import CheckpointError, load_checkpoint
-    inner = train(TrainConfig(iterations=20, out=str(tmp_path / "inner"), **{**SMALL, "correlation": "inner"}))
-    towers = {k: v for k, v in read_checkpoint(inner.checkpoint)["state_dict"].items() if k.startswith("features.")}
+
+    inner = train(
+        TrainConfig(
+            iterations=20, out=str(tmp_path / "inner"), **{**SMALL, "correlation": "inner"}
+        )
+    )
+    towers = {
+        k: v
+        for k, v in read_checkpoint(inner.checkpoint)["state_dict"].items()
+        if k.startswith("features.")
+    }
     # warm-up longer than the run: the towers must come out exactly as they went in (weights; BN
     # running statistics keep following the batches), while the head trained
-    res = train(TrainConfig(iterations=5, out=str(tmp_path / "ft"), init_features=inner.checkpoint, head_warmup=10,
-                            **SMALL))
+    res = train(
+        TrainConfig(
+            iterations=5,
+            out=str(tmp_path / "ft"),
+            init_features=inner.checkpoint,
+            head_warmup=10,
+            **SMALL,
+        )
+    )
     net, _ = load_checkpoint(res.checkpoint)
     sd = net.state_dict()
     for k, v in towers.items():
         if "running" not in k and "num_batches" not in k:
             assert torch.equal(sd[k], v), k
     # after the warm-up the towers train too
-    res2 = train(TrainConfig(iterations=5, out=str(tmp_path / "ft2"), init_features=inner.checkpoint, head_warmup=2,
-                             **SMALL))
+    res2 = train(
+        TrainConfig(
+            iterations=5,
+            out=str(tmp_path / "ft2"),
+            init_features=inner.checkpoint,
+            head_warmup=2,
+            **SMALL,
+        )
+    )
     sd2 = read_checkpoint(res2.checkpoint)["state_dict"]
     assert any(not torch.equal(sd2[k], v) for k, v in towers.items() if "weight" in k)
     # towers of another variant are refused with the field named
     with pytest.raises(CheckpointError, match="variant"):
-        train(TrainConfig(iterations=1, out=str(tmp_path / "bad"), init_features=inner.checkpoint,
-                          **{**SMALL, "variant": "S7"}))
+        train(
+            TrainConfig(
+                iterations=1,
+                out=str(tmp_path / "bad"),
+                init_features=inner.checkpoint,
+                **{**SMALL, "variant": "S7"},
+            )
+        )
 
 
 def test_fast_training_head_equals_learned_sparse():
-    """learned_sparse_train (the trainer's default path) computes model.correlation.learned_sparse's
-    scores and gradients, at any pixel of the crop (x = 0, x = W - 1, several rows and crops) and with
-    chunks smaller than the pixel count."""
+    """learned_sparse_train (the trainer's default path) computes
+    model.correlation.learned_sparse's scores and gradients, at any pixel of the crop (x = 0, x = W
+    - 1, several rows and crops) and with chunks smaller than the pixel count."""
     from stereowide_ros.model.network import NetworkConfig, StereoNetwork
     from stereowide_ros.model.siamese import SiameseConfig
     from stereowide_ros.train import learned_sparse_train
+
     torch.manual_seed(0)
-    net = StereoNetwork(NetworkConfig(SiameseConfig("S4", channels=8, theta=6), "learned")).double()
+    net = StereoNetwork(
+        NetworkConfig(SiameseConfig("S4", channels=8, theta=6), "learned")
+    ).double()
     B, C, H, W, D = 2, 6, 3, 7, 5
     fl = torch.randn(B, C, H, W, dtype=torch.float64, requires_grad=True)
     fr = torch.randn(B, C, H, W + D, dtype=torch.float64, requires_grad=True)
-    bi, yi, xi = torch.tensor([0, 0, 1, 1, 1, 0]), torch.tensor([0, 2, 1, 1, 2, 1]), torch.tensor([0, 6, 3, 4, 0, 5])
+    bi, yi, xi = (
+        torch.tensor([0, 0, 1, 1, 1, 0]),
+        torch.tensor([0, 2, 1, 1, 2, 1]),
+        torch.tensor([0, 6, 3, 4, 0, 5]),
+    )
     ref = net.sparse_scores(fl, fr, D, bi, yi, xi, offset=D)
     new = learned_sparse_train(net, fl, fr, D, bi, yi, xi, chunk=4)
     assert torch.allclose(ref, new, atol=1e-12)
     w = torch.randn_like(ref)
     params = [fl, fr] + list(net.corr.parameters())
-    for a, b in zip(torch.autograd.grad((ref * w).sum(), params), torch.autograd.grad((new * w).sum(), params)):
+    for a, b in zip(
+        torch.autograd.grad((ref * w).sum(), params), torch.autograd.grad((new * w).sum(), params)
+    ):
         assert torch.allclose(a, b, atol=1e-12)
     with pytest.raises(ValueError, match="D = 5 columns wider"):
         learned_sparse_train(net, fl, fl, D, bi, yi, xi)
@@ -163,8 +270,11 @@ def test_fast_training_step_matches_the_original_step():
     from stereowide_ros.model.network import NetworkConfig, StereoNetwork
     from stereowide_ros.model.siamese import SiameseConfig
     from stereowide_ros.train import _Forward
+
     torch.manual_seed(1)
-    net = StereoNetwork(NetworkConfig(SiameseConfig("S4"), "learned")).to(memory_format=torch.channels_last)
+    net = StereoNetwork(NetworkConfig(SiameseConfig("S4"), "learned")).to(
+        memory_format=torch.channels_last
+    )
     pairs = [make_pair(SyntheticConfig(96, 160, max_disp=20), 5)]
     b = PatchSampler(pairs, PatchConfig(10, 24, 6, 32, True, strip=2), 0).sample(3)
     rows = slice(6, 16)
@@ -177,9 +287,19 @@ def test_fast_training_step_matches_the_original_step():
 
 
 def test_train_with_strips_and_augmentation_runs(tmp_path):
-    res = train(TrainConfig(iterations=4, out=str(tmp_path / "aug"), **{**SMALL, "batch": 8}, strip=2,
-                            scale=(0.5, 1.2), v_jitter=0.5, photometric="strong", hard_fraction=0.3,
-                            frame_weights="synthetic=1"))
+    res = train(
+        TrainConfig(
+            iterations=4,
+            out=str(tmp_path / "aug"),
+            **{**SMALL, "batch": 8},
+            strip=2,
+            scale=(0.5, 1.2),
+            v_jitter=0.5,
+            photometric="strong",
+            hard_fraction=0.3,
+            frame_weights="synthetic=1",
+        )
+    )
     assert res.step == 4 and np.isfinite(res.history[-1]["loss"])
     with pytest.raises(ValueError, match="multiple of strip"):
         TrainConfig(synthetic=2, batch=6, strip=4)

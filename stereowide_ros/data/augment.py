@@ -9,13 +9,14 @@ Photometric, independently per view (the two cameras differ): gain, offset, nois
 "strong" mode also a horizontal brightness ramp (vignetting / exposure falloff) and, on one view at
 a time, a slight Gaussian blur (focus).
 """
+
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
 # blur applied before a downscale by s < 1 (anti-aliasing), chosen per level: sigma ~ 0.5 / s
-SCALE_LEVELS = ((0.8, 0.0), (0.6, 0.55), (0.0, 0.85))   # (s >= threshold, sigma of the source)
+SCALE_LEVELS = ((0.8, 0.0), (0.6, 0.55), (0.0, 0.85))  # (s >= threshold, sigma of the source)
 
 
 def antialias_levels(img: np.ndarray) -> list[np.ndarray]:
@@ -33,14 +34,24 @@ def level_for(scale: float) -> int:
     return len(SCALE_LEVELS) - 1
 
 
-def warp_crop(src: np.ndarray, scale: float, x0: float, y0: float, width: int, height: int) -> np.ndarray:
+def warp_crop(
+    src: np.ndarray, scale: float, x0: float, y0: float, width: int, height: int
+) -> np.ndarray:
     """Crop of the image resized by ``scale``: output pixel (r, c) shows the scaled image at
     (y0 + r, x0 + c), i.e. the source at ((y0 + r + 0.5) / s - 0.5, (x0 + c + 0.5) / s - 0.5)
     (pixel centres preserved), bilinear, zero outside the image (the unscaled crops' padding)."""
     inv = 1.0 / scale
-    m = np.array([[inv, 0.0, (x0 + 0.5) * inv - 0.5], [0.0, inv, (y0 + 0.5) * inv - 0.5]], np.float64)
-    return cv2.warpAffine(src, m, (width, height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    m = np.array(
+        [[inv, 0.0, (x0 + 0.5) * inv - 0.5], [0.0, inv, (y0 + 0.5) * inv - 0.5]], np.float64
+    )
+    return cv2.warpAffine(
+        src,
+        m,
+        (width, height),
+        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0.0,
+    )
 
 
 def source_index(coord: np.ndarray, scale: float) -> np.ndarray:
@@ -66,4 +77,6 @@ def photometric(arr: np.ndarray, rng: np.random.Generator, strong: bool | None) 
     arr += rng.uniform(-0.3, 0.3, (n, 1, 1)).astype(np.float32)
     ramp = np.linspace(-0.5, 0.5, w, dtype=np.float32)[None, None, :]
     arr += rng.uniform(-0.3, 0.3, (n, 1, 1)).astype(np.float32) * ramp
-    arr += rng.normal(0, 1, arr.shape).astype(np.float32) * rng.uniform(0.0, 0.08, (n, 1, 1)).astype(np.float32)
+    arr += rng.normal(0, 1, arr.shape).astype(np.float32) * rng.uniform(
+        0.0, 0.08, (n, 1, 1)
+    ).astype(np.float32)

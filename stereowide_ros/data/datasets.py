@@ -6,6 +6,7 @@
   ETH3D / PFM        float32 PFM, inf -> none
   FlyingThings3D     uint16 PNG (converted from the PFM), d = v / 256, dense
 """
+
 from __future__ import annotations
 
 import re
@@ -23,10 +24,10 @@ class DatasetError(RuntimeError):
 @dataclass
 class StereoSample:
     name: str
-    left: np.ndarray             # HxW or HxWx3 uint8 (RGB)
+    left: np.ndarray  # HxW or HxWx3 uint8 (RGB)
     right: np.ndarray
-    disparity: np.ndarray        # HxW float32 px, NaN = no GT
-    nonocc: np.ndarray | None    # HxW bool (GT pixels visible in both views), None if unknown
+    disparity: np.ndarray  # HxW float32 px, NaN = no GT
+    nonocc: np.ndarray | None  # HxW bool (GT pixels visible in both views), None if unknown
 
     @property
     def valid(self) -> np.ndarray:
@@ -83,7 +84,9 @@ def write_pfm(path: Path, img: np.ndarray) -> None:
 
 def decode_kitti_disparity(raw: np.ndarray) -> np.ndarray:
     if raw.dtype != np.uint16 or raw.ndim != 2:
-        raise DatasetError(f"KITTI disparity must be a 16-bit single-channel PNG, got {raw.dtype} {raw.shape}")
+        raise DatasetError(
+            f"KITTI disparity must be a 16-bit single-channel PNG, got {raw.dtype} {raw.shape}"
+        )
     d = raw.astype(np.float32) / 256.0
     d[raw == 0] = np.nan
     return d
@@ -129,14 +132,24 @@ def load_kitti(root: Path, frame: str, year: int) -> StereoSample:
         disp = _kitti_png(noc_p)
         nonocc = np.isfinite(disp)
     else:
-        raise DatasetError(f"no ground truth for KITTI {year} frame {frame}: neither {occ_p} nor {noc_p}")
+        raise DatasetError(
+            f"no ground truth for KITTI {year} frame {frame}: neither {occ_p} nor {noc_p}"
+        )
     return _checked(StereoSample(f"kitti{year}/{frame}", left, right, disp, nonocc))
 
 
 # GT scale of each Middlebury scene found here (values / scale = pixels)
 # (Art is Middlebury 2005 at third size, where the PNG holds the disparity itself)
-MIDDLEBURY_SCALES = {"tsukuba": 16, "venus": 8, "teddy": 4, "cones": 4,
-                     "Cloth3": 2, "Reindeer": 2, "Wood2": 2, "Art": 1}
+MIDDLEBURY_SCALES = {
+    "tsukuba": 16,
+    "venus": 8,
+    "teddy": 4,
+    "cones": 4,
+    "Cloth3": 2,
+    "Reindeer": 2,
+    "Wood2": 2,
+    "Art": 1,
+}
 
 
 def load_middlebury(root: Path, scene: str, scale: float | None = None) -> StereoSample:
@@ -155,9 +168,16 @@ def load_middlebury(root: Path, scene: str, scale: float | None = None) -> Stere
     elif (d / "disp0.png").is_file():
         s = scale if scale is not None else MIDDLEBURY_SCALES.get(scene)
         if s is None:
-            raise DatasetError(f"Middlebury scene {scene!r}: unknown GT scale; pass scale= (known: {sorted(MIDDLEBURY_SCALES)})")
+            raise DatasetError(
+                f"Middlebury scene {scene!r}: unknown GT scale; pass scale= (known: "
+                f"{sorted(MIDDLEBURY_SCALES)})"
+            )
         disp = decode_png_disparity(cv2.imread(str(d / "disp0.png"), cv2.IMREAD_UNCHANGED), s)
-        d1 = decode_png_disparity(cv2.imread(str(d / "disp1.png"), cv2.IMREAD_UNCHANGED), s) if (d / "disp1.png").is_file() else None
+        d1 = (
+            decode_png_disparity(cv2.imread(str(d / "disp1.png"), cv2.IMREAD_UNCHANGED), s)
+            if (d / "disp1.png").is_file()
+            else None
+        )
     else:
         raise DatasetError(f"no ground truth in {d} (expected disp0.png or disp0GT.pfm)")
     if (d / "all.png").is_file():
@@ -165,9 +185,13 @@ def load_middlebury(root: Path, scene: str, scale: float | None = None) -> Stere
         disp[cv2.imread(str(d / "all.png"), cv2.IMREAD_GRAYSCALE) != 255] = np.nan
     nonocc = None
     if (d / "nonocc.png").is_file():
-        nonocc = (cv2.imread(str(d / "nonocc.png"), cv2.IMREAD_GRAYSCALE) == 255) & np.isfinite(disp)
+        nonocc = (cv2.imread(str(d / "nonocc.png"), cv2.IMREAD_GRAYSCALE) == 255) & np.isfinite(
+            disp
+        )
     elif (d / "mask0nocc.png").is_file():
-        nonocc = (cv2.imread(str(d / "mask0nocc.png"), cv2.IMREAD_GRAYSCALE) == 255) & np.isfinite(disp)
+        nonocc = (cv2.imread(str(d / "mask0nocc.png"), cv2.IMREAD_GRAYSCALE) == 255) & np.isfinite(
+            disp
+        )
     elif d1 is not None:
         nonocc = gt_consistency_mask(disp, d1)
     return _checked(StereoSample(f"middlebury/{scene}", left, right, disp, nonocc))
@@ -192,7 +216,9 @@ def load_eth3d(root: Path, scene: str) -> StereoSample:
     disp = decode_pfm_disparity(read_pfm(d / "disp0GT.pfm"))
     nonocc = None
     if (d / "mask0nocc.png").is_file():
-        nonocc = (cv2.imread(str(d / "mask0nocc.png"), cv2.IMREAD_GRAYSCALE) == 255) & np.isfinite(disp)
+        nonocc = (cv2.imread(str(d / "mask0nocc.png"), cv2.IMREAD_GRAYSCALE) == 255) & np.isfinite(
+            disp
+        )
     return _checked(StereoSample(f"eth3d/{scene}", left, right, disp, nonocc))
 
 
@@ -216,7 +242,9 @@ def _checked(s: StereoSample) -> StereoSample:
     if s.left.shape != s.right.shape:
         raise DatasetError(f"{s.name}: left {s.left.shape} and right {s.right.shape} differ")
     if s.disparity.shape != s.left.shape[:2]:
-        raise DatasetError(f"{s.name}: GT {s.disparity.shape} does not match image {s.left.shape[:2]}")
+        raise DatasetError(
+            f"{s.name}: GT {s.disparity.shape} does not match image {s.left.shape[:2]}"
+        )
     return s
 
 
@@ -236,8 +264,10 @@ def load_entry(data_root: str | Path, entry: str) -> StereoSample:
         return load_eth3d(data_root / folder, item)
     if folder == "flyingthings3d":
         return load_flyingthings3d(data_root / folder, item)
-    raise DatasetError(f"unknown dataset folder {folder!r} in entry {entry!r} "
-                       "(known: kitti2012, kitti2015, middlebury, eth3d, flyingthings3d)")
+    raise DatasetError(
+        f"unknown dataset folder {folder!r} in entry {entry!r} "
+        "(known: kitti2012, kitti2015, middlebury, eth3d, flyingthings3d)"
+    )
 
 
 def read_split(path: str | Path) -> list[str]:

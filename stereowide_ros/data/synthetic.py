@@ -6,6 +6,7 @@ image shows, at every pixel, the nearest (largest-d) layer covering it; the righ
 (x_r, y) sees layer L at left column x solving x - d_L(x, y) = x_r, again nearest first.  So
 occlusions, disocclusions and the GT (disparity, non-occluded mask) are exact.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -23,8 +24,8 @@ class SyntheticConfig:
     min_disp: float = 2.0
     max_disp: float = 40.0
     n_objects: int = 4
-    slant: bool = True         # slanted planes, not only fronto-parallel ones
-    noise: float = 2.0         # sensor noise std, grey levels
+    slant: bool = True  # slanted planes, not only fronto-parallel ones
+    noise: float = 2.0  # sensor noise std, grey levels
     color: bool = False
 
     def __post_init__(self) -> None:
@@ -39,7 +40,9 @@ def _texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     acc = np.zeros((h, w), np.float32)
     for scale, amp in ((1, 0.35), (3, 0.3), (9, 0.25), (27, 0.2)):
         small = rng.random((max(2, h // scale + 2), max(2, w // scale + 2))).astype(np.float32)
-        acc += amp * cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC if scale > 1 else cv2.INTER_NEAREST)
+        acc += amp * cv2.resize(
+            small, (w, h), interpolation=cv2.INTER_CUBIC if scale > 1 else cv2.INTER_NEAREST
+        )
     acc -= acc.min()
     acc /= max(acc.max(), 1e-6)
     return 255.0 * acc
@@ -49,14 +52,28 @@ def _layers(cfg: SyntheticConfig, rng: np.random.Generator) -> list[dict]:
     h, w = cfg.height, cfg.width
     span = cfg.max_disp - cfg.min_disp
     bg_a = cfg.min_disp + rng.uniform(0, 0.25) * span
-    layers = [{"kind": "all", "a": bg_a, "b": rng.uniform(0, 0.04) if cfg.slant else 0.0,
-               "c": rng.uniform(0, 0.1 * span / h) if cfg.slant else 0.0}]
+    layers = [
+        {
+            "kind": "all",
+            "a": bg_a,
+            "b": rng.uniform(0, 0.04) if cfg.slant else 0.0,
+            "c": rng.uniform(0, 0.1 * span / h) if cfg.slant else 0.0,
+        }
+    ]
     for _ in range(cfg.n_objects):
         d = rng.uniform(bg_a + 0.3 * span, cfg.max_disp)
-        layers.append({"kind": "rect" if rng.random() < 0.5 else "ellipse",
-                       "cx": rng.uniform(0.1, 0.9) * w, "cy": rng.uniform(0.1, 0.9) * h,
-                       "rx": rng.uniform(0.08, 0.25) * w, "ry": rng.uniform(0.12, 0.35) * h,
-                       "a": d, "b": rng.uniform(-0.02, 0.02) if cfg.slant else 0.0, "c": 0.0})
+        layers.append(
+            {
+                "kind": "rect" if rng.random() < 0.5 else "ellipse",
+                "cx": rng.uniform(0.1, 0.9) * w,
+                "cy": rng.uniform(0.1, 0.9) * h,
+                "rx": rng.uniform(0.08, 0.25) * w,
+                "ry": rng.uniform(0.12, 0.35) * h,
+                "a": d,
+                "b": rng.uniform(-0.02, 0.02) if cfg.slant else 0.0,
+                "c": 0.0,
+            }
+        )
     # a layer's plane must stay inside [min_disp, max_disp] over the image
     for L in layers:
         lo = L["a"] + min(0, L["b"] * w) + min(0, L["c"] * h)
@@ -77,7 +94,9 @@ def _covers(L: dict, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return dx * dx + dy * dy <= 1
 
 
-def make_pair(cfg: SyntheticConfig = SyntheticConfig(), seed: int = 0, name: str | None = None) -> StereoSample:
+def make_pair(
+    cfg: SyntheticConfig = SyntheticConfig(), seed: int = 0, name: str | None = None
+) -> StereoSample:
     rng = np.random.default_rng(seed)
     h, w = cfg.height, cfg.width
     layers = _layers(cfg, rng)
@@ -95,7 +114,9 @@ def make_pair(cfg: SyntheticConfig = SyntheticConfig(), seed: int = 0, name: str
                 xl = (xs + L["a"] + L["c"] * ys) / (1.0 - L["b"])
             d = (L["a"] + L["b"] * xl + L["c"] * ys).astype(np.float32)
             vis = _covers(L, xl, ys) & (d > best_d)
-            samp = cv2.remap(t, xl.astype(np.float32), ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+            samp = cv2.remap(
+                t, xl.astype(np.float32), ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
+            )
             img[vis], best_d[vis] = samp[vis], d[vis]
         return img, best_d
 
@@ -117,8 +138,12 @@ def make_pair(cfg: SyntheticConfig = SyntheticConfig(), seed: int = 0, name: str
         tint = rng.uniform(0.8, 1.2, 3)
         left8 = to8(left[..., None] * tint)
         right8 = to8(right[..., None] * tint)
-    return StereoSample(name or f"synthetic/{seed}", left8, right8, disp.astype(np.float32), nonocc)
+    return StereoSample(
+        name or f"synthetic/{seed}", left8, right8, disp.astype(np.float32), nonocc
+    )
 
 
-def make_dataset(n: int, cfg: SyntheticConfig = SyntheticConfig(), seed: int = 0) -> list[StereoSample]:
+def make_dataset(
+    n: int, cfg: SyntheticConfig = SyntheticConfig(), seed: int = 0
+) -> list[StereoSample]:
     return [make_pair(cfg, seed * 100003 + i) for i in range(n)]

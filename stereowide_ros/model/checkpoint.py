@@ -1,4 +1,5 @@
 """Checkpoints: weights plus the metadata needed to rebuild the exact architecture."""
+
 from __future__ import annotations
 
 import os
@@ -49,17 +50,25 @@ def _config_from(d: Any) -> NetworkConfig:
     """The NetworkConfig a file's ``config`` describes, every field present, typed and in range
     (ValueError naming the field otherwise); nothing is allocated."""
     if not isinstance(d, dict) or set(d) != {"siamese", "correlation"}:
-        raise ValueError(f"config must be a dict with keys 'siamese' and 'correlation', got {_keys(d)}")
+        raise ValueError(
+            f"config must be a dict with keys 'siamese' and 'correlation', got {_keys(d)}"
+        )
     sia = d["siamese"]
     fields = {"variant", *FIELD_RANGES}
     if not isinstance(sia, dict) or set(sia) != fields:
-        raise ValueError(f"config.siamese must be a dict with keys {sorted(fields)}, got {_keys(sia)}")
+        raise ValueError(
+            f"config.siamese must be a dict with keys {sorted(fields)}, got {_keys(sia)}"
+        )
     if not isinstance(sia["variant"], str) or sia["variant"] not in VARIANTS:
         raise ValueError(f"variant must be one of {sorted(VARIANTS)}, got {sia['variant']!r:.40}")
     if not isinstance(d["correlation"], str) or d["correlation"] not in CORRELATIONS:
-        raise ValueError(f"correlation must be one of {list(CORRELATIONS)}, got {d['correlation']!r:.40}")
+        raise ValueError(
+            f"correlation must be one of {list(CORRELATIONS)}, got {d['correlation']!r:.40}"
+        )
     sizes = {k: _int_in(k, sia[k], *FIELD_RANGES[k]) for k in FIELD_RANGES}
-    return NetworkConfig(siamese=SiameseConfig(variant=sia["variant"], **sizes), correlation=d["correlation"])
+    return NetworkConfig(
+        siamese=SiameseConfig(variant=sia["variant"], **sizes), correlation=d["correlation"]
+    )
 
 
 def _keys(d: Any) -> str:
@@ -76,15 +85,21 @@ def _check_state_dict(sd: Any, cfg: NetworkConfig) -> None:
     missing = [k for k in want if k not in sd]
     unexpected = [str(k) for k in sd if k not in want]
     if missing or unexpected:
-        raise ValueError(f"missing {missing[:3]}{' ...' if len(missing) > 3 else ''} "
-                         f"unexpected {unexpected[:3]}{' ...' if len(unexpected) > 3 else ''}".strip())
+        raise ValueError(
+            f"missing {missing[:3]}{' ...' if len(missing) > 3 else ''} "
+            f"unexpected {unexpected[:3]}{' ...' if len(unexpected) > 3 else ''}".strip()
+        )
     for k, w in want.items():
         t = sd[k]
         if not isinstance(t, torch.Tensor):
             raise ValueError(f"{k} is a {type(t).__name__}, not a tensor")
         if tuple(t.shape) != tuple(w.shape):
             raise ValueError(f"{k} has shape {tuple(t.shape)}, {cfg.name} needs {tuple(w.shape)}")
-        if t.is_floating_point() != w.is_floating_point() or t.is_complex() or t.layout != torch.strided:
+        if (
+            t.is_floating_point() != w.is_floating_point()
+            or t.is_complex()
+            or t.layout != torch.strided
+        ):
             raise ValueError(f"{k} is {t.dtype} ({t.layout}), {cfg.name} needs {w.dtype}")
 
 
@@ -99,7 +114,9 @@ def atomic_save(obj: Any, path: str | os.PathLike) -> None:
             torch.save(obj, f)
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)   # mkstemp's 0600 would make shipped/shared weights unreadable to others
+        os.chmod(
+            tmp, 0o644
+        )  # mkstemp's 0600 would make shipped/shared weights unreadable to others
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -107,16 +124,23 @@ def atomic_save(obj: Any, path: str | os.PathLike) -> None:
         raise
 
 
-def save_checkpoint(model: StereoNetwork, path: str | os.PathLike, train_max_disp: int,
-                    extra: dict[str, Any] | None = None) -> None:
-    atomic_save({
-        "format_version": FORMAT_VERSION,
-        "config": _config_dict(model.config),
-        "train_max_disp": int(train_max_disp),
-        "normalization": NORMALIZATION,
-        "state_dict": model.state_dict(),
-        "extra": extra or {},
-    }, path)
+def save_checkpoint(
+    model: StereoNetwork,
+    path: str | os.PathLike,
+    train_max_disp: int,
+    extra: dict[str, Any] | None = None,
+) -> None:
+    atomic_save(
+        {
+            "format_version": FORMAT_VERSION,
+            "config": _config_dict(model.config),
+            "train_max_disp": int(train_max_disp),
+            "normalization": NORMALIZATION,
+            "state_dict": model.state_dict(),
+            "extra": extra or {},
+        },
+        path,
+    )
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
@@ -127,45 +151,70 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
         # weights_only: a checkpoint is data; unpickling arbitrary objects would run their code
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - torch raises many types for corrupt/unsafe files
-        raise CheckpointError(f"cannot load weights {path}: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from exc
+        raise CheckpointError(
+            f"cannot load weights {path}: {type(exc).__name__}: "
+            f"{str(exc).splitlines()[0] if str(exc) else ''}"
+        ) from exc
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt or "config" not in ckpt:
         raise CheckpointError(f"{path} is not a stereowide_ros checkpoint (no config/state_dict)")
     if ckpt.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{path}: checkpoint format {ckpt.get('format_version')!r}, this package reads {FORMAT_VERSION}")
+        raise CheckpointError(
+            f"{path}: checkpoint format {ckpt.get('format_version')!r}, this package reads "
+            f"{FORMAT_VERSION}"
+        )
     try:
         _config_from(ckpt["config"])
         _int_in("train_max_disp", ckpt.get("train_max_disp"), 1, MAX_TRAIN_DISP)
-        if not isinstance(ckpt.get("normalization", ""), str) or not isinstance(ckpt.get("extra", {}), dict):
+        if not isinstance(ckpt.get("normalization", ""), str) or not isinstance(
+            ckpt.get("extra", {}), dict
+        ):
             raise ValueError("normalization must be a string and extra a dict")
     except ValueError as exc:
         raise CheckpointError(f"{path}: invalid architecture metadata: {exc}") from exc
     return ckpt
 
 
-def load_checkpoint(path: str | os.PathLike | None = None, expect: NetworkConfig | None = None) -> tuple[StereoNetwork, dict[str, Any]]:
+def load_checkpoint(
+    path: str | os.PathLike | None = None, expect: NetworkConfig | None = None
+) -> tuple[StereoNetwork, dict[str, Any]]:
     """Rebuild the network a checkpoint was saved from (eval mode).  ``expect``: refuse a
     checkpoint of another architecture, naming the mismatching field."""
     path = Path(path) if path is not None else default_weights_path()
     ckpt = read_checkpoint(path)
-    cfg = _config_from(ckpt["config"])   # validated by read_checkpoint
+    cfg = _config_from(ckpt["config"])  # validated by read_checkpoint
     if expect is not None:
         want, got = _config_dict(expect), _config_dict(cfg)
-        diffs = [f"{k}: checkpoint has {got['siamese'][k]!r}, expected {want['siamese'][k]!r}"
-                 for k in want["siamese"] if want["siamese"][k] != got["siamese"].get(k)]
+        diffs = [
+            f"{k}: checkpoint has {got['siamese'][k]!r}, expected {want['siamese'][k]!r}"
+            for k in want["siamese"]
+            if want["siamese"][k] != got["siamese"].get(k)
+        ]
         if want["correlation"] != got["correlation"]:
-            diffs.append(f"correlation: checkpoint has {got['correlation']!r}, expected {want['correlation']!r}")
+            diffs.append(
+                f"correlation: checkpoint has {got['correlation']!r}, expected "
+                f"{want['correlation']!r}"
+            )
         if diffs:
-            raise CheckpointError(f"{path} does not match the requested architecture: " + "; ".join(diffs))
+            raise CheckpointError(
+                f"{path} does not match the requested architecture: " + "; ".join(diffs)
+            )
     try:
-        _check_state_dict(ckpt["state_dict"], cfg)   # before anything is allocated
+        _check_state_dict(ckpt["state_dict"], cfg)  # before anything is allocated
     except ValueError as exc:
         raise CheckpointError(f"{path}: weights do not fit {cfg.name}: {exc}") from exc
     try:
         model = StereoNetwork(cfg)
         model.load_state_dict(ckpt["state_dict"], strict=True)
-    except (RuntimeError, ValueError, TypeError, MemoryError) as exc:   # not expected after the checks
-        raise CheckpointError(f"{path}: weights do not fit {cfg.name}: {type(exc).__name__}: "
-                              f"{str(exc).splitlines()[0] if str(exc) else ''}") from exc
+    except (
+        RuntimeError,
+        ValueError,
+        TypeError,
+        MemoryError,
+    ) as exc:  # not expected after the checks
+        raise CheckpointError(
+            f"{path}: weights do not fit {cfg.name}: {type(exc).__name__}: "
+            f"{str(exc).splitlines()[0] if str(exc) else ''}"
+        ) from exc
     model.eval()
     return model, ckpt
 
@@ -174,18 +223,28 @@ def export_checkpoint(src: str | os.PathLike, dst: str | os.PathLike) -> None:
     """A release copy of a training checkpoint: weights, architecture and provenance (step,
     training config, history), without optimizer and sampler state (3x smaller)."""
     model, ck = load_checkpoint(src)
-    extra = {k: v for k, v in ck.get("extra", {}).items() if k in ("step", "train_config", "history", "bf16_features")}
+    extra = {
+        k: v
+        for k, v in ck.get("extra", {}).items()
+        if k in ("step", "train_config", "history", "bf16_features")
+    }
     save_checkpoint(model, dst, ck["train_max_disp"], extra)
 
 
 def main(argv: list[str] | None = None) -> int:
     import argparse
-    ap = argparse.ArgumentParser(prog="python -m stereowide_ros.model.checkpoint",
-                                 description="checkpoint utilities")
+
+    ap = argparse.ArgumentParser(
+        prog="python -m stereowide_ros.model.checkpoint", description="checkpoint utilities"
+    )
     sub = ap.add_subparsers(dest="cmd", required=True)
-    ex = sub.add_parser("export", help="strip a training checkpoint to weights + metadata for shipping")
+    ex = sub.add_parser(
+        "export", help="strip a training checkpoint to weights + metadata for shipping"
+    )
     ex.add_argument("src", help="training checkpoint (e.g. runs/s7_learned/last.pt)")
-    ex.add_argument("dst", help="release file to write (e.g. stereowide_ros/weights/s7_learned.pt)")
+    ex.add_argument(
+        "dst", help="release file to write (e.g. stereowide_ros/weights/s7_learned.pt)"
+    )
     info = sub.add_parser("info", help="print a checkpoint's metadata")
     info.add_argument("path", help="checkpoint file")
     args = ap.parse_args(argv)
@@ -196,8 +255,14 @@ def main(argv: list[str] | None = None) -> int:
         else:
             ck = read_checkpoint(args.path)
             ex_ = ck.get("extra", {})
-            print({"config": ck["config"], "train_max_disp": ck["train_max_disp"], "step": ex_.get("step"),
-                   "normalization": ck.get("normalization")})
+            print(
+                {
+                    "config": ck["config"],
+                    "train_max_disp": ck["train_max_disp"],
+                    "step": ex_.get("step"),
+                    "normalization": ck.get("normalization"),
+                }
+            )
     except CheckpointError as exc:
         print(f"error: {exc}")
         return 2

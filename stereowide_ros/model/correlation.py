@@ -10,9 +10,11 @@ The learned correlation (paper section "Correlation layer") is a (1,3) hidden co
 channels + ReLU and a (1,3) output conv, both over the d axis with zero padding, applied to
 Psi(p, d) = [psi_l(p); psi_r(p - d)].  Two implementations:
   * ``learned_reference``: materialises Psi and applies the convs.  Slow, obviously correct.
-  * ``learned_fast``: the exact factorised form of docs/design.md ("Learned correlation") (no Psi, row chunks under a
+  * ``learned_fast``: the exact factorised form of docs/design.md ("Learned correlation") (no Psi,
+    row chunks under a
     memory budget, differentiable, optionally torch.compile'd).
 """
+
 from __future__ import annotations
 
 import logging
@@ -24,15 +26,20 @@ from torch import nn
 import torch.nn.functional as F
 
 log = logging.getLogger(__name__)
-_compile_failed = False   # set once a torch.compile attempt failed: eager from then on
+_compile_failed = False  # set once a torch.compile attempt failed: eager from then on
 _CHUNK_PIXELS = 16 * 1242  # pixels per row chunk of the C kernels' paths (see _chunk_rows)
 
 
 def _check_pair(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int) -> None:
     if fl.dim() != 4 or fr.dim() != 4:
-        raise ValueError(f"features must be (B, C, H, W); got {tuple(fl.shape)} and {tuple(fr.shape)}")
+        raise ValueError(
+            f"features must be (B, C, H, W); got {tuple(fl.shape)} and {tuple(fr.shape)}"
+        )
     if fl.shape[:3] != fr.shape[:3]:
-        raise ValueError(f"left/right features differ in batch, channels or height: {tuple(fl.shape)} vs {tuple(fr.shape)}")
+        raise ValueError(
+            f"left/right features differ in batch, channels or height: {tuple(fl.shape)} vs "
+            f"{tuple(fr.shape)}"
+        )
     if int(max_disp) < 1:
         raise ValueError(f"max disparity must be >= 1, got {max_disp}")
     if offset < 0:
@@ -40,8 +47,13 @@ def _check_pair(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int) 
 
 
 def _shifted_right(fr: torch.Tensor, width: int, max_disp: int, offset: int) -> torch.Tensor:
-    """(B, C, H, W, D+1): entry [..., x, d] = fr[..., x + offset - d] (zero outside the right view)."""
-    cols = torch.arange(width, device=fr.device)[:, None] + offset - torch.arange(max_disp + 1, device=fr.device)[None, :]
+    """(B, C, H, W, D+1): entry [..., x, d] = fr[..., x + offset - d] (zero outside the right
+    view)."""
+    cols = (
+        torch.arange(width, device=fr.device)[:, None]
+        + offset
+        - torch.arange(max_disp + 1, device=fr.device)[None, :]
+    )
     valid = (cols >= 0) & (cols < fr.shape[-1])
     g = fr[..., cols.clamp(0, fr.shape[-1] - 1)]
     return g * valid.to(fr.dtype)
@@ -50,7 +62,9 @@ def _shifted_right(fr: torch.Tensor, width: int, max_disp: int, offset: int) -> 
 # ----------------------------------------------------------------------------------------------
 # inner product
 # ----------------------------------------------------------------------------------------------
-def inner_product_reference(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int = 0) -> torch.Tensor:
+def inner_product_reference(
+    fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int = 0
+) -> torch.Tensor:
     _check_pair(fl, fr, max_disp, offset)
     shifted = _shifted_right(fr, fl.shape[-1], max_disp, offset)
     return (fl[..., None] * shifted).sum(1).permute(0, 3, 1, 2)
@@ -60,17 +74,25 @@ def _native_for(fl: torch.Tensor):
     """The native-kernel module when the C kernels can serve ``fl`` (CPU float32 inference and a
     built library), else None."""
     from . import native
-    if fl.device.type != "cpu" or fl.dtype != torch.float32 or torch.is_grad_enabled() or native.library() is None:
+
+    if (
+        fl.device.type != "cpu"
+        or fl.dtype != torch.float32
+        or torch.is_grad_enabled()
+        or native.library() is None
+    ):
         return None
     return native
 
 
 def _chunk_rows(h: int, w: int, bytes_per_row: int, memory_budget_mb: float) -> int:
-    """Row-chunk height of the C kernels' paths: about _CHUNK_PIXELS pixels (measured at KITTI size,
-    16 rows ran 1.3x faster than 32 and 1.8x faster than 64: the chunk's projections stay closer in
-    cache; on narrow images the same pixel count means fewer chunks, whose fixed cost dominates
-    there), never above the memory budget."""
-    return max(1, min(h, max(1, _CHUNK_PIXELS // w), int(memory_budget_mb * 2**20 // bytes_per_row)))
+    """Row-chunk height of the C kernels' paths: about _CHUNK_PIXELS pixels (measured at KITTI
+    size, 16 rows ran 1.3x faster than 32 and 1.8x faster than 64: the chunk's projections stay
+    closer in cache; on narrow images the same pixel count means fewer chunks, whose fixed cost
+    dominates there), never above the memory budget."""
+    return max(
+        1, min(h, max(1, _CHUNK_PIXELS // w), int(memory_budget_mb * 2**20 // bytes_per_row))
+    )
 
 
 def _outputs(fl: torch.Tensor, b: int, h: int, w: int, D: int, peak: bool):
@@ -78,11 +100,21 @@ def _outputs(fl: torch.Tensor, b: int, h: int, w: int, D: int, peak: bool):
     argmax and logsumexp that the readout needs (no 400 MB volume at KITTI size)."""
     if not peak:
         return fl.new_empty((b, h, w, D + 1)), None
-    return None, (fl.new_empty((b, h, w)), torch.empty((b, h, w), dtype=torch.int64), fl.new_empty((b, h, w)))
+    return None, (
+        fl.new_empty((b, h, w)),
+        torch.empty((b, h, w), dtype=torch.int64),
+        fl.new_empty((b, h, w)),
+    )
 
 
-def _inner_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int,
-                  memory_budget_mb: float, peak: bool = False):
+def _inner_native(
+    fl: torch.Tensor,
+    fr: torch.Tensor,
+    max_disp: int,
+    offset: int,
+    memory_budget_mb: float,
+    peak: bool = False,
+):
     """inner_product through the C kernel, or None where it cannot run (``peak``: as in
     _learned_native)."""
     native = _native_for(fl)
@@ -94,24 +126,41 @@ def _inner_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int
     wc = w + D + native.PAD
     rows = _chunk_rows(h, w, c_in * fl.element_size() * (wc + w + wr), memory_budget_mb)
     out, peaks = _outputs(fl, b, h, w, D, peak)
-    c_buf = fl.new_empty((rows, c_in, wc))   # reused across chunks (see _learned_native)
+    c_buf = fl.new_empty((rows, c_in, wc))  # reused across chunks (see _learned_native)
     for bi in range(b):
         for y0 in range(0, h, rows):
             sl = slice(y0, min(h, y0 + rows))
             n = sl.stop - sl.start
             # the right view on the window axis u = j + offset - D, channel-major, zero outside it
             c_t = c_buf[:n].zero_()
-            j0, j1 = max(0, D - offset), min(w + D, wr + D - offset)   # columns inside the right view
+            j0, j1 = (
+                max(0, D - offset),
+                min(w + D, wr + D - offset),
+            )  # columns inside the right view
             if j1 > j0:
-                native.to_channel_major(fr[bi, :, sl, j0 + offset - D:j1 + offset - D],
-                                        c_t.transpose(0, 1)[:, :, j0:j1])
-            native.inner_scores(fl[bi, :, sl], c_t, None if peak else out[bi, sl],
-                                tuple(t[bi, sl] for t in peaks) if peak else None, D)
+                native.to_channel_major(
+                    fr[bi, :, sl, j0 + offset - D : j1 + offset - D],
+                    c_t.transpose(0, 1)[:, :, j0:j1],
+                )
+            native.inner_scores(
+                fl[bi, :, sl],
+                c_t,
+                None if peak else out[bi, sl],
+                tuple(t[bi, sl] for t in peaks) if peak else None,
+                D,
+            )
     return peaks if peak else out.permute(0, 3, 1, 2)
 
 
-def inner_product(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int = 0,
-                  use_compile: bool = False, memory_budget_mb: float = 512.0, native: bool = False) -> torch.Tensor:
+def inner_product(
+    fl: torch.Tensor,
+    fr: torch.Tensor,
+    max_disp: int,
+    offset: int = 0,
+    use_compile: bool = False,
+    memory_budget_mb: float = 512.0,
+    native: bool = False,
+) -> torch.Tensor:
     """Eager: one shifted multiply-sum per disparity, memory O(B H W (D+1)).  Compiled: a fused
     kernel over row chunks (channels reduced as an outer reduction, vectorised along d).
     ``native``: the C kernel first (CPU inference)."""
@@ -124,22 +173,37 @@ def inner_product(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int
     b, c, h, w = fl.shape
     kernel = _get_compiled_inner() if use_compile and not torch.is_grad_enabled() else None
     if kernel is not None:
-        rows = max(1, min(h, int(memory_budget_mb * 2**20 // (b * c * (2 * w + max_disp) * fl.element_size() * 2))))
+        rows = max(
+            1,
+            min(
+                h,
+                int(
+                    memory_budget_mb
+                    * 2**20
+                    // (b * c * (2 * w + max_disp) * fl.element_size() * 2)
+                ),
+            ),
+        )
         # right features on the axis u = offset - D .. W - 1 + offset (zero outside the view)
         frp = _shift(fr.permute(0, 2, 3, 1), offset - max_disp, w + max_disp).permute(0, 3, 1, 2)
         out = fl.new_empty((b, h, w, max_disp + 1))
         try:
             for y0 in range(0, h, rows):
                 n = min(rows, h - y0)
-                a, r = fl[:, :, y0:y0 + n], frp[:, :, y0:y0 + n]
-                if n < rows:   # keep one static shape for the compiled kernel
+                a, r = fl[:, :, y0 : y0 + n], frp[:, :, y0 : y0 + n]
+                if n < rows:  # keep one static shape for the compiled kernel
                     a = F.pad(a, (0, 0, 0, rows - n))
                     r = F.pad(r, (0, 0, 0, rows - n))
-                out[:, y0:y0 + n] = kernel(a.contiguous(), r.contiguous(), max_disp + 1)[:, :n].flip(-1)
+                out[:, y0 : y0 + n] = kernel(a.contiguous(), r.contiguous(), max_disp + 1)[
+                    :, :n
+                ].flip(-1)
             return out.permute(0, 3, 1, 2)
-        except Exception as exc:  # noqa: BLE001 - any compiler failure falls back to eager, exactly
+        # broad on purpose: any compiler failure falls back to eager, exactly
+        except Exception as exc:
             _compile_failed = True
-            log.warning("torch.compile unavailable (%s); using the eager inner product", type(exc).__name__)
+            log.warning(
+                "torch.compile unavailable (%s); using the eager inner product", type(exc).__name__
+            )
     wr = fr.shape[-1]
     out = fl.new_zeros((b, max_disp + 1, h, w))
     for d in range(max_disp + 1):
@@ -148,14 +212,14 @@ def inner_product(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int
         x1 = min(w, wr + d - offset)
         if x1 <= x0:
             continue
-        out[:, d, :, x0:x1] = (fl[..., x0:x1] * fr[..., x0 + offset - d:x1 + offset - d]).sum(1)
+        out[:, d, :, x0:x1] = (fl[..., x0:x1] * fr[..., x0 + offset - d : x1 + offset - d]).sum(1)
     return out
 
 
 def _inner_outer(fl: torch.Tensor, frp: torch.Tensor, n_d: int) -> torch.Tensor:
     """(B, h, W, D+1) in i-order; frp is the right view on the padded axis (see inner_product)."""
     w = fl.shape[-1]
-    win = frp.unfold(3, n_d, 1)[:, :, :, :w]             # (B, C, h, W, D+1)
+    win = frp.unfold(3, n_d, 1)[:, :, :, :w]  # (B, C, h, W, D+1)
     return (fl.unsqueeze(-1) * win).sum(1)
 
 
@@ -175,7 +239,8 @@ def _get_compiled_inner() -> Callable | None:
 # learned correlation
 # ----------------------------------------------------------------------------------------------
 class LearnedCorrelation(nn.Module):
-    """Parameters of the learned correlation: hidden (1,3) conv 2θ -> 2θ, output (1,3) conv 2θ -> 1."""
+    """Parameters of the learned correlation: hidden (1,3) conv 2θ -> 2θ, output (1,3) conv 2θ ->
+    1."""
 
     def __init__(self, theta: int, hidden: int | None = None) -> None:
         super().__init__()
@@ -185,14 +250,16 @@ class LearnedCorrelation(nn.Module):
         self.out = nn.Conv2d(hidden, 1, (1, 3), padding=(0, 1))
 
 
-def learned_reference(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation, offset: int = 0) -> torch.Tensor:
+def learned_reference(
+    fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation, offset: int = 0
+) -> torch.Tensor:
     """Materialise Psi (B, 2θ, H*W, D+1) and convolve it.  Memory O(H W D θ): tests only."""
     _check_pair(fl, fr, max_disp, offset)
     b, c, h, w = fl.shape
-    shifted = _shifted_right(fr, w, max_disp, offset)                       # (B, C, H, W, D+1)
-    psi = torch.cat([fl[..., None].expand_as(shifted), shifted], dim=1)     # (B, 2C, H, W, D+1)
+    shifted = _shifted_right(fr, w, max_disp, offset)  # (B, C, H, W, D+1)
+    psi = torch.cat([fl[..., None].expand_as(shifted), shifted], dim=1)  # (B, 2C, H, W, D+1)
     psi = psi.reshape(b, 2 * c, h * w, max_disp + 1)
-    s = corr.out(F.relu(corr.hidden(psi)))                                  # (B, 1, HW, D+1)
+    s = corr.out(F.relu(corr.hidden(psi)))  # (B, 1, HW, D+1)
     return s.reshape(b, h, w, max_disp + 1).permute(0, 3, 1, 2)
 
 
@@ -205,6 +272,7 @@ class FastParts:
        c[..., x : x + D + 1, :] holds d = D .. 0 for left pixel x ("i-order", i = D - d).
     c_0/c_D: the psi_r terms at d = 0 and d = D, where one tap is invalid, (B, H, W, Hd).
     """
+
     a_mid: torch.Tensor
     a_0: torch.Tensor
     a_D: torch.Tensor
@@ -218,69 +286,82 @@ def _shift(e: torch.Tensor, s: int, n: int) -> torch.Tensor:
 
     Written as one constant pad (negative pads crop): its backward is a narrow, whereas slicing a
     padded tensor would allocate and zero-fill the whole padded gradient for every slice."""
-    if s >= e.shape[-2] or s + n <= 0:   # no overlap: all zeros (a pad cannot crop past the end)
+    if s >= e.shape[-2] or s + n <= 0:  # no overlap: all zeros (a pad cannot crop past the end)
         return e.new_zeros(e.shape[:-2] + (n, e.shape[-1]))
     return F.pad(e, (0, 0, -s, n - (e.shape[-2] - s)))
 
 
 def _projection_weights(corr: LearnedCorrelation, c_in: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The hidden layer's weights as two (3Hd, C) projections (docs/design.md, "Learned correlation").
-    WA rows: a_mid (all three taps valid, 0 < d < D), a_0 (d = 0: tap k = -1 invalid), a_D (d = D:
-    tap k = +1 invalid).  WB rows: the psi_r taps k = -1, 0, +1."""
-    wt = corr.hidden.weight[:, :, 0, :]                 # (Hd, 2C, 3), tap t <-> k = t - 1
+    """The hidden layer's weights as two (3Hd, C) projections (docs/design.md, "Learned
+    correlation"). WA rows: a_mid (all three taps valid, 0 < d < D), a_0 (d = 0: tap k = -1
+    invalid), a_D (d = D: tap k = +1 invalid).  WB rows: the psi_r taps k = -1, 0, +1."""
+    wt = corr.hidden.weight[:, :, 0, :]  # (Hd, 2C, 3), tap t <-> k = t - 1
     wa, wb = wt[:, :c_in, :], wt[:, c_in:, :]
     WA = torch.cat([wa.sum(-1), wa[..., 1] + wa[..., 2], wa[..., 0] + wa[..., 1]], 0)
     WB = torch.cat([wb[..., 0], wb[..., 1], wb[..., 2]], 0)
     return WA, WB
 
 
-def fast_parts(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation, offset: int = 0) -> FastParts:
+def fast_parts(
+    fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation, offset: int = 0
+) -> FastParts:
     _check_pair(fl, fr, max_disp, offset)
     c_in = fl.shape[1]
     w = fl.shape[-1]
     D = max_disp
     hd = corr.hidden.out_channels
     WA, WB = _projection_weights(corr, c_in)
-    flp = fl.permute(0, 2, 3, 1)                        # (B, H, W, C)
+    flp = fl.permute(0, 2, 3, 1)  # (B, H, W, C)
     frp = fr.permute(0, 2, 3, 1)
-    a_mid, a_0, a_D = (flp @ WA[t * hd:(t + 1) * hd].t() for t in range(3))
-    e_m, e_0, e_p = (frp @ WB[t * hd:(t + 1) * hd].t() for t in range(3))   # (B, H, Wr, Hd)
+    a_mid, a_0, a_D = (flp @ WA[t * hd : (t + 1) * hd].t() for t in range(3))
+    e_m, e_0, e_p = (frp @ WB[t * hd : (t + 1) * hd].t() for t in range(3))  # (B, H, Wr, Hd)
     # c(u) = e_-1(u + 1) + e_0(u) + e_+1(u - 1) on u = offset - D .. W - 1 + offset (index j)
     n, u0 = w + D, offset - D
     c = _shift(e_m, u0 + 1, n) + _shift(e_0, u0, n) + _shift(e_p, u0 - 1, n)
-    c_0 = _shift(e_0, offset, w) + _shift(e_p, offset - 1, w)            # at u = x + offset
-    c_D = _shift(e_m, offset - D + 1, w) + _shift(e_0, offset - D, w)    # at u = x + offset - D
+    c_0 = _shift(e_0, offset, w) + _shift(e_p, offset - 1, w)  # at u = x + offset
+    c_D = _shift(e_m, offset - D + 1, w) + _shift(e_0, offset - D, w)  # at u = x + offset - D
     return FastParts(a_mid, a_0, a_D, c, c_0, c_D)
 
 
-def _combine(g: torch.Tensor, g0: torch.Tensor, gd: torch.Tensor, b2: torch.Tensor) -> torch.Tensor:
+def _combine(
+    g: torch.Tensor, g0: torch.Tensor, gd: torch.Tensor, b2: torch.Tensor
+) -> torch.Tensor:
     """Output layer from the per-tap products g (..., D+1, 3) in i-order (i = D - d); g0 / gd are
     the products at d = 0 / d = D, where the hidden layer saw one tap fewer.  Returns (..., D+1) in
     d-order."""
     g = torch.cat([gd.unsqueeze(-2), g[..., 1:-1, :], g0.unsqueeze(-2)], dim=-2)
     zero = torch.zeros_like(g[..., :1, 0])
     # s(d) = b2 + g_-1(d - 1) + g_0(d) + g_+1(d + 1); in i-order d - 1 is i + 1
-    s = g[..., 1] + torch.cat([g[..., 1:, 0], zero], -1) + torch.cat([zero, g[..., :-1, 2]], -1) + b2
+    s = (
+        g[..., 1]
+        + torch.cat([g[..., 1:, 0], zero], -1)
+        + torch.cat([zero, g[..., :-1, 2]], -1)
+        + b2
+    )
     return s.flip(-1)
 
 
 def _scores_core(a_mid, a_0, a_D, cw, c_0, c_D, b1, v, b2):
     """Scores (..., D+1) in d-order from the i-ordered window cw (..., D+1, Hd), channels last."""
-    hm = torch.relu(a_mid.unsqueeze(-2) + cw + b1)       # (..., D+1, Hd)
-    g = hm @ v.t()                                       # (..., D+1, 3)
-    g0 = torch.relu(a_0 + c_0 + b1) @ v.t()              # d = 0 (i = D)
-    gd = torch.relu(a_D + c_D + b1) @ v.t()              # d = D (i = 0)
+    hm = torch.relu(a_mid.unsqueeze(-2) + cw + b1)  # (..., D+1, Hd)
+    g = hm @ v.t()  # (..., D+1, 3)
+    g0 = torch.relu(a_0 + c_0 + b1) @ v.t()  # d = 0 (i = D)
+    gd = torch.relu(a_D + c_D + b1) @ v.t()  # d = D (i = 0)
     return _combine(g, g0, gd, b2)
 
 
-def _g_outer(a_t: torch.Tensor, c_t: torch.Tensor, b1: torch.Tensor, v: torch.Tensor, n_d: int) -> torch.Tensor:
+def _g_outer(
+    a_t: torch.Tensor, c_t: torch.Tensor, b1: torch.Tensor, v: torch.Tensor, n_d: int
+) -> torch.Tensor:
     """Per-tap products for all d with channels *outside* the window axis: a_t (B, h, Hd, W),
     c_t (B, h, Hd, W + D).  Inductor turns the channel sums into outer reductions vectorised along
     d, one fused loop that never stores the hidden layer (about 2x the channels-last form)."""
     w = a_t.shape[-1]
-    cw = c_t.unfold(3, n_d, 1)[:, :, :, :w]                                  # (B, h, Hd, W, D+1)
+    cw = c_t.unfold(3, n_d, 1)[:, :, :, :w]  # (B, h, Hd, W, D+1)
     hm = torch.relu(a_t.unsqueeze(-1) + cw + b1[:, None, None])
-    return torch.stack([(hm * v[t][:, None, None]).sum(2) for t in range(3)], -1)  # (B, h, W, D+1, 3)
+    return torch.stack(
+        [(hm * v[t][:, None, None]).sum(2) for t in range(3)], -1
+    )  # (B, h, W, D+1, 3)
 
 
 _compiled_g: Callable | None = None
@@ -302,14 +383,21 @@ def _weights(corr: LearnedCorrelation):
     return corr.hidden.bias, corr.out.weight[0, :, 0, :].t().contiguous(), corr.out.bias[0]
 
 
-def _learned_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation, offset: int,
-                    memory_budget_mb: float, peak: bool = False):
+def _learned_native(
+    fl: torch.Tensor,
+    fr: torch.Tensor,
+    max_disp: int,
+    corr: LearnedCorrelation,
+    offset: int,
+    memory_budget_mb: float,
+    peak: bool = False,
+):
     """learned_fast through the C kernel (model/corr_kernel.c), or None where it cannot run.
     ``peak``: return only each pixel's masked peak (best, argmax, logsumexp), never the volume.
 
-    Same factorised form as fast_parts, laid out for the kernel: the three psi_l terms come from one
-    GEMM, the psi_r term c from one GEMM per tap, all written channel-major (the kernel runs along
-    d, i.e. along the columns of one channel)."""
+    Same factorised form as fast_parts, laid out for the kernel: the three psi_l terms come from
+    one GEMM, the psi_r term c from one GEMM per tap, all written channel-major (the kernel runs
+    along d, i.e. along the columns of one channel)."""
     native = _native_for(fl)
     if native is None:
         return None
@@ -320,9 +408,12 @@ def _learned_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Lea
     hd = corr.hidden.out_channels
     WA, WB = _projection_weights(corr, c_in)
     wc = w + D + native.PAD  # window columns the kernel may read per row
-    wcs = wc + 2             # row stride of the flat layout: a guard column either side (see below)
-    # per row: the left projections and edge copies (3Hd x W + 2C x W) and c with its input (Hd + C) x wcs
-    rows = _chunk_rows(h, w, fl.element_size() * ((3 * hd + 2 * c_in) * w + (hd + c_in) * wcs), memory_budget_mb)
+    wcs = wc + 2  # row stride of the flat layout: a guard column either side (see below)
+    # per row: the left projections and edge copies (3Hd x W + 2C x W) and c with its input (Hd +
+    # C) x wcs
+    rows = _chunk_rows(
+        h, w, fl.element_size() * ((3 * hd + 2 * c_in) * w + (hd + c_in) * wcs), memory_budget_mb
+    )
     out, peaks = _outputs(fl, b, h, w, D, peak)
     vc, b1c = v.contiguous(), b1.contiguous()
     b2f = float(b2)
@@ -335,7 +426,7 @@ def _learned_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Lea
     # window column j of row r (right-view position u = j + offset - D) sits at flat column
     # r * wcs + 1 + j; x holds psi_r there for j = -1 .. wc (zero outside the view), so the taps'
     # one-column shifts below stay inside each row's own span and every GEMM is one large 2-D call
-    j_lo, j_hi = max(-1, D - offset), min(wc, wr + D - offset - 1)      # j with 0 <= u < wr
+    j_lo, j_hi = max(-1, D - offset), min(wc, wr + D - offset - 1)  # j with 0 <= u < wr
     for bi in range(b):
         for y0 in range(0, h, rows):
             sl = slice(y0, min(h, y0 + rows))
@@ -343,35 +434,56 @@ def _learned_native(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Lea
             # (C, n*W) view when the features are channels_last (the network's layout); the GEMM
             # writes channel-major (3Hd, n, W) so the kernel reads along columns
             left = fl[bi, :, sl].reshape(c_in, n * w)
-            a_all = torch.mm(WA, left, out=a_buf[:3 * hd * n * w].view(3 * hd, n * w))   # b1: in the kernel
-            right = fr[bi, :, sl]                                               # (C, n, Wr)
-            xf = x_buf[:c_in * n * wcs].view(c_in, n * wcs).zero_()
+            a_all = torch.mm(
+                WA, left, out=a_buf[: 3 * hd * n * w].view(3 * hd, n * w)
+            )  # b1: in the kernel
+            right = fr[bi, :, sl]  # (C, n, Wr)
+            xf = x_buf[: c_in * n * wcs].view(c_in, n * wcs).zero_()
             if j_hi >= j_lo:
-                native.to_channel_major(right[:, :, j_lo + offset - D:j_hi + offset - D + 1],
-                                        xf.view(c_in, n, wcs)[:, :, 1 + j_lo:2 + j_hi])
-            # c(j) = e_-1(j + 1) + e_0(j) + e_+1(j - 1), e_k = WB_k psi_r: three GEMMs over the chunk
-            cf = torch.mm(WB[hd:2 * hd], xf, out=c_buf[:hd * n * wcs].view(hd, n * wcs))
+                native.to_channel_major(
+                    right[:, :, j_lo + offset - D : j_hi + offset - D + 1],
+                    xf.view(c_in, n, wcs)[:, :, 1 + j_lo : 2 + j_hi],
+                )
+            # c(j) = e_-1(j + 1) + e_0(j) + e_+1(j - 1), e_k = WB_k psi_r: three GEMMs over the
+            # chunk
+            cf = torch.mm(WB[hd : 2 * hd], xf, out=c_buf[: hd * n * wcs].view(hd, n * wcs))
             cf[:, :-1].addmm_(WB[:hd], xf[:, 1:])
-            cf[:, 1:].addmm_(WB[2 * hd:], xf[:, :-1])
+            cf[:, 1:].addmm_(WB[2 * hd :], xf[:, :-1])
             # edges: at d = 0 (u = x + offset) tap k = -1 is invalid, at d = D (u = x + offset - D)
             # k = +1.  c there holds that tap's term too; subtracting it from the left term instead
             # (a0 - e_-1(u + 1), aD - e_+1(u - 1)) lets the kernel read every d from the one window
             # psi_r(x + offset + 1) is window column j = x + D + 1 and psi_r(x + offset - D - 1) is
             # j = x - 1, both inside the stored span j = -1 .. wc: plain copies out of x
-            ef = e_buf[:2 * c_in * n * w].view(2, c_in, n, w)
+            ef = e_buf[: 2 * c_in * n * w].view(2, c_in, n, w)
             xv = xf.view(c_in, n, wcs)
-            ef[0].copy_(xv[:, :, D + 2:D + 2 + w])
+            ef[0].copy_(xv[:, :, D + 2 : D + 2 + w])
             ef[1].copy_(xv[:, :, :w])
-            a_all[hd:2 * hd].addmm_(WB[:hd], ef[0].view(c_in, n * w), alpha=-1.0)
-            a_all[2 * hd:].addmm_(WB[2 * hd:], ef[1].view(c_in, n * w), alpha=-1.0)
-            c_win = cf.view(hd, n, wcs)[:, :, 1:1 + wc]
-            native.learned_scores(a_all.view(3 * hd, n, w), b1c, c_win, vc, b2f, None if peak else out[bi, sl],
-                                  tuple(t[bi, sl] for t in peaks) if peak else None, D)
+            a_all[hd : 2 * hd].addmm_(WB[:hd], ef[0].view(c_in, n * w), alpha=-1.0)
+            a_all[2 * hd :].addmm_(WB[2 * hd :], ef[1].view(c_in, n * w), alpha=-1.0)
+            c_win = cf.view(hd, n, wcs)[:, :, 1 : 1 + wc]
+            native.learned_scores(
+                a_all.view(3 * hd, n, w),
+                b1c,
+                c_win,
+                vc,
+                b2f,
+                None if peak else out[bi, sl],
+                tuple(t[bi, sl] for t in peaks) if peak else None,
+                D,
+            )
     return peaks if peak else out.permute(0, 3, 1, 2)
 
 
-def learned_fast(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation, offset: int = 0,
-                 memory_budget_mb: float = 512.0, use_compile: bool = False, native: bool = False) -> torch.Tensor:
+def learned_fast(
+    fl: torch.Tensor,
+    fr: torch.Tensor,
+    max_disp: int,
+    corr: LearnedCorrelation,
+    offset: int = 0,
+    memory_budget_mb: float = 512.0,
+    use_compile: bool = False,
+    native: bool = False,
+) -> torch.Tensor:
     """Exact learned correlation for every pixel, in row chunks: (B, D+1, H, W).
 
     Both layers act per pixel along d, so projections and scores are computed chunk by chunk; peak
@@ -403,7 +515,7 @@ def learned_fast(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Learne
             try:
                 a_t = p.a_mid.permute(0, 1, 3, 2)
                 c_t = p.c.permute(0, 1, 3, 2)
-                if n < rows:   # same shape as the other chunks: no recompilation
+                if n < rows:  # same shape as the other chunks: no recompilation
                     a_t = F.pad(a_t, (0, 0, 0, 0, 0, rows - n))
                     c_t = F.pad(c_t, (0, 0, 0, 0, 0, rows - n))
                 g = kernel(a_t.contiguous(), c_t.contiguous(), b1, v, max_disp + 1)[:, :n]
@@ -411,18 +523,27 @@ def learned_fast(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Learne
                 gd = torch.relu(p.a_D + p.c_D + b1) @ v.t()
                 out[:, sl] = _combine(g, g0, gd, b2)
                 continue
-            except Exception as exc:  # noqa: BLE001 - any compiler failure falls back to eager, exactly
+            # broad on purpose: any compiler failure falls back to eager, exactly
+            except Exception as exc:
                 _compile_failed = True
                 kernel = None
-                log.warning("torch.compile unavailable (%s: %s); using the eager learned correlation",
-                            type(exc).__name__, str(exc).splitlines()[0] if str(exc) else "")
-        cw = p.c.unfold(2, max_disp + 1, 1).transpose(-1, -2)   # (B, h, W, D+1, Hd) view, i-order
+                log.warning(
+                    "torch.compile unavailable (%s: %s); using the eager learned correlation",
+                    type(exc).__name__,
+                    str(exc).splitlines()[0] if str(exc) else "",
+                )
+        cw = p.c.unfold(2, max_disp + 1, 1).transpose(-1, -2)  # (B, h, W, D+1, Hd) view, i-order
         out[:, sl] = _scores_core(p.a_mid, p.a_0, p.a_D, cw, p.c_0, p.c_D, b1, v, b2)
     return out.permute(0, 3, 1, 2)
 
 
-def learned_peak(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation,
-                 memory_budget_mb: float = 512.0):
+def learned_peak(
+    fl: torch.Tensor,
+    fr: torch.Tensor,
+    max_disp: int,
+    corr: LearnedCorrelation,
+    memory_budget_mb: float = 512.0,
+):
     """The readout's peak of learned_fast's volume for whole images (offset 0): (best, argmax,
     logsumexp) over d <= min(D, x), each (B, H, W), computed in the C kernel pixel by pixel without
     storing the volume.  None where the C kernel cannot run (then: learned_fast + readout)."""
@@ -430,14 +551,24 @@ def learned_peak(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Learne
     return _learned_native(fl, fr, max_disp, corr, 0, memory_budget_mb, peak=True)
 
 
-def inner_product_peak(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, memory_budget_mb: float = 512.0):
+def inner_product_peak(
+    fl: torch.Tensor, fr: torch.Tensor, max_disp: int, memory_budget_mb: float = 512.0
+):
     """learned_peak for the inner product."""
     _check_pair(fl, fr, max_disp, 0)
     return _inner_native(fl, fr, max_disp, 0, memory_budget_mb, peak=True)
 
 
-def learned_sparse(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: LearnedCorrelation,
-                   bi: torch.Tensor, yi: torch.Tensor, xi: torch.Tensor, offset: int = 0) -> torch.Tensor:
+def learned_sparse(
+    fl: torch.Tensor,
+    fr: torch.Tensor,
+    max_disp: int,
+    corr: LearnedCorrelation,
+    bi: torch.Tensor,
+    yi: torch.Tensor,
+    xi: torch.Tensor,
+    offset: int = 0,
+) -> torch.Tensor:
     """The same factorised form evaluated only at pixels (bi, yi, xi): (P, D+1).  Used in training,
     where the loss needs a few hundred pixels per crop, not the whole volume."""
     parts = fast_parts(fl, fr, max_disp, corr, offset)
@@ -446,22 +577,35 @@ def learned_sparse(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, corr: Lear
     # flat index_select rather than multi-tensor advanced indexing: its backward is a row-wise
     # index_add, not a sort-based scatter (10x faster on CPU)
     wc = parts.c.shape[2]
-    win = ((bi * h + yi) * wc + xi)[:, None] + torch.arange(max_disp + 1, device=xi.device)[None, :]
+    win = ((bi * h + yi) * wc + xi)[:, None] + torch.arange(max_disp + 1, device=xi.device)[
+        None, :
+    ]
     cw = parts.c.reshape(-1, hd).index_select(0, win.reshape(-1)).view(len(xi), max_disp + 1, hd)
     pix = (bi * h + yi) * w + xi
 
     def at(t: torch.Tensor) -> torch.Tensor:
         return t.reshape(-1, hd).index_select(0, pix)
 
-    return _scores_core(at(parts.a_mid), at(parts.a_0), at(parts.a_D), cw, at(parts.c_0), at(parts.c_D), b1, v, b2)
+    return _scores_core(
+        at(parts.a_mid), at(parts.a_0), at(parts.a_D), cw, at(parts.c_0), at(parts.c_D), b1, v, b2
+    )
 
 
-def inner_product_sparse(fl: torch.Tensor, fr: torch.Tensor, max_disp: int,
-                         bi: torch.Tensor, yi: torch.Tensor, xi: torch.Tensor, offset: int = 0) -> torch.Tensor:
+def inner_product_sparse(
+    fl: torch.Tensor,
+    fr: torch.Tensor,
+    max_disp: int,
+    bi: torch.Tensor,
+    yi: torch.Tensor,
+    xi: torch.Tensor,
+    offset: int = 0,
+) -> torch.Tensor:
     _check_pair(fl, fr, max_disp, offset)
     cols = xi[:, None] + offset - torch.arange(max_disp + 1, device=xi.device)[None, :]
     valid = (cols >= 0) & (cols < fr.shape[-1])
     frp = fr.permute(0, 2, 3, 1)
-    win = frp[bi[:, None], yi[:, None], cols.clamp(0, fr.shape[-1] - 1)] * valid[..., None].to(fr.dtype)
+    win = frp[bi[:, None], yi[:, None], cols.clamp(0, fr.shape[-1] - 1)] * valid[..., None].to(
+        fr.dtype
+    )
     left = fl.permute(0, 2, 3, 1)[bi, yi, xi]
     return (win * left[:, None, :]).sum(-1)

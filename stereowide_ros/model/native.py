@@ -1,4 +1,5 @@
-"""The native learned-correlation kernel (corr_kernel.c): compiled once per machine, called via ctypes.
+"""The native learned-correlation kernel (corr_kernel.c): compiled once per machine, called via
+ctypes.
 
 Why not a torch C++ extension: it needs torch's headers, ninja and a minute of compiling, and a
 build-time torch dependency that would make ``pip install .`` fetch a CUDA wheel.  The kernel only
@@ -10,6 +11,7 @@ Anything that goes wrong (no compiler, a failed build, an unloadable library) is
 reported as ``None``: the caller then uses the torch.compile / eager paths, which give the same
 scores.
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -32,15 +34,19 @@ log = logging.getLogger(__name__)
 SOURCE = "corr_kernel.c"
 CFLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fPIC", "-shared", "-std=gnu11"]
 LIBS = ["-lm"]
-PAD = 15   # columns of zeros the kernel may read past the last window (one 16-float vector)
+PAD = 15  # columns of zeros the kernel may read past the last window (one 16-float vector)
 
-_loaded: dict[str, ctypes.CDLL | None] = {}   # source file -> its library, None once it failed
+_loaded: dict[str, ctypes.CDLL | None] = {}  # source file -> its library, None once it failed
 _pool: ThreadPoolExecutor | None = None
 _pool_size = 0
 
 
 def cache_dir() -> Path:
-    root = os.environ.get("STEREOWIDE_CACHE") or os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    root = (
+        os.environ.get("STEREOWIDE_CACHE")
+        or os.environ.get("XDG_CACHE_HOME")
+        or str(Path.home() / ".cache")
+    )
     return Path(root) / "stereowide_ros"
 
 
@@ -70,7 +76,8 @@ def _uid() -> int:
 
 def _unsafe(st: os.stat_result) -> str | None:
     """Why a cache entry with this stat may not be trusted, or None: it must belong to us and be
-    writable by nobody else (a group/world-writable one could have been swapped by another user)."""
+    writable by nobody else (a group/world-writable one could have been swapped by another
+    user)."""
     if st.st_uid != _uid():
         return f"owned by uid {st.st_uid}, not {_uid()}"
     if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
@@ -79,7 +86,8 @@ def _unsafe(st: os.stat_result) -> str | None:
 
 
 def _private(path: Path) -> str | None:
-    """Create ``path`` 0700 if missing; None if it is a directory only we can write, else why not."""
+    """Create ``path`` 0700 if missing; None if it is a directory only we can write, else why
+    not."""
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
         path.mkdir(mode=0o700)
@@ -105,6 +113,7 @@ def _fresh_dir() -> Path:
     global _fresh
     if _fresh is None or not _fresh.is_dir():
         import atexit
+
         _fresh = Path(tempfile.mkdtemp(prefix="stereowide_ros-"))
         atexit.register(shutil.rmtree, str(_fresh), True)
     return _fresh
@@ -121,13 +130,15 @@ def _out_dir() -> Path:
     for d in (cache_dir(), Path(tempfile.gettempdir()) / f"stereowide_ros-{os.getuid()}"):
         try:
             reason = _private(d)
-        except OSError as exc:   # e.g. ~/.cache cannot be created: try the next place
+        except OSError as exc:  # e.g. ~/.cache cannot be created: try the next place
             log.debug("kernel cache %s unusable: %s", d, exc)
             continue
         if reason is None:
             return d
-        log.warning("refusing kernel cache %s (%s); building in a private temporary folder", d, reason)
-        break   # a hostile cache is not a missing one: do not go on to the shared /tmp name
+        log.warning(
+            "refusing kernel cache %s (%s); building in a private temporary folder", d, reason
+        )
+        break  # a hostile cache is not a missing one: do not go on to the shared /tmp name
     return _fresh_dir()
 
 
@@ -157,20 +168,38 @@ def build(src: Path | None = None) -> Path:
         raise RuntimeError("no C compiler found (set CC or install gcc)")
     text = src.read_bytes()
     version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout
-    key = hashlib.sha256(b"\0".join([text, " ".join(CFLAGS + LIBS).encode(), version.encode(),
-                                     platform.machine().encode(), _cpu_signature().encode()])).hexdigest()[:16]
+    key = hashlib.sha256(
+        b"\0".join(
+            [
+                text,
+                " ".join(CFLAGS + LIBS).encode(),
+                version.encode(),
+                platform.machine().encode(),
+                _cpu_signature().encode(),
+            ]
+        )
+    ).hexdigest()[:16]
     out_dir = _out_dir()
-    so = out_dir / f"{src.stem}-{key}.so"   # corr_kernel-<key>.so, sgm_kernel-<key>.so
+    so = out_dir / f"{src.stem}-{key}.so"  # corr_kernel-<key>.so, sgm_kernel-<key>.so
     if _loadable(so):
         return so
     fd, tmp = tempfile.mkstemp(prefix=f".{src.stem}-", suffix=".so", dir=out_dir)
     os.close(fd)
     try:
-        res = subprocess.run([cc, *CFLAGS, "-o", tmp, str(src), *LIBS], capture_output=True, text=True, check=False)
+        res = subprocess.run(
+            [cc, *CFLAGS, "-o", tmp, str(src), *LIBS], capture_output=True, text=True, check=False
+        )
         if res.returncode != 0:
-            raise RuntimeError(f"{Path(cc).name} failed: {res.stderr.strip().splitlines()[-1] if res.stderr.strip() else res.returncode}")
-        os.chmod(tmp, 0o700)   # whatever the umask, never group/world writable (else _loadable refuses it)
-        os.replace(tmp, so)   # concurrent first uses (node + bag tool) never load a half-written file;
+            raise RuntimeError(
+                f"{Path(cc).name} failed: "
+                f"{res.stderr.strip().splitlines()[-1] if res.stderr.strip() else res.returncode}"
+            )
+        os.chmod(
+            tmp, 0o700
+        )  # whatever the umask, never group/world writable (else _loadable refuses it)
+        os.replace(
+            tmp, so
+        )  # concurrent first uses (node + bag tool) never load a half-written file;
         # it also replaces a refused entry (a symlink is replaced itself, its target untouched)
     finally:
         if os.path.exists(tmp):
@@ -188,7 +217,9 @@ def load(source: str, signatures: dict[str, list], what: str, fallback: str) -> 
     lib = None
     if os.environ.get("STEREOWIDE_NATIVE", "1") != "0":
         try:
-            lib = ctypes.CDLL(str(build(Path(str(resources.files("stereowide_ros.model") / source)))))
+            lib = ctypes.CDLL(
+                str(build(Path(str(resources.files("stereowide_ros.model") / source))))
+            )
             for name, argtypes in signatures.items():
                 f = getattr(lib, name)
                 f.argtypes, f.restype = argtypes, ctypes.c_int
@@ -223,7 +254,9 @@ def _threads() -> ThreadPoolExecutor:
     return _pool
 
 
-def _targets(out: torch.Tensor | None, peak: tuple | None, max_disp: int | None) -> tuple[int, int, int, tuple]:
+def _targets(
+    out: torch.Tensor | None, peak: tuple | None, max_disp: int | None
+) -> tuple[int, int, int, tuple]:
     """(rows, W, D + 1, pointers) of the kernels' output: the volume ``out`` (R, W, D+1), or with
     ``out`` None only the masked peak per pixel into ``peak`` = (best, idx, lse), each (R, W)."""
     if out is not None:
@@ -235,17 +268,32 @@ def _targets(out: torch.Tensor | None, peak: tuple | None, max_disp: int | None)
         raise ValueError("native kernel: give the volume `out`, or `peak` tensors and `max_disp`")
     best, idx, lse = peak
     rows, w = best.shape
-    if any(t.shape != (rows, w) or t.device.type != "cpu" or not t.is_contiguous() for t in peak) \
-            or best.dtype != torch.float32 or lse.dtype != torch.float32 or idx.dtype != torch.int64:
-        raise ValueError("native kernel: peak tensors must be contiguous (R, W) float32 / int64 / float32 on the CPU")
+    if (
+        any(t.shape != (rows, w) or t.device.type != "cpu" or not t.is_contiguous() for t in peak)
+        or best.dtype != torch.float32
+        or lse.dtype != torch.float32
+        or idx.dtype != torch.int64
+    ):
+        raise ValueError(
+            "native kernel: peak tensors must be contiguous (R, W) float32 / int64 / float32 on "
+            "the CPU"
+        )
     return rows, w, max_disp + 1, (None, best.data_ptr(), idx.data_ptr(), lse.data_ptr())
 
 
-def learned_scores(a_all: torch.Tensor, b1: torch.Tensor, c: torch.Tensor, v: torch.Tensor, b2: float,
-                   out: torch.Tensor | None, peak: tuple | None = None, max_disp: int | None = None) -> None:
-    """Fill ``out`` (R, W, D+1) with scores, or (``out`` None) ``peak`` = (best, idx, lse) with each
-    pixel's masked peak; float32 CPU tensors, layouts as in corr_kernel.c: a_all (3 Hd, R, W) =
-    [a; a0; aD] (the edge terms with the dropped tap's right term already subtracted), b1 (Hd,),
+def learned_scores(
+    a_all: torch.Tensor,
+    b1: torch.Tensor,
+    c: torch.Tensor,
+    v: torch.Tensor,
+    b2: float,
+    out: torch.Tensor | None,
+    peak: tuple | None = None,
+    max_disp: int | None = None,
+) -> None:
+    """Fill ``out`` (R, W, D+1) with scores, or (``out`` None) ``peak`` = (best, idx, lse) with
+    each pixel's masked peak; float32 CPU tensors, layouts as in corr_kernel.c: a_all (3 Hd, R, W)
+    = [a; a0; aD] (the edge terms with the dropped tap's right term already subtracted), b1 (Hd,),
     c (Hd, R, >= W + D + PAD) in any channel and row strides with contiguous columns, v (3, Hd)."""
     lib = library()
     if lib is None:
@@ -253,23 +301,53 @@ def learned_scores(a_all: torch.Tensor, b1: torch.Tensor, c: torch.Tensor, v: to
     rows, w, n, targets = _targets(out, peak, max_disp)
     hd = c.shape[0]
     tensors = (a_all, b1, v)
-    if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (*tensors, c)) \
-            or not all(t.is_contiguous() for t in tensors) or c.stride(2) != 1:
-        raise ValueError("native kernel needs float32 CPU tensors (c with contiguous columns, the rest contiguous)")
-    if a_all.shape != (3 * hd, rows, w) or c.dim() != 3 or c.shape[1] != rows or v.shape != (3, hd) \
-            or b1.shape != (hd,) or c.shape[2] < w + n - 1 + PAD:
-        raise ValueError(f"native kernel: inconsistent shapes a{tuple(a_all.shape)} c{tuple(c.shape)} "
-                         f"v{tuple(v.shape)} out{(rows, w, n)}")
+    if (
+        any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (*tensors, c))
+        or not all(t.is_contiguous() for t in tensors)
+        or c.stride(2) != 1
+    ):
+        raise ValueError(
+            "native kernel needs float32 CPU tensors (c with contiguous columns, the rest "
+            "contiguous)"
+        )
+    if (
+        a_all.shape != (3 * hd, rows, w)
+        or c.dim() != 3
+        or c.shape[1] != rows
+        or v.shape != (3, hd)
+        or b1.shape != (hd,)
+        or c.shape[2] < w + n - 1 + PAD
+    ):
+        raise ValueError(
+            f"native kernel: inconsistent shapes a{tuple(a_all.shape)} c{tuple(c.shape)} "
+            f"v{tuple(v.shape)} out{(rows, w, n)}"
+        )
     a_cs = rows * w
     pa = a_all.data_ptr()
     step = hd * a_cs * a_all.element_size()
-    args = (pa, pa + step, pa + 2 * step, a_cs, b1.data_ptr(), c.data_ptr(), c.stride(0), c.stride(1), v.data_ptr(),
-            float(b2), *targets)
+    args = (
+        pa,
+        pa + step,
+        pa + 2 * step,
+        a_cs,
+        b1.data_ptr(),
+        c.data_ptr(),
+        c.stride(0),
+        c.stride(1),
+        v.data_ptr(),
+        float(b2),
+        *targets,
+    )
     _split_rows(rows, lambda r0, r1: lib.learned_scores(*args, r0, r1, w, hd, n - 1))
 
 
-def inner_scores(a: torch.Tensor, c: torch.Tensor, out: torch.Tensor | None, peak: tuple | None = None,
-                 max_disp: int | None = None) -> None:
+def inner_scores(
+    a: torch.Tensor,
+    c: torch.Tensor,
+    out: torch.Tensor | None,
+    peak: tuple | None = None,
+    max_disp: int | None = None,
+) -> None:
     """Inner-product scores into ``out`` (R, W, D+1), or their masked peaks into ``peak`` (see
     learned_scores): ``a`` (C, R, W) left features in any strides (channels_last, cropped), ``c``
     (R, C, Wc) the right view, channel-major, zero outside the view, Wc >= W + D + PAD."""
@@ -278,10 +356,16 @@ def inner_scores(a: torch.Tensor, c: torch.Tensor, out: torch.Tensor | None, pea
         raise RuntimeError("native kernel unavailable")
     rows, w, n, targets = _targets(out, peak, max_disp)
     ch, wc = c.shape[1], c.shape[2]
-    if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (a, c)) or not c.is_contiguous():
+    if (
+        any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (a, c))
+        or not c.is_contiguous()
+    ):
         raise ValueError("native kernel needs float32 CPU tensors (c contiguous)")
     if a.shape != (ch, rows, w) or c.shape[0] != rows or wc < w + n - 1 + PAD:
-        raise ValueError(f"native kernel: inconsistent shapes a{tuple(a.shape)} c{tuple(c.shape)} out{(rows, w, n)}")
+        raise ValueError(
+            f"native kernel: inconsistent shapes a{tuple(a.shape)} c{tuple(c.shape)} "
+            f"out{(rows, w, n)}"
+        )
     args = (a.data_ptr(), a.stride(0), a.stride(1), a.stride(2), c.data_ptr(), *targets)
     _split_rows(rows, lambda r0, r1: lib.inner_scores(*args, r0, r1, w, ch, wc, n - 1))
 
@@ -293,11 +377,25 @@ def to_channel_major(src: torch.Tensor, dst: torch.Tensor) -> None:
     if lib is None:
         raise RuntimeError("native kernel unavailable")
     if src.shape != dst.shape or src.dim() != 3:
-        raise ValueError(f"to_channel_major: shapes differ or are not (C, R, W): {tuple(src.shape)} vs {tuple(dst.shape)}")
-    if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (src, dst)) or dst.stride(2) != 1:
+        raise ValueError(
+            f"to_channel_major: shapes differ or are not (C, R, W): {tuple(src.shape)} vs "
+            f"{tuple(dst.shape)}"
+        )
+    if (
+        any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (src, dst))
+        or dst.stride(2) != 1
+    ):
         raise ValueError("to_channel_major needs float32 CPU tensors, dst with contiguous columns")
     c, rows, w = src.shape
-    args = (src.data_ptr(), src.stride(0), src.stride(1), src.stride(2), dst.data_ptr(), dst.stride(0), dst.stride(1))
+    args = (
+        src.data_ptr(),
+        src.stride(0),
+        src.stride(1),
+        src.stride(2),
+        dst.data_ptr(),
+        dst.stride(0),
+        dst.stride(1),
+    )
     _split_rows(rows, lambda r0, r1: lib.to_channel_major(*args, r0, r1, c, w))
 
 
@@ -307,7 +405,12 @@ def peak_scores(vol: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Te
     lib = library()
     if lib is None:
         raise RuntimeError("native kernel unavailable")
-    if vol.dim() != 4 or vol.dtype != torch.float32 or vol.device.type != "cpu" or not vol.is_contiguous():
+    if (
+        vol.dim() != 4
+        or vol.dtype != torch.float32
+        or vol.device.type != "cpu"
+        or not vol.is_contiguous()
+    ):
         raise ValueError("peak_scores needs a contiguous (B, H, W, D+1) float32 CPU volume")
     b, h, w, n = vol.shape
     best = vol.new_empty((b, h, w))

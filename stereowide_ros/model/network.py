@@ -2,6 +2,7 @@
 
 The readout that turns scores into disparities lives in model/readout.py; its names are imported
 here too, where earlier versions defined them."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -9,10 +10,19 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from .correlation import (LearnedCorrelation, inner_product, inner_product_peak, inner_product_sparse, learned_fast,
-                          learned_peak, learned_reference, learned_sparse)
-from .readout import (INVALID, SUBPIXEL_STEP, Readout, ReadoutConfig, lr_consistent, mask_left_border,  # noqa: F401
-                      native_peak, readout, readout_from_peak, right_disparity)
+from .correlation import (
+    LearnedCorrelation,
+    inner_product,
+    inner_product_peak,
+    inner_product_sparse,
+    learned_fast,
+    learned_peak,
+    learned_reference,
+    learned_sparse,
+)
+from .readout import (
+    mask_left_border,  # noqa: F401
+)
 from .sgm import PRECISIONS
 from .siamese import SiameseConfig, SiameseNet
 
@@ -26,7 +36,9 @@ class NetworkConfig:
 
     def __post_init__(self) -> None:
         if self.correlation not in CORRELATIONS:
-            raise ValueError(f"unknown correlation {self.correlation!r}; expected one of {CORRELATIONS}")
+            raise ValueError(
+                f"unknown correlation {self.correlation!r}; expected one of {CORRELATIONS}"
+            )
 
     @property
     def name(self) -> str:
@@ -35,10 +47,14 @@ class NetworkConfig:
 
 @dataclass(frozen=True)
 class InferenceConfig:
-    """How the cost volume is computed at inference (never changes results beyond float rounding)."""
-    memory_budget_mb: float = 512.0   # row-chunk budget of the learned correlation's hidden layer
-    use_compile: bool = True          # torch.compile the fused kernel (eager fallback if no compiler)
-    native_kernel: bool = True        # CPU: the C kernel of model/corr_kernel.c first (built on first use)
+    """How the cost volume is computed at inference (never changes results beyond float
+    rounding)."""
+
+    memory_budget_mb: float = 512.0  # row-chunk budget of the learned correlation's hidden layer
+    use_compile: bool = True  # torch.compile the fused kernel (eager fallback if no compiler)
+    native_kernel: bool = (
+        True  # CPU: the C kernel of model/corr_kernel.c first (built on first use)
+    )
     # the siamese features' arithmetic: fp32, bf16 (oneDNN on AMX / AVX-512 BF16; fp16 or bf16
     # autocast on CUDA), or auto = bf16 where the CPU has bf16 units, half precision on CUDA, else
     # fp32.  The correlation and the readout stay fp32 (their inputs are the rounded features).
@@ -52,7 +68,8 @@ class InferenceConfig:
 
 
 def cpu_has_bf16() -> bool:
-    """AMX-BF16 or AVX-512 BF16 on this CPU (Linux /proc/cpuinfo; False where it cannot be read)."""
+    """AMX-BF16 or AVX-512 BF16 on this CPU (Linux /proc/cpuinfo; False where it cannot be
+    read)."""
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
@@ -74,7 +91,7 @@ def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
             return torch.bfloat16
         return torch.float16
     if precision == "bf16":
-        return torch.bfloat16      # also without bf16 units: correct, only slower (emulated)
+        return torch.bfloat16  # also without bf16 units: correct, only slower (emulated)
     return torch.bfloat16 if cpu_has_bf16() else None
 
 
@@ -83,23 +100,53 @@ class StereoNetwork(nn.Module):
         super().__init__()
         self.config = config
         self.features = SiameseNet(config.siamese)
-        self.corr = LearnedCorrelation(config.siamese.theta) if config.correlation == "learned" else None
+        self.corr = (
+            LearnedCorrelation(config.siamese.theta) if config.correlation == "learned" else None
+        )
 
-    def cost_volume(self, fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int = 0,
-                    inference: InferenceConfig | None = None, reference: bool = False) -> torch.Tensor:
+    def cost_volume(
+        self,
+        fl: torch.Tensor,
+        fr: torch.Tensor,
+        max_disp: int,
+        offset: int = 0,
+        inference: InferenceConfig | None = None,
+        reference: bool = False,
+    ) -> torch.Tensor:
         """(B, D+1, H, W) scores; ``reference`` selects the slow materialised-Psi path."""
         inference = inference or InferenceConfig()
         if self.corr is None:
-            return inner_product(fl, fr, max_disp, offset, inference.use_compile, inference.memory_budget_mb,
-                                 inference.native_kernel)
+            return inner_product(
+                fl,
+                fr,
+                max_disp,
+                offset,
+                inference.use_compile,
+                inference.memory_budget_mb,
+                inference.native_kernel,
+            )
         if reference:
             return learned_reference(fl, fr, max_disp, self.corr, offset)
-        return learned_fast(fl, fr, max_disp, self.corr, offset, inference.memory_budget_mb, inference.use_compile,
-                            inference.native_kernel)
+        return learned_fast(
+            fl,
+            fr,
+            max_disp,
+            self.corr,
+            offset,
+            inference.memory_budget_mb,
+            inference.use_compile,
+            inference.native_kernel,
+        )
 
-    def cost_peak(self, fl: torch.Tensor, fr: torch.Tensor, max_disp: int, inference: InferenceConfig | None = None):
-        """(best, argmax, logsumexp) of the masked volume per pixel, each (B, H, W), straight from the
-        C kernels without storing the volume; None where they cannot serve (not CPU float32
+    def cost_peak(
+        self,
+        fl: torch.Tensor,
+        fr: torch.Tensor,
+        max_disp: int,
+        inference: InferenceConfig | None = None,
+    ):
+        """(best, argmax, logsumexp) of the masked volume per pixel, each (B, H, W), straight from
+        the C kernels without storing the volume; None where they cannot serve (not CPU float32
         inference, ``native_kernel`` off, no compiler): then cost_volume + readout."""
         inference = inference or InferenceConfig()
         if not inference.native_kernel:

@@ -2,6 +2,7 @@
 and confidence (docs/design.md, "Readout").  The raw readout is the masked argmax (optionally
 sub-pixel, thresholded on confidence, left-right checked); ``refine: sgm`` regularises the volume
 first (model/sgm.py, run by the matcher)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -15,16 +16,18 @@ from .sgm import REFINES, SgmConfig
 class ReadoutConfig:
     subpixel: bool = False
     lr_check: bool = False
-    lr_tolerance: float = 1.0          # px; |d_L(x) - d_R(x - d_L(x))| above this -> invalid
+    lr_tolerance: float = 1.0  # px; |d_L(x) - d_R(x - d_L(x))| above this -> invalid
     confidence_threshold: float = 0.0  # softmax peak probability below this -> invalid
-    refine: str = "none"               # "sgm": regularise the cost volume (model/sgm.py) before the readout
+    refine: str = "none"  # "sgm": regularise the cost volume (model/sgm.py) before the readout
     sgm: SgmConfig = field(default_factory=SgmConfig)
 
     def __post_init__(self) -> None:
         if self.refine not in REFINES:
             raise ValueError(f"unknown refine {self.refine!r}; expected one of {REFINES}")
         if not 0.0 <= self.confidence_threshold <= 1.0:
-            raise ValueError(f"confidence_threshold must be in [0, 1], got {self.confidence_threshold}")
+            raise ValueError(
+                f"confidence_threshold must be in [0, 1], got {self.confidence_threshold}"
+            )
         if self.lr_tolerance < 0:
             raise ValueError(f"lr_tolerance must be >= 0, got {self.lr_tolerance}")
 
@@ -41,8 +44,8 @@ def mask_left_border(cost: torch.Tensor) -> torch.Tensor:
 
 @dataclass
 class Readout:
-    disparity: torch.Tensor   # (B, H, W) float32, INVALID where invalid
-    valid: torch.Tensor       # (B, H, W) bool
+    disparity: torch.Tensor  # (B, H, W) float32, INVALID where invalid
+    valid: torch.Tensor  # (B, H, W) bool
     confidence: torch.Tensor  # (B, H, W) softmax peak probability
 
 
@@ -73,14 +76,24 @@ def native_peak(cost: torch.Tensor):
     """(best, argmax, logsumexp) from the C routine when it can serve ``cost``: a CPU float32
     inference volume in the (B, H, W, D+1) layout the C correlation paths write; else None."""
     from . import native
-    if cost.device.type != "cpu" or cost.dtype != torch.float32 or torch.is_grad_enabled() \
-            or not cost.permute(0, 2, 3, 1).is_contiguous() or native.library() is None:
+
+    if (
+        cost.device.type != "cpu"
+        or cost.dtype != torch.float32
+        or torch.is_grad_enabled()
+        or not cost.permute(0, 2, 3, 1).is_contiguous()
+        or native.library() is None
+    ):
         return None
     return native.peak_scores(cost.permute(0, 2, 3, 1))
 
 
-def readout(cost: torch.Tensor, config: ReadoutConfig | None = None, fused: bool = False,
-            native: bool = False) -> Readout:
+def readout(
+    cost: torch.Tensor,
+    config: ReadoutConfig | None = None,
+    fused: bool = False,
+    native: bool = False,
+) -> Readout:
     """Masked argmax (+ optional sub-pixel, confidence threshold, left-right check).  ``fused``:
     the mask, max and logsumexp as one compiled pass over the volume (no masked copy).
     ``native``: that pass in C first (model/corr_kernel.c), for the volumes the C paths write."""
@@ -93,14 +106,20 @@ def readout(cost: torch.Tensor, config: ReadoutConfig | None = None, fused: bool
     else:
         try:
             best, idx, lse = _peak_fn(fused)(cost)
-        except Exception:  # noqa: BLE001 - a compiler failure falls back to the eager pass, same result
+        # broad on purpose: a compiler failure falls back to the eager pass, same result
+        except Exception:
             _peak_compile_failed = True
             best, idx, lse = _peak(cost)
     return readout_from_peak(best, idx, lse, config, cost)
 
 
-def readout_from_peak(best: torch.Tensor, idx: torch.Tensor, lse: torch.Tensor, config: ReadoutConfig,
-                      cost: torch.Tensor | None = None) -> Readout:
+def readout_from_peak(
+    best: torch.Tensor,
+    idx: torch.Tensor,
+    lse: torch.Tensor,
+    config: ReadoutConfig,
+    cost: torch.Tensor | None = None,
+) -> Readout:
     """The readout from the masked peak (best score, argmax, logsumexp); sub-pixel and the
     left-right check also need the volume ``cost``."""
     if (config.subpixel or config.lr_check) and cost is None:
@@ -127,7 +146,9 @@ def _parabola_offset(masked: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     ok = (idx > 0) & (idx < n - 1) & torch.isfinite(lo) & torch.isfinite(hi)
     denom = lo - 2 * mid + hi
     ok &= denom < 0
-    off = torch.where(ok, 0.5 * (lo - hi) / torch.where(ok, denom, torch.ones_like(denom)), torch.zeros_like(mid))
+    off = torch.where(
+        ok, 0.5 * (lo - hi) / torch.where(ok, denom, torch.ones_like(denom)), torch.zeros_like(mid)
+    )
     off = off.clamp(-0.5, 0.5)
     return torch.round(off / SUBPIXEL_STEP) * SUBPIXEL_STEP
 
@@ -135,7 +156,10 @@ def _parabola_offset(masked: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 def right_disparity(masked: torch.Tensor) -> torch.Tensor:
     """Argmax of the right view's costs C_R(x, d) = C_L(x + d, d) (-inf where x + d >= W)."""
     b, n, h, w = masked.shape
-    x = torch.arange(w, device=masked.device)[None, :] + torch.arange(n, device=masked.device)[:, None]  # (D+1, W)
+    x = (
+        torch.arange(w, device=masked.device)[None, :]
+        + torch.arange(n, device=masked.device)[:, None]
+    )  # (D+1, W)
     ok = x < w
     cr = masked.gather(3, x.clamp(max=w - 1).expand(b, h, n, w).permute(0, 2, 1, 3))
     cr = cr.masked_fill(~ok[None, :, None, :], float("-inf"))
@@ -143,7 +167,7 @@ def right_disparity(masked: torch.Tensor) -> torch.Tensor:
 
 
 def lr_consistent(masked: torch.Tensor, idx: torch.Tensor, tol: float) -> torch.Tensor:
-    dr = right_disparity(masked)                                          # (B, H, W)
+    dr = right_disparity(masked)  # (B, H, W)
     w = masked.shape[-1]
     xr = (torch.arange(w, device=idx.device)[None, None, :] - idx).clamp(min=0)
     back = dr.gather(2, xr)

@@ -14,6 +14,7 @@ where best(p) is the pixel's best score over the disparities it can see (d <= x)
 past the left border and NaN scores cost the cap.  P1, P2 and the cap are in score units (the
 network's logits) and quantised the same way.
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -22,41 +23,54 @@ from dataclasses import dataclass
 import numpy as np
 
 
-QUANT = 16.0            # quantisation steps per score unit
-MAX_CAP = 64.0          # bounds that keep every sum inside uint16 (see sgm_kernel.c)
+QUANT = 16.0  # quantisation steps per score unit
+MAX_CAP = 64.0  # bounds that keep every sum inside uint16 (see sgm_kernel.c)
 MAX_P1 = 64.0
 MAX_P2 = 256.0
 MAX_P2_GRADIENT = 64.0
 SUBPIXEL_STEP = 1.0 / 16.0
 SOURCE = "sgm_kernel.c"
 
-PATHS = {4: ((0, 1), (0, -1), (1, 0), (-1, 0)),
-         8: ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1))}
+PATHS = {
+    4: ((0, 1), (0, -1), (1, 0), (-1, 0)),
+    8: ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1)),
+}
 
 VALID, MISMATCH, OCCLUDED = 0, 1, 2
-REFINES = ("none", "sgm")   # the readout's choices: the paper's raw argmax / SGM on the network's cost
-# InferenceConfig.precision's choices; here (numpy only) so that the node can validate them without torch
+REFINES = (
+    "none",
+    "sgm",
+)  # the readout's choices: the paper's raw argmax / SGM on the network's cost
+# InferenceConfig.precision's choices; here (numpy only) so that the node can validate them without
+# torch
 PRECISIONS = ("fp32", "bf16", "auto")
 
 
 @dataclass(frozen=True)
 class SgmConfig:
     """The regularisation's settings.  Defaults chosen on the train split (docs/accuracy.md)."""
-    p1: float = 10.0                # penalty for a 1 px disparity change between neighbours (score units)
-    p2: float = 96.0                # penalty for larger changes (score units, >= p1)
-    paths: int = 4                  # aggregation directions: 4 (rows, columns) or 8 (+ diagonals)
-    p2_gradient: float = 8.0        # P2 / (1 + p2_gradient * |dI|) across intensity steps dI in [0, 1]; 0 = off
-    cost_cap: float = 4.0           # matching costs (best score - score) are capped here (score units)
-    band_margin: int = 6            # left band: see left_band_mask; < 0 = off
-    fill_holes: bool = False        # publish filled pixels as valid (else as invalid)
+
+    p1: float = 10.0  # penalty for a 1 px disparity change between neighbours (score units)
+    p2: float = 96.0  # penalty for larger changes (score units, >= p1)
+    paths: int = 4  # aggregation directions: 4 (rows, columns) or 8 (+ diagonals)
+    p2_gradient: float = (
+        8.0  # P2 / (1 + p2_gradient * |dI|) across intensity steps dI in [0, 1]; 0 = off
+    )
+    cost_cap: float = 4.0  # matching costs (best score - score) are capped here (score units)
+    band_margin: int = 6  # left band: see left_band_mask; < 0 = off
+    fill_holes: bool = False  # publish filled pixels as valid (else as invalid)
 
     def __post_init__(self) -> None:
         if self.paths not in PATHS:
             raise ValueError(f"sgm paths must be 4 or 8, got {self.paths}")
-        for name, lo, hi in (("p1", 0.0, MAX_P1), ("p2", 0.0, MAX_P2), ("cost_cap", 1.0 / QUANT, MAX_CAP),
-                             ("p2_gradient", 0.0, MAX_P2_GRADIENT)):
+        for name, lo, hi in (
+            ("p1", 0.0, MAX_P1),
+            ("p2", 0.0, MAX_P2),
+            ("cost_cap", 1.0 / QUANT, MAX_CAP),
+            ("p2_gradient", 0.0, MAX_P2_GRADIENT),
+        ):
             v = getattr(self, name)
-            if not (lo <= v <= hi):   # also refuses NaN
+            if not (lo <= v <= hi):  # also refuses NaN
                 raise ValueError(f"sgm {name} must be in [{lo:g}, {hi:g}], got {v}")
         if self.p2 < self.p1:
             raise ValueError(f"sgm p2 ({self.p2}) must be >= p1 ({self.p1})")
@@ -65,17 +79,23 @@ class SgmConfig:
 
     def quantised(self) -> tuple[int, int, int, int]:
         """(cap, P1, P2, gradient factor) as the kernels' integers."""
-        return (int(np.rint(np.float32(self.cost_cap) * np.float32(QUANT))), int(round(self.p1 * QUANT)),
-                int(round(self.p2 * QUANT)), int(round(self.p2_gradient * 256.0)))
+        return (
+            int(np.rint(np.float32(self.cost_cap) * np.float32(QUANT))),
+            int(round(self.p1 * QUANT)),
+            int(round(self.p2 * QUANT)),
+            int(round(self.p2_gradient * 256.0)),
+        )
 
 
 @dataclass
 class SgmResult:
-    disparity: np.ndarray    # (H, W) float32: the regularised disparity, filled where ``filled``
-    valid: np.ndarray        # (H, W) bool: passed every check (not filled)
-    filled: np.ndarray       # (H, W) bool: invalid pixels that received a filled value
-    kind: np.ndarray         # (H, W) uint8: VALID, MISMATCH or OCCLUDED (before filling)
-    index: np.ndarray        # (H, W) int32: the aggregated costs' argmin d_L (before sub-pixel and filling)
+    disparity: np.ndarray  # (H, W) float32: the regularised disparity, filled where ``filled``
+    valid: np.ndarray  # (H, W) bool: passed every check (not filled)
+    filled: np.ndarray  # (H, W) bool: invalid pixels that received a filled value
+    kind: np.ndarray  # (H, W) uint8: VALID, MISMATCH or OCCLUDED (before filling)
+    index: (
+        np.ndarray
+    )  # (H, W) int32: the aggregated costs' argmin d_L (before sub-pixel and filling)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -113,15 +133,16 @@ def _step(c: np.ndarray, prev: np.ndarray, p1: int, p2e: np.ndarray) -> np.ndarr
     return c + v - mn
 
 
-def aggregate_direction_reference(cost: np.ndarray, gray: np.ndarray, dy: int, dx: int,
-                                  p1: int, p2: int, kq: int) -> np.ndarray:
+def aggregate_direction_reference(
+    cost: np.ndarray, gray: np.ndarray, dy: int, dx: int, p1: int, p2: int, kq: int
+) -> np.ndarray:
     """L_r for one direction r = (dy, dx), as int64 (H, W, D+1): whole rows (dy != 0) or whole
     columns (dy == 0) at a time, each from the previous one."""
     c = cost.astype(np.int64)
     g = gray.astype(np.int64)
     h, w, n = c.shape
     L = np.zeros_like(c)
-    if dy == 0:   # along rows: column by column
+    if dy == 0:  # along rows: column by column
         order = range(w) if dx > 0 else range(w - 1, -1, -1)
         first = True
         for x in order:
@@ -162,7 +183,8 @@ def aggregate_reference(cost: np.ndarray, gray: np.ndarray, config: SgmConfig) -
 
 
 def readout_reference(S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(left disparity argmin, sub-pixel offset, right-view disparity) from S (see sgm_kernel.c)."""
+    """(left disparity argmin, sub-pixel offset, right-view disparity) from S (see
+    sgm_kernel.c)."""
     h, w, n = S.shape
     D = n - 1
     s = S.astype(np.int64)
@@ -175,14 +197,17 @@ def readout_reference(S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
     lo, mid, hi = take(dl - 1), take(dl), take(dl + 1)
     den = lo - 2 * mid + hi
     ok = (dl > 0) & (dl < m) & (den > 0)
-    o = np.where(ok, np.float32(0.5) * (lo - hi).astype(np.float32) / np.where(ok, den, 1).astype(np.float32),
-                 np.float32(0.0)).astype(np.float32)
+    o = np.where(
+        ok,
+        np.float32(0.5) * (lo - hi).astype(np.float32) / np.where(ok, den, 1).astype(np.float32),
+        np.float32(0.0),
+    ).astype(np.float32)
     o = np.clip(o, np.float32(-0.5), np.float32(0.5))
     o = (np.rint(o * np.float32(16.0)) / np.float32(16.0)).astype(np.float32)
     # right view: S_R(x, d) = S(x + d, d)
-    xs = np.arange(w)[:, None] + np.arange(n)[None, :]           # (W, D+1)
+    xs = np.arange(w)[:, None] + np.arange(n)[None, :]  # (W, D+1)
     inside = xs < w
-    sr = s[:, np.clip(xs, 0, w - 1), np.arange(n)[None, :]]      # (H, W, D+1)
+    sr = s[:, np.clip(xs, 0, w - 1), np.arange(n)[None, :]]  # (H, W, D+1)
     dr = np.where(inside[None], sr, big).argmin(-1)
     return dl.astype(np.int32), o, dr.astype(np.int32)
 
@@ -193,8 +218,24 @@ def fill_reference(disp: np.ndarray, kind: np.ndarray) -> tuple[np.ndarray, np.n
     h, w = disp.shape
     out = disp.astype(np.float32).copy()
     filled = np.zeros((h, w), dtype=bool)
-    dirs = [(0, 1), (1, 2), (1, 1), (2, 1), (1, 0), (2, -1), (1, -1), (1, -2),
-            (0, -1), (-1, -2), (-1, -1), (-2, -1), (-1, 0), (-2, 1), (-1, 1), (-1, 2)]
+    dirs = [
+        (0, 1),
+        (1, 2),
+        (1, 1),
+        (2, 1),
+        (1, 0),
+        (2, -1),
+        (1, -1),
+        (1, -2),
+        (0, -1),
+        (-1, -2),
+        (-1, -1),
+        (-2, -1),
+        (-1, 0),
+        (-2, 1),
+        (-1, 1),
+        (-1, 2),
+    ]
     for y, x in zip(*np.nonzero(kind == MISMATCH)):
         vals = []
         for ddy, ddx in dirs:
@@ -246,7 +287,10 @@ def library() -> ctypes.CDLL | None:
     """The loaded SGM kernels, or None where they cannot be built (logged once; the numpy
     reference then serves, slower)."""
     from . import native
-    return native.load(SOURCE, _SIGNATURES, "native SGM kernel", "using the numpy reference (slower)")
+
+    return native.load(
+        SOURCE, _SIGNATURES, "native SGM kernel", "using the numpy reference (slower)"
+    )
 
 
 def _ptr(a: np.ndarray) -> int:
@@ -255,6 +299,7 @@ def _ptr(a: np.ndarray) -> int:
 
 def _split(n: int, run) -> None:
     from .native import _split_rows
+
     _split_rows(n, run)
 
 
@@ -267,8 +312,12 @@ def costs(vol: np.ndarray, cost_cap: float) -> tuple[np.ndarray, np.ndarray]:
     h, w, n = vol.shape
     cost = np.empty((h, w, n), dtype=np.uint16)
     best = np.empty((h, w), dtype=np.float32)
-    _split(h, lambda r0, r1: lib.sgm_costs(_ptr(vol), _ptr(cost), _ptr(best), r0, r1, w, n - 1,
-                                           float(np.float32(cost_cap)), QUANT))
+    _split(
+        h,
+        lambda r0, r1: lib.sgm_costs(
+            _ptr(vol), _ptr(cost), _ptr(best), r0, r1, w, n - 1, float(np.float32(cost_cap)), QUANT
+        ),
+    )
     return cost, best
 
 
@@ -283,18 +332,36 @@ def _aggregate_native(lib, cost: np.ndarray, gray: np.ndarray, config: SgmConfig
     if gray.shape != (h, w):
         raise ValueError(f"grey image {gray.shape} does not match the cost volume {(h, w)}")
     _, p1, p2, kq = config.quantised()
-    S = np.empty((h, w, n), dtype=np.uint16)   # the first vertical pass writes every cell
-    # vertical paths a row segment at a time (columns split across threads); the first one initialises S
+    S = np.empty((h, w, n), dtype=np.uint16)  # the first vertical pass writes every cell
+    # vertical paths a row segment at a time (columns split across threads); the first one
+    # initialises S
     for dy, init in ((1, 1), (-1, 0)):
-        _split(w, lambda x0, x1, dy=dy, init=init: lib.sgm_vertical(_ptr(cost), _ptr(S), _ptr(gray), h, w, n - 1, dy,
-                                                                    x0, x1, p1, p2, kq, init))
-    for dy, dx in PATHS[config.paths][4:]:     # diagonals: independent lines, split across threads
-        _split(_n_lines(h, w, dy, dx), lambda k0, k1, dy=dy, dx=dx: lib.sgm_aggregate(
-            _ptr(cost), _ptr(S), _ptr(gray), h, w, n - 1, dy, dx, k0, k1, p1, p2, kq))
+        _split(
+            w,
+            lambda x0, x1, dy=dy, init=init: lib.sgm_vertical(
+                _ptr(cost), _ptr(S), _ptr(gray), h, w, n - 1, dy, x0, x1, p1, p2, kq, init
+            ),
+        )
+    for dy, dx in PATHS[config.paths][4:]:  # diagonals: independent lines, split across threads
+        _split(
+            _n_lines(h, w, dy, dx),
+            lambda k0, k1, dy=dy, dx=dx: lib.sgm_aggregate(
+                _ptr(cost), _ptr(S), _ptr(gray), h, w, n - 1, dy, dx, k0, k1, p1, p2, kq
+            ),
+        )
     # horizontal paths last, row by row, each row read out while it is in cache
-    outs = (np.empty((h, w), np.int32), np.empty((h, w), np.float32), np.empty((h, w), np.int32)) if readout else None
+    outs = (
+        (np.empty((h, w), np.int32), np.empty((h, w), np.float32), np.empty((h, w), np.int32))
+        if readout
+        else None
+    )
     ptrs = tuple(_ptr(a) for a in outs) if readout else (None, None, None)
-    _split(h, lambda r0, r1: lib.sgm_rows(_ptr(cost), _ptr(S), _ptr(gray), r0, r1, w, n - 1, p1, p2, kq, *ptrs))
+    _split(
+        h,
+        lambda r0, r1: lib.sgm_rows(
+            _ptr(cost), _ptr(S), _ptr(gray), r0, r1, w, n - 1, p1, p2, kq, *ptrs
+        ),
+    )
     return outs if readout else S
 
 
@@ -324,7 +391,9 @@ def readout_native(S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     dl = np.empty((h, w), dtype=np.int32)
     off = np.empty((h, w), dtype=np.float32)
     dr = np.empty((h, w), dtype=np.int32)
-    _split(h, lambda r0, r1: lib.sgm_readout(_ptr(S), r0, r1, w, n - 1, _ptr(dl), _ptr(off), _ptr(dr)))
+    _split(
+        h, lambda r0, r1: lib.sgm_readout(_ptr(S), r0, r1, w, n - 1, _ptr(dl), _ptr(off), _ptr(dr))
+    )
     return dl, off, dr
 
 
@@ -337,7 +406,12 @@ def fill(disp: np.ndarray, kind: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     h, w = disp.shape
     out = np.empty_like(disp)
     filled = np.empty((h, w), dtype=np.uint8)
-    _split(h, lambda r0, r1: lib.sgm_fill_mismatch(_ptr(disp), _ptr(kind), _ptr(out), _ptr(filled), r0, r1, h, w))
+    _split(
+        h,
+        lambda r0, r1: lib.sgm_fill_mismatch(
+            _ptr(disp), _ptr(kind), _ptr(out), _ptr(filled), r0, r1, h, w
+        ),
+    )
     _split(h, lambda r0, r1: lib.sgm_fill_occluded(_ptr(out), _ptr(kind), _ptr(filled), r0, r1, w))
     return out, filled.astype(bool)
 
@@ -354,11 +428,18 @@ def occlusion_kind(dl: np.ndarray, dr: np.ndarray, tol: float, max_disp: int) ->
     dr = np.ascontiguousarray(dr, dtype=np.int32)
     h, w = dl.shape
     kind = np.empty((h, w), dtype=np.uint8)
-    _split(h, lambda r0, r1: lib.sgm_lr_kind(_ptr(dl), _ptr(dr), _ptr(kind), r0, r1, w, max_disp, float(tol)))
+    _split(
+        h,
+        lambda r0, r1: lib.sgm_lr_kind(
+            _ptr(dl), _ptr(dr), _ptr(kind), r0, r1, w, max_disp, float(tol)
+        ),
+    )
     return kind
 
 
-def occlusion_kind_reference(dl: np.ndarray, dr: np.ndarray, tol: float, max_disp: int) -> np.ndarray:
+def occlusion_kind_reference(
+    dl: np.ndarray, dr: np.ndarray, tol: float, max_disp: int
+) -> np.ndarray:
     """Left-right check on the aggregated costs: VALID where |d_L(x) - d_R(x - d_L(x))| <= tol;
     a failing pixel is a MISMATCH when some disparity d would be consistent (|d - d_R(x - d)| <=
     tol), else OCCLUDED (no right pixel claims it: hidden in the right view), as in MC-CNN."""
@@ -389,8 +470,15 @@ def left_band_mask(dl: np.ndarray, max_disp: int, margin: int) -> np.ndarray:
     return x <= last[:, None]
 
 
-def regularise(vol: np.ndarray, gray: np.ndarray, config: SgmConfig, subpixel: bool = False,
-               lr_check: bool = True, lr_tolerance: float = 1.0, reference: bool = False) -> SgmResult:
+def regularise(
+    vol: np.ndarray,
+    gray: np.ndarray,
+    config: SgmConfig,
+    subpixel: bool = False,
+    lr_check: bool = True,
+    lr_tolerance: float = 1.0,
+    reference: bool = False,
+) -> SgmResult:
     """The whole regularisation of one image's (H, W, D+1) float32 score volume; ``gray`` is the
     left image as uint8 (H, W) (for the adaptive P2).  ``reference``: the numpy path throughout."""
     h, w, n = vol.shape
@@ -406,7 +494,7 @@ def regularise(vol: np.ndarray, gray: np.ndarray, config: SgmConfig, subpixel: b
     kind = f_kind(dl, dr, lr_tolerance, n - 1) if lr_check else np.zeros((h, w), dtype=np.uint8)
     if config.band_margin >= 0:
         kind[left_band_mask(dl, n - 1, config.band_margin)] = OCCLUDED
-    kind[~np.isfinite(best_s)] = MISMATCH      # no usable score at all
+    kind[~np.isfinite(best_s)] = MISMATCH  # no usable score at all
     disp = dl.astype(np.float32) + (off if subpixel else np.float32(0.0))
     valid = kind == VALID
     if valid.all():

@@ -9,10 +9,11 @@ ReLU, ``T*`` = the same transposed conv without BN and ReLU (the last layer is l
     S9: C C C P C C P C C P C C T T T*    9 conv, 3 pools, 3 transposed convs
 
 The convolutions are split into (poolings + 1) groups, the first group taking the remainder, so the
-full-resolution group keeps the most detail. Transposed convs use padding 1 and output_padding 1, so
-each exactly doubles the size; inputs are zero-padded (after normalisation, zero = the mean) to a
-multiple of 2**poolings and cropped back, so any H x W works.
+full-resolution group keeps the most detail. Transposed convs use padding 1 and output_padding 1,
+so each exactly doubles the size; inputs are zero-padded (after normalisation, zero = the mean) to
+a multiple of 2**poolings and cropped back, so any H x W works.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -27,13 +28,15 @@ VARIANTS = {"S4": (4, 1), "S7": (7, 2), "S9": (9, 3)}
 @dataclass(frozen=True)
 class SiameseConfig:
     variant: str = "S7"
-    channels: int = 64      # width of the hidden conv layers
-    theta: int = 64         # output feature dimension
-    in_channels: int = 1    # the network matches grayscale; colour is converted before it
+    channels: int = 64  # width of the hidden conv layers
+    theta: int = 64  # output feature dimension
+    in_channels: int = 1  # the network matches grayscale; colour is converted before it
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
-            raise ValueError(f"unknown siamese variant {self.variant!r}; expected one of {sorted(VARIANTS)}")
+            raise ValueError(
+                f"unknown siamese variant {self.variant!r}; expected one of {sorted(VARIANTS)}"
+            )
         for name in ("channels", "theta", "in_channels"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -63,7 +66,9 @@ def _conv_groups(n_conv: int, n_pool: int) -> list[int]:
 
 
 def _block(cin: int, cout: int) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)
+    )
 
 
 def _up(cin: int, cout: int, last: bool) -> nn.Module:
@@ -106,12 +111,14 @@ class SiameseNet(nn.Module):
 
     @property
     def multiple(self) -> int:
-        return 2 ** self.config.n_pool
+        return 2**self.config.n_pool
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (B, in_channels, H, W), already normalised. Returns (B, theta, H, W)."""
         if x.dim() != 4 or x.shape[1] != self.config.in_channels:
-            raise ValueError(f"expected (B, {self.config.in_channels}, H, W) input, got {tuple(x.shape)}")
+            raise ValueError(
+                f"expected (B, {self.config.in_channels}, H, W) input, got {tuple(x.shape)}"
+            )
         h, w = x.shape[-2:]
         m = self.multiple
         ph, pw = (-h) % m, (-w) % m
@@ -129,7 +136,7 @@ class SiameseNet(nn.Module):
         (microseconds), so it can never serve stale weights after training steps.  No padding or
         cropping here: see forward."""
         for layer in self.layers:
-            if not isinstance(layer, nn.Sequential):     # pooling, the linear last layer
+            if not isinstance(layer, nn.Sequential):  # pooling, the linear last layer
                 x = layer(x)
                 continue
             conv, bn, act = layer
@@ -137,11 +144,19 @@ class SiameseNet(nn.Module):
             bias = bn.bias - bn.running_mean * scale
             if conv.bias is not None:
                 bias = bias + conv.bias * scale
-            if isinstance(conv, nn.ConvTranspose2d):     # weight (in, out, kh, kw)
-                x = F.conv_transpose2d(x, conv.weight * scale[None, :, None, None], bias, conv.stride,
-                                       conv.padding, conv.output_padding)
+            if isinstance(conv, nn.ConvTranspose2d):  # weight (in, out, kh, kw)
+                x = F.conv_transpose2d(
+                    x,
+                    conv.weight * scale[None, :, None, None],
+                    bias,
+                    conv.stride,
+                    conv.padding,
+                    conv.output_padding,
+                )
             else:
-                x = F.conv2d(x, conv.weight * scale[:, None, None, None], bias, conv.stride, conv.padding)
+                x = F.conv2d(
+                    x, conv.weight * scale[:, None, None, None], bias, conv.stride, conv.padding
+                )
             x = act(x)
         return x
 
