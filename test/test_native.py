@@ -176,10 +176,11 @@ def _run(code: str, **env) -> subprocess.CompletedProcess:
 
 
 FALLBACK = """
-    import logging, torch logging.basicConfig(level=logging.WARNING) from stereowide_ros.model
-    import native from stereowide_ros.model.correlation import (LearnedCorrelation, inner_product,
-    inner_product_reference, learned_fast,
-                                              learned_reference)
+    import logging, torch
+    logging.basicConfig(level=logging.WARNING)
+    from stereowide_ros.model import native
+    from stereowide_ros.model.correlation import (
+        LearnedCorrelation, learned_fast, learned_reference)
     assert native.library() is None
     torch.manual_seed(0)
     corr = LearnedCorrelation(8)
@@ -461,14 +462,19 @@ def test_symlinked_tmp_cache_of_another_user_is_refused(cache, so_name):
 
 
 SQUATTED = """
-    import os, logging, tempfile, torch logging.basicConfig(level=logging.WARNING) from
-    stereowide_ros.model import native from stereowide_ros.model.correlation import
-    LearnedCorrelation, learned_fast, learned_reference lib = native.library() assert lib is not
-    None, "the kernel must still be built, in a private folder" torch.manual_seed(0) corr =
-    LearnedCorrelation(8) fl, fr = torch.randn(1, 8, 3, 30), torch.randn(1, 8, 3, 30) with
-    torch.no_grad():
-        assert torch.allclose(learned_fast(fl, fr, 9, corr, native=True), learned_reference(fl, fr,
-        9, corr), atol=1e-4)
+    import os, logging, tempfile, torch
+    logging.basicConfig(level=logging.WARNING)
+    from stereowide_ros.model import native
+    from stereowide_ros.model.correlation import (
+        LearnedCorrelation, learned_fast, learned_reference)
+    lib = native.library()
+    assert lib is not None, "the kernel must still be built, in a private folder"
+    torch.manual_seed(0)
+    corr = LearnedCorrelation(8)
+    fl, fr = torch.randn(1, 8, 3, 30), torch.randn(1, 8, 3, 30)
+    with torch.no_grad():
+        fast = learned_fast(fl, fr, 9, corr, native=True)
+        assert torch.allclose(fast, learned_reference(fl, fr, 9, corr), atol=1e-4)
     print("kernel ok", lib._name)
 """
 
