@@ -72,10 +72,12 @@ def test_short_training_learns_and_resumes(tmp_path):
 
 
 _KILL_MID_WRITE = r"""
-import os, signal, sys import torch import stereowide_ros.model.checkpoint as ck from
-stereowide_ros.train import TrainConfig, train cfg = dict(variant="S4", synthetic=4, batch=2,
-max_disp=16, context=4, pixels_per_patch=8, bf16="off",
-           checkpoint_every=1, threads=1)
+import os, signal, sys
+import torch
+import stereowide_ros.model.checkpoint as ck
+from stereowide_ros.train import TrainConfig, train
+cfg = dict(variant="S4", synthetic=4, batch=2, max_disp=16, context=4, pixels_per_patch=8,
+           bf16="off", checkpoint_every=1, threads=1)
 train(TrainConfig(iterations=3, out=sys.argv[1], **cfg))
 real_save = torch.save
 def dying_save(obj, f, *a, **k):

@@ -20,8 +20,17 @@ from .correlation import (
     learned_reference,
     learned_sparse,
 )
-from .readout import (
-    mask_left_border,  # noqa: F401
+from .readout import (  # noqa: F401 - re-exported: callers import them from here
+    INVALID,
+    SUBPIXEL_STEP,
+    Readout,
+    ReadoutConfig,
+    lr_consistent,
+    mask_left_border,
+    native_peak,
+    readout,
+    readout_from_peak,
+    right_disparity,
 )
 from .sgm import PRECISIONS
 from .siamese import SiameseConfig, SiameseNet
