@@ -11,7 +11,7 @@ setup(
     license="Apache-2.0",
     python_requires=">=3.10",
     packages=find_packages(exclude=["test", "test.*", "benchmarks"]),
-    package_data={PACKAGE: ["weights/*.pt", "config/*", "model/*.c"]},
+    package_data={PACKAGE: ["weights/*.pt", "config/*", "model/native/*.c"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
@@ -48,7 +48,7 @@ setup(
             "stereowide-node = stereowide_ros.node:main",
             "stereowide-train = stereowide_ros.train:main",
             "stereowide-eval = stereowide_ros.evaluate:main",
-            "stereowide-bag = stereowide_ros.bag:main",
+            "stereowide-bag = stereowide_ros.bag.cli:main",
         ],
     },
 )

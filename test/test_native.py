@@ -12,6 +12,8 @@ import torch
 
 from stereowide_ros import InferenceConfig, NetworkConfig, StereoMatcher, StereoNetwork
 from stereowide_ros.model import native
+from stereowide_ros.model.native import corr as native_corr
+from stereowide_ros.model.native import loader
 from stereowide_ros.model.correlation import (
     LearnedCorrelation,
     inner_product,
@@ -87,9 +89,9 @@ def test_native_reads_channels_last_features_and_is_really_used(monkeypatch):
     fl = torch.randn(1, 64, 19, 70).contiguous(memory_format=torch.channels_last)
     fr = torch.randn(1, 64, 19, 70).contiguous(memory_format=torch.channels_last)
     calls = []
-    real = native.learned_scores
+    real = native_corr.learned_scores
     monkeypatch.setattr(
-        native, "learned_scores", lambda *a, **k: (calls.append(a[5].shape), real(*a, **k))[1]
+        native_corr, "learned_scores", lambda *a, **k: (calls.append(a[5].shape), real(*a, **k))[1]
     )
     with torch.no_grad():
         fast = learned_fast(fl, fr, 40, corr, native=True)
@@ -104,7 +106,9 @@ def test_native_reads_channels_last_features_and_is_really_used(monkeypatch):
 def test_training_never_uses_the_native_kernel(monkeypatch):
     """The kernel has no backward: with autograd on, the differentiable torch form must run."""
     monkeypatch.setattr(
-        native, "learned_scores", lambda *a: pytest.fail("native kernel used with grad enabled")
+        native_corr,
+        "learned_scores",
+        lambda *a: pytest.fail("native kernel used with grad enabled"),
     )
     corr = _corr(8)
     fl = torch.randn(1, 8, 2, 20, requires_grad=True)
@@ -156,9 +160,7 @@ def test_build_is_cached_per_source(tmp_path, monkeypatch):
     assert native.build() == so and so.stat().st_mtime_ns == mtime  # second call: no rebuild
     src = tmp_path / "k.c"
     src.write_text(
-        native.Path(
-            str(native.resources.files("stereowide_ros.model") / native.SOURCE)
-        ).read_text()
+        loader.Path(str(loader.resources.files(loader.PACKAGE) / loader.SOURCE)).read_text()
         + "\n/* changed */\n"
     )
     assert native.build(src) != so  # another source, another library
@@ -289,8 +291,6 @@ def test_peak_only_kernels_match_volume_peak(corr_kind, max_disp, width):
 
 
 def test_matcher_default_readout_never_stores_the_volume(monkeypatch):
-    from stereowide_ros.model import correlation
-
     torch.manual_seed(0)
     m = StereoMatcher(StereoNetwork(NetworkConfig()), inference=InferenceConfig(use_compile=False))
     rng = np.random.default_rng(0)
@@ -302,7 +302,7 @@ def test_matcher_default_readout_never_stores_the_volume(monkeypatch):
             vol, native=True
         )
     peak_calls = []
-    real = correlation._outputs
+    real = native_corr._outputs
 
     def outputs(*a):
         if not a[-1]:
@@ -310,7 +310,7 @@ def test_matcher_default_readout_never_stores_the_volume(monkeypatch):
         peak_calls.append(a[1:4])
         return real(*a)
 
-    monkeypatch.setattr(correlation, "_outputs", outputs)
+    monkeypatch.setattr(native_corr, "_outputs", outputs)
     res = m.compute(left, right, 16)
     assert peak_calls == [(1, 24, 70)]
     assert np.array_equal(res.disparity, ref.disparity[0].numpy())
@@ -342,7 +342,7 @@ def cache(tmp_path, monkeypatch):
 
     (tmp_path / "tmp").mkdir()
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
-    monkeypatch.setattr(native, "_fresh", None, raising=False)
+    monkeypatch.setattr(loader, "_fresh", None, raising=False)
     monkeypatch.setenv("STEREOWIDE_CACHE", str(tmp_path / "home"))
     return tmp_path
 
@@ -388,7 +388,7 @@ def test_world_writable_cache_dir_is_refused(cache, so_name, where, caplog):
     d.chmod(0o777)  # anyone may have planted or may swap files here
     (d / so_name).write_bytes(PLANTED)
     (d / so_name).chmod(0o755)
-    with caplog.at_level("WARNING", logger=native.__name__):
+    with caplog.at_level("WARNING", logger=loader.__name__):
         so = native.build()
     assert (
         so.parent != d
@@ -411,7 +411,7 @@ def test_cache_dir_of_another_owner_is_refused(cache, so_name, monkeypatch):
         os.chown(d, 12345, -1)
     else:  # play the folder's other owner by changing who we are
         me = os.geteuid()
-        monkeypatch.setattr(native, "_uid", lambda: me + 1)
+        monkeypatch.setattr(loader, "_uid", lambda: me + 1)
     so = native.build()
     assert so.parent != d and (d / so_name).read_bytes() == PLANTED
     if os.geteuid() == 0:
@@ -434,7 +434,7 @@ def test_planted_library_is_not_loaded_but_rebuilt(cache, so_name, plant, tmp_pa
             if os.geteuid() != 0:
                 pytest.skip("giving a file to another user needs root")
             os.chown(target, 12345, -1)
-    with caplog.at_level("WARNING", logger=native.__name__):
+    with caplog.at_level("WARNING", logger=loader.__name__):
         so = native.build()
     assert so == target  # rebuilt in place, in the (private) cache
     assert "not loading cached kernel" in caplog.text

@@ -27,7 +27,6 @@ import torch.nn.functional as F
 
 log = logging.getLogger(__name__)
 _compile_failed = False  # set once a torch.compile attempt failed: eager from then on
-_CHUNK_PIXELS = 16 * 1242  # pixels per row chunk of the C kernels' paths (see _chunk_rows)
 
 
 def _check_pair(fl: torch.Tensor, fr: torch.Tensor, max_disp: int, offset: int) -> None:
@@ -70,86 +69,12 @@ def inner_product_reference(
     return (fl[..., None] * shifted).sum(1).permute(0, 3, 1, 2)
 
 
-def _native_for(fl: torch.Tensor):
-    """The native-kernel module when the C kernels can serve ``fl`` (CPU float32 inference and a
-    built library), else None."""
-    from . import native
+def _native_corr(fl: torch.Tensor):
+    """The C kernels' drivers (model/native/corr.py) when they can serve ``fl`` (CPU float32
+    inference and a built library), else None."""
+    from .native import corr as native_corr
 
-    if (
-        fl.device.type != "cpu"
-        or fl.dtype != torch.float32
-        or torch.is_grad_enabled()
-        or native.library() is None
-    ):
-        return None
-    return native
-
-
-def _chunk_rows(h: int, w: int, bytes_per_row: int, memory_budget_mb: float) -> int:
-    """Row-chunk height of the C kernels' paths: about _CHUNK_PIXELS pixels (measured at KITTI
-    size, 16 rows ran 1.3x faster than 32 and 1.8x faster than 64: the chunk's projections stay
-    closer in cache; on narrow images the same pixel count means fewer chunks, whose fixed cost
-    dominates there), never above the memory budget."""
-    return max(
-        1, min(h, max(1, _CHUNK_PIXELS // w), int(memory_budget_mb * 2**20 // bytes_per_row))
-    )
-
-
-def _outputs(fl: torch.Tensor, b: int, h: int, w: int, D: int, peak: bool):
-    """The C paths' outputs: the (B, H, W, D+1) volume, or with ``peak`` the (B, H, W) best score,
-    argmax and logsumexp that the readout needs (no 400 MB volume at KITTI size)."""
-    if not peak:
-        return fl.new_empty((b, h, w, D + 1)), None
-    return None, (
-        fl.new_empty((b, h, w)),
-        torch.empty((b, h, w), dtype=torch.int64),
-        fl.new_empty((b, h, w)),
-    )
-
-
-def _inner_native(
-    fl: torch.Tensor,
-    fr: torch.Tensor,
-    max_disp: int,
-    offset: int,
-    memory_budget_mb: float,
-    peak: bool = False,
-):
-    """inner_product through the C kernel, or None where it cannot run (``peak``: as in
-    _learned_native)."""
-    native = _native_for(fl)
-    if native is None:
-        return None
-    b, c_in, h, w = fl.shape
-    wr = fr.shape[-1]
-    D = max_disp
-    wc = w + D + native.PAD
-    rows = _chunk_rows(h, w, c_in * fl.element_size() * (wc + w + wr), memory_budget_mb)
-    out, peaks = _outputs(fl, b, h, w, D, peak)
-    c_buf = fl.new_empty((rows, c_in, wc))  # reused across chunks (see _learned_native)
-    for bi in range(b):
-        for y0 in range(0, h, rows):
-            sl = slice(y0, min(h, y0 + rows))
-            n = sl.stop - sl.start
-            # the right view on the window axis u = j + offset - D, channel-major, zero outside it
-            c_t = c_buf[:n].zero_()
-            j0, j1 = (
-                max(0, D - offset),
-                min(w + D, wr + D - offset),
-            )  # columns inside the right view
-            if j1 > j0:
-                native.to_channel_major(
-                    fr[bi, :, sl, j0 + offset - D : j1 + offset - D],
-                    c_t.transpose(0, 1)[:, :, j0:j1],
-                )
-            native.inner_scores(
-                fl[bi, :, sl],
-                c_t,
-                None if peak else out[bi, sl],
-                tuple(t[bi, sl] for t in peaks) if peak else None,
-                D,
-            )
-    return peaks if peak else out.permute(0, 3, 1, 2)
+    return native_corr if native_corr.serves(fl) else None
 
 
 def inner_product(
@@ -166,10 +91,9 @@ def inner_product(
     ``native``: the C kernel first (CPU inference)."""
     global _compile_failed
     _check_pair(fl, fr, max_disp, offset)
-    if native:
-        res = _inner_native(fl, fr, max_disp, offset, memory_budget_mb)
-        if res is not None:
-            return res
+    nc = _native_corr(fl) if native else None
+    if nc is not None:
+        return nc.inner(fl, fr, max_disp, offset, memory_budget_mb)
     b, c, h, w = fl.shape
     kernel = _get_compiled_inner() if use_compile and not torch.is_grad_enabled() else None
     if kernel is not None:
@@ -383,95 +307,11 @@ def _weights(corr: LearnedCorrelation):
     return corr.hidden.bias, corr.out.weight[0, :, 0, :].t().contiguous(), corr.out.bias[0]
 
 
-def _learned_native(
-    fl: torch.Tensor,
-    fr: torch.Tensor,
-    max_disp: int,
-    corr: LearnedCorrelation,
-    offset: int,
-    memory_budget_mb: float,
-    peak: bool = False,
-):
-    """learned_fast through the C kernel (model/corr_kernel.c), or None where it cannot run.
-    ``peak``: return only each pixel's masked peak (best, argmax, logsumexp), never the volume.
-
-    Same factorised form as fast_parts, laid out for the kernel: the three psi_l terms come from
-    one GEMM, the psi_r term c from one GEMM per tap, all written channel-major (the kernel runs
-    along d, i.e. along the columns of one channel)."""
-    native = _native_for(fl)
-    if native is None:
-        return None
-    b, c_in, h, w = fl.shape
-    wr = fr.shape[-1]
-    D = max_disp
-    b1, v, b2 = _weights(corr)
-    hd = corr.hidden.out_channels
+def _native_weights(corr: LearnedCorrelation, c_in: int) -> tuple:
+    """(WA, WB, b1, v, b2) as the C kernel's driver takes them (model/native/corr.py)."""
     WA, WB = _projection_weights(corr, c_in)
-    wc = w + D + native.PAD  # window columns the kernel may read per row
-    wcs = wc + 2  # row stride of the flat layout: a guard column either side (see below)
-    # per row: the left projections and edge copies (3Hd x W + 2C x W) and c with its input (Hd +
-    # C) x wcs
-    rows = _chunk_rows(
-        h, w, fl.element_size() * ((3 * hd + 2 * c_in) * w + (hd + c_in) * wcs), memory_budget_mb
-    )
-    out, peaks = _outputs(fl, b, h, w, D, peak)
-    vc, b1c = v.contiguous(), b1.contiguous()
-    b2f = float(b2)
-    # one set of chunk buffers, reused: fresh 40 MB tensors per chunk cost a page fault per 4 kB
-    # on first touch and an munmap on free (~0.3 s per KITTI frame)
-    a_buf = fl.new_empty(3 * hd * rows * w)
-    x_buf = fl.new_empty(c_in * rows * wcs)
-    c_buf = fl.new_empty(hd * rows * wcs)
-    e_buf = fl.new_empty(2 * c_in * rows * w)
-    # window column j of row r (right-view position u = j + offset - D) sits at flat column
-    # r * wcs + 1 + j; x holds psi_r there for j = -1 .. wc (zero outside the view), so the taps'
-    # one-column shifts below stay inside each row's own span and every GEMM is one large 2-D call
-    j_lo, j_hi = max(-1, D - offset), min(wc, wr + D - offset - 1)  # j with 0 <= u < wr
-    for bi in range(b):
-        for y0 in range(0, h, rows):
-            sl = slice(y0, min(h, y0 + rows))
-            n = sl.stop - sl.start
-            # (C, n*W) view when the features are channels_last (the network's layout); the GEMM
-            # writes channel-major (3Hd, n, W) so the kernel reads along columns
-            left = fl[bi, :, sl].reshape(c_in, n * w)
-            a_all = torch.mm(
-                WA, left, out=a_buf[: 3 * hd * n * w].view(3 * hd, n * w)
-            )  # b1: in the kernel
-            right = fr[bi, :, sl]  # (C, n, Wr)
-            xf = x_buf[: c_in * n * wcs].view(c_in, n * wcs).zero_()
-            if j_hi >= j_lo:
-                native.to_channel_major(
-                    right[:, :, j_lo + offset - D : j_hi + offset - D + 1],
-                    xf.view(c_in, n, wcs)[:, :, 1 + j_lo : 2 + j_hi],
-                )
-            # c(j) = e_-1(j + 1) + e_0(j) + e_+1(j - 1), e_k = WB_k psi_r: three GEMMs over the
-            # chunk
-            cf = torch.mm(WB[hd : 2 * hd], xf, out=c_buf[: hd * n * wcs].view(hd, n * wcs))
-            cf[:, :-1].addmm_(WB[:hd], xf[:, 1:])
-            cf[:, 1:].addmm_(WB[2 * hd :], xf[:, :-1])
-            # edges: at d = 0 (u = x + offset) tap k = -1 is invalid, at d = D (u = x + offset - D)
-            # k = +1.  c there holds that tap's term too; subtracting it from the left term instead
-            # (a0 - e_-1(u + 1), aD - e_+1(u - 1)) lets the kernel read every d from the one window
-            # psi_r(x + offset + 1) is window column j = x + D + 1 and psi_r(x + offset - D - 1) is
-            # j = x - 1, both inside the stored span j = -1 .. wc: plain copies out of x
-            ef = e_buf[: 2 * c_in * n * w].view(2, c_in, n, w)
-            xv = xf.view(c_in, n, wcs)
-            ef[0].copy_(xv[:, :, D + 2 : D + 2 + w])
-            ef[1].copy_(xv[:, :, :w])
-            a_all[hd : 2 * hd].addmm_(WB[:hd], ef[0].view(c_in, n * w), alpha=-1.0)
-            a_all[2 * hd :].addmm_(WB[2 * hd :], ef[1].view(c_in, n * w), alpha=-1.0)
-            c_win = cf.view(hd, n, wcs)[:, :, 1 : 1 + wc]
-            native.learned_scores(
-                a_all.view(3 * hd, n, w),
-                b1c,
-                c_win,
-                vc,
-                b2f,
-                None if peak else out[bi, sl],
-                tuple(t[bi, sl] for t in peaks) if peak else None,
-                D,
-            )
-    return peaks if peak else out.permute(0, 3, 1, 2)
+    b1, v, b2 = _weights(corr)
+    return WA, WB, b1, v, b2
 
 
 def learned_fast(
@@ -491,10 +331,11 @@ def learned_fast(
     ``native``: the C kernel first (CPU inference), then torch.compile, then eager."""
     global _compile_failed
     _check_pair(fl, fr, max_disp, offset)
-    if native:
-        res = _learned_native(fl, fr, max_disp, corr, offset, memory_budget_mb)
-        if res is not None:
-            return res
+    nc = _native_corr(fl) if native else None
+    if nc is not None:
+        return nc.learned(
+            fl, fr, max_disp, _native_weights(corr, fl.shape[1]), offset, memory_budget_mb
+        )
     b, _, h, w = fl.shape
     b1, v, b2 = _weights(corr)
     hd = corr.hidden.out_channels
@@ -548,7 +389,11 @@ def learned_peak(
     logsumexp) over d <= min(D, x), each (B, H, W), computed in the C kernel pixel by pixel without
     storing the volume.  None where the C kernel cannot run (then: learned_fast + readout)."""
     _check_pair(fl, fr, max_disp, 0)
-    return _learned_native(fl, fr, max_disp, corr, 0, memory_budget_mb, peak=True)
+    nc = _native_corr(fl)
+    if nc is None:
+        return None
+    weights = _native_weights(corr, fl.shape[1])
+    return nc.learned(fl, fr, max_disp, weights, 0, memory_budget_mb, peak=True)
 
 
 def inner_product_peak(
@@ -556,7 +401,8 @@ def inner_product_peak(
 ):
     """learned_peak for the inner product."""
     _check_pair(fl, fr, max_disp, 0)
-    return _inner_native(fl, fr, max_disp, 0, memory_budget_mb, peak=True)
+    nc = _native_corr(fl)
+    return None if nc is None else nc.inner(fl, fr, max_disp, 0, memory_budget_mb, peak=True)
 
 
 def learned_sparse(

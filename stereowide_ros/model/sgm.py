@@ -3,8 +3,8 @@ check on the aggregated costs, a left-band policy and hole filling (docs/design.
 "Regularisation").
 
 Two implementations of every step, compared bit for bit by the tests:
-  * the C kernels of ``sgm_kernel.c`` (built on first use, as ``corr_kernel.c``), run by
-    ``regularise``;
+  * the C kernels of ``native/sgm_kernel.c`` (built on first use, as ``native/corr_kernel.c``;
+    their drivers are in ``native/sgm.py``), run by ``regularise``;
   * a numpy reference (``*_reference``): per-direction recursion over whole rows or columns at a
     time, short enough to check by eye; also the fallback where no compiler is available.
 
@@ -17,19 +17,17 @@ network's logits) and quantised the same way.
 
 from __future__ import annotations
 
-import ctypes
 from dataclasses import dataclass
 
 import numpy as np
 
 
 QUANT = 16.0  # quantisation steps per score unit
-MAX_CAP = 64.0  # bounds that keep every sum inside uint16 (see sgm_kernel.c)
+MAX_CAP = 64.0  # bounds that keep every sum inside uint16 (see native/sgm_kernel.c)
 MAX_P1 = 64.0
 MAX_P2 = 256.0
 MAX_P2_GRADIENT = 64.0
 SUBPIXEL_STEP = 1.0 / 16.0
-SOURCE = "sgm_kernel.c"
 
 PATHS = {
     4: ((0, 1), (0, -1), (1, 0), (-1, 0)),
@@ -184,7 +182,7 @@ def aggregate_reference(cost: np.ndarray, gray: np.ndarray, config: SgmConfig) -
 
 def readout_reference(S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(left disparity argmin, sub-pixel offset, right-view disparity) from S (see
-    sgm_kernel.c)."""
+    native/sgm_kernel.c)."""
     h, w, n = S.shape
     D = n - 1
     s = S.astype(np.int64)
@@ -214,7 +212,8 @@ def readout_reference(S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
 
 def fill_reference(disp: np.ndarray, kind: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Mismatches: lower median of the nearest valid value along 16 directions; then occlusions:
-    the smaller of the nearest usable values left and right along the row (see sgm_kernel.c)."""
+    the smaller of the nearest usable values left and right along the row (see
+    native/sgm_kernel.c)."""
     h, w = disp.shape
     out = disp.astype(np.float32).copy()
     filled = np.zeros((h, w), dtype=bool)
@@ -268,152 +267,58 @@ def fill_reference(disp: np.ndarray, kind: np.ndarray) -> tuple[np.ndarray, np.n
 
 
 # ------------------------------------------------------------------------------------------------
-# C kernels
+# the C kernels (model/native/sgm.py), each with its reference as the fallback
 # ------------------------------------------------------------------------------------------------
-_P, _I, _L, _F = ctypes.c_void_p, ctypes.c_int, ctypes.c_long, ctypes.c_float
-_SIGNATURES = {
-    "sgm_costs": [_P, _P, _P, _I, _I, _I, _I, _F, _F],
-    "sgm_aggregate": [_P, _P, _P, _I, _I, _I, _I, _I, _L, _L, _I, _I, _I],
-    "sgm_readout": [_P, _I, _I, _I, _I, _P, _P, _P],
-    "sgm_vertical": [_P, _P, _P, _I, _I, _I, _I, _I, _I, _I, _I, _I, _I],
-    "sgm_rows": [_P, _P, _P, _I, _I, _I, _I, _I, _I, _I, _P, _P, _P],
-    "sgm_lr_kind": [_P, _P, _P, _I, _I, _I, _I, _F],
-    "sgm_fill_mismatch": [_P, _P, _P, _P, _I, _I, _I, _I],
-    "sgm_fill_occluded": [_P, _P, _P, _I, _I, _I],
-}
+def _native():
+    """The SGM kernels' drivers, or None where they cannot be built (logged once)."""
+    from .native import sgm as native_sgm
+
+    return native_sgm if native_sgm.library() is not None else None
 
 
-def library() -> ctypes.CDLL | None:
-    """The loaded SGM kernels, or None where they cannot be built (logged once; the numpy
-    reference then serves, slower)."""
-    from . import native
+def library():
+    """The loaded SGM kernels (a ctypes library), or None where they cannot be built (logged
+    once; the numpy reference then serves, slower)."""
+    from .native import sgm as native_sgm
 
-    return native.load(
-        SOURCE, _SIGNATURES, "native SGM kernel", "using the numpy reference (slower)"
-    )
-
-
-def _ptr(a: np.ndarray) -> int:
-    return a.ctypes.data
-
-
-def _split(n: int, run) -> None:
-    from .native import _split_rows
-
-    _split_rows(n, run)
+    return native_sgm.library()
 
 
 def costs(vol: np.ndarray, cost_cap: float) -> tuple[np.ndarray, np.ndarray]:
     """costs_reference through the C kernel (numpy reference where it is unavailable)."""
-    lib = library()
-    vol = np.ascontiguousarray(vol, dtype=np.float32)
-    if lib is None:
-        return costs_reference(vol, cost_cap)
-    h, w, n = vol.shape
-    cost = np.empty((h, w, n), dtype=np.uint16)
-    best = np.empty((h, w), dtype=np.float32)
-    _split(
-        h,
-        lambda r0, r1: lib.sgm_costs(
-            _ptr(vol), _ptr(cost), _ptr(best), r0, r1, w, n - 1, float(np.float32(cost_cap)), QUANT
-        ),
-    )
-    return cost, best
-
-
-def _n_lines(h: int, w: int, dy: int, dx: int) -> int:
-    return (w if dy else 0) + ((h - 1 if dy else h) if dx else 0)
-
-
-def _aggregate_native(lib, cost: np.ndarray, gray: np.ndarray, config: SgmConfig, readout: bool):
-    cost = np.ascontiguousarray(cost, dtype=np.uint16)
-    gray = np.ascontiguousarray(gray, dtype=np.uint8)
-    h, w, n = cost.shape
-    if gray.shape != (h, w):
-        raise ValueError(f"grey image {gray.shape} does not match the cost volume {(h, w)}")
-    _, p1, p2, kq = config.quantised()
-    S = np.empty((h, w, n), dtype=np.uint16)  # the first vertical pass writes every cell
-    # vertical paths a row segment at a time (columns split across threads); the first one
-    # initialises S
-    for dy, init in ((1, 1), (-1, 0)):
-        _split(
-            w,
-            lambda x0, x1, dy=dy, init=init: lib.sgm_vertical(
-                _ptr(cost), _ptr(S), _ptr(gray), h, w, n - 1, dy, x0, x1, p1, p2, kq, init
-            ),
-        )
-    for dy, dx in PATHS[config.paths][4:]:  # diagonals: independent lines, split across threads
-        _split(
-            _n_lines(h, w, dy, dx),
-            lambda k0, k1, dy=dy, dx=dx: lib.sgm_aggregate(
-                _ptr(cost), _ptr(S), _ptr(gray), h, w, n - 1, dy, dx, k0, k1, p1, p2, kq
-            ),
-        )
-    # horizontal paths last, row by row, each row read out while it is in cache
-    outs = (
-        (np.empty((h, w), np.int32), np.empty((h, w), np.float32), np.empty((h, w), np.int32))
-        if readout
-        else None
-    )
-    ptrs = tuple(_ptr(a) for a in outs) if readout else (None, None, None)
-    _split(
-        h,
-        lambda r0, r1: lib.sgm_rows(
-            _ptr(cost), _ptr(S), _ptr(gray), r0, r1, w, n - 1, p1, p2, kq, *ptrs
-        ),
-    )
-    return outs if readout else S
+    ns = _native()
+    if ns is None:
+        return costs_reference(np.ascontiguousarray(vol, dtype=np.float32), cost_cap)
+    return ns.costs(vol, cost_cap, QUANT)
 
 
 def aggregate(cost: np.ndarray, gray: np.ndarray, config: SgmConfig) -> np.ndarray:
     """aggregate_reference through the C kernels."""
-    lib = library()
-    if lib is None:
+    ns = _native()
+    if ns is None:
         return aggregate_reference(cost, gray, config)
-    return _aggregate_native(lib, cost, gray, config, readout=False)
+    return ns.aggregate(cost, gray, PATHS[config.paths], *config.quantised()[1:], readout=False)
 
 
 def aggregate_readout(cost: np.ndarray, gray: np.ndarray, config: SgmConfig):
     """readout_reference(aggregate_reference(...)) through the C kernels, with the readout fused
     into the last (horizontal) pass, so S is never read again."""
-    lib = library()
-    if lib is None:
+    ns = _native()
+    if ns is None:
         return readout_reference(aggregate_reference(cost, gray, config))
-    return _aggregate_native(lib, cost, gray, config, readout=True)
+    return ns.aggregate(cost, gray, PATHS[config.paths], *config.quantised()[1:], readout=True)
 
 
 def readout_native(S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    lib = library()
-    if lib is None:
-        return readout_reference(S)
-    S = np.ascontiguousarray(S, dtype=np.uint16)
-    h, w, n = S.shape
-    dl = np.empty((h, w), dtype=np.int32)
-    off = np.empty((h, w), dtype=np.float32)
-    dr = np.empty((h, w), dtype=np.int32)
-    _split(
-        h, lambda r0, r1: lib.sgm_readout(_ptr(S), r0, r1, w, n - 1, _ptr(dl), _ptr(off), _ptr(dr))
-    )
-    return dl, off, dr
+    """readout_reference through the C kernel."""
+    ns = _native()
+    return readout_reference(S) if ns is None else ns.readout(S)
 
 
 def fill(disp: np.ndarray, kind: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    lib = library()
-    if lib is None:
-        return fill_reference(disp, kind)
-    disp = np.ascontiguousarray(disp, dtype=np.float32)
-    kind = np.ascontiguousarray(kind, dtype=np.uint8)
-    h, w = disp.shape
-    out = np.empty_like(disp)
-    filled = np.empty((h, w), dtype=np.uint8)
-    _split(
-        h,
-        lambda r0, r1: lib.sgm_fill_mismatch(
-            _ptr(disp), _ptr(kind), _ptr(out), _ptr(filled), r0, r1, h, w
-        ),
-    )
-    _split(h, lambda r0, r1: lib.sgm_fill_occluded(_ptr(out), _ptr(kind), _ptr(filled), r0, r1, w))
-    return out, filled.astype(bool)
+    """fill_reference through the C kernels."""
+    ns = _native()
+    return fill_reference(disp, kind) if ns is None else ns.fill(disp, kind)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -421,20 +326,10 @@ def fill(disp: np.ndarray, kind: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 # ------------------------------------------------------------------------------------------------
 def occlusion_kind(dl: np.ndarray, dr: np.ndarray, tol: float, max_disp: int) -> np.ndarray:
     """occlusion_kind_reference through the C kernel."""
-    lib = library()
-    if lib is None:
+    ns = _native()
+    if ns is None:
         return occlusion_kind_reference(dl, dr, tol, max_disp)
-    dl = np.ascontiguousarray(dl, dtype=np.int32)
-    dr = np.ascontiguousarray(dr, dtype=np.int32)
-    h, w = dl.shape
-    kind = np.empty((h, w), dtype=np.uint8)
-    _split(
-        h,
-        lambda r0, r1: lib.sgm_lr_kind(
-            _ptr(dl), _ptr(dr), _ptr(kind), r0, r1, w, max_disp, float(tol)
-        ),
-    )
-    return kind
+    return ns.lr_kind(dl, dr, tol, max_disp)
 
 
 def occlusion_kind_reference(

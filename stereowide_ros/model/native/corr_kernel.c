@@ -1,4 +1,5 @@
-/* Fused learned-correlation scores (docs/design.md, "Learned correlation"), compiled on first use by native.py.
+/* Fused learned-correlation scores (docs/design.md, "Learned correlation"), compiled on first use
+ * by native/loader.py.
  *
  * For every left pixel x of a row and every window position i = D - d, with nA = -(a + b1):
  *     g_t(i) = sum_ch v[t][ch] * relu(a[ch](x) + b1[ch] + c[ch](x + i))                 t = 0, 1, 2

@@ -1,15 +1,13 @@
-"""The native learned-correlation kernel (corr_kernel.c): compiled once per machine, called via
-ctypes.
+"""Build, cache and load the package's C kernels (corr_kernel.c, sgm_kernel.c beside this file).
 
-Why not a torch C++ extension: it needs torch's headers, ninja and a minute of compiling, and a
-build-time torch dependency that would make ``pip install .`` fetch a CUDA wheel.  The kernel only
-needs float pointers, so a plain C file built with the system compiler (under a second) and loaded
-with ctypes does it.  ctypes releases the GIL during the call, so the rows of a chunk are split
-across ``torch.get_num_threads()`` Python threads.
+Each C file is compiled once per machine with the system compiler and loaded with ctypes.  Why not
+a torch C++ extension: it needs torch's headers, ninja and a minute of compiling, and a build-time
+torch dependency that would make ``pip install .`` fetch a CUDA wheel.  The kernels only need
+plain pointers, so a C file built in under a second does it.  ctypes releases the GIL during the
+call, so ``split_rows`` runs the rows of a call on ``torch.get_num_threads()`` Python threads.
 
 Anything that goes wrong (no compiler, a failed build, an unloadable library) is logged once and
-reported as ``None``: the caller then uses the torch.compile / eager paths, which give the same
-scores.
+reported as ``None``: the callers then use the torch / numpy paths, which give the same results.
 """
 
 from __future__ import annotations
@@ -31,10 +29,10 @@ import torch
 
 log = logging.getLogger(__name__)
 
-SOURCE = "corr_kernel.c"
+PACKAGE = __package__  # the C sources are package data of this folder
+SOURCE = "corr_kernel.c"  # build()'s default source
 CFLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fPIC", "-shared", "-std=gnu11"]
 LIBS = ["-lm"]
-PAD = 15  # columns of zeros the kernel may read past the last window (one 16-float vector)
 
 _loaded: dict[str, ctypes.CDLL | None] = {}  # source file -> its library, None once it failed
 _pool: ThreadPoolExecutor | None = None
@@ -162,7 +160,7 @@ def _loadable(so: Path) -> bool:
 
 def build(src: Path | None = None) -> Path:
     """Compile the kernel into the cache (once per source, compiler and CPU); returns the .so."""
-    src = src or Path(str(resources.files("stereowide_ros.model") / SOURCE))
+    src = src or Path(str(resources.files(PACKAGE) / SOURCE))
     cc = _compiler()
     if cc is None:
         raise RuntimeError("no C compiler found (set CC or install gcc)")
@@ -217,9 +215,7 @@ def load(source: str, signatures: dict[str, list], what: str, fallback: str) -> 
     lib = None
     if os.environ.get("STEREOWIDE_NATIVE", "1") != "0":
         try:
-            lib = ctypes.CDLL(
-                str(build(Path(str(resources.files("stereowide_ros.model") / source))))
-            )
+            lib = ctypes.CDLL(str(build(Path(str(resources.files(PACKAGE) / source)))))
             for name, argtypes in signatures.items():
                 f = getattr(lib, name)
                 f.argtypes, f.restype = argtypes, ctypes.c_int
@@ -228,20 +224,6 @@ def load(source: str, signatures: dict[str, list], what: str, fallback: str) -> 
             log.warning("%s unavailable (%s); %s", what, exc, fallback)
     _loaded[source] = lib
     return lib
-
-
-_P, _I, _L, _F = ctypes.c_void_p, ctypes.c_int, ctypes.c_long, ctypes.c_float
-_SIGNATURES = {
-    "learned_scores": [_P, _P, _P, _L, _P, _P, _L, _L, _P, _F, _P, _P, _P, _P] + [_I] * 5,
-    "inner_scores": [_P, _L, _L, _L, _P, _P, _P, _P, _P] + [_I] * 6,
-    "to_channel_major": [_P, _L, _L, _L, _P, _L, _L] + [_I] * 4,
-    "peak_scores": [_P] + [_I] * 4 + [_P, _P, _P],
-}
-
-
-def library() -> ctypes.CDLL | None:
-    """The loaded correlation kernels, or None if they cannot be built here (logged once)."""
-    return load(SOURCE, _SIGNATURES, "native correlation kernel", "using the torch path")
 
 
 def _threads() -> ThreadPoolExecutor:
@@ -254,174 +236,7 @@ def _threads() -> ThreadPoolExecutor:
     return _pool
 
 
-def _targets(
-    out: torch.Tensor | None, peak: tuple | None, max_disp: int | None
-) -> tuple[int, int, int, tuple]:
-    """(rows, W, D + 1, pointers) of the kernels' output: the volume ``out`` (R, W, D+1), or with
-    ``out`` None only the masked peak per pixel into ``peak`` = (best, idx, lse), each (R, W)."""
-    if out is not None:
-        if out.dtype != torch.float32 or out.device.type != "cpu" or not out.is_contiguous():
-            raise ValueError("native kernel needs a contiguous float32 CPU output")
-        rows, w, n = out.shape
-        return rows, w, n, (out.data_ptr(), None, None, None)
-    if peak is None or max_disp is None:
-        raise ValueError("native kernel: give the volume `out`, or `peak` tensors and `max_disp`")
-    best, idx, lse = peak
-    rows, w = best.shape
-    if (
-        any(t.shape != (rows, w) or t.device.type != "cpu" or not t.is_contiguous() for t in peak)
-        or best.dtype != torch.float32
-        or lse.dtype != torch.float32
-        or idx.dtype != torch.int64
-    ):
-        raise ValueError(
-            "native kernel: peak tensors must be contiguous (R, W) float32 / int64 / float32 on "
-            "the CPU"
-        )
-    return rows, w, max_disp + 1, (None, best.data_ptr(), idx.data_ptr(), lse.data_ptr())
-
-
-def learned_scores(
-    a_all: torch.Tensor,
-    b1: torch.Tensor,
-    c: torch.Tensor,
-    v: torch.Tensor,
-    b2: float,
-    out: torch.Tensor | None,
-    peak: tuple | None = None,
-    max_disp: int | None = None,
-) -> None:
-    """Fill ``out`` (R, W, D+1) with scores, or (``out`` None) ``peak`` = (best, idx, lse) with
-    each pixel's masked peak; float32 CPU tensors, layouts as in corr_kernel.c: a_all (3 Hd, R, W)
-    = [a; a0; aD] (the edge terms with the dropped tap's right term already subtracted), b1 (Hd,),
-    c (Hd, R, >= W + D + PAD) in any channel and row strides with contiguous columns, v (3, Hd)."""
-    lib = library()
-    if lib is None:
-        raise RuntimeError("native kernel unavailable")
-    rows, w, n, targets = _targets(out, peak, max_disp)
-    hd = c.shape[0]
-    tensors = (a_all, b1, v)
-    if (
-        any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (*tensors, c))
-        or not all(t.is_contiguous() for t in tensors)
-        or c.stride(2) != 1
-    ):
-        raise ValueError(
-            "native kernel needs float32 CPU tensors (c with contiguous columns, the rest "
-            "contiguous)"
-        )
-    if (
-        a_all.shape != (3 * hd, rows, w)
-        or c.dim() != 3
-        or c.shape[1] != rows
-        or v.shape != (3, hd)
-        or b1.shape != (hd,)
-        or c.shape[2] < w + n - 1 + PAD
-    ):
-        raise ValueError(
-            f"native kernel: inconsistent shapes a{tuple(a_all.shape)} c{tuple(c.shape)} "
-            f"v{tuple(v.shape)} out{(rows, w, n)}"
-        )
-    a_cs = rows * w
-    pa = a_all.data_ptr()
-    step = hd * a_cs * a_all.element_size()
-    args = (
-        pa,
-        pa + step,
-        pa + 2 * step,
-        a_cs,
-        b1.data_ptr(),
-        c.data_ptr(),
-        c.stride(0),
-        c.stride(1),
-        v.data_ptr(),
-        float(b2),
-        *targets,
-    )
-    _split_rows(rows, lambda r0, r1: lib.learned_scores(*args, r0, r1, w, hd, n - 1))
-
-
-def inner_scores(
-    a: torch.Tensor,
-    c: torch.Tensor,
-    out: torch.Tensor | None,
-    peak: tuple | None = None,
-    max_disp: int | None = None,
-) -> None:
-    """Inner-product scores into ``out`` (R, W, D+1), or their masked peaks into ``peak`` (see
-    learned_scores): ``a`` (C, R, W) left features in any strides (channels_last, cropped), ``c``
-    (R, C, Wc) the right view, channel-major, zero outside the view, Wc >= W + D + PAD."""
-    lib = library()
-    if lib is None:
-        raise RuntimeError("native kernel unavailable")
-    rows, w, n, targets = _targets(out, peak, max_disp)
-    ch, wc = c.shape[1], c.shape[2]
-    if (
-        any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (a, c))
-        or not c.is_contiguous()
-    ):
-        raise ValueError("native kernel needs float32 CPU tensors (c contiguous)")
-    if a.shape != (ch, rows, w) or c.shape[0] != rows or wc < w + n - 1 + PAD:
-        raise ValueError(
-            f"native kernel: inconsistent shapes a{tuple(a.shape)} c{tuple(c.shape)} "
-            f"out{(rows, w, n)}"
-        )
-    args = (a.data_ptr(), a.stride(0), a.stride(1), a.stride(2), c.data_ptr(), *targets)
-    _split_rows(rows, lambda r0, r1: lib.inner_scores(*args, r0, r1, w, ch, wc, n - 1))
-
-
-def to_channel_major(src: torch.Tensor, dst: torch.Tensor) -> None:
-    """``dst.copy_(src)`` for (C, R, W) float32 CPU views whose last dimension is contiguous in
-    ``dst``; fast when ``src`` is channels_last (channel stride 1), where torch's copy is slow."""
-    lib = library()
-    if lib is None:
-        raise RuntimeError("native kernel unavailable")
-    if src.shape != dst.shape or src.dim() != 3:
-        raise ValueError(
-            f"to_channel_major: shapes differ or are not (C, R, W): {tuple(src.shape)} vs "
-            f"{tuple(dst.shape)}"
-        )
-    if (
-        any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (src, dst))
-        or dst.stride(2) != 1
-    ):
-        raise ValueError("to_channel_major needs float32 CPU tensors, dst with contiguous columns")
-    c, rows, w = src.shape
-    args = (
-        src.data_ptr(),
-        src.stride(0),
-        src.stride(1),
-        src.stride(2),
-        dst.data_ptr(),
-        dst.stride(0),
-        dst.stride(1),
-    )
-    _split_rows(rows, lambda r0, r1: lib.to_channel_major(*args, r0, r1, c, w))
-
-
-def peak_scores(vol: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Masked peak of a (B, H, W, D+1) contiguous float32 CPU volume (the layout the C paths
-    write): best score, first argmax and log-sum-exp over d <= min(D, x), each (B, H, W)."""
-    lib = library()
-    if lib is None:
-        raise RuntimeError("native kernel unavailable")
-    if (
-        vol.dim() != 4
-        or vol.dtype != torch.float32
-        or vol.device.type != "cpu"
-        or not vol.is_contiguous()
-    ):
-        raise ValueError("peak_scores needs a contiguous (B, H, W, D+1) float32 CPU volume")
-    b, h, w, n = vol.shape
-    best = vol.new_empty((b, h, w))
-    idx = torch.empty((b, h, w), dtype=torch.int64)
-    lse = vol.new_empty((b, h, w))
-    args = (vol.data_ptr(), best.data_ptr(), idx.data_ptr(), lse.data_ptr())
-    _split_rows(b * h, lambda r0, r1: lib.peak_scores(args[0], r0, r1, w, n - 1, *args[1:]))
-    return best, idx, lse
-
-
-def _split_rows(rows: int, run) -> None:
+def split_rows(rows: int, run) -> None:
     """run(r0, r1) on row ranges in parallel threads (the C code releases the GIL via ctypes)."""
     pool = _threads()
     nt = min(_pool_size, rows)

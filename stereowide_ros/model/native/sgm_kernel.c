@@ -1,5 +1,5 @@
 /* Semi-global matching on the network's matching cost (docs/design.md, "Regularisation"),
- * compiled on first use by native.py like corr_kernel.c.  model/sgm.py holds the numpy reference
+ * compiled on first use by loader.py like corr_kernel.c.  model/sgm.py holds the numpy reference
  * that every function here must match bit for bit (the tests compare them).
  *
  * Layouts: volumes are (rows, W, D + 1) in d-order, pixel-major, so one pixel's costs are one
