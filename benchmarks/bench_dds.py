@@ -16,8 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # DDS stays on this machine
-os.environ.setdefault("ROS_DOMAIN_ID", "88")
+from stereowide_ros.ros_env import use_local_discovery
 
 PROFILE = Path(__file__).resolve().parent.parent / "config" / "fastdds_large_images.xml"
 
@@ -92,6 +91,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=20, help="frames published per run")
     ap.add_argument("--hz", type=float, default=10.0, help="publishing rate")
     args = ap.parse_args()
+    use_local_discovery(88)  # DDS stays on this machine (the child inherits it)
     for kind in ("disparity", "bgr8"):
         for profile in (False, True):
             n = run(kind, args.frames, args.hz, profile)

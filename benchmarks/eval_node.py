@@ -15,30 +15,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
 import numpy as np
 
-os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # DDS stays on this machine
-os.environ.setdefault("ROS_DOMAIN_ID", "88")
-
-from stereowide_ros.data.datasets import load_split  # noqa: E402
-from stereowide_ros.demo import (
-    Client,
-    NodeProcess,
-    decode_disparity,
-    ensure_ros_env,
-    node_executable,
-)  # noqa: E402
-from stereowide_ros.evaluate import evaluate_prediction, search_range  # noqa: E402
+from stereowide_ros.data.datasets import load_split
+from stereowide_ros.demo import Client
+from stereowide_ros.evaluate import evaluate_prediction, search_range
+from stereowide_ros.image_msgs import decode_disparity, header_at, stereo_camera_infos
+from stereowide_ros.node_process import NodeProcess
+from stereowide_ros.ros_env import apply_dds_profile, use_local_discovery
 
 
 def publish(client: Client, img_l: np.ndarray, img_r: np.ndarray, stamp_ns: int) -> None:
-    from std_msgs.msg import Header
-
-    from stereowide_ros.demo import stereo_camera_infos
     from stereowide_ros.image_msgs import numpy_to_image
 
     h, w = img_l.shape[:2]
@@ -47,8 +37,7 @@ def publish(client: Client, img_l: np.ndarray, img_r: np.ndarray, stamp_ns: int)
     client.pub["right/camera_info"].publish(ri)
     enc = "rgb8" if img_l.ndim == 3 else "mono8"
     for side, img, info in (("left", img_l, li), ("right", img_r, ri)):
-        hdr = Header()
-        hdr.stamp, hdr.frame_id = info.header.stamp, info.header.frame_id
+        hdr = header_at(stamp_ns, info.header.frame_id)
         client.pub[f"{side}/image_rect"].publish(
             numpy_to_image(np.ascontiguousarray(img), enc, hdr)
         )
@@ -77,9 +66,7 @@ def main() -> int:
         "--timeout", type=float, default=300.0, help="seconds to wait for each frame (default 300)"
     )
     args = ap.parse_args()
-    ensure_ros_env()
-    from stereowide_ros.node import apply_dds_profile
-
+    use_local_discovery(88)  # DDS stays on this machine, in a domain of its own
     apply_dds_profile()
     samples = load_split(args.split)
     by_d: dict[int, list] = {}
@@ -90,11 +77,11 @@ def main() -> int:
     try:
         for D, group in by_d.items():
             node = NodeProcess(
-                node_executable(), {"max_disparity": D}, args.out / f"node_D{D}.log"
+                {"max_disparity": D}, log_path=args.out / f"node_D{D}.log", profile_from_env=True
             )
             node.start()
             try:
-                client.wait_for_node(node, 120.0)
+                client.wait_for_node(120.0, node)
                 for i, s in enumerate(group):
                     stamp = (1000 + D) * 10**9 + i * 10**8
                     publish(client, s.left, s.right, stamp)

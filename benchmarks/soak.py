@@ -17,21 +17,17 @@ import threading
 import time
 from pathlib import Path
 
-os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # DDS stays on this machine
-os.environ.setdefault("ROS_DOMAIN_ID", "91")
-_profile = Path(__file__).resolve().parent.parent / "config" / "fastdds_large_images.xml"
-os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(_profile))
+import numpy as np
+import psutil
+import rclpy
+from ament_index_python.packages import get_package_prefix
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import Image
+from stereo_msgs.msg import DisparityImage
 
-import numpy as np  # noqa: E402
-import psutil  # noqa: E402
-import rclpy  # noqa: E402
-from ament_index_python.packages import get_package_prefix  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.qos import QoSProfile  # noqa: E402
-from sensor_msgs.msg import Image  # noqa: E402
-from stereo_msgs.msg import DisparityImage  # noqa: E402
-
-from stereowide_ros.image_msgs import numpy_to_image  # noqa: E402
+from stereowide_ros.image_msgs import numpy_to_image
+from stereowide_ros.ros_env import apply_dds_profile, use_local_discovery
 
 
 def main() -> None:
@@ -44,6 +40,8 @@ def main() -> None:
     ap.add_argument("--max-disparity", type=int, default=64, help="D")
     ap.add_argument("--downscale", type=int, default=1, help="node downscale parameter")
     args = ap.parse_args()
+    use_local_discovery(91)  # DDS stays on this machine, in a domain of its own
+    apply_dds_profile()  # the driver side publishes large images too
     exe = Path(get_package_prefix("stereowide_ros")) / "lib" / "stereowide_ros" / "node"
     env = {k: v for k, v in os.environ.items() if k != "FASTRTPS_DEFAULT_PROFILES_FILE"}
     cmd = [

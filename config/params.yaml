@@ -1,30 +1,75 @@
-# stereowide_ros node parameters:
+# stereowide_ros node parameters, generated from params.py by
+# `python -m stereowide_ros.param_docs --write` (README: Parameters).
 #   ros2 run stereowide_ros node --ros-args --params-file config/params.yaml
 /**:
   ros__parameters:
-    max_disparity: 128              # D; live-tunable, same weights for any D
-    weights: ""                     # "" = the shipped S7 + learned checkpoint
-    device: "auto"                  # cpu / cuda / cuda:N / auto (CUDA absent -> CPU, with a warning)
-    approximate_sync: false
-    approximate_sync_tolerance_seconds: 0.0
-    queue_size: 5
+    # D, the largest disparity searched (px at full resolution); the same weights serve any D
+    # [1..1024]
+    max_disparity: 128
+    # sgm: semi-global matching on the network's cost, with its left-right check, the left-band
+    # policy and hole filling (docs/design.md, Regularisation); none: the paper's raw argmax
+    # [one of none, sgm]
+    refine: "sgm"
+    # SGM: penalty of a 1 px disparity step between neighbours (network score units) [0..64]
+    sgm_p1: 10.0
+    # SGM: penalty of larger disparity steps (network score units), >= sgm_p1 [0..256]
+    sgm_p2: 96.0
+    # SGM: aggregation directions, 4 (rows and columns) or 8 (also the diagonals) [4 or 8]
+    sgm_paths: 4
+    # SGM: P2 / (1 + G * intensity step) across image edges; 0 = constant P2 [0..64]
+    sgm_p2_gradient: 8.0
+    # SGM: publish the pixels that failed its left-right check or lie in the pinned left band
+    # filled (occluded: background side; mismatched: median of 16 neighbours) as valid; false:
+    # as invalid. Their confidence is 0 either way
+    fill_holes: false
+    # parabolic sub-pixel refinement, quantised to 1/16 px (delta_d = 1/16)
     subpixel: false
+    # refine: none only: invalidate pixels failing the left-right check of the raw volume (sgm
+    # always runs its own)
     lr_check: false
+    # invalidate pixels whose confidence (softmax probability of the chosen disparity) is lower
+    # [0..1]
     confidence_threshold: 0.0
+    # also publish the confidence (32FC1) on stereo/disparity/confidence
     publish_confidence: false
-    downscale: 1                    # 2 = match at half resolution (disparity scaled back to full size)
-    use_compile: true               # torch.compile the fused correlation kernel (first frame is slow)
-    native_kernel: true             # CPU: C correlation kernel, built with gcc on first use (torch fallback)
+    # also publish depth on stereo/depth (32FC1, metres, Z = f T / d, NaN unknown; REP 118);
+    # needs camera_info
+    publish_depth: false
+    # also publish an organised PointCloud2 on stereo/points2 (x, y, z in the left optical
+    # frame, + rgb for colour input; NaN where invalid), as stereo_image_proc's
+    # point_cloud_node; needs camera_info
+    publish_points: false
+    # points2: points deeper than this (Z, metres) are NaN; 0 = no limit [0..100000]
+    max_range: 0.0
+    # arithmetic of the network: fp32, bf16, or auto = bf16 where the CPU has AMX or AVX-512
+    # BF16 (half precision on CUDA), else fp32; errors change by at most 0.16 points
+    # (docs/accuracy.md, Precision) [one of fp32, bf16, auto]
+    precision: "auto"
+    # match at 1/downscale resolution for CPU-bound robots; disparity scaled back to full size,
+    # delta_d x downscale [1..8]
+    downscale: 1
+    # pair left/right images with message_filters' ApproximateTime policy (best match within
+    # queue_size, no image reused); default: exact stamps
+    approximate_sync: false
+    # approximate sync: the largest stamp difference in a pair; must be > 0 with it [0..10]
+    approximate_sync_tolerance_seconds: 0.0
+    # unmatched images kept per side while waiting for their partner [1..100]
+    queue_size: 5
+    # period of the DiagnosticArray on /diagnostics [0.1..60] (read-only: set at start)
+    diagnostics_period_seconds: 1.0
+    # /diagnostics: WARN when images arrive but nothing was published for this long, ERROR when
+    # every pair in this time was rejected [0.1..3600]
+    diagnostics_stall_seconds: 5.0
+    # checkpoint file; empty = the shipped S7 + learned weights (read-only: set at start)
+    weights: ""
+    # cpu, cuda, cuda:N or auto; CUDA requested but absent falls back to the CPU with a warning
+    # (read-only: set at start)
+    device: "auto"
+    # torch.compile the torch correlation kernels (the first frame of a new size is slow)
+    # (read-only: set at start)
+    use_compile: true
+    # CPU: the C kernels, built with the system compiler on first use (torch fallback with a
+    # warning) (read-only: set at start)
+    native_kernel: true
+    # row-chunk memory budget of the correlation (MB) [16..65536]
     memory_budget_mb: 512.0
-    precision: "auto"               # fp32 / bf16 / auto (bf16 where the CPU has AMX or AVX-512 BF16)
-    refine: "sgm"                   # sgm = semi-global matching on the network's cost; none = raw argmax
-    sgm_p1: 10.0                    # SGM penalty of a 1 px step (network score units)
-    sgm_p2: 96.0                    # SGM penalty of larger steps (>= sgm_p1)
-    sgm_paths: 4                    # 4 or 8 aggregation directions
-    sgm_p2_gradient: 8.0            # P2 smaller across intensity edges; 0 = constant
-    fill_holes: false               # true: publish SGM's filled holes as valid (confidence 0 there)
-    publish_depth: false            # stereo/depth: 32FC1 metres, NaN unknown (needs camera_info)
-    publish_points: false           # stereo/points2: organised PointCloud2, x y z (+ rgb for colour input)
-    max_range: 0.0                  # points deeper than this (m) are NaN; 0 = no limit
-    diagnostics_period_seconds: 1.0 # /diagnostics period
-    diagnostics_stall_seconds: 5.0  # WARN: images but no output for this long; ERROR: every pair rejected

@@ -1,16 +1,17 @@
-"""Command-line flags the tools share (stereowide-bag process, stereowide-eval): the features'
-precision and the regularisation's settings, written once, with the node's defaults (the node's
-NodeParams take theirs from SgmConfig / InferenceConfig too).  No torch, no rclpy."""
+"""Command-line flags made from the node's parameter table (pipeline.PARAMETERS): the same names,
+defaults, ranges, choices and descriptions in stereowide-bag and stereowide-eval as in the node.
+No torch, no rclpy."""
 
 from __future__ import annotations
 
 import argparse
 import math
+from typing import Iterable
 
-from .model.sgm import PRECISIONS, SgmConfig
+from .model.sgm import SgmConfig
+from .params import BY_NAME, ParamSpec
 
-SGM_DEFAULTS = SgmConfig()
-PRECISION_DEFAULT = "auto"  # InferenceConfig's and the node's default
+SGM_PARAMETERS = ("sgm_p1", "sgm_p2", "sgm_paths", "sgm_p2_gradient", "fill_holes")
 
 
 def nonneg_float(text: str) -> float:
@@ -20,53 +21,56 @@ def nonneg_float(text: str) -> float:
     return v
 
 
+def _converter(spec: ParamSpec):
+    """int / float parsing with the table's range, as argparse ``type``."""
+
+    def convert(text: str):
+        try:
+            v = spec.type(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a{'n int' if spec.type is int else ' number'}")
+        if spec.type is float and not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"must be finite, got {text}")
+        if spec.range is not None:
+            lo, hi, step = spec.range
+            if not lo <= v <= hi or (step and (v - lo) % step):
+                raise argparse.ArgumentTypeError(f"must be {spec.allowed()}, got {text}")
+        return v
+
+    convert.__name__ = spec.type.__name__  # argparse names the type in its messages
+    return convert
+
+
+def add_param_arguments(p: argparse.ArgumentParser, names: Iterable[str]) -> None:
+    """One flag per named node parameter: ``--<flag>`` (``--<flag>/--no-<flag>`` for booleans),
+    stored under the parameter's name."""
+    for name in names:
+        spec = BY_NAME[name]
+        if spec.flag is None:
+            raise ValueError(f"{name} is a node-only parameter")
+        default = spec.default
+        shown = str(default).lower() if isinstance(default, bool) else repr(default)
+        help_text = spec.description.replace("%", "%%") + f" (default {shown}, as the node)"
+        kw: dict = {"dest": name, "default": default, "help": help_text}
+        if spec.type is bool:
+            kw["action"] = argparse.BooleanOptionalAction
+        elif spec.choices:
+            kw["choices"] = spec.choices
+        elif spec.type in (int, float):
+            kw["type"] = _converter(spec)
+            if spec.range is not None:
+                kw["metavar"] = "{" + spec.allowed().replace("`", "") + "}"
+        p.add_argument(f"--{spec.flag}", **kw)
+
+
 def add_precision_argument(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--precision",
-        choices=PRECISIONS,
-        default=PRECISION_DEFAULT,
-        help="arithmetic of the siamese features: fp32, bf16 or auto (bf16 where the CPU has bf16 "
-        "units, "
-        f"half precision on CUDA; default {PRECISION_DEFAULT}, as the node)",
-    )
+    add_param_arguments(p, ["precision"])
 
 
 def add_sgm_arguments(p: argparse.ArgumentParser) -> None:
-    """--sgm-p1 / --sgm-p2 / --sgm-paths / --sgm-p2-gradient / --fill-holes (see sgm_config)."""
-    d = SGM_DEFAULTS
-    p.add_argument(
-        "--sgm-p1",
-        type=nonneg_float,
-        default=d.p1,
-        help=f"SGM: penalty of a 1 px disparity step, network score units (default {d.p1:g}, as "
-        "the node)",
-    )
-    p.add_argument(
-        "--sgm-p2",
-        type=nonneg_float,
-        default=d.p2,
-        help=f"SGM: penalty of larger steps, >= --sgm-p1 (default {d.p2:g}, as the node)",
-    )
-    p.add_argument(
-        "--sgm-paths",
-        type=int,
-        choices=(4, 8),
-        default=d.paths,
-        help=f"SGM: aggregation directions (default {d.paths}, as the node)",
-    )
-    p.add_argument(
-        "--sgm-p2-gradient",
-        type=nonneg_float,
-        default=d.p2_gradient,
-        help="SGM: P2 / (1 + G * |intensity step|) across edges, 0 = constant (default "
-        f"{d.p2_gradient:g})",
-    )
-    p.add_argument(
-        "--fill-holes",
-        action=argparse.BooleanOptionalAction,
-        default=d.fill_holes,
-        help=f"SGM: filled pixels count as valid output (default {d.fill_holes}, as the node)",
-    )
+    """--sgm-p1 / --sgm-p2 / --sgm-paths / --sgm-p2-gradient / --[no-]fill-holes (see
+    sgm_config)."""
+    add_param_arguments(p, SGM_PARAMETERS)
 
 
 def sgm_config(a: argparse.Namespace) -> SgmConfig:

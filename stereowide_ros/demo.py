@@ -11,11 +11,8 @@ non-occluded pixels and the end-to-end frame rate.  Every number printed comes f
 from __future__ import annotations
 
 import argparse
-import os
 import re
-import signal
 import statistics
-import subprocess
 import sys
 import threading
 import time
@@ -25,15 +22,15 @@ from typing import Sequence
 
 import numpy as np
 
-from .bag import decode_disparity, stereo_camera_infos
-from .model.sgm import REFINES
 from .colorize import colorize_disparity, error_image, save_png, side_by_side
 from .data.datasets import StereoSample
 from .data.synthetic import SyntheticConfig, make_pair
 from .metrics import bad_pixel_rate, density, epe
+from .image_msgs import decode_disparity, header_at, stereo_camera_infos
 from .model.checkpoint import default_weights_path
-
-PACKAGE = "stereowide_ros"
+from .model.sgm import REFINES
+from .node_process import NodeProcess, StereoClient
+from .ros_env import RosEnvError, apply_dds_profile, node_executable, use_local_discovery
 
 
 class DemoError(RuntimeError):
@@ -74,43 +71,6 @@ class RunResult:
     model: str = "?"
 
 
-# ------------------------------------------------------------------------------------ environment
-def ensure_ros_env() -> None:
-    """Before rclpy.init and before starting the node (it inherits os.environ): DDS discovery stays
-    on loopback, and the demo gets a domain of its own unless the caller chose one."""
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    os.environ.setdefault(
-        "ROS_DOMAIN_ID", str(20 + os.getpid() % 80)
-    )  # 20..99: safe Fast DDS ports
-    os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
-
-
-def node_executable() -> Path:
-    """Where ``ros2 run stereowide_ros node`` looks.  Run as ``python -m`` from a venv without
-    AMENT_PREFIX_PATH, the venv pip installed into is the prefix: add it rather than fail."""
-    from ament_index_python.packages import PackageNotFoundError, get_package_prefix
-
-    try:
-        prefix = Path(get_package_prefix(PACKAGE))
-    except PackageNotFoundError:
-        marker = (
-            Path(sys.prefix) / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE
-        )
-        if not marker.is_file():
-            raise DemoError(
-                f"{PACKAGE} is not installed in an ament prefix (AMENT_PREFIX_PATH="
-                f"{os.environ.get('AMENT_PREFIX_PATH', '')!r}); run `make install`"
-            ) from None
-        os.environ["AMENT_PREFIX_PATH"] = os.pathsep.join(
-            p for p in (sys.prefix, os.environ.get("AMENT_PREFIX_PATH", "")) if p
-        )
-        prefix = Path(sys.prefix)
-    exe = prefix / "lib" / PACKAGE / "node"
-    if not (exe.is_file() and os.access(exe, os.X_OK)):
-        raise DemoError(f"node executable missing or not executable: {exe}; run `make install`")
-    return exe
-
-
 def resolve_weights(path: Path | None) -> Path:
     p = path if path is not None else default_weights_path()
     if not p.is_file():
@@ -123,100 +83,24 @@ def resolve_weights(path: Path | None) -> Path:
     return p.resolve()
 
 
-# ------------------------------------------------------------------------------------ node process
-class NodeProcess:
-    """The installed node executable; output goes to a log file (a pipe nobody drains could block
-    it)."""
-
-    def __init__(self, exe: Path, params: dict[str, object], log_path: Path) -> None:
-        self.cmd = [str(exe), "--ros-args"]
-        for k, v in params.items():
-            self.cmd += ["-p", f"{k}:={str(v).lower() if isinstance(v, bool) else v}"]
-        self.log_path = log_path
-        self.proc: subprocess.Popen | None = None
-        self._log = None
-
-    def start(self) -> None:
-        self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        self._log = open(self.log_path, "w")
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}  # the ROS variables set above travel with it
-        self.proc = subprocess.Popen(self.cmd, stdout=self._log, stderr=subprocess.STDOUT, env=env)
-
-    def alive(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
-
-    def log(self) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")
-        except OSError:
-            return ""
-
-    def _shutting_down(self, within_s: float) -> bool:
-        end = time.monotonic() + within_s
-        while True:
-            if "shutting down:" in self.log() or self.proc.poll() is not None:
-                return True
-            if time.monotonic() >= end:
-                return False
-            time.sleep(0.1)
-
-    def stop(self, timeout_s: float = 40.0, maybe_signalled: bool = False) -> int | None:
-        """SIGINT (the node's clean shutdown), then SIGKILL if it does not exit in time.  After a
-        Ctrl-C the terminal has already sent the node its SIGINT: a second one would interrupt its
-        shutdown (it waits for the frame in progress), so first look whether it is shutting
-        down."""
-        if self.proc is None:
-            return None
-        if self.proc.poll() is None:
-            if not (maybe_signalled and self._shutting_down(1.5)):
-                self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        if self._log is not None:
-            self._log.close()
-        return self.proc.returncode
-
-
 # ------------------------------------------------------------------------------------ DDS client
-class Client:
-    """Camera driver and consumer in one rclpy node, spinning in a background thread."""
+class Client(StereoClient):
+    """Camera driver and consumer in one rclpy node (node_process.StereoClient) that keeps the
+    arrival time of every DisparityImage."""
 
     def __init__(self) -> None:
-        import rclpy
-        from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import QoSProfile
-        from sensor_msgs.msg import CameraInfo, Image
         from stereo_msgs.msg import DisparityImage
 
-        from rclpy.signals import SignalHandlerOptions
-
-        self.ctx = rclpy.Context()
-        # no rclpy SIGINT handler: it would shut the context down under a waiting demo; Ctrl-C
-        # stays a KeyboardInterrupt, so run_demo's cleanup (stop the node) runs
-        rclpy.init(context=self.ctx, signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node("stereowide_demo", context=self.ctx)
-        qos = QoSProfile(depth=10)
-        self.pub = {
-            name: self.node.create_publisher(typ, f"stereo/{name}", qos)
-            for name, typ in (
-                ("left/image_rect", Image),
-                ("right/image_rect", Image),
-                ("left/camera_info", CameraInfo),
-                ("right/camera_info", CameraInfo),
-            )
-        }
+        # no rclpy SIGINT handler: Ctrl-C stays a KeyboardInterrupt, so run_demo's cleanup (stop
+        # the node) runs with a valid context
+        super().__init__("stereowide_demo", signal_handlers=False)
         self._cv = threading.Condition()
         self.received: dict[int, tuple[object, float]] = {}  # stamp ns -> (msg, monotonic arrival)
         self.node.create_subscription(
             DisparityImage, "stereo/disparity", self._on_disparity, QoSProfile(depth=10)
         )
-        self.executor = SingleThreadedExecutor(context=self.ctx)
-        self.executor.add_node(self.node)
-        self._thread = threading.Thread(target=self.executor.spin, name="demo-spin", daemon=True)
-        self._thread.start()
+        self.start_spinning()
 
     def _on_disparity(self, msg) -> None:
         t = time.monotonic()
@@ -225,26 +109,7 @@ class Client:
             self.received.setdefault(stamp, (msg, t))
             self._cv.notify_all()
 
-    def wait_for_node(self, node: NodeProcess, timeout_s: float) -> None:
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            if not node.alive():
-                raise DemoError(
-                    f"the node exited with code {node.proc.returncode}:\n{node.log()[-3000:]}"
-                )
-            if all(
-                self.pub[f"{s}/image_rect"].get_subscription_count() for s in ("left", "right")
-            ) and self.node.count_publishers("stereo/disparity"):
-                time.sleep(0.5)  # let the remaining endpoint matches settle before the first frame
-                return
-            time.sleep(0.1)
-        raise DemoError(
-            f"the node did not subscribe within {timeout_s:g} s:\n{node.log()[-3000:]}"
-        )
-
     def publish(self, sample: StereoSample, stamp_ns: int, fx: float, baseline_m: float) -> None:
-        from std_msgs.msg import Header
-
         from .image_msgs import numpy_to_image
 
         h, w = sample.left.shape[:2]
@@ -252,21 +117,13 @@ class Client:
         self.pub["left/camera_info"].publish(li)
         self.pub["right/camera_info"].publish(ri)
         for side, img, info in (("left", sample.left, li), ("right", sample.right, ri)):
-            hdr = Header()
-            hdr.stamp, hdr.frame_id = info.header.stamp, info.header.frame_id
+            hdr = header_at(stamp_ns, info.header.frame_id)
             self.pub[f"{side}/image_rect"].publish(numpy_to_image(img, "mono8", hdr))
 
     def wait_for(self, stamp_ns: int, timeout_s: float):
         with self._cv:
             self._cv.wait_for(lambda: stamp_ns in self.received, timeout_s)
             return self.received.get(stamp_ns)
-
-    def close(self) -> None:
-        import rclpy
-
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.ctx)
 
 
 # ------------------------------------------------------------------------------------ the run
@@ -392,32 +249,37 @@ def report(cfg: DemoConfig, weights: Path, res: RunResult) -> str:
 
 
 def run_demo(cfg: DemoConfig) -> int:
-    ensure_ros_env()
+    use_local_discovery()  # before rclpy.init and the node (it inherits os.environ)
     weights = resolve_weights(cfg.weights)
-    exe = node_executable()
-    from .node import apply_dds_profile
-
+    try:
+        exe = node_executable()
+    except RosEnvError as exc:
+        raise DemoError(str(exc)) from None
     apply_dds_profile()  # large images from this process too; the node inherits the same file
     frames = make_frames(cfg)
     cfg.out.mkdir(parents=True, exist_ok=True)
     for old in cfg.out.glob("frame_*.png"):
         old.unlink()  # pictures of an earlier, longer run would pass for this run's
     node = NodeProcess(
-        exe,
         {
             "weights": str(weights),
             "max_disparity": cfg.max_disparity,
             "use_compile": cfg.compile,
             "refine": cfg.refine,
         },
-        cfg.out / "node.log",
+        log_path=cfg.out / "node.log",
+        exe=exe,
+        profile_from_env=True,
     )
     client = None
     interrupted = False
     try:
         node.start()
         client = Client()
-        client.wait_for_node(node, cfg.timeout_s)
+        try:
+            client.wait_for_node(cfg.timeout_s, node)
+        except (RuntimeError, TimeoutError) as exc:
+            raise DemoError(str(exc)) from None
         # bag-like stamps far from wall time: the output stamps can only be the input's
         res = run_frames(client, frames, cfg, start_ns=1_000_000_000 * 10**9)
     except KeyboardInterrupt:
@@ -427,7 +289,7 @@ def run_demo(cfg: DemoConfig) -> int:
         if client is not None:
             client.close()
         code = node.stop(maybe_signalled=interrupted)
-    res.model = _model_name(node.log())
+    res.model = _model_name(node.output)
     print(report(cfg, weights, res), flush=True)
     if code not in (0, None):
         print(

@@ -1,9 +1,11 @@
-"""sensor_msgs/Image <-> numpy without cv_bridge (zero-copy where the layout allows)."""
+"""sensor_msgs/Image <-> numpy without cv_bridge (zero-copy where the layout allows), and the
+other message helpers: stamps, headers, a rectified CameraInfo pair, DisparityImage decoding."""
 
 from __future__ import annotations
 
 import numpy as np
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CameraInfo, Image
+from std_msgs.msg import Header
 
 # encoding -> (channels, numpy dtype, channel order for colour)
 ENCODINGS: dict[str, tuple[int, np.dtype, str]] = {
@@ -97,3 +99,51 @@ def numpy_to_image(arr: np.ndarray, encoding: str, header=None) -> Image:
 def float_image(arr: np.ndarray, header=None) -> Image:
     """32FC1 little-endian image (DisparityImage.image, confidence)."""
     return numpy_to_image(np.asarray(arr, dtype="<f4"), "32FC1", header)
+
+
+def stamp_ns(header) -> int:
+    """A Header's stamp in nanoseconds."""
+    return int(header.stamp.sec) * 10**9 + int(header.stamp.nanosec)
+
+
+def header_at(stamp: int, frame_id: str) -> Header:
+    """A Header stamped ``stamp`` (ns)."""
+    h = Header()
+    h.stamp.sec, h.stamp.nanosec = divmod(int(stamp), 10**9)
+    h.frame_id = frame_id
+    return h
+
+
+def decode_disparity(msg) -> np.ndarray:
+    """DisparityImage (rclpy or rosbags message) -> HxW float32 matched-pixel offsets x_l - x_r,
+    NaN where invalid.  The message stores d - (cx_l - cx_r) with min_disparity = -(cx_l - cx_r)
+    and marks invalid pixels min_disparity - 1 (stereo_image_proc's convention)."""
+    im = msg.image
+    if im.encoding != "32FC1":
+        raise ValueError(f"DisparityImage.image must be 32FC1, got {im.encoding!r}")
+    dt = ">f4" if im.is_bigendian else "<f4"
+    vals = (
+        np.frombuffer(im.data, dtype=np.uint8)
+        .view(dt)
+        .reshape(im.height, im.step // 4)[:, : im.width]
+    )
+    lo = float(msg.min_disparity)
+    # half a pixel of slack: the stored value is float32, min_disparity float64
+    return np.where(np.isfinite(vals) & (vals >= lo - 0.5), vals - lo, np.nan).astype(np.float32)
+
+
+def stereo_camera_infos(stamp_ns: int, width: int, height: int, fx: float, baseline_m: float):
+    """Rectified pinhole pair: identical K, principal point at the centre, right P[3] = -fx * B."""
+    cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
+    out = []
+    for side, tx in (("left", 0.0), ("right", -fx * baseline_m)):
+        m = CameraInfo()
+        m.header = header_at(stamp_ns, f"stereo_{side}_optical")
+        m.width, m.height = width, height
+        m.distortion_model = "plumb_bob"
+        m.d = [0.0] * 5
+        m.k = [fx, 0.0, cx, 0.0, fx, cy, 0.0, 0.0, 1.0]
+        m.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+        m.p = [fx, 0.0, cx, tx, 0.0, fx, cy, 0.0, 0.0, 0.0, 1.0, 0.0]
+        out.append(m)
+    return out

@@ -4,6 +4,8 @@ Python: it sees (stamp in ns, item) and knows nothing of ROS."""
 
 from __future__ import annotations
 
+import bisect
+
 import threading
 from collections import OrderedDict, deque
 from dataclasses import dataclass
@@ -302,10 +304,13 @@ class PairSynchronizer(Generic[T]):
 
 
 class StampCache(Generic[T]):
-    """The last ``size`` items by stamp (camera_info): exact stamp if present, else the nearest."""
+    """Items by stamp (camera_info): the exact stamp if present, else the nearest one (the earlier
+    on a tie).  The node keeps the last ``size``; ``size=None`` keeps all (a bag tool indexing a
+    whole recording, where an info recorded after its image counts too)."""
 
-    def __init__(self, size: int = 10) -> None:
+    def __init__(self, size: int | None = 10) -> None:
         self._d: OrderedDict[int, Any] = OrderedDict()
+        self._sorted: list[int] | None = None
         self.size = size
         self._lock = threading.Lock()
 
@@ -313,8 +318,12 @@ class StampCache(Generic[T]):
         with self._lock:
             self._d[stamp_ns] = item
             self._d.move_to_end(stamp_ns)
-            while len(self._d) > self.size:
+            while self.size is not None and len(self._d) > self.size:
                 self._d.popitem(last=False)
+            self._sorted = None
+
+    def __len__(self) -> int:
+        return len(self._d)
 
     def get(self, stamp_ns: int) -> tuple[T | None, bool]:
         """(item, exact) - nearest in time when no exact match; (None, False) when empty."""
@@ -323,5 +332,8 @@ class StampCache(Generic[T]):
                 return self._d[stamp_ns], True
             if not self._d:
                 return None, False
-            s = min(self._d, key=lambda k: abs(k - stamp_ns))
-            return self._d[s], False
+            if self._sorted is None:
+                self._sorted = sorted(self._d)
+            i = bisect.bisect_left(self._sorted, stamp_ns)
+            near = self._sorted[max(0, i - 1) : i + 1]
+            return self._d[min(near, key=lambda k: abs(k - stamp_ns))], False

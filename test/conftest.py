@@ -1,23 +1,18 @@
 import os
 
+import pytest
+
+from stereowide_ros.ros_env import PROFILE_ENV, shipped_profile, use_local_discovery
+
 # Every rclpy process the tests start (in-process or children) keeps DDS discovery on loopback and
 # uses a domain of its own, so parallel runs and other machines' traffic never mix with ours.
-os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-# 20..99: inside the range Fast DDS maps to ports below Linux's ephemeral range
-os.environ.setdefault("ROS_DOMAIN_ID", str(20 + os.getpid() % 80))
-os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+use_local_discovery()
 
 # The tests' own publishers play camera driver and bag player: like the README tells driver users,
 # they use the shipped large-image Fast DDS profile (benchmarks/bench_dds.py measures the defaults)
-_profile = os.path.join(
-    os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-    "config",
-    "fastdds_large_images.xml",
-)
-os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", _profile)
-
-
-import pytest  # noqa: E402
+_profile = shipped_profile()
+if _profile is not None:
+    os.environ.setdefault(PROFILE_ENV, str(_profile))
 
 
 @pytest.fixture(scope="session")

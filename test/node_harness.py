@@ -1,103 +1,24 @@
-"""Test helpers: the installed node executable as a real process, and an rclpy driver node that
-plays camera driver / consumer over real DDS."""
+"""Test helpers over the package's own node_process.py (the installed node as a real process, an
+rclpy client over real DDS): the driver that plays camera and consumer, camera_info, parameter
+calls."""
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import threading
 import time
-from pathlib import Path
 
 import numpy as np
-import rclpy
-from ament_index_python.packages import get_package_prefix
 from builtin_interfaces.msg import Time as TimeMsg
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
 from stereowide_ros.image_msgs import numpy_to_image
+from stereowide_ros.node_process import NodeProcess, StereoClient  # noqa: F401 - NodeProcess for the tests
 
 FX, CX, CY, BASELINE = 400.0, 48.0, 32.0, 0.12
-
-
-def node_executable() -> str:
-    exe = Path(get_package_prefix("stereowide_ros")) / "lib" / "stereowide_ros" / "node"
-    assert exe.is_file() and os.access(exe, os.X_OK), f"not installed where ros2 run looks: {exe}"
-    return str(exe)
-
-
-class NodeProcess:
-    """``with NodeProcess({'max_disparity': 32}) as node:`` - the real executable, output
-    captured."""
-
-    def __init__(
-        self,
-        params: dict,
-        ns: str | None = None,
-        env: dict | None = None,
-        args: list[str] | None = None,
-    ) -> None:
-        cmd = [node_executable(), "--ros-args"]
-        for k, v in params.items():
-            v = str(v).lower() if isinstance(v, bool) else v
-            cmd += ["-p", f"{k}:={v}"]
-        if ns:
-            cmd += ["-r", f"__ns:={ns}"]
-        cmd += args or []
-        self.cmd = cmd
-        # the node applies its own shipped DDS profile unless a test hands it one explicitly
-        base = {k: v for k, v in os.environ.items() if k != "FASTRTPS_DEFAULT_PROFILES_FILE"}
-        self.env = {**base, **(env or {}), "PYTHONUNBUFFERED": "1"}
-        self.lines: list[str] = []
-        self.proc: subprocess.Popen | None = None
-
-    def __enter__(self) -> "NodeProcess":
-        self.proc = subprocess.Popen(
-            self.cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=self.env
-        )
-        threading.Thread(target=self._read, daemon=True).start()
-        return self
-
-    def _read(self) -> None:
-        assert self.proc and self.proc.stdout
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip())
-
-    @property
-    def output(self) -> str:
-        return "\n".join(self.lines)
-
-    def wait_for_output(self, text: str, timeout: float = 60.0) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if text in self.output:
-                return True
-            if self.proc.poll() is not None:
-                time.sleep(0.2)
-                return text in self.output
-            time.sleep(0.1)
-        return False
-
-    def stop(self, sig: int = signal.SIGINT, timeout: float = 45.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        time.sleep(0.1)
-        return self.proc.returncode
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
 
 
 def stamp(sec: int, nanosec: int = 0) -> TimeMsg:
@@ -115,7 +36,7 @@ def camera_info(
     return m
 
 
-class Driver:
+class Driver(StereoClient):
     """Publishes stereo input and collects the node's output, spinning in a background thread."""
 
     def __init__(
@@ -125,21 +46,15 @@ class Driver:
         name: str = "test_driver",
         best_effort_output: bool = False,
     ) -> None:
-        self.ctx = rclpy.Context()
-        rclpy.init(context=self.ctx)
-        self.node = rclpy.create_node(name, context=self.ctx, namespace=ns or "/")
-        qos = QoSProfile(depth=10) if reliable_input else qos_profile_sensor_data
-        if not reliable_input:
-            qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
-        p = lambda t, typ: self.node.create_publisher(typ, t, qos)  # noqa: E731
-        self.left, self.right = (
-            p("stereo/left/image_rect", Image),
-            p("stereo/right/image_rect", Image),
+        qos = (
+            QoSProfile(depth=10)
+            if reliable_input
+            else QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
         )
-        self.left_info, self.right_info = (
-            p("stereo/left/camera_info", CameraInfo),
-            p("stereo/right/camera_info", CameraInfo),
-        )
+        super().__init__(name, ns=ns, input_qos=qos)
+        self.left, self.right = self.pub["left/image_rect"], self.pub["right/image_rect"]
+        self.left_info = self.pub["left/camera_info"]
+        self.right_info = self.pub["right/camera_info"]
         self.received: list[DisparityImage] = []
         self.confidence: list[Image] = []
         out_qos = qos_profile_sensor_data if best_effort_output else QoSProfile(depth=50)
@@ -161,23 +76,7 @@ class Driver:
         self.node.create_subscription(
             DiagnosticArray, "/diagnostics", self.diagnostics.append, QoSProfile(depth=50)
         )
-        self.executor = SingleThreadedExecutor(context=self.ctx)
-        self.executor.add_node(self.node)
-        self._thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self._thread.start()
-
-    def wait_for_node(self, timeout: float = 60.0) -> None:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if (
-                self.left.get_subscription_count()
-                and self.right.get_subscription_count()
-                and self.node.count_publishers("stereo/disparity")
-            ):
-                time.sleep(0.3)
-                return
-            time.sleep(0.1)
-        raise TimeoutError("the node never subscribed to the input topics")
+        self.start_spinning()
 
     def publish_pair(
         self,
@@ -233,11 +132,6 @@ class Driver:
                 if name_contains in st.name:
                     return st
         return None
-
-    def close(self) -> None:
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.ctx)
 
 
 def param_value(value) -> ParameterValue:

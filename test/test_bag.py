@@ -21,18 +21,17 @@ from sensor_msgs.msg import CameraInfo, Image
 from stereo_msgs.msg import DisparityImage
 
 from stereowide_ros import InferenceConfig, StereoMatcher
-from stereowide_ros.bag import (
+from stereowide_ros.bag.cli import main
+from stereowide_ros.bag.io import (
     BAG_VERSION,
     IMAGE_TYPE,
     STORAGES,
     BagTopics,
     bag_storage,
-    decode_disparity,
-    main,
-    write_synthetic_bag,
 )
-from stereowide_ros.image_msgs import numpy_to_image
-from stereowide_ros.node import Calibration, NodeParams, compute_disparity_msg
+from stereowide_ros.data.synthetic_bag import write_synthetic_bag
+from stereowide_ros.image_msgs import decode_disparity, numpy_to_image
+from stereowide_ros.pipeline import Calibration, NodeParams, compute_disparity_msg
 
 from node_harness import NodeProcess
 
@@ -327,7 +326,7 @@ def test_process_writes_depth_and_points(tmp_path, weights, capsys):
     disparities), registered types, one per disparity; without camera_info none, and said so."""
     from sensor_msgs.msg import PointCloud2
 
-    from stereowide_ros.node import compute_3d_msgs
+    from stereowide_ros.pipeline import compute_3d_msgs
     from stereowide_ros.pointcloud import cloud_arrays, unpack_rgb
 
     bag = write_synthetic_bag(tmp_path / "in", 2, height=48, width=64, max_disp=8, encoding="rgb8")

@@ -171,7 +171,8 @@ def test_after_the_fuzz_a_valid_pair_still_works(fuzz_node):
             break
     assert len(drv.received) > before, node.output[-3000:]
     m = drv.received[-1]
-    from stereowide_ros.node import NodeParams  # the node's default readout (refinement included)
+    # the node's default readout (refinement included)
+    from stereowide_ros.pipeline import NodeParams
 
     r = StereoMatcher.from_checkpoint(
         weights, inference=InferenceConfig(use_compile=False)

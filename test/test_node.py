@@ -29,7 +29,7 @@ def _base(weights, **kw):
 def _node_default_readout():
     """The readout the node runs with its default parameters (refinement included), as the
     library's ReadoutConfig: the node must publish exactly what the library computes with it."""
-    from stereowide_ros.node import NodeParams
+    from stereowide_ros.pipeline import NodeParams
 
     return NodeParams().readout_config()
 

@@ -10,7 +10,9 @@ import rclpy
 from rclpy.parameter import Parameter
 
 from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
-from stereowide_ros.bag import decode_disparity, main, write_synthetic_bag
+from stereowide_ros.bag.cli import main
+from stereowide_ros.data.synthetic_bag import write_synthetic_bag
+from stereowide_ros.image_msgs import decode_disparity
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
 from stereowide_ros.model.checkpoint import default_weights_path
 from stereowide_ros.node import StereoWideNode

@@ -1,0 +1,19 @@
+"""Recorded stereo through the node's computation: ``stereowide-bag process`` (process.py) and
+``play`` (play.py), their command line (cli.py) and the rosbags plumbing they share (io.py)."""
+
+from .io import BagError, BagTopics, bag_storage, iter_bag
+from .play import PlayConfig, play_bag, playback_qos
+from .process import ProcessConfig, ProcessReport, process_bag
+
+__all__ = [
+    "BagError",
+    "BagTopics",
+    "PlayConfig",
+    "ProcessConfig",
+    "ProcessReport",
+    "bag_storage",
+    "iter_bag",
+    "play_bag",
+    "playback_qos",
+    "process_bag",
+]

@@ -1,0 +1,242 @@
+"""``stereowide-bag``: the node's computation on recorded rosbag2 bags, and a small bag player.
+
+    stereowide-bag process recording/ disparity/ --max-disparity 128 --png-dir out/frames
+    stereowide-bag play recording/ --clock --rate 0.5
+
+``process`` (bag/process.py) writes the DisparityImages the node would publish for every pair of
+a bag into a new bag; ``play`` (bag/play.py) publishes a bag paced by bag time, where no ros2 CLI
+is installed.  The node's parameters are flags here, made from the same table (params.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Sequence
+
+import rclpy
+from rclpy.signals import SignalHandlerOptions
+
+from ..cli_args import add_param_arguments, nonneg_float
+from ..memory import reuse_freed_memory
+from ..params import PARAMETERS, NodeParams
+from ..ros_env import apply_dds_profile
+from .io import STORAGES, BagError, BagTopics
+from .play import PlayConfig, play_bag
+from .process import ProcessConfig, process_bag
+
+# every node parameter a bag run can use (diagnostics are the running node's only)
+TOOL_PARAMETERS = tuple(s.name for s in PARAMETERS if s.flag is not None)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    t = BagTopics()
+    ap = argparse.ArgumentParser(
+        prog="stereowide-bag",
+        description="The stereowide node's computation on recorded "
+        "rosbag2 bags (process), and a small bag player (play).",
+    )
+    sub = ap.add_subparsers(dest="command", required=True, metavar="{process,play}")
+
+    pr = sub.add_parser(
+        "process",
+        help="compute DisparityImages for every stereo pair of a bag into a new bag",
+        description="Runs the node's computation on every synchronised pair of INPUT_BAG and "
+        "writes the DisparityImages to OUTPUT_BAG at the input stamps.",
+    )
+    pr.add_argument(
+        "input",
+        type=Path,
+        metavar="INPUT_BAG",
+        help="rosbag2 bag (directory, or a .db3/.mcap file)",
+    )
+    pr.add_argument(
+        "output", type=Path, metavar="OUTPUT_BAG", help="bag directory to create (must not exist)"
+    )
+    pr.add_argument(
+        "--storage",
+        choices=sorted(STORAGES),
+        default=None,
+        help="storage plugin of the output bag (default: that of the input)",
+    )
+    # the node's parameters, from its table: same names, defaults, ranges and descriptions
+    add_param_arguments(pr, TOOL_PARAMETERS)
+    pr.add_argument(
+        "--png-dir",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="write a colorized PNG per frame here",
+    )
+    pr.add_argument(
+        "--left-topic",
+        default=t.left_image,
+        help=f"left rectified image topic (default {t.left_image})",
+    )
+    pr.add_argument(
+        "--right-topic",
+        default=t.right_image,
+        help=f"right rectified image topic (default {t.right_image})",
+    )
+    pr.add_argument(
+        "--left-info-topic",
+        default=t.left_info,
+        help=f"left camera_info topic (default {t.left_info})",
+    )
+    pr.add_argument(
+        "--right-info-topic",
+        default=t.right_info,
+        help=f"right camera_info topic (default {t.right_info})",
+    )
+    pr.add_argument(
+        "--output-topic",
+        default=t.disparity,
+        help=f"DisparityImage topic written (default {t.disparity})",
+    )
+    pr.add_argument(
+        "--confidence-topic",
+        default=t.confidence,
+        help=f"confidence topic written with --confidence (default {t.confidence})",
+    )
+    pr.add_argument(
+        "--depth-topic",
+        default=t.depth,
+        help=f"depth topic written with --depth (default {t.depth})",
+    )
+    pr.add_argument(
+        "--points-topic",
+        default=t.points,
+        help=f"point cloud topic written with --points (default {t.points})",
+    )
+    pr.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    pl = sub.add_parser(
+        "play",
+        help="publish a bag's messages paced by bag time (ros2 bag play replacement)",
+        description="Publishes every message of BAG on its topic with rosbag2's playback QoS. "
+        "Arguments after --ros-args go to rclpy (e.g. -r /clock:=/sim/clock).",
+    )
+    pl.add_argument(
+        "bag", type=Path, metavar="BAG", help="rosbag2 bag (directory, or a .db3/.mcap file)"
+    )
+    pl.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1.0)")
+    pl.add_argument(
+        "--clock", action="store_true", help="publish bag time on /clock (for use_sim_time nodes)"
+    )
+    pl.add_argument(
+        "--clock-hz",
+        type=float,
+        default=40.0,
+        help="/clock publish rate, Hz of wall time (default 40)",
+    )
+    pl.add_argument(
+        "--delay",
+        type=nonneg_float,
+        default=0.0,
+        metavar="S",
+        help="wall seconds to wait (publishing /clock at the start time) before the first message",
+    )
+    pl.add_argument(
+        "--topics",
+        nargs="+",
+        default=(),
+        metavar="TOPIC",
+        help="play only these topics (default all)",
+    )
+    pl.add_argument(
+        "--wait-for-subscribers",
+        type=int,
+        default=0,
+        metavar="N",
+        help="before playing, wait until every image topic has at least N subscriptions",
+    )
+    pl.add_argument(
+        "--wait-timeout",
+        type=nonneg_float,
+        default=15.0,
+        metavar="S",
+        help="give up waiting for subscribers after S seconds (exit code 2; default 15)",
+    )
+    return ap
+
+
+def _process_main(a: argparse.Namespace) -> int:
+    if a.approximate_sync_tolerance_seconds > 0 and not a.approximate_sync:
+        raise BagError("--tolerance needs --approximate-sync")
+    if a.max_range > 0 and not a.publish_points:
+        raise BagError("--max-range needs --points")
+    params = NodeParams(**{name: getattr(a, name) for name in TOOL_PARAMETERS})
+    topics = BagTopics(
+        a.left_topic,
+        a.right_topic,
+        a.left_info_topic,
+        a.right_info_topic,
+        a.output_topic,
+        a.confidence_topic,
+        a.depth_topic,
+        a.points_topic,
+    )
+    cfg = ProcessConfig(
+        a.input,
+        a.output,
+        params,
+        topics,
+        a.storage,
+        a.publish_confidence,
+        a.png_dir,
+        not a.no_progress,
+        a.publish_depth,
+        a.publish_points,
+    )
+    report = process_bag(cfg)
+    print(report.summary(a.output))
+    return 0
+
+
+def _play_main(a: argparse.Namespace, ros_args: list[str]) -> int:
+    apply_dds_profile()  # large images over reliable Fast DDS need the shipped profile
+    cfg = PlayConfig(
+        a.bag,
+        a.rate,
+        a.clock,
+        a.clock_hz,
+        a.delay,
+        a.wait_for_subscribers,
+        a.wait_timeout,
+        tuple(a.topics),
+    )
+    # rclpy's own SIGINT handler would invalidate the context under the publishing loop; without it
+    # Ctrl-C is a KeyboardInterrupt and play_bag's cleanup runs with a valid context
+    rclpy.init(args=["stereowide-bag"] + ros_args, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        n = play_bag(cfg)
+    except KeyboardInterrupt:
+        print("stereowide-bag: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        rclpy.try_shutdown()
+    print(f"published {n} message(s) from {a.bag}")
+    return 0
+
+
+def _split_ros_args(argv: list[str]) -> tuple[list[str], list[str]]:
+    """Everything from ``--ros-args`` on goes to rclpy (remapping, namespaces), as with ros2
+    run."""
+    if "--ros-args" in argv:
+        i = argv.index("--ros-args")
+        return argv[:i], argv[i:]
+    return argv, []
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    own, ros_args = _split_ros_args(list(sys.argv[1:] if argv is None else argv))
+    a = build_parser().parse_args(own)
+    try:
+        if a.command == "process":
+            reuse_freed_memory()  # frame n + 1 reuses frame n's pages (memory.py)
+            return _process_main(a)
+        return _play_main(a, ros_args)
+    except BagError as exc:
+        print(f"stereowide-bag: error: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,370 @@
+"""``stereowide-bag process``: the node's computation on every synchronised stereo pair of a
+recorded bag (sqlite3 or mcap), written to a new bag at the input stamps.
+
+Pairs are formed by the node's synchroniser and computed by pipeline.compute_disparity_msg (and
+compute_3d_msgs for ``--depth`` / ``--points``), so a bag's output equals what the running node
+would publish for the same frames; unlike the node, no pair is dropped for being stale."""
+
+from __future__ import annotations
+
+import shutil
+import sys
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+from rclpy.serialization import deserialize_message, serialize_message
+from rosbags.interfaces import Connection
+from rosbags.rosbag2 import Reader, ReaderError, Writer, WriterError
+from sensor_msgs.msg import CameraInfo, Image
+from tqdm import tqdm
+
+from .. import pipeline
+from ..colorize import colorize_disparity, save_png
+from ..image_msgs import ENCODINGS, ImageConversionError, decode_disparity, stamp_ns
+from ..pipeline import (
+    Calibration,
+    NodeParams,
+    WeightsError,
+    check_params,
+    compute_3d_msgs,
+    compute_disparity_msg,
+    valid_camera_info,
+)
+from ..sync import PairSynchronizer, StampCache
+from .io import (
+    BAG_VERSION,
+    DISPARITY_TYPE,
+    IMAGE_TYPE,
+    INFO_TYPE,
+    POINTS_TYPE,
+    STORAGES,
+    BagError,
+    BagTopics,
+    bag_qos,
+    bag_storage,
+    typestore,
+)
+
+
+@dataclass(frozen=True)
+class ProcessConfig:
+    input: Path
+    output: Path
+    params: NodeParams  # the node's parameters: the same computation as the node
+    topics: BagTopics = BagTopics()
+    storage: str | None = None  # None: the input's storage
+    confidence: bool = False
+    png_dir: Path | None = None
+    progress: bool = True
+    depth: bool = False  # also write the node's stereo/depth
+    points: bool = False  # also write the node's stereo/points2
+
+
+@dataclass
+class ProcessReport:
+    written: int = 0
+    left_images: int = 0
+    skipped: Counter = field(default_factory=Counter)  # reason -> pairs skipped
+    unpaired: int = 0  # images that never found a partner
+    rejected_infos: int = 0
+    inexact_info: int = 0  # pairs calibrated with a nearest-stamp info
+    no_info: int = 0  # pairs without camera_info (f = t = 0)
+    depth_written: int = 0
+    points_written: int = 0
+    no_geometry: int = 0  # pairs whose depth / points could not be computed
+    storage: str = ""
+
+    def summary(self, out: Path) -> str:
+        lines = [
+            f"wrote {self.written} disparity image(s) for {self.left_images} left image(s) to "
+            f"{out} "
+            f"({self.storage})"
+        ]
+        if self.skipped:
+            lines.append(
+                f"skipped {sum(self.skipped.values())} pair(s): "
+                + "; ".join(f"{n} x {reason}" for reason, n in self.skipped.most_common())
+            )
+        if self.unpaired:
+            lines.append(
+                f"{self.unpaired} image(s) had no partner with a matching stamp (see "
+                "--approximate-sync)"
+            )
+        if self.rejected_infos:
+            lines.append(
+                f"{self.rejected_infos} camera_info message(s) ignored: projection P needs fx = "
+                "P[0] != 0 "
+                "and finite values"
+            )
+        if self.no_info:
+            lines.append(
+                f"{self.no_info} pair(s) without camera_info: f = t = 0 (disparities are still "
+                "correct)"
+            )
+        if self.inexact_info:
+            lines.append(
+                f"{self.inexact_info} pair(s) used the camera_info nearest in time (no exact "
+                "stamp)"
+            )
+        if self.depth_written or self.points_written or self.no_geometry:
+            lines.append(
+                f"wrote {self.depth_written} depth image(s) and {self.points_written} point "
+                "cloud(s)"
+            )
+        if self.no_geometry:
+            lines.append(
+                f"{self.no_geometry} pair(s) without a usable camera_info pair: no depth / points "
+                "for them"
+            )
+        return "\n".join(lines)
+
+
+def _check_paths(inp: Path, out: Path) -> None:
+    if not inp.exists():
+        raise BagError(f"input bag {inp} does not exist")
+    ri, ro = inp.resolve(), out.resolve()
+    if ro == ri or ri in ro.parents or ro in ri.parents:
+        raise BagError(
+            f"refusing to write {out}: it is (or contains, or is inside) the input bag {inp}"
+        )
+    if out.exists():
+        raise BagError(f"refusing to overwrite existing {out}; choose a new output path")
+
+
+def _topic_connection(
+    reader: Reader, topic: str, msgtype: str, required: bool
+) -> Connection | None:
+    conns = [c for c in reader.connections if c.topic == topic]
+    if not conns:
+        if not required:
+            return None
+        present = ", ".join(
+            f"{c.topic} [{c.msgtype}]" for c in sorted(reader.connections, key=lambda c: c.topic)
+        )
+        raise BagError(f"topic {topic} not found in the bag; topics present: {present or 'none'}")
+    typed = [c for c in conns if c.msgtype == msgtype]
+    if not typed:
+        raise BagError(f"topic {topic} holds {conns[0].msgtype}, expected {msgtype}")
+    return typed[0]
+
+
+def _first_image(reader: Reader, conn: Connection):
+    gen = reader.messages([conn])
+    try:
+        for _, _, raw in gen:
+            return deserialize_message(bytes(raw), Image)
+    finally:
+        gen.close()
+    raise BagError(f"topic {conn.topic} has no messages")
+
+
+def _load_infos(
+    reader: Reader, conns: dict[str, Connection | None], report: ProcessReport
+) -> dict[str, StampCache]:
+    idx = {"left": StampCache(None), "right": StampCache(None)}
+    by_id = {c.id: side for side, c in conns.items() if c is not None}
+    if not by_id:
+        return idx
+    for conn, _, raw in reader.messages([c for c in conns.values() if c is not None]):
+        msg = deserialize_message(bytes(raw), CameraInfo)
+        if not valid_camera_info(msg):
+            report.rejected_infos += 1
+            continue
+        idx[by_id[conn.id]].add(stamp_ns(msg.header), msg)
+    return idx
+
+
+def load_matcher(params: NodeParams):
+    """The node's matcher for ``params``; BagError for weights that cannot be used.  torch is
+    imported here, not at module level, so that ``play`` starts in a fraction of a second."""
+    try:
+        return pipeline.load_matcher(params)
+    except WeightsError as exc:
+        raise BagError(str(exc)) from exc
+
+
+def _write_png(png_dir: Path, index: int, stamp_ns: int, msg) -> None:
+    d = decode_disparity(msg)
+    span = max(float(msg.max_disparity - msg.min_disparity), 1.0)
+    save_png(png_dir / f"{index:06d}_{stamp_ns}.png", colorize_disparity(d, span))
+
+
+@dataclass
+class _Inputs:
+    left: Connection
+    right: Connection
+    infos: dict[str, StampCache]
+
+
+def _open_inputs(reader: Reader, t: BagTopics, report: ProcessReport) -> _Inputs:
+    """Topic and encoding checks (BagError naming the problem), then every camera_info."""
+    lconn = _topic_connection(reader, t.left_image, IMAGE_TYPE, required=True)
+    rconn = _topic_connection(reader, t.right_image, IMAGE_TYPE, required=True)
+    iconns = {
+        "left": _topic_connection(reader, t.left_info, INFO_TYPE, required=False),
+        "right": _topic_connection(reader, t.right_info, INFO_TYPE, required=False),
+    }
+    for conn in (lconn, rconn):
+        # the first image decides whether the bag is usable at all; later bad pairs are skipped
+        enc = _first_image(reader, conn).encoding
+        if enc not in ENCODINGS:
+            raise BagError(
+                f"{conn.topic}: unsupported encoding {enc!r} (supported: {', '.join(ENCODINGS)})"
+            )
+    missing = [
+        topic
+        for side, topic in (("left", t.left_info), ("right", t.right_info))
+        if iconns[side] is None
+    ]
+    if missing:
+        # the node accepts this too (f = t = 0); say so instead of failing
+        print(
+            f"stereowide-bag: warning: no {' or '.join(missing)} in the bag: disparities are "
+            "written "
+            "with f = t = 0 (depth cannot be computed from them)",
+            file=sys.stderr,
+        )
+    return _Inputs(lconn, rconn, _load_infos(reader, iconns, report))
+
+
+def _calibration(inputs: _Inputs, stamp_ns: int, report: ProcessReport) -> Calibration:
+    li, l_exact = inputs.infos["left"].get(stamp_ns)
+    ri, r_exact = inputs.infos["right"].get(stamp_ns)
+    if li is None or ri is None:
+        report.no_info += 1
+    elif not (l_exact and r_exact):
+        report.inexact_info += 1
+    return Calibration.from_infos(li, ri)
+
+
+def _pairs(
+    reader: Reader, inputs: _Inputs, sync: PairSynchronizer, bar
+) -> Iterator[tuple[int, Image, Image, int]]:
+    """(left bag timestamp, left, right, left stamp) for every pair, in bag order."""
+    side_of = {inputs.left.id: "left", inputs.right.id: "right"}
+    for conn, bag_ts, raw in reader.messages([inputs.left, inputs.right]):
+        side = side_of[conn.id]
+        if side == "left":
+            bar.update(1)
+        msg = deserialize_message(bytes(raw), Image)
+        for (lbag_ts, lmsg), (_, rmsg), stamp in sync.add(
+            side, stamp_ns(msg.header), (bag_ts, msg)
+        ):
+            yield lbag_ts, lmsg, rmsg, stamp
+    # the bag's end: no later image can beat the approximate policy's pending pair (the node would
+    # publish it on the next image)
+    for (lbag_ts, lmsg), (_, rmsg), stamp in sync.flush():
+        yield lbag_ts, lmsg, rmsg, stamp
+
+
+def _write_disparities(
+    reader: Reader, inputs: _Inputs, w: Writer, cfg: ProcessConfig, matcher, report: ProcessReport
+) -> None:
+    ts = typestore()
+    # the node's publisher QoS (reliable, keep last 10): `play` then offers what the node offers
+    qos = [bag_qos(reliable=True, depth=10)]
+    out_conn = w.add_connection(
+        cfg.topics.disparity, DISPARITY_TYPE, typestore=ts, offered_qos_profiles=qos
+    )
+    conf_conn = (
+        w.add_connection(cfg.topics.confidence, IMAGE_TYPE, typestore=ts, offered_qos_profiles=qos)
+        if cfg.confidence
+        else None
+    )
+    depth_conn = (
+        w.add_connection(cfg.topics.depth, IMAGE_TYPE, typestore=ts, offered_qos_profiles=qos)
+        if cfg.depth
+        else None
+    )
+    points_conn = (
+        w.add_connection(cfg.topics.points, POINTS_TYPE, typestore=ts, offered_qos_profiles=qos)
+        if cfg.points
+        else None
+    )
+    # the node's synchroniser; unlike the node, every pair it yields is computed (no stale drop)
+    sync = PairSynchronizer(cfg.params.sync_config())
+    with tqdm(
+        total=report.left_images,
+        unit="frame",
+        desc="disparity",
+        disable=None if cfg.progress else True,
+    ) as bar:
+        for bag_ts, lmsg, rmsg, stamp in _pairs(reader, inputs, sync, bar):
+            calib = _calibration(inputs, stamp, report)
+            try:
+                dmsg, conf = compute_disparity_msg(
+                    matcher, lmsg, rmsg, calib, cfg.params, cfg.confidence
+                )
+            except ValueError as exc:  # ImageConversionError and the matcher's own input checks
+                kind = "image" if isinstance(exc, ImageConversionError) else "input"
+                report.skipped[f"{kind}: {exc}"] += 1
+                continue
+            w.write(out_conn, bag_ts, serialize_message(dmsg))
+            if conf is not None:
+                w.write(conf_conn, bag_ts, serialize_message(conf))
+            if cfg.depth or cfg.points:
+                # the node's rule: nothing 3D without a usable camera_info pair
+                if calib.geometry is None:
+                    report.no_geometry += 1
+                else:
+                    depth, cloud = compute_3d_msgs(
+                        dmsg, lmsg, calib.geometry, cfg.params, cfg.depth, cfg.points
+                    )
+                    if depth is not None:
+                        w.write(depth_conn, bag_ts, serialize_message(depth))
+                        report.depth_written += 1
+                    if cloud is not None:
+                        w.write(points_conn, bag_ts, serialize_message(cloud))
+                        report.points_written += 1
+            if cfg.png_dir is not None:
+                _write_png(cfg.png_dir, report.written, stamp, dmsg)
+            report.written += 1
+    pend = sync.pending()
+    report.unpaired = sync.dropped + pend["left"] + pend["right"]
+
+
+def process_bag(cfg: ProcessConfig, matcher=None) -> ProcessReport:
+    """Every synchronised pair of ``cfg.input`` -> DisparityImage in a new bag ``cfg.output``.
+    Raises BagError for unusable input; on any failure the partial output is removed."""
+    problem = check_params(cfg.params)  # the node's own parameter rules
+    if problem:
+        raise BagError(f"invalid parameters: {problem}")
+    _check_paths(cfg.input, cfg.output)
+    storage = cfg.storage or bag_storage(cfg.input)
+    if storage not in STORAGES:
+        raise BagError(f"storage must be one of {sorted(STORAGES)}, got {storage!r}")
+    report = ProcessReport(storage=storage)
+    try:
+        reader = Reader(cfg.input)
+        reader.open()
+    except (ReaderError, FileNotFoundError) as exc:
+        raise BagError(f"cannot read {cfg.input}: {exc}") from exc
+    keep = opened = False
+    try:
+        inputs = _open_inputs(reader, cfg.topics, report)
+        report.left_images = reader.topics[cfg.topics.left_image].msgcount
+        matcher = matcher if matcher is not None else load_matcher(cfg.params)
+        writer = Writer(cfg.output, version=BAG_VERSION, storage_plugin=STORAGES[storage])
+        writer.open()
+        opened = True
+        try:
+            _write_disparities(reader, inputs, writer, cfg, matcher, report)
+        finally:
+            writer.close()
+        if report.written == 0:
+            why = (
+                "; ".join(report.skipped)
+                if report.skipped
+                else "no left/right pair with matching stamps"
+            )
+            raise BagError(f"no disparity image could be computed ({why})")
+        keep = True
+        return report
+    except (ReaderError, WriterError) as exc:
+        raise BagError(str(exc)) from exc
+    finally:
+        reader.close()
+        if opened and not keep:
+            shutil.rmtree(cfg.output, ignore_errors=True)  # never leave a half-written bag behind

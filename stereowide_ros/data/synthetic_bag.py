@@ -1,0 +1,138 @@
+"""Synthetic stereo bags with exact ground truth: the scenes of synthetic.py written as a rosbag2
+recording (left/right Image + CameraInfo), for the tests and for trying the bag tools without a
+recording."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from rclpy.serialization import serialize_message
+from rosbags.rosbag2 import Writer
+
+from ..bag.io import (
+    BAG_VERSION,
+    DEFAULT_START_NS,
+    IMAGE_TYPE,
+    INFO_TYPE,
+    PLAYBACK_DEPTH,
+    STORAGES,
+    BagTopics,
+    bag_qos,
+    typestore,
+)
+from ..image_msgs import ENCODINGS, header_at, numpy_to_image, stereo_camera_infos
+from .datasets import StereoSample
+from .synthetic import SyntheticConfig, make_pair
+
+
+def encode_image(img: np.ndarray, encoding: str) -> np.ndarray:
+    """A synthetic HxW gray or HxWx3 RGB uint8 image in the channel layout of ``encoding``."""
+    gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    rgb = img if img.ndim == 3 else np.repeat(img[..., None], 3, axis=2)
+    alpha = np.full(rgb.shape[:2] + (1,), 255, np.uint8)
+    table = {
+        "mono8": lambda: gray,
+        "8UC1": lambda: gray,
+        "mono16": lambda: gray.astype(np.uint16) * 257,
+        "16UC1": lambda: gray.astype(np.uint16) * 257,
+        "rgb8": lambda: rgb,
+        "bgr8": lambda: rgb[..., ::-1],
+        "8UC3": lambda: rgb[..., ::-1],
+        "rgba8": lambda: np.concatenate([rgb, alpha], axis=2),
+        "bgra8": lambda: np.concatenate([rgb[..., ::-1], alpha], axis=2),
+    }
+    if encoding not in table:
+        raise ValueError(
+            f"cannot synthesise encoding {encoding!r} (supported: {', '.join(table)})"
+        )
+    return np.ascontiguousarray(table[encoding]())
+
+
+@dataclass(frozen=True)
+class SyntheticBag:
+    path: Path
+    stamps_ns: list[int]  # header stamps of frame i (left = right)
+    bag_stamps_ns: list[int]  # bag (receive) timestamp of the left image of frame i
+    samples: list[StereoSample]  # images and exact GT
+    fx: float
+    baseline_m: float
+
+    @property
+    def disparities(self) -> list[np.ndarray]:
+        return [s.disparity for s in self.samples]
+
+
+def write_synthetic_bag(
+    path: str | Path,
+    n_frames: int,
+    storage: str = "sqlite3",
+    height: int = 64,
+    width: int = 96,
+    max_disp: float = 16.0,
+    encoding: str = "mono8",
+    rate_hz: float = 10.0,
+    start_ns: int = DEFAULT_START_NS,
+    seed: int = 0,
+    topics: BagTopics = BagTopics(),
+    baseline_m: float = 0.12,
+    receive_delay_ns: int = 2_000_000,
+    n_objects: int = 3,
+) -> SyntheticBag:
+    """A bag of ``n_frames`` synthetic rectified pairs (left/right Image + CameraInfo) from
+    ``make_pair``; returns the stamps and the exact GT.  Bag timestamps lag the header stamps by
+    ``receive_delay_ns``, as a recorder's receive times do, so the two can be told apart."""
+    if storage not in STORAGES:
+        raise ValueError(f"storage must be one of {sorted(STORAGES)}, got {storage!r}")
+    if n_frames < 1 or rate_hz <= 0:
+        raise ValueError("need n_frames >= 1 and rate_hz > 0")
+    encode_image(np.zeros((8, 8), np.uint8), encoding)  # fail before creating the bag
+    colour = ENCODINGS[encoding][0] >= 3
+    cfg = SyntheticConfig(
+        height=height,
+        width=width,
+        max_disp=max_disp,
+        min_disp=min(2.0, max_disp / 4),
+        n_objects=n_objects,
+        color=colour,
+    )
+    fx = 0.8 * width
+    ts = typestore()
+    qos = [bag_qos(reliable=True, depth=PLAYBACK_DEPTH)]
+    samples, stamps, bag_stamps = [], [], []
+    with Writer(Path(path), version=BAG_VERSION, storage_plugin=STORAGES[storage]) as w:
+        conn = {
+            name: w.add_connection(
+                getattr(topics, name), typ, typestore=ts, offered_qos_profiles=qos
+            )
+            for name, typ in (
+                ("left_info", INFO_TYPE),
+                ("right_info", INFO_TYPE),
+                ("left_image", IMAGE_TYPE),
+                ("right_image", IMAGE_TYPE),
+            )
+        }
+        for i in range(n_frames):
+            s = make_pair(cfg, seed=seed * 100003 + i)
+            st = int(start_ns + round(i * 1e9 / rate_hz))
+            t_bag = st + receive_delay_ns
+            li, ri = stereo_camera_infos(st, width, height, fx, baseline_m)
+            lm = numpy_to_image(
+                encode_image(s.left, encoding), encoding, header_at(st, li.header.frame_id)
+            )
+            rm = numpy_to_image(
+                encode_image(s.right, encoding), encoding, header_at(st, ri.header.frame_id)
+            )
+            for name, msg in (
+                ("left_info", li),
+                ("right_info", ri),
+                ("left_image", lm),
+                ("right_image", rm),
+            ):
+                w.write(conn[name], t_bag, serialize_message(msg))
+            samples.append(s)
+            stamps.append(st)
+            bag_stamps.append(t_bag)
+    return SyntheticBag(Path(path), stamps, bag_stamps, samples, fx, baseline_m)

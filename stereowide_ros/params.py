@@ -1,0 +1,318 @@
+"""The node's parameters, declared once: each NodeParams field holds its type, default, range or
+choices, description and whether it may change while the node runs.  The node declares its ROS
+parameters from it, stereowide-bag and stereowide-eval build their flags from it (cli_args.py),
+and the README table and config/params.yaml are generated from it (param_docs.py).
+
+No ROS and no torch imports: the offline tools use it without either."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import MISSING, dataclass, field, fields, replace
+from typing import Any
+
+from .model.sgm import PRECISIONS, REFINES, SgmConfig
+from .sync import SyncConfig
+
+_SGM = SgmConfig()
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One node parameter as users see it: ``ros2 param describe``, the README table,
+    config/params.yaml and the stereowide-bag / stereowide-eval flags are all made from these."""
+
+    name: str
+    type: type
+    default: Any
+    description: str
+    runtime: bool  # changeable while the node runs (false: read_only, set at start)
+    range: tuple[float, float, float] | None  # (from, to, step); step 0 = any value
+    choices: tuple[str, ...] | None
+    flag: str | None  # the tools' flag (without "--"); None: node only
+
+    def allowed(self) -> str:
+        """The range or choices in words ("" when any value of the type goes)."""
+        if self.choices:
+            return "one of " + ", ".join(f"`{c}`" for c in self.choices)
+        if self.range:
+            lo, hi, step = self.range
+            if self.type is int and step > 1 and (hi - lo) // step <= 2:
+                return " or ".join(str(v) for v in range(int(lo), int(hi) + 1, int(step)))
+            fmt = "{:d}" if self.type is int else "{:g}"
+            text = f"{fmt.format(int(lo) if self.type is int else lo)}.."
+            text += fmt.format(int(hi) if self.type is int else hi)
+            return text + (f" in steps of {step:g}" if step not in (0, 1) else "")
+        return ""
+
+
+def param(
+    default,
+    description: str,
+    *,
+    runtime: bool = True,
+    range: tuple[float, float, float] | None = None,
+    choices: tuple[str, ...] | None = None,
+    flag: str | None = "",
+):
+    """A NodeParams field with what ParamSpec needs; ``flag=""`` derives the flag from the name,
+    ``flag=None`` keeps the parameter off the tools' command lines."""
+    meta = {
+        "description": description,
+        "runtime": runtime,
+        "range": range,
+        "choices": choices,
+        "flag": flag,
+    }
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class NodeParams:
+    """Every node parameter, its default and its description: the one declaration."""
+
+    max_disparity: int = param(
+        128,
+        "D, the largest disparity searched (px at full resolution); the same weights serve any D",
+        range=(1, 1024, 1),
+    )
+    refine: str = param(
+        "sgm",
+        "`sgm`: semi-global matching on the network's cost, with its left-right check, the "
+        "left-band policy and hole filling (docs/design.md, Regularisation); `none`: the "
+        "paper's raw argmax",
+        choices=REFINES,
+    )
+    sgm_p1: float = param(
+        _SGM.p1,
+        "SGM: penalty of a 1 px disparity step between neighbours (network score units)",
+        range=(0.0, 64.0, 0.0),
+    )
+    sgm_p2: float = param(
+        _SGM.p2,
+        "SGM: penalty of larger disparity steps (network score units), >= `sgm_p1`",
+        range=(0.0, 256.0, 0.0),
+    )
+    sgm_paths: int = param(
+        _SGM.paths,
+        "SGM: aggregation directions, 4 (rows and columns) or 8 (also the diagonals)",
+        range=(4, 8, 4),
+    )
+    sgm_p2_gradient: float = param(
+        _SGM.p2_gradient,
+        "SGM: P2 / (1 + G * intensity step) across image edges; 0 = constant P2",
+        range=(0.0, 64.0, 0.0),
+    )
+    fill_holes: bool = param(
+        _SGM.fill_holes,
+        "SGM: publish the pixels that failed its left-right check or lie in the pinned left band "
+        "filled (occluded: background side; mismatched: median of 16 neighbours) as valid; "
+        "false: as invalid. Their confidence is 0 either way",
+    )
+    subpixel: bool = param(
+        False, "parabolic sub-pixel refinement, quantised to 1/16 px (`delta_d` = 1/16)"
+    )
+    lr_check: bool = param(
+        False,
+        "`refine: none` only: invalidate pixels failing the left-right check of the raw volume "
+        "(`sgm` always runs its own)",
+    )
+    confidence_threshold: float = param(
+        0.0,
+        "invalidate pixels whose confidence (softmax probability of the chosen disparity) is "
+        "lower",
+        range=(0.0, 1.0, 0.0),
+    )
+    publish_confidence: bool = param(
+        False,
+        "also publish the confidence (32FC1) on `stereo/disparity/confidence`",
+        flag="confidence",
+    )
+    publish_depth: bool = param(
+        False,
+        "also publish depth on `stereo/depth` (32FC1, metres, Z = f T / d, NaN unknown; REP 118); "
+        "needs camera_info",
+        flag="depth",
+    )
+    publish_points: bool = param(
+        False,
+        "also publish an organised PointCloud2 on `stereo/points2` (x, y, z in the left optical "
+        "frame, + rgb for colour input; NaN where invalid), as stereo_image_proc's "
+        "point_cloud_node; needs camera_info",
+        flag="points",
+    )
+    max_range: float = param(
+        0.0,
+        "points2: points deeper than this (Z, metres) are NaN; 0 = no limit",
+        range=(0.0, 100000.0, 0.0),
+    )
+    precision: str = param(
+        "auto",
+        "arithmetic of the network: `fp32`, `bf16`, or `auto` = bf16 where the CPU has AMX or "
+        "AVX-512 BF16 (half precision on CUDA), else fp32; errors change by at most 0.16 points "
+        "(docs/accuracy.md, Precision)",
+        choices=PRECISIONS,
+    )
+    downscale: int = param(
+        1,
+        "match at 1/downscale resolution for CPU-bound robots; disparity scaled back to full "
+        "size, `delta_d` x downscale",
+        range=(1, 8, 1),
+    )
+    approximate_sync: bool = param(
+        False,
+        "pair left/right images with message_filters' ApproximateTime policy (best match within "
+        "`queue_size`, no image reused); default: exact stamps",
+    )
+    approximate_sync_tolerance_seconds: float = param(
+        0.0,
+        "approximate sync: the largest stamp difference in a pair; must be > 0 with it",
+        range=(0.0, 10.0, 0.0),
+        flag="tolerance",
+    )
+    queue_size: int = param(
+        5,
+        "unmatched images kept per side while waiting for their partner",
+        range=(1, 100, 1),
+    )
+    diagnostics_period_seconds: float = param(
+        1.0,
+        "period of the DiagnosticArray on `/diagnostics`",
+        runtime=False,
+        range=(0.1, 60.0, 0.0),
+        flag=None,
+    )
+    diagnostics_stall_seconds: float = param(
+        5.0,
+        "`/diagnostics`: WARN when images arrive but nothing was published for this long, ERROR "
+        "when every pair in this time was rejected",
+        range=(0.1, 3600.0, 0.0),
+        flag=None,
+    )
+    weights: str = param(
+        "", "checkpoint file; empty = the shipped S7 + learned weights", runtime=False
+    )
+    device: str = param(
+        "auto",
+        "`cpu`, `cuda`, `cuda:N` or `auto`; CUDA requested but absent falls back to the CPU with "
+        "a warning",
+        runtime=False,
+    )
+    use_compile: bool = param(
+        True,
+        "`torch.compile` the torch correlation kernels (the first frame of a new size is slow)",
+        runtime=False,
+        flag="compile",
+    )
+    native_kernel: bool = param(
+        True,
+        "CPU: the C kernels, built with the system compiler on first use (torch fallback with a "
+        "warning)",
+        runtime=False,
+    )
+    memory_budget_mb: float = param(
+        512.0,
+        "row-chunk memory budget of the correlation (MB)",
+        range=(16.0, 65536.0, 0.0),
+    )
+
+    def sgm_config(self) -> SgmConfig:
+        """The regularisation's settings (ValueError for inconsistent ones, e.g. P2 < P1)."""
+        return SgmConfig(
+            p1=self.sgm_p1,
+            p2=self.sgm_p2,
+            paths=self.sgm_paths,
+            p2_gradient=self.sgm_p2_gradient,
+            fill_holes=self.fill_holes,
+        )
+
+    def inference_config(self):
+        from .model.network import InferenceConfig  # torch: imported when the matcher is built
+
+        return InferenceConfig(
+            memory_budget_mb=self.memory_budget_mb,
+            use_compile=self.use_compile,
+            native_kernel=self.native_kernel,
+            precision=self.precision,
+        )
+
+    def readout_config(self):
+        from .model.readout import ReadoutConfig  # torch: imported when a frame is computed
+
+        return ReadoutConfig(
+            self.subpixel,
+            self.lr_check,
+            1.0,
+            self.confidence_threshold,
+            self.refine,
+            self.sgm_config(),
+        )
+
+    def sync_config(self) -> SyncConfig:
+        return SyncConfig(
+            self.approximate_sync,
+            int(round(self.approximate_sync_tolerance_seconds * 1e9)),
+            self.queue_size,
+        )
+
+
+def _spec(f) -> ParamSpec:
+    m = f.metadata
+    flag = m["flag"]
+    return ParamSpec(
+        name=f.name,
+        type=type(f.default) if f.default is not MISSING else str,
+        default=f.default,
+        description=m["description"],
+        runtime=m["runtime"],
+        range=m["range"],
+        choices=m["choices"],
+        flag=f.name.replace("_", "-") if flag == "" else flag,
+    )
+
+
+PARAMETERS: tuple[ParamSpec, ...] = tuple(_spec(f) for f in fields(NodeParams))
+BY_NAME: dict[str, ParamSpec] = {s.name: s for s in PARAMETERS}
+
+
+def check_params(p: NodeParams) -> str | None:
+    """What is wrong with ``p`` in words, or None: the types, ranges and choices of the table and
+    the rules between parameters.  The node refuses such values at start and at runtime, the bag
+    tool before it reads a bag."""
+    for s in PARAMETERS:
+        v = getattr(p, s.name)
+        if type(v) is not s.type:
+            return f"{s.name} must be {s.type.__name__}, got {type(v).__name__}"
+        if s.type is float and not math.isfinite(v):
+            return f"{s.name} must be finite, got {v}"
+        if s.choices and v not in s.choices:
+            return f"{s.name} {v!r} is not one of {', '.join(s.choices)}"
+        if s.range:
+            lo, hi, step = s.range
+            if not lo <= v <= hi or (step and (v - lo) % step):
+                return f"{s.name} = {v} is outside {s.allowed()}"
+    if p.device not in ("cpu", "cuda", "auto") and not (
+        p.device.startswith("cuda:") and p.device[5:].isdigit()
+    ):
+        return f"device {p.device!r} is not one of cpu, cuda, cuda:N, auto"
+    if p.approximate_sync and p.approximate_sync_tolerance_seconds <= 0:
+        return "approximate_sync needs approximate_sync_tolerance_seconds > 0"
+    try:
+        p.sgm_config()
+    except ValueError as exc:
+        return str(exc)
+    return None
+
+
+def with_values(p: NodeParams, values: dict[str, Any]) -> NodeParams:
+    """``p`` with ``values`` applied, ints accepted for float parameters (ROS and YAML write 1 for
+    1.0); a wrong type raises TypeError naming the parameter."""
+    changes = {}
+    for name, v in values.items():
+        s = BY_NAME[name]
+        if s.type is float and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        if type(v) is not s.type:
+            raise TypeError(f"{name} must be {s.type.__name__}, got {type(v).__name__}")
+        changes[name] = v
+    return replace(p, **changes)

@@ -1,0 +1,146 @@
+"""The node's computation without the node: its parameters (params.py, re-exported here), their
+checks, the calibration taken from CameraInfo, and one rectified pair -> DisparityImage (+ depth
+and points).  The rclpy node, the bag tool and the demo all go through these public names, so a bag
+processed offline gets exactly what the running node would publish.
+
+ROS message types are used; rclpy is not (no node, no executor).  torch is imported only when a
+matcher is built or a frame is computed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from stereo_msgs.msg import DisparityImage
+
+from .image_msgs import ENCODINGS, ImageConversionError, float_image, image_to_numpy
+from .params import (  # noqa: F401 - the pipeline's parameters, re-exported
+    BY_NAME,
+    PARAMETERS,
+    NodeParams,
+    ParamSpec,
+    check_params,
+    with_values,
+)
+from .pointcloud import (
+    StereoGeometry,
+    depth_from_disparity,
+    disparity_values,
+    point_cloud2,
+    points_from_disparity,
+)
+
+
+# ------------------------------------------------------------------------------- weights
+class WeightsError(RuntimeError):
+    """Weights that cannot be used: the node must not start with them."""
+
+
+def load_matcher(p: NodeParams):
+    """The StereoMatcher for ``p`` (checkpoint, device, inference settings); WeightsError for a
+    checkpoint that cannot be used."""
+    from .matcher import StereoMatcher
+    from .model.checkpoint import CheckpointError
+
+    try:
+        return StereoMatcher.from_checkpoint(p.weights or None, p.device, p.inference_config())
+    except CheckpointError as exc:
+        raise WeightsError(str(exc)) from exc
+
+
+# ------------------------------------------------------------------------------- calibration
+@dataclass(frozen=True)
+class Calibration:
+    f: float = 0.0  # right camera fx, P_r[0]
+    t: float = 0.0  # baseline, -P_r[3] / P_r[0]
+    dcx: float = 0.0  # cx_l - cx_r (rectified principal points)
+    geometry: StereoGeometry | None = None  # None: depth and points cannot be computed
+
+    @staticmethod
+    def from_infos(left: CameraInfo | None, right: CameraInfo | None) -> "Calibration":
+        if left is None or right is None:
+            return Calibration()
+        pr = list(right.p)
+        return Calibration(
+            pr[0],
+            -pr[3] / pr[0],
+            float(left.p[2] - pr[2]),
+            StereoGeometry.from_projections(list(left.p), pr),
+        )
+
+
+def valid_camera_info(msg: CameraInfo) -> bool:
+    p = list(msg.p)
+    return len(p) == 12 and all(math.isfinite(v) for v in p) and p[0] != 0.0
+
+
+# ------------------------------------------------------------------------------- one pair
+def compute_disparity_msg(
+    matcher,
+    lmsg: Image,
+    rmsg: Image,
+    calib: Calibration,
+    p: NodeParams,
+    with_confidence: bool = True,
+) -> tuple[DisparityImage, Image | None]:
+    """One rectified pair -> (DisparityImage, confidence Image or None when not asked for).
+    Raises ImageConversionError for pairs that cannot be used."""
+    if lmsg.encoding != rmsg.encoding or (lmsg.width, lmsg.height) != (rmsg.width, rmsg.height):
+        raise ImageConversionError(
+            f"left/right mismatch: {lmsg.width}x{lmsg.height} {lmsg.encoding!r} vs "
+            f"{rmsg.width}x{rmsg.height} {rmsg.encoding!r}",
+            "left/right mismatch",
+        )
+    left, right = image_to_numpy(lmsg), image_to_numpy(rmsg)
+    h, w = left.shape[:2]
+    s = p.downscale
+    if h // s < 1 or w // s < 1:
+        raise ImageConversionError(
+            f"image {w}x{h} too small for downscale {s}", "too small for downscale"
+        )
+    # the library's downscaled computation: the same numbers as StereoMatcher.compute_downscaled
+    res = matcher.compute_downscaled(left, right, p.max_disparity, s, p.readout_config())
+    valid, conf, disp = res.valid, res.confidence, res.disparity
+    msg = DisparityImage()
+    msg.header = lmsg.header
+    # stereo_image_proc convention: disparities (and their range) shifted by cx_l - cx_r
+    msg.min_disparity = float(0.0 - calib.dcx)
+    msg.max_disparity = float(res.max_disparity - calib.dcx)
+    msg.delta_d = float(res.delta_d)
+    out = np.where(valid, disp - calib.dcx, msg.min_disparity - 1.0).astype(np.float32, copy=False)
+    msg.image = float_image(out, lmsg.header)
+    msg.f, msg.t = float(calib.f), float(calib.t)
+    # columns x < D cannot search the whole range (d <= x): the window of full-range pixels
+    x0 = min(res.max_disparity, w - 1)
+    msg.valid_window.x_offset, msg.valid_window.y_offset = int(x0), 0
+    msg.valid_window.width, msg.valid_window.height = int(w - x0), int(h)
+    return msg, (float_image(conf, lmsg.header) if with_confidence else None)
+
+
+def compute_3d_msgs(
+    dmsg: DisparityImage,
+    lmsg: Image,
+    geom: StereoGeometry,
+    p: NodeParams,
+    depth: bool,
+    points: bool,
+) -> tuple[Image | None, PointCloud2 | None]:
+    """A published DisparityImage -> (depth Image, PointCloud2), each None when not asked for.
+    Depth: 32FC1 metres, ``f * t / d`` from the message's own fields, the disparity's header.
+    Points: the left optical frame and header, organised, NaN where invalid or beyond
+    ``max_range``; rgb from the left image when it has colour (pointcloud.py: the conventions)."""
+    d, valid = disparity_values(dmsg.image, dmsg.min_disparity)
+    depth_msg = (
+        float_image(depth_from_disparity(d, valid, dmsg.f, dmsg.t), dmsg.header) if depth else None
+    )
+    cloud = None
+    if points:
+        xyz = points_from_disparity(d, valid, geom, p.max_range)
+        rgb = None
+        if ENCODINGS.get(lmsg.encoding, (1,))[0] >= 3:
+            rgb = image_to_numpy(lmsg)  # HxWx3 RGB, alpha dropped, BGR reordered
+        cloud = point_cloud2(xyz, lmsg.header, rgb)
+    return depth_msg, cloud
