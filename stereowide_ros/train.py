@@ -25,7 +25,7 @@ import logging
 import os
 import time
 from contextlib import nullcontext
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -44,53 +44,132 @@ from .model.siamese import SiameseConfig
 log = logging.getLogger("stereowide.train")
 
 
+def _flag(
+    default, help: str, flag: str | None = None, parse=None, cli_default=None, **argparse_kw
+):
+    """A ``TrainConfig`` field together with its ``stereowide-train`` flag.
+
+    The help text and the ``add_argument`` keywords live in the field's metadata, so that
+    ``build_parser`` and ``config_from_args`` are generated from the one declaration. ``flag``
+    names a flag other than ``--field-name`` (e.g. ``--no-augment`` for ``augment``); ``parse``
+    maps the parsed value back to the field's (e.g. a list to a tuple, "on" to True), and
+    ``cli_default`` is then the flag's default when it differs from the field's.
+    """
+    if cli_default is not None:
+        argparse_kw["default"] = cli_default
+    meta = {"help": help, "flag": flag, "parse": parse, "argparse": argparse_kw}
+    return field(default=default, metadata=meta)
+
+
+def _on(value: str) -> bool:
+    return value == "on"
+
+
 @dataclass
 class TrainConfig:
-    variant: str = "S7"
-    correlation: str = "learned"
-    patch: int | None = None  # None: the paper's size for the variant (10 / 28 / 56)
-    max_disp: int = 128  # training D (inference may use any D)
-    context: int = 12
-    pixels_per_patch: int = 64
-    batch: int = 16
-    iterations: int = 1000
-    lr: float = 1e-3
-    lr_drops: tuple[float, ...] = (0.6, 0.85)  # fractions of the run where lr is divided by 5
-    seed: int = 0
-    data_root: str | None = None
-    train_split: str | None = None
-    val_split: str | None = None
-    synthetic: int = 0  # number of synthetic pairs to generate
-    synthetic_fraction: float = 0.0  # share of each batch drawn from them (1.0 if no real data)
-    val_every: int = 500
-    val_batches: int = 8
-    checkpoint_every: int = 500
-    out: str = "runs/train"
-    resume: bool = False
-    device: str = "auto"
-    bf16: str = "auto"  # bf16 autocast of the siamese pass: auto / on / off
-    threads: int | None = None
-    augment: bool = True
-    smooth_targets: bool = True
-    init_features: str | None = (
-        None  # checkpoint whose siamese towers start this run (head starts fresh)
+    variant: str = _flag("S7", "siamese architecture", choices=["S4", "S7", "S9"])
+    correlation: str = _flag("learned", "correlation layer", choices=["inner", "learned"])
+    # None: the paper's size for the variant
+    patch: int | None = _flag(None, "left patch size (default: 10/28/56 for S4/S7/S9)", type=int)
+    # training D (inference may use any D)
+    max_disp: int = _flag(128, "training max disparity D", type=int)
+    context: int = _flag(12, "real-image margin around each crop (px)", type=int)
+    pixels_per_patch: int = _flag(64, "GT pixels per patch in the loss", type=int)
+    batch: int = _flag(16, "patches per step (per process)", type=int)
+    iterations: int = _flag(1000, "training steps", type=int)
+    lr: float = _flag(1e-3, "Adam learning rate (paper: 1e-3)", type=float)
+    lr_drops: tuple[float, ...] = _flag(
+        (0.6, 0.85),
+        "fractions of the run at which the lr is divided by 5",
+        parse=tuple,
+        type=float,
+        nargs="*",
     )
-    head_warmup: int = 0  # first N steps train only the correlation head (towers frozen)
-    init: str | None = None  # checkpoint whose whole network starts this run (fine-tuning)
-    fast_head: bool = (
-        True  # learned correlation through learned_sparse_train (same function, faster)
+    seed: int = _flag(0, "random seed", type=int)
+    data_root: str | None = _flag(
+        None, "dataset root (default: the split file's parent folder's parent)"
     )
-    bf16_head: bool = (
-        False  # with bf16 on: the head's projection GEMMs in bf16 too (measured: no faster)
+    train_split: str | None = _flag(None, "split file of training frames (e.g. splits/train.txt)")
+    val_split: str | None = _flag(None, "split file for periodic validation (monitoring only)")
+    synthetic: int = _flag(0, "number of synthetic pairs to generate and mix in", type=int)
+    # 1.0 if there is no real data
+    synthetic_fraction: float = _flag(0.0, "share of each batch from synthetic pairs", type=float)
+    val_every: int = _flag(500, "validate every N steps", type=int)
+    val_batches: int = _flag(8, "validation batches (fixed crops)", type=int)
+    checkpoint_every: int = _flag(500, "checkpoint every N steps", type=int)
+    out: str = _flag("runs/train", "output folder (last.pt, history.json, curves.png)")
+    resume: bool = _flag(False, "continue from <out>/last.pt", action="store_true")
+    device: str = _flag("auto", "cpu, cuda, cuda:N or auto")
+    bf16: str = _flag("auto", "bf16 autocast of the siamese pass", choices=["auto", "on", "off"])
+    threads: int | None = _flag(None, "torch intra-op threads", type=int)
+    augment: bool = _flag(
+        True, "disable photometric/flip augmentation", flag="--no-augment", action="store_false"
     )
-    strip: int = 1  # patches side by side per crop (batch counts patches)
-    scale: tuple[float, float] = (1.0, 1.0)  # scale augmentation range, e.g. (0.5, 1.2)
-    scale_prob: float = 1.0
-    v_jitter: float = 0.0  # px, right view only
-    photometric: str = "basic"  # basic / strong (asymmetric: + ramp, blur per view)
-    hard_fraction: float = 0.0  # share of crops centred on textureless / large-d / x < D pixels
-    frame_weights: str = (
-        ""  # "prefix=w,...": sampling weight of frames whose name starts with prefix
+    smooth_targets: bool = _flag(
+        True,
+        "one-hot targets instead of Luo et al.'s smoothed ones",
+        flag="--hard-targets",
+        action="store_false",
+    )
+    # towers from this checkpoint, the head starts fresh
+    init_features: str | None = _flag(
+        None,
+        "start the siamese towers from this checkpoint (same variant; e.g. an inner-product run)",
+        metavar="CKPT",
+    )
+    # towers frozen meanwhile
+    head_warmup: int = _flag(
+        0,
+        "train only the correlation head for the first N steps (with --init-features)",
+        type=int,
+        metavar="N",
+    )
+    init: str | None = _flag(
+        None,
+        "start the whole network from this checkpoint (fine-tuning; same variant and correlation)",
+        metavar="CKPT",
+    )
+    # learned correlation through learned_sparse_train (same function, faster)
+    fast_head: bool = _flag(
+        True,
+        "the original learned-correlation training path (model.correlation.learned_sparse)",
+        flag="--slow-head",
+        action="store_false",
+    )
+    bf16_head: bool = _flag(
+        False,
+        "with bf16 on: the correlation head's projection GEMMs in bf16 as well (measured no "
+        "faster: the fp32 hidden layer dominates)",
+        parse=_on,
+        cli_default="off",
+        choices=["on", "off"],
+    )
+    # batch still counts patches
+    strip: int = _flag(1, "patches side by side per crop (sharing context and range)", type=int)
+    scale: tuple[float, float] = _flag(
+        (1.0, 1.0),
+        "scale augmentation range (both views and the GT disparity), e.g. 0.5 1.2",
+        parse=tuple,
+        type=float,
+        nargs=2,
+        metavar=("MIN", "MAX"),
+    )
+    scale_prob: float = _flag(1.0, "share of crops drawn at a random scale", type=float)
+    v_jitter: float = _flag(0.0, "max vertical shift of the right view (px)", type=float)
+    # asymmetric: each view independently
+    photometric: str = _flag(
+        "basic",
+        "per-view photometric augmentation; strong adds a brightness ramp and blur",
+        choices=["basic", "strong"],
+    )
+    hard_fraction: float = _flag(
+        0.0, "share of crops centred on textureless, large-disparity or x < D pixels", type=float
+    )
+    # the last matching prefix wins, 1 where none matches
+    frame_weights: str = _flag(
+        "",
+        "sampling weights of frames by name prefix, e.g. flyingthings3d=0.3",
+        metavar="PREFIX=W,...",
     )
 
     def __post_init__(self) -> None:
@@ -680,232 +759,33 @@ def _jsonable(cfg: TrainConfig) -> dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``stereowide-train`` flags, one per ``TrainConfig`` field (from its metadata)."""
     ap = argparse.ArgumentParser(
         prog="stereowide-train",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    d = TrainConfig.__dataclass_fields__
-    ap.add_argument(
-        "--variant",
-        choices=["S4", "S7", "S9"],
-        default=d["variant"].default,
-        help="siamese architecture",
-    )
-    ap.add_argument(
-        "--correlation",
-        choices=["inner", "learned"],
-        default=d["correlation"].default,
-        help="correlation layer",
-    )
-    ap.add_argument(
-        "--patch", type=int, default=None, help="left patch size (default: 10/28/56 for S4/S7/S9)"
-    )
-    ap.add_argument(
-        "--max-disp", type=int, default=d["max_disp"].default, help="training max disparity D"
-    )
-    ap.add_argument(
-        "--context",
-        type=int,
-        default=d["context"].default,
-        help="real-image margin around each crop (px)",
-    )
-    ap.add_argument(
-        "--pixels-per-patch",
-        type=int,
-        default=d["pixels_per_patch"].default,
-        help="GT pixels per patch in the loss",
-    )
-    ap.add_argument(
-        "--batch", type=int, default=d["batch"].default, help="patches per step (per process)"
-    )
-    ap.add_argument(
-        "--iterations", type=int, default=d["iterations"].default, help="training steps"
-    )
-    ap.add_argument(
-        "--lr", type=float, default=d["lr"].default, help="Adam learning rate (paper: 1e-3)"
-    )
-    ap.add_argument(
-        "--lr-drops",
-        type=float,
-        nargs="*",
-        default=[0.6, 0.85],
-        help="fractions of the run at which the lr is divided by 5",
-    )
-    ap.add_argument("--seed", type=int, default=d["seed"].default, help="random seed")
-    ap.add_argument(
-        "--data-root",
-        default=None,
-        help="dataset root (default: the split file's parent folder's parent)",
-    )
-    ap.add_argument(
-        "--train-split", default=None, help="split file of training frames (e.g. splits/train.txt)"
-    )
-    ap.add_argument(
-        "--val-split", default=None, help="split file for periodic validation (monitoring only)"
-    )
-    ap.add_argument(
-        "--synthetic", type=int, default=0, help="number of synthetic pairs to generate and mix in"
-    )
-    ap.add_argument(
-        "--synthetic-fraction",
-        type=float,
-        default=0.0,
-        help="share of each batch from synthetic pairs",
-    )
-    ap.add_argument(
-        "--val-every", type=int, default=d["val_every"].default, help="validate every N steps"
-    )
-    ap.add_argument(
-        "--val-batches",
-        type=int,
-        default=d["val_batches"].default,
-        help="validation batches (fixed crops)",
-    )
-    ap.add_argument(
-        "--checkpoint-every",
-        type=int,
-        default=d["checkpoint_every"].default,
-        help="checkpoint every N steps",
-    )
-    ap.add_argument(
-        "--out", default=d["out"].default, help="output folder (last.pt, history.json, curves.png)"
-    )
-    ap.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
-    ap.add_argument("--device", default=d["device"].default, help="cpu, cuda, cuda:N or auto")
-    ap.add_argument(
-        "--bf16",
-        choices=["auto", "on", "off"],
-        default="auto",
-        help="bf16 autocast of the siamese pass",
-    )
-    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
-    ap.add_argument(
-        "--no-augment", action="store_true", help="disable photometric/flip augmentation"
-    )
-    ap.add_argument(
-        "--hard-targets",
-        action="store_true",
-        help="one-hot targets instead of Luo et al.'s smoothed ones",
-    )
-    ap.add_argument(
-        "--init-features",
-        default=None,
-        metavar="CKPT",
-        help="start the siamese towers from this checkpoint (same variant; e.g. an inner-product "
-        "run)",
-    )
-    ap.add_argument(
-        "--head-warmup",
-        type=int,
-        default=0,
-        metavar="N",
-        help="train only the correlation head for the first N steps (with --init-features)",
-    )
-    ap.add_argument(
-        "--init",
-        default=None,
-        metavar="CKPT",
-        help="start the whole network from this checkpoint (fine-tuning; same variant and "
-        "correlation)",
-    )
-    ap.add_argument(
-        "--slow-head",
-        action="store_true",
-        help="the original learned-correlation training path (model.correlation.learned_sparse)",
-    )
-    ap.add_argument(
-        "--bf16-head",
-        choices=["on", "off"],
-        default="off",
-        help="with bf16 on: the correlation head's projection GEMMs in bf16 as well (measured no "
-        "faster: "
-        "the fp32 hidden layer dominates)",
-    )
-    ap.add_argument(
-        "--strip",
-        type=int,
-        default=1,
-        help="patches side by side per crop (sharing context and range)",
-    )
-    ap.add_argument(
-        "--scale",
-        type=float,
-        nargs=2,
-        default=[1.0, 1.0],
-        metavar=("MIN", "MAX"),
-        help="scale augmentation range (both views and the GT disparity), e.g. 0.5 1.2",
-    )
-    ap.add_argument(
-        "--scale-prob", type=float, default=1.0, help="share of crops drawn at a random scale"
-    )
-    ap.add_argument(
-        "--v-jitter", type=float, default=0.0, help="max vertical shift of the right view (px)"
-    )
-    ap.add_argument(
-        "--photometric",
-        choices=["basic", "strong"],
-        default="basic",
-        help="per-view photometric augmentation; strong adds a brightness ramp and blur",
-    )
-    ap.add_argument(
-        "--hard-fraction",
-        type=float,
-        default=0.0,
-        help="share of crops centred on textureless, large-disparity or x < D pixels",
-    )
-    ap.add_argument(
-        "--frame-weights",
-        default="",
-        metavar="PREFIX=W,...",
-        help="sampling weights of frames by name prefix, e.g. flyingthings3d=0.3",
-    )
+    for f in fields(TrainConfig):
+        meta = f.metadata
+        kw = {"default": f.default, **meta["argparse"]}
+        name = meta["flag"] or "--" + f.name.replace("_", "-")
+        ap.add_argument(name, dest=f.name, help=meta["help"], **kw)
     return ap
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The ``TrainConfig`` of parsed ``stereowide-train`` flags."""
+    values = {}
+    for f in fields(TrainConfig):
+        value, parse = getattr(args, f.name), f.metadata["parse"]
+        values[f.name] = parse(value) if parse is not None else value
+    return TrainConfig(**values)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    cfg = TrainConfig(
-        variant=args.variant,
-        correlation=args.correlation,
-        patch=args.patch,
-        max_disp=args.max_disp,
-        context=args.context,
-        pixels_per_patch=args.pixels_per_patch,
-        batch=args.batch,
-        iterations=args.iterations,
-        lr=args.lr,
-        lr_drops=tuple(args.lr_drops),
-        seed=args.seed,
-        data_root=args.data_root,
-        train_split=args.train_split,
-        val_split=args.val_split,
-        synthetic=args.synthetic,
-        synthetic_fraction=args.synthetic_fraction,
-        val_every=args.val_every,
-        val_batches=args.val_batches,
-        checkpoint_every=args.checkpoint_every,
-        out=args.out,
-        resume=args.resume,
-        device=args.device,
-        bf16=args.bf16,
-        threads=args.threads,
-        augment=not args.no_augment,
-        smooth_targets=not args.hard_targets,
-        init_features=args.init_features,
-        head_warmup=args.head_warmup,
-        init=args.init,
-        fast_head=not args.slow_head,
-        bf16_head=args.bf16_head == "on",
-        strip=args.strip,
-        scale=tuple(args.scale),
-        scale_prob=args.scale_prob,
-        v_jitter=args.v_jitter,
-        photometric=args.photometric,
-        hard_fraction=args.hard_fraction,
-        frame_weights=args.frame_weights,
-    )
+    cfg = config_from_args(args)
     try:
         res = train(cfg)
     except CheckpointError as exc:
