@@ -133,7 +133,11 @@ class StereoMatcher:
             return self.model.features(x)
         with torch.autocast(self.device.type, dtype=dtype):
             f = self.model.features(x)
-        # the correlation kernels take fp32: one cast of the rounded features
+        if self.device.type == "cpu" and f.dtype == torch.bfloat16:
+            # as they are: the bf16 learned-correlation kernel takes them (AMX-BF16); every other
+            # path casts them to fp32, which is exact
+            return f.contiguous(memory_format=torch.channels_last)
+        # the correlation's torch paths take fp32: one cast of the rounded features
         return f.float().contiguous(memory_format=torch.channels_last)
 
     def _scores(

@@ -118,18 +118,27 @@ def test_training_never_uses_the_native_kernel(monkeypatch):
 
 
 def test_matcher_native_and_torch_paths_agree():
+    # fp32: the C kernel against the torch paths (the bf16 kernel has its own tests below)
     torch.manual_seed(0)
     net = StereoNetwork(NetworkConfig(SiameseConfig(variant="S4")))
     rng = np.random.default_rng(0)
     left = rng.random((23, 61)).astype(np.float32)
     right = np.roll(left, -3, axis=1)
-    a = StereoMatcher(net, inference=InferenceConfig(use_compile=False, native_kernel=True))
-    b = StereoMatcher(net, inference=InferenceConfig(use_compile=False, native_kernel=False))
+    a = StereoMatcher(
+        net, inference=InferenceConfig(use_compile=False, native_kernel=True, precision="fp32")
+    )
+    b = StereoMatcher(
+        net, inference=InferenceConfig(use_compile=False, native_kernel=False, precision="fp32")
+    )
     ca, cb = a.cost_volume(left, right, 20), b.cost_volume(left, right, 20)
     assert torch.allclose(ca, cb, atol=1e-4)
     inner = StereoNetwork(NetworkConfig(SiameseConfig(variant="S4"), correlation="inner"))
-    a = StereoMatcher(inner, inference=InferenceConfig(use_compile=False, native_kernel=True))
-    b = StereoMatcher(inner, inference=InferenceConfig(use_compile=False, native_kernel=False))
+    a = StereoMatcher(
+        inner, inference=InferenceConfig(use_compile=False, native_kernel=True, precision="fp32")
+    )
+    b = StereoMatcher(
+        inner, inference=InferenceConfig(use_compile=False, native_kernel=False, precision="fp32")
+    )
     assert torch.allclose(
         a.cost_volume(left, right, 20), b.cost_volume(left, right, 20), atol=1e-3
     )
@@ -515,3 +524,162 @@ def test_subpixel_lands_on_the_sixteenth_grid(native_peak):
     assert r.disparity[0, 0, 6].item() == 29 / 16 and r.disparity[0, 0, 7].item() == 67 / 16
     q = r.disparity[r.valid] * 16
     assert torch.equal(q, torch.round(q))
+
+
+# --- the bf16 learned-correlation kernel (precision bf16 / auto, AMX-BF16) ---
+
+
+def _bf16_or_skip():
+    with torch.no_grad():
+        ok = native_corr.serves_bf16(torch.zeros(1, 1, 1, 1, dtype=torch.bfloat16), 128)
+    if not ok:
+        pytest.skip("no AMX-BF16 here (or the tile state was refused): the bf16 kernel cannot run")
+
+
+def _rounded_reference(nk, ck, v, b2, D):
+    """The bf16 kernel's math in fp32 from the same bf16 terms, written out: hidden unit
+    relu(c(x + i) - nA(x)) with the edge terms at i = D (d = 0) and i = 0 (d = D), the output
+    taps v rounded to bf16, s(d) = b2 + g_-1(d - 1) + g_0(d) + g_+1(d + 1)."""
+    n_a, n_0, n_d = (t.float() for t in nk)  # (R, W, Hd)
+    rows, w, hd = n_a.shape
+    c = ck.float()[:, : w + D]
+    vr = v.bfloat16().float()
+    cw = c.unfold(1, D + 1, 1)[:, :w].permute(0, 1, 3, 2)  # (R, W, D+1 window positions i, Hd)
+    h = torch.relu(cw - n_a[:, :, None])
+    h[:, :, D] = torch.relu(cw[:, :, D] - n_0)
+    h[:, :, 0] = torch.relu(cw[:, :, 0] - n_d)
+    g = h @ vr.t()  # (R, W, D+1, 3) in i-order
+    gd = g.flip(2)  # d-order: gd[..., d, t] = g at i = D - d
+    s = gd[..., 1] + b2
+    s[..., 1:] += gd[..., :-1, 0]  # tap k = -1 reads d - 1
+    s[..., :-1] += gd[..., 1:, 2]  # tap k = +1 reads d + 1
+    return s
+
+
+@pytest.mark.parametrize("max_disp", [1, 7, 64, 100, 228])
+@pytest.mark.parametrize("width", [5, 37, 90])
+@pytest.mark.parametrize("hd", [32, 128])
+def test_bf16_kernel_matches_its_rounded_reference(max_disp, width, hd):
+    """The kernel's logic (bit tricks for the max, AMX tiles, edges, peak mode) against the same
+    arithmetic in torch from the same bf16 inputs: only the fp32 summation order differs, so the
+    tolerance is fp32 rounding of sums of |v| |nA| (~1e-6 relative), with margin: 1e-4 of the
+    scores' scale."""
+    _bf16_or_skip()
+    torch.manual_seed(6)
+    rows, D = 3, max_disp
+    nk = torch.randn(3, rows, width, hd).bfloat16()
+    ck = torch.randn(rows, width + D + native.PAD, hd).bfloat16()
+    v = torch.randn(3, hd) * 0.3
+    out = torch.empty(rows, width, D + 1)
+    native_corr.learned_scores_bf16(nk, ck, v, 0.25, out)
+    ref = _rounded_reference(nk, ck, v, 0.25, D)
+    assert (out - ref).abs().max().item() <= 1e-4 * ref.abs().max().item()
+    peak = (torch.empty(rows, width), torch.empty(rows, width, dtype=torch.int64))
+    peak = (*peak, torch.empty(rows, width))
+    native_corr.learned_scores_bf16(nk, ck, v, 0.25, None, peak, D)
+    # the peak mode skips the invisible disparities only: the same scores, the same peak
+    want = native.peak_scores(out[None].contiguous())
+    for got, w_ in zip(peak, want):
+        assert torch.equal(got, w_[0])
+
+
+@pytest.mark.parametrize("max_disp", [1, 7, 64, 100])
+@pytest.mark.parametrize("width", [5, 37, 90])
+@pytest.mark.parametrize("offset", [0, 6])
+@pytest.mark.parametrize("theta,budget", [(16, 1e-4), (64, 512.0), (8, 512.0)])
+def test_bf16_path_matches_the_reference_within_bf16_rounding(
+    max_disp, width, offset, theta, budget
+):
+    """End to end (projections, tap sums, kernel; chunking, batch, offset, padded Hd for theta 8)
+    against the materialised-Psi reference on the same (bf16-exact) features.  The bf16 path
+    rounds each projection (oneDNN's bf16 GEMM output), the summed right term c, the left term
+    and v to bf16: each is a relative error of at most 2^-9, so a score moves by a few 2^-9 of
+    the magnitudes summed into it.  Bounds: max |error| <= 2^-6 of the largest |score| and rms
+    error <= 2^-7 of the scores' std (measured here: about 0.4 % and 0.4 %)."""
+    _bf16_or_skip()
+    corr = _corr(theta, seed=7)
+    for p in corr.parameters():
+        torch.nn.init.normal_(p, std=0.15)
+    torch.manual_seed(8)
+    cl = torch.channels_last
+    fl = torch.randn(2, theta, 5, width).bfloat16().contiguous(memory_format=cl)
+    fr = torch.randn(2, theta, 5, width + offset).bfloat16().contiguous(memory_format=cl)
+    calls = []
+    real = native_corr.learned_scores_bf16
+
+    def counted(*a, **k):
+        calls.append(1)
+        return real(*a, **k)
+
+    with torch.no_grad(), pytest.MonkeyPatch.context() as mp:
+        mp.setattr(native_corr, "learned_scores_bf16", counted)
+        fast = learned_fast(fl, fr, max_disp, corr, offset, memory_budget_mb=budget, native=True)
+        ref = learned_reference(fl.float(), fr.float(), max_disp, corr, offset)
+    assert calls, "the bf16 kernel was not used"
+    assert fast.dtype == torch.float32 and fast.shape == ref.shape
+    err = fast - ref
+    assert err.abs().max().item() <= 2**-6 * ref.abs().max().item()
+    assert err.pow(2).mean().sqrt().item() <= 2**-7 * ref.std().item()
+
+
+def test_bf16_features_without_the_bf16_kernel_take_the_fp32_kernel_exactly(monkeypatch):
+    """Where the bf16 kernel cannot run (no AMX, refused tile state, Hd > 128), bf16 features are
+    cast to fp32 (exact) and go through today's fp32 kernel: the same scores as fp32 features."""
+    monkeypatch.setattr(native_corr, "_bf16_ok", False)
+    corr = _corr(16, seed=9)
+    torch.manual_seed(10)
+    fl = torch.randn(1, 16, 4, 50).bfloat16()
+    fr = torch.randn(1, 16, 4, 50).bfloat16()
+    with torch.no_grad():
+        a = learned_fast(fl, fr, 20, corr, native=True)
+        b = learned_fast(fl.float(), fr.float(), 20, corr, native=True)
+    assert torch.equal(a, b)
+
+
+def test_fp32_precision_never_uses_the_bf16_kernel(monkeypatch):
+    monkeypatch.setattr(
+        native_corr, "learned_scores_bf16", lambda *a, **k: pytest.fail("bf16 kernel in fp32")
+    )
+    torch.manual_seed(0)
+    net = StereoNetwork(NetworkConfig(SiameseConfig(variant="S4")))
+    rng = np.random.default_rng(1)
+    left = rng.random((20, 64)).astype(np.float32)
+    m = StereoMatcher(net, inference=InferenceConfig(use_compile=False, precision="fp32"))
+    m.compute(left, np.roll(left, -3, axis=1), 16)
+
+
+def test_bf16_precision_uses_the_bf16_kernel_where_it_can(monkeypatch):
+    _bf16_or_skip()
+    calls = []
+    real = native_corr.learned_scores_bf16
+    monkeypatch.setattr(
+        native_corr, "learned_scores_bf16", lambda *a, **k: (calls.append(1), real(*a, **k))[1]
+    )
+    torch.manual_seed(0)
+    net = StereoNetwork(NetworkConfig(SiameseConfig(variant="S4")))
+    rng = np.random.default_rng(1)
+    left = rng.random((20, 64)).astype(np.float32)
+    m = StereoMatcher(net, inference=InferenceConfig(use_compile=False, precision="bf16"))
+    m.compute(left, np.roll(left, -3, axis=1), 16)
+    assert calls
+
+
+def test_bf16_kernel_refuses_inconsistent_buffers():
+    _bf16_or_skip()
+    rows, w, hd, d = 2, 8, 32, 3
+    nk = torch.zeros(3, rows, w, hd, dtype=torch.bfloat16)
+    v = torch.zeros(3, hd)
+    out = torch.empty(rows, w, d + 1)
+    short = torch.zeros(rows, w + d + native.PAD - 1, hd, dtype=torch.bfloat16)
+    with pytest.raises(ValueError, match="inconsistent shapes"):
+        native_corr.learned_scores_bf16(nk, short, v, 0.0, out)
+    odd = torch.zeros(3, rows, w, 48, dtype=torch.bfloat16)  # not a multiple of 32 channels
+    with pytest.raises(ValueError, match="inconsistent shapes"):
+        native_corr.learned_scores_bf16(
+            odd, torch.zeros(rows, w + d + native.PAD, 48, dtype=torch.bfloat16), v, 0.0, out
+        )
+    with pytest.raises(ValueError, match="bf16"):
+        native_corr.learned_scores_bf16(nk.float(), short.float(), v, 0.0, out)
+    ck = torch.zeros(rows, w + d + native.PAD, hd, dtype=torch.bfloat16)
+    native_corr.learned_scores_bf16(nk, ck, v, 0.0, out)  # enough
+    assert torch.equal(out, torch.zeros_like(out))

@@ -77,6 +77,25 @@ def _native_corr(fl: torch.Tensor):
     return native_corr if native_corr.serves(fl) else None
 
 
+def _bf16_corr(fl: torch.Tensor, hidden: int):
+    """The drivers when their bf16 learned-correlation kernel can serve bf16 features ``fl``
+    (CPU inference on a CPU with AMX-BF16), else None."""
+    from .native import corr as native_corr
+
+    return native_corr if native_corr.serves_bf16(fl, hidden) else None
+
+
+def _fp32(fl: torch.Tensor, fr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """bf16 features (InferenceConfig.precision) where no bf16 kernel serves them: the fp32
+    paths take them exactly (bf16 -> fp32 is exact), channels_last kept."""
+    if fl.dtype != torch.bfloat16:
+        return fl, fr
+    return (
+        fl.float().contiguous(memory_format=torch.channels_last),
+        fr.float().contiguous(memory_format=torch.channels_last),
+    )
+
+
 def inner_product(
     fl: torch.Tensor,
     fr: torch.Tensor,
@@ -91,6 +110,7 @@ def inner_product(
     ``native``: the C kernel first (CPU inference)."""
     global _compile_failed
     _check_pair(fl, fr, max_disp, offset)
+    fl, fr = _fp32(fl, fr)
     nc = _native_corr(fl) if native else None
     if nc is not None:
         return nc.inner(fl, fr, max_disp, offset, memory_budget_mb)
@@ -179,6 +199,7 @@ def learned_reference(
 ) -> torch.Tensor:
     """Materialise Psi (B, 2θ, H*W, D+1) and convolve it.  Memory O(H W D θ): tests only."""
     _check_pair(fl, fr, max_disp, offset)
+    fl, fr = _fp32(fl, fr)
     b, c, h, w = fl.shape
     shifted = _shifted_right(fr, w, max_disp, offset)  # (B, C, H, W, D+1)
     psi = torch.cat([fl[..., None].expand_as(shifted), shifted], dim=1)  # (B, 2C, H, W, D+1)
@@ -331,6 +352,13 @@ def learned_fast(
     ``native``: the C kernel first (CPU inference), then torch.compile, then eager."""
     global _compile_failed
     _check_pair(fl, fr, max_disp, offset)
+    hidden = corr.hidden.out_channels
+    nb = _bf16_corr(fl, hidden) if native else None
+    if nb is not None:
+        return nb.learned_bf16(
+            fl, fr, max_disp, _native_weights(corr, fl.shape[1]), offset, memory_budget_mb
+        )
+    fl, fr = _fp32(fl, fr)
     nc = _native_corr(fl) if native else None
     if nc is not None:
         return nc.learned(
@@ -389,10 +417,14 @@ def learned_peak(
     logsumexp) over d <= min(D, x), each (B, H, W), computed in the C kernel pixel by pixel without
     storing the volume.  None where the C kernel cannot run (then: learned_fast + readout)."""
     _check_pair(fl, fr, max_disp, 0)
+    weights = _native_weights(corr, fl.shape[1])
+    nb = _bf16_corr(fl, corr.hidden.out_channels)
+    if nb is not None:
+        return nb.learned_bf16(fl, fr, max_disp, weights, 0, memory_budget_mb, peak=True)
+    fl, fr = _fp32(fl, fr)
     nc = _native_corr(fl)
     if nc is None:
         return None
-    weights = _native_weights(corr, fl.shape[1])
     return nc.learned(fl, fr, max_disp, weights, 0, memory_budget_mb, peak=True)
 
 
@@ -401,6 +433,7 @@ def inner_product_peak(
 ):
     """learned_peak for the inner product."""
     _check_pair(fl, fr, max_disp, 0)
+    fl, fr = _fp32(fl, fr)
     nc = _native_corr(fl)
     return None if nc is None else nc.inner(fl, fr, max_disp, 0, memory_budget_mb, peak=True)
 

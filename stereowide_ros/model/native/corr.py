@@ -7,6 +7,7 @@ from __future__ import annotations
 import ctypes
 
 import torch
+import torch.nn.functional as F
 
 from .loader import load, split_rows
 
@@ -20,7 +21,11 @@ _SIGNATURES = {
     "inner_scores": [_P, _L, _L, _L, _P, _P, _P, _P, _P] + [_I] * 6,
     "to_channel_major": [_P, _L, _L, _L, _P, _L, _L] + [_I] * 4,
     "peak_scores": [_P] + [_I] * 4 + [_P, _P, _P],
+    "bf16_kernel_available": [],
+    "learned_prep_bf16": [_P, _P, _P, _P, _L, _P] + [_I] * 8,
+    "learned_scores_bf16": [_P, _P, _L, _P, _F, _P, _P, _P, _P] + [_I] * 6,
 }
+BF16_MAX_HIDDEN = 128  # the bf16 kernel keeps v^T in four AMX tiles: up to 128 hidden channels
 
 
 def library() -> ctypes.CDLL | None:
@@ -37,6 +42,27 @@ def serves(fl: torch.Tensor) -> bool:
         and not torch.is_grad_enabled()
         and library() is not None
     )
+
+
+_bf16_ok: bool | None = None
+
+
+def serves_bf16(fl: torch.Tensor, hidden: int) -> bool:
+    """Whether the bf16 learned-correlation kernel can serve bf16 features ``fl`` with ``hidden``
+    channels: CPU inference, a built library compiled with AMX-BF16 for a CPU that has it, and the
+    kernel granted the AMX tile state (checked at run time, once)."""
+    global _bf16_ok
+    if (
+        fl.device.type != "cpu"
+        or fl.dtype != torch.bfloat16
+        or torch.is_grad_enabled()
+        or hidden > BF16_MAX_HIDDEN
+    ):
+        return False
+    if _bf16_ok is None:
+        lib = library()
+        _bf16_ok = lib is not None and bool(lib.bf16_kernel_available())
+    return _bf16_ok
 
 
 # ----------------------------------------------------------------------------------------------
@@ -158,6 +184,48 @@ def inner_scores(
     split_rows(rows, lambda r0, r1: lib.inner_scores(*args, r0, r1, w, ch, wc, n - 1))
 
 
+def learned_scores_bf16(
+    nk: torch.Tensor,
+    ck: torch.Tensor,
+    v: torch.Tensor,
+    b2: float,
+    out: torch.Tensor | None,
+    peak: tuple | None = None,
+    max_disp: int | None = None,
+) -> None:
+    """The bf16 kernel (corr_kernel.c, learned_scores_bf16): as learned_scores, from bf16
+    channels-last terms: ``nk`` (3, R, W, Hd) = [-(a + b1); the d = 0 edge's; the d = D edge's],
+    ``ck`` (R, >= W + D + PAD, Hd) the right term on the window axis, ``v`` (3, Hd) float32 (used
+    rounded to bf16); Hd a multiple of 32, at most BF16_MAX_HIDDEN.  Scores are float32."""
+    lib = library()
+    if lib is None or not lib.bf16_kernel_available():
+        raise RuntimeError("native bf16 kernel unavailable")
+    rows, w, n, targets = _targets(out, peak, max_disp)
+    hd = ck.shape[-1]
+    if (
+        any(t.dtype != torch.bfloat16 or not t.is_contiguous() for t in (nk, ck))
+        or v.dtype != torch.float32
+        or not v.is_contiguous()
+        or any(t.device.type != "cpu" for t in (nk, ck, v))
+    ):
+        raise ValueError("native bf16 kernel needs contiguous bf16 CPU nk, ck and float32 v")
+    if (
+        nk.shape != (3, rows, w, hd)
+        or ck.dim() != 3
+        or ck.shape[0] != rows
+        or ck.shape[1] < w + n - 1 + PAD
+        or v.shape != (3, hd)
+        or hd % 32
+        or hd > BF16_MAX_HIDDEN
+    ):
+        raise ValueError(
+            f"native bf16 kernel: inconsistent shapes nk{tuple(nk.shape)} ck{tuple(ck.shape)} "
+            f"v{tuple(v.shape)} out{(rows, w, n)}"
+        )
+    args = (nk.data_ptr(), ck.data_ptr(), ck.stride(0), v.data_ptr(), float(b2), *targets)
+    split_rows(rows, lambda r0, r1: lib.learned_scores_bf16(*args, rows, r0, r1, w, hd, n - 1))
+
+
 def to_channel_major(src: torch.Tensor, dst: torch.Tensor) -> None:
     """``dst.copy_(src)`` for (C, R, W) float32 CPU views whose last dimension is contiguous in
     ``dst``; fast when ``src`` is channels_last (channel stride 1), where torch's copy is slow."""
@@ -225,12 +293,13 @@ def _chunk_rows(h: int, w: int, bytes_per_row: int, memory_budget_mb: float) -> 
 def _outputs(fl: torch.Tensor, b: int, h: int, w: int, D: int, peak: bool):
     """The C paths' outputs: the (B, H, W, D+1) volume, or with ``peak`` the (B, H, W) best score,
     argmax and logsumexp that the readout needs (no 400 MB volume at KITTI size)."""
+    f32 = torch.float32  # the scores are fp32 whatever the features' precision
     if not peak:
-        return fl.new_empty((b, h, w, D + 1)), None
+        return torch.empty((b, h, w, D + 1), dtype=f32), None
     return None, (
-        fl.new_empty((b, h, w)),
+        torch.empty((b, h, w), dtype=f32),
         torch.empty((b, h, w), dtype=torch.int64),
-        fl.new_empty((b, h, w)),
+        torch.empty((b, h, w), dtype=f32),
     )
 
 
@@ -358,6 +427,86 @@ def learned(
                 b1c,
                 c_win,
                 vc,
+                b2f,
+                None if peak else out[bi, sl],
+                tuple(t[bi, sl] for t in peaks) if peak else None,
+                D,
+            )
+    return peaks if peak else out.permute(0, 3, 1, 2)
+
+
+def learned_bf16(
+    fl: torch.Tensor,
+    fr: torch.Tensor,
+    max_disp: int,
+    weights: tuple,
+    offset: int,
+    memory_budget_mb: float,
+    peak: bool = False,
+):
+    """``learned`` for bf16 features (the caller checks ``serves_bf16``): the projections are
+    bf16 GEMMs (oneDNN, bf16 out), their taps and the bias summed in fp32 and rounded to bf16
+    (learned_prep_bf16), the per-(pixel, d) pass is the AMX kernel learned_scores_bf16 (bf16
+    inputs, fp32 accumulation); fp32 scores out.  Layouts are channels-last throughout (the features' own), so
+    no transpose is needed."""
+    b, c_in, h, w = fl.shape
+    wr = fr.shape[-1]
+    D = max_disp
+    WA, WB, b1, v, b2 = weights
+    hd = WA.shape[0] // 3
+    hp = -(-hd // 32) * 32  # hidden channels padded to the AMX block (zeros contribute 0)
+    bf = torch.bfloat16
+
+    def taps(W_: torch.Tensor) -> torch.Tensor:  # (3 hd, C) -> (3 hp, C) bf16, zero-padded
+        out = W_.new_zeros((3, hp, c_in))
+        out[:, :hd] = W_.view(3, hd, c_in)
+        return out.view(3 * hp, c_in).to(bf)
+
+    WAt, WBt = taps(WA), taps(WB)
+    b1p = torch.zeros(hp)
+    b1p[:hd] = b1
+    vp = torch.zeros((3, hp))
+    vp[:, :hd] = v
+    b2f = float(b2)
+    wc = w + D + PAD
+    wcs = wc + 2  # the flat layout's row stride: a guard column either side (see learned)
+    per_row = 2 * (3 * hp * w + c_in * w + c_in * wcs + 3 * hp * wcs + hp * wc + 3 * hp * w)
+    rows = _chunk_rows(h, w, per_row, memory_budget_mb)
+    out, peaks = _outputs(fl, b, h, w, D, peak)
+    x_buf = torch.empty((rows * wcs, c_in), dtype=bf)
+    c_buf = torch.empty((rows, wc, hp), dtype=bf)
+    n_buf = torch.empty((3, rows, w, hp), dtype=bf)
+    lib = library()
+    if lib is None:
+        raise RuntimeError("native kernel unavailable")
+    flc, frc = fl.permute(0, 2, 3, 1), fr.permute(0, 2, 3, 1)  # (B, H, W, C) views
+    j_lo, j_hi = max(-1, D - offset), min(wc, wr + D - offset - 1)  # j with 0 <= u < wr
+    for bi in range(b):
+        for y0 in range(0, h, rows):
+            sl = slice(y0, min(h, y0 + rows))
+            n = sl.stop - sl.start
+            left = flc[bi, sl].reshape(n * w, c_in)  # a view when fl is channels_last
+            # F.linear, not mm(out=): oneDNN's bf16 path, measured ~10x faster here
+            a_all = F.linear(left, WAt)
+            xf = x_buf[: n * wcs].zero_()
+            if j_hi >= j_lo:
+                xf.view(n, wcs, c_in)[:, 1 + j_lo : 2 + j_hi] = frc[
+                    bi, sl, j_lo + offset - D : j_hi + offset - D + 1
+                ]
+            e_all = F.linear(xf, WBt)
+            ck = c_buf[:n]
+            nk = n_buf.view(-1)[: 3 * n * w * hp].view(3, n, w, hp)
+            prep = (e_all.data_ptr(), a_all.data_ptr(), b1p.data_ptr(), ck.data_ptr(), wc * hp)
+            split_rows(
+                n,
+                lambda r0, r1: lib.learned_prep_bf16(
+                    *prep, nk.data_ptr(), n, r0, r1, w, hp, D, wc, wcs
+                ),
+            )
+            learned_scores_bf16(
+                nk,
+                ck,
+                vp,
                 b2f,
                 None if peak else out[bi, sl],
                 tuple(t[bi, sl] for t in peaks) if peak else None,

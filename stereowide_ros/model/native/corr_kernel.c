@@ -348,3 +348,245 @@ int peak_scores(const float *vol, int r0, int r1, int W, int D, float *best, lon
         }
     return 0;
 }
+
+/* ------------------------------------------------------------------------------------------------
+ * bf16 path (precision bf16 / auto): the same scores with bf16 inputs and fp32 accumulation on AMX.
+ *
+ * Per pixel x and window position i the hidden unit is max(c(x + i), nA(x)) as above; here c and nA
+ * are bf16, so the max is exact on the rounded values and needs no float unit: for nA >= 0 the
+ * signed 16-bit max of the bit patterns is the float max (a negative c has its sign bit set, i.e.
+ * is a negative int16), for nA < 0 the unsigned 16-bit min is (negative floats order backwards by
+ * magnitude, and any non-negative c is below 0x8000).  Two instructions per 32 elements, against
+ * eight (max + 3 FMA per 16) in the fp32 kernel.  The products with the output taps v and their sum
+ * over the hidden channels are one AMX matrix product per 16 window positions: A = the 16 x 32
+ * block of hidden units (rows i, columns channels), B = v^T (32 channels x 3 taps), C += A B in
+ * fp32 (TDPBF16PS; bf16 x bf16 products are exact in fp32).  K_t = sum_ch v_t nA is computed from
+ * the same rounded nA and v, so an inactive channel contributes exactly 0, as in fp32.
+ *
+ * Layouts (bf16 as uint16), chunk rows r, channels ch < Hd (Hd % 32 == 0, Hd <= 128):
+ *     nk  [((term * rows + r) * W + x) * Hd + ch]   term 0: -(a + b1), 1: d = 0 edge, 2: d = D edge
+ *     ck  [r * c_rs + col * Hd + ch]                c on the window axis, col < W + D + 16 readable
+ * The edge terms (d = 0, d = D) are computed in fp32 from the same bf16 values.
+ * ---------------------------------------------------------------------------------------------- */
+#if defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__AVX512BF16__) && defined(__AVX512BW__)
+#define HAVE_AMX 1
+#include <stdint.h>
+#include <sys/syscall.h>
+#include <unistd.h>
+
+static int amx_state = -1;   /* -1 unknown, 0 refused, 1 usable */
+
+/* Linux hands out the AMX tile state only on request (ARCH_REQ_XCOMP_PERM for XTILEDATA); a
+ * kernel or hypervisor that refuses it makes the bf16 path unavailable (the caller falls back). */
+int bf16_kernel_available(void) {
+    if (amx_state < 0) amx_state = syscall(SYS_arch_prctl, 0x1023 /* ARCH_REQ_XCOMP_PERM */, 18) == 0;
+    return amx_state;
+}
+
+static inline __m512 bf16x16_to_ps(const uint16_t *p) {
+    return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm256_loadu_si256((const __m256i *)p)), 16));
+}
+
+static inline float bf16_to_f(uint16_t b) {
+    uint32_t u = (uint32_t)b << 16;
+    float f;
+    memcpy(&f, &u, 4);
+    return f;
+}
+
+static inline uint16_t f_to_bf16(float f) {   /* round to nearest even, as VCVTNEPS2BF16 (no NaN here) */
+    uint32_t u;
+    memcpy(&u, &f, 4);
+    return (uint16_t)((u + 0x7FFF + ((u >> 16) & 1)) >> 16);
+}
+
+static inline void store_bf16x16(uint16_t *p, __m512 x) {
+    _mm256_storeu_si256((__m256i *)p, (__m256i)_mm512_cvtneps_pbh(x));
+}
+
+/* The kernel's inputs from the bf16 projection GEMMs, rows [r0, r1) of the chunk:
+ *     E  [q * 3Hd + k * Hd + ch]  e_k = WB_k psi_r (k = -1, 0, +1) at flat column q = r * wcs + 1 + j
+ *                                 of window column j = -1 .. wc (zero outside the right view)
+ *     A  [(r * W + x) * 3Hd + t * Hd + ch]  WA psi_l: a, a0, aD
+ * into ck (c(j) = e_-1(j + 1) + e_0(j) + e_+1(j - 1), j < wc) and nk (nA, the edges' left terms with
+ * the dropped tap's right term subtracted: a0 - e_-1(x + D + 1), aD - e_+1(x - 1)), summed in fp32
+ * and rounded once. */
+int learned_prep_bf16(const uint16_t *E, const uint16_t *A, const float *b1, uint16_t *ck, long c_rs,
+                      uint16_t *nk, int rows, int r0, int r1, int W, int Hd, int D, int wc, int wcs) {
+    const long h3 = 3L * Hd;
+    for (int r = r0; r < r1; r++) {
+        for (int j = 0; j < wc; j++) {
+            const uint16_t *q = E + ((long)r * wcs + 1 + j) * h3;
+            uint16_t *o = ck + r * c_rs + (long)j * Hd;
+            for (int ch = 0; ch < Hd; ch += 16)
+                store_bf16x16(o + ch, _mm512_add_ps(_mm512_add_ps(bf16x16_to_ps(q + h3 + ch), bf16x16_to_ps(q + Hd + ch)),
+                                                    bf16x16_to_ps(q - h3 + 2 * Hd + ch)));
+        }
+        for (int x = 0; x < W; x++) {
+            const uint16_t *a = A + ((long)r * W + x) * h3;
+            const uint16_t *em = E + ((long)r * wcs + 1 + x + D + 1) * h3;        /* e_-1 at j = x + D + 1 */
+            const uint16_t *ep = E + ((long)r * wcs + 1 + x - 1) * h3 + 2 * Hd;   /* e_+1 at j = x - 1 */
+            uint16_t *n0 = nk + ((long)r * W + x) * Hd, *n1 = n0 + (long)rows * W * Hd, *n2 = n1 + (long)rows * W * Hd;
+            for (int ch = 0; ch < Hd; ch += 16) {
+                const __m512 b = _mm512_loadu_ps(b1 + ch);
+                const __m512 z = _mm512_setzero_ps();
+                store_bf16x16(n0 + ch, _mm512_sub_ps(z, _mm512_add_ps(bf16x16_to_ps(a + ch), b)));
+                store_bf16x16(n1 + ch, _mm512_sub_ps(_mm512_sub_ps(bf16x16_to_ps(em + ch), bf16x16_to_ps(a + Hd + ch)), b));
+                store_bf16x16(n2 + ch, _mm512_sub_ps(_mm512_sub_ps(bf16x16_to_ps(ep + ch), bf16x16_to_ps(a + 2 * Hd + ch)), b));
+            }
+        }
+    }
+    return 0;
+}
+
+typedef struct {
+    uint8_t palette, start_row, reserved[14];
+    uint16_t colsb[16];
+    uint8_t rows[16];
+} tilecfg;
+
+/* sum_ch v_t[ch] * relu(c[ch] - nE[ch]) for the three taps (the edge terms), fp32 from bf16 */
+static inline void edge_bf16(const uint16_t *c, const uint16_t *nE, const float *vr, int Hd, float *e) {
+    __m512 s0 = _mm512_setzero_ps(), s1 = s0, s2 = s0;
+    for (int ch = 0; ch < Hd; ch += 16) {
+        __m512 h = _mm512_max_ps(_mm512_sub_ps(bf16x16_to_ps(c + ch), bf16x16_to_ps(nE + ch)), _mm512_setzero_ps());
+        s0 = _mm512_fmadd_ps(_mm512_loadu_ps(vr + ch), h, s0);
+        s1 = _mm512_fmadd_ps(_mm512_loadu_ps(vr + Hd + ch), h, s1);
+        s2 = _mm512_fmadd_ps(_mm512_loadu_ps(vr + 2 * Hd + ch), h, s2);
+    }
+    e[0] = _mm512_reduce_add_ps(s0);
+    e[1] = _mm512_reduce_add_ps(s1);
+    e[2] = _mm512_reduce_add_ps(s2);
+}
+
+/* the hidden units of window positions i0 .. i0 + 15 of one pixel into m[16][Hd] */
+#define HIDDEN(m, i0)                                                                             \
+    for (int ii = 0; ii < 16; ii++)                                                               \
+        for (int kb = 0; kb < nkb; kb++) {                                                        \
+            const __m512i cv = _mm512_loadu_si512(cb + (long)((i0) + ii) * Hd + 32 * kb);        \
+            __m512i mv = _mm512_min_epu16(cv, nav[kb]);                                           \
+            mv = _mm512_mask_max_epi16(mv, pos[kb], cv, nav[kb]);                                 \
+            _mm512_storeu_si512((m) + ii * Hd + 32 * kb, mv);                                     \
+        }
+
+/* Rows [r0, r1) of the chunk, as learned_scores (out / peak modes alike).  Returns 0, -1 when scratch
+ * memory could not be allocated, -2 when the shape is not served (Hd) or AMX is unavailable. */
+int learned_scores_bf16(const uint16_t *nk, const uint16_t *ck, long c_rs, const float *v, float b2, float *out,
+                        float *pbest, long *pidx, float *plse, int rows, int r0, int r1, int W, int Hd, int D) {
+    if (Hd % 32 || Hd > 128 || Hd <= 0 || !bf16_kernel_available()) return -2;
+    const int nkb = Hd / 32;
+    const int n = D + 1;
+    const int npad = (n + 15) / 16 * 16;
+    const int gs = npad + 2;
+    float *buf = (float *)calloc(3 * (size_t)gs + 3 * (size_t)Hd + 2 * 16 * 3 + (size_t)npad, sizeof(float));
+    uint16_t *mb = (uint16_t *)aligned_alloc(64, 2 * 16 * (size_t)Hd * sizeof(uint16_t) + 4 * 16 * 16 * sizeof(uint32_t));
+    if (!buf || !mb) {
+        free(buf);
+        free(mb);
+        return -1;
+    }
+    float *g = buf, *vr = g + 3 * (size_t)gs, *gt = vr + 3 * (size_t)Hd, *scratch = gt + 2 * 16 * 3;
+    uint16_t *m0 = mb, *m1 = mb + 16 * Hd;
+    uint32_t *vb = (uint32_t *)(mb + 2 * 16 * Hd);   /* B tiles: [kb][k pair row 16][3 taps], bf16 pairs */
+    memset(vb, 0, 4 * 16 * 16 * sizeof(uint32_t));
+    for (int t = 0; t < 3; t++)
+        for (int ch = 0; ch < Hd; ch++) vr[t * Hd + ch] = bf16_to_f(f_to_bf16(v[t * Hd + ch]));
+    for (int kb = 0; kb < nkb; kb++)
+        for (int k = 0; k < 16; k++)
+            for (int t = 0; t < 3; t++) {
+                const int ch = 32 * kb + 2 * k;
+                vb[(kb * 16 + k) * 3 + t] = (uint32_t)f_to_bf16(v[t * Hd + ch]) | (uint32_t)f_to_bf16(v[t * Hd + ch + 1]) << 16;
+            }
+    tilecfg cfg __attribute__((aligned(64)));
+    memset(&cfg, 0, sizeof(cfg));
+    cfg.palette = 1;
+    for (int t = 0; t < 4; t++) { cfg.rows[t] = 16; cfg.colsb[t] = 12; }   /* B: v^T blocks */
+    for (int t = 4; t < 6; t++) { cfg.rows[t] = 16; cfg.colsb[t] = 64; }   /* A: hidden units */
+    for (int t = 6; t < 8; t++) { cfg.rows[t] = 16; cfg.colsb[t] = 12; }   /* C: 16 positions x 3 taps */
+    _tile_loadconfig(&cfg);
+    _tile_loadd(0, vb, 12);
+    if (nkb > 1) _tile_loadd(1, vb + 48, 12);
+    if (nkb > 2) _tile_loadd(2, vb + 96, 12);
+    if (nkb > 3) _tile_loadd(3, vb + 144, 12);
+    const long plane = (long)rows * W * Hd;
+    const int stride = Hd * 2;
+    for (int r = r0; r < r1; r++) {
+        for (int x = 0; x < W; x++) {
+            const long px = (long)r * W + x;
+            const uint16_t *na = nk + px * Hd;
+            const uint16_t *cb = ck + r * c_rs + (long)x * Hd;   /* window position i = column x + i */
+            __m512i nav[4];
+            __mmask32 pos[4];
+            float K[3] = {0.f, 0.f, 0.f};
+            for (int kb = 0; kb < nkb; kb++) {
+                nav[kb] = _mm512_loadu_si512(na + 32 * kb);
+                pos[kb] = _mm512_cmpge_epi16_mask(nav[kb], _mm512_setzero_si512());
+            }
+            {
+                __m512 k0 = _mm512_setzero_ps(), k1 = k0, k2 = k0;
+                for (int ch = 0; ch < Hd; ch += 16) {
+                    const __m512 a = bf16x16_to_ps(na + ch);
+                    k0 = _mm512_fmadd_ps(_mm512_loadu_ps(vr + ch), a, k0);
+                    k1 = _mm512_fmadd_ps(_mm512_loadu_ps(vr + Hd + ch), a, k1);
+                    k2 = _mm512_fmadd_ps(_mm512_loadu_ps(vr + 2 * Hd + ch), a, k2);
+                }
+                K[0] = _mm512_reduce_add_ps(k0);
+                K[1] = _mm512_reduce_add_ps(k1);
+                K[2] = _mm512_reduce_add_ps(k2);
+            }
+            /* peak mode reads only d <= x, i.e. g at i >= D - x - 1: skip the blocks wholly below */
+            int i0 = 0;
+            if (!out && D - x - 1 > 0) i0 = (D - x - 1) / 16 * 16;
+            float *g0 = g + 1, *g1 = g0 + gs, *g2 = g1 + gs;
+            for (; i0 < npad; i0 += 32) {
+                const int two = i0 + 16 < npad;
+                HIDDEN(m0, i0);
+                if (two) HIDDEN(m1, i0 + 16);
+                _tile_zero(6);
+                _tile_zero(7);
+#define STEP(kb)                                     \
+    _tile_loadd(4, m0 + 32 * (kb), stride);          \
+    _tile_dpbf16ps(6, 4, kb);                        \
+    if (two) {                                       \
+        _tile_loadd(5, m1 + 32 * (kb), stride);      \
+        _tile_dpbf16ps(7, 5, kb);                    \
+    }
+                STEP(0);
+                if (nkb > 1) { STEP(1); }
+                if (nkb > 2) { STEP(2); }
+                if (nkb > 3) { STEP(3); }
+#undef STEP
+                _tile_stored(6, gt, 12);
+                _tile_stored(7, gt + 48, 12);
+                const int nb = two ? 32 : 16;
+                for (int ii = 0; ii < nb; ii++) {
+                    g0[i0 + ii] = gt[ii * 3 + 0] - K[0];
+                    g1[i0 + ii] = gt[ii * 3 + 1] - K[1];
+                    g2[i0 + ii] = gt[ii * 3 + 2] - K[2];
+                }
+            }
+            float e0[3], eD[3];
+            edge_bf16(cb + (long)D * Hd, na + plane, vr, Hd, e0);       /* i = D <-> d = 0 */
+            edge_bf16(cb, na + 2 * plane, vr, Hd, eD);                  /* i = 0 <-> d = D */
+            g0[D] = e0[0]; g1[D] = e0[1]; g2[D] = e0[2];
+            g0[0] = eD[0]; g1[0] = eD[1]; g2[0] = eD[2];
+            g0[D + 1] = 0.f;     /* tap k = -1 at d = 0 looks at d = -1 */
+            g2[-1] = 0.f;        /* tap k = +1 at d = D looks at d = D + 1 */
+            float *o = out ? out + (size_t)px * n : scratch;
+            for (int d = 0; d <= D; d++) {
+                const int i = D - d;
+                o[d] = b2 + g1[i] + g0[i + 1] + g2[i - 1];
+            }
+            if (!out) pixel_peak(o, (x < D ? x : D) + 1, pbest + px, pidx + px, plse + px);
+        }
+    }
+    _tile_release();
+    free(buf);
+    free(mb);
+    return 0;
+}
+#else
+int bf16_kernel_available(void) { return 0; }
+int learned_prep_bf16(void) { return -2; }
+int learned_scores_bf16(void) { return -2; }
+#endif
