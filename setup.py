@@ -45,7 +45,7 @@ setup(
     },
     entry_points={
         "console_scripts": [
-            "stereowide-node = stereowide_ros.node:main",
+            "stereowide-node = stereowide_ros.ros.node:main",
             "stereowide-train = stereowide_ros.train:main",
             "stereowide-eval = stereowide_ros.evaluate:main",
             "stereowide-bag = stereowide_ros.bag.cli:main",

@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from stereowide_ros.ros_env import use_local_discovery
+from stereowide_ros.ros.ros_env import use_local_discovery
 
 PROFILE = Path(__file__).resolve().parent.parent / "config" / "fastdds_large_images.xml"
 

@@ -102,8 +102,8 @@ def node_overhead(matcher_cfg: InferenceConfig, frames: int = 10) -> tuple[float
 
     from stereowide_ros.image_msgs import numpy_to_image
     from stereowide_ros.model.checkpoint import save_checkpoint
-    from stereowide_ros.node import StereoWideNode
-    from stereowide_ros.ros_env import apply_dds_profile
+    from stereowide_ros.ros.node import StereoWideNode
+    from stereowide_ros.ros.ros_env import apply_dds_profile
     import tempfile
 
     apply_dds_profile()

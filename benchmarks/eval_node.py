@@ -24,8 +24,8 @@ from stereowide_ros.data.datasets import load_split
 from stereowide_ros.demo import Client
 from stereowide_ros.evaluate import evaluate_prediction, search_range
 from stereowide_ros.image_msgs import decode_disparity, header_at, stereo_camera_infos
-from stereowide_ros.node_process import NodeProcess
-from stereowide_ros.ros_env import apply_dds_profile, use_local_discovery
+from stereowide_ros.ros.node_process import NodeProcess
+from stereowide_ros.ros.ros_env import apply_dds_profile, use_local_discovery
 
 
 def publish(client: Client, img_l: np.ndarray, img_r: np.ndarray, stamp_ns: int) -> None:

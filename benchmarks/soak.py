@@ -27,7 +27,7 @@ from sensor_msgs.msg import Image
 from stereo_msgs.msg import DisparityImage
 
 from stereowide_ros.image_msgs import numpy_to_image
-from stereowide_ros.ros_env import apply_dds_profile, use_local_discovery
+from stereowide_ros.ros.ros_env import apply_dds_profile, use_local_discovery
 
 
 def main() -> None:

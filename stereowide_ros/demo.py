@@ -29,8 +29,8 @@ from .metrics import bad_pixel_rate, density, epe
 from .image_msgs import decode_disparity, header_at, stereo_camera_infos
 from .model.checkpoint import default_weights_path
 from .model.sgm import REFINES
-from .node_process import NodeProcess, StereoClient
-from .ros_env import RosEnvError, apply_dds_profile, node_executable, use_local_discovery
+from .ros.node_process import NodeProcess, StereoClient
+from .ros.ros_env import RosEnvError, apply_dds_profile, node_executable, use_local_discovery
 
 
 class DemoError(RuntimeError):

@@ -12,7 +12,7 @@ from dataclasses import MISSING, dataclass, field, fields, replace
 from typing import Any
 
 from .model.sgm import PRECISIONS, REFINES, SgmConfig
-from .sync import SyncConfig
+from .ros.sync import SyncConfig
 
 _SGM = SgmConfig()
 

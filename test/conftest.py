@@ -2,7 +2,7 @@ import os
 
 import pytest
 
-from stereowide_ros.ros_env import PROFILE_ENV, shipped_profile, use_local_discovery
+from stereowide_ros.ros.ros_env import PROFILE_ENV, shipped_profile, use_local_discovery
 
 # Every rclpy process the tests start (in-process or children) keeps DDS discovery on loopback and
 # uses a domain of its own, so parallel runs and other machines' traffic never mix with ours.

@@ -1,6 +1,6 @@
 """diagnostics.py in isolation, on a fake clock: counts, rates, the level rules."""
 
-from stereowide_ros.diagnostics import ERROR, OK, WARN, HealthMonitor, diagnostic_array
+from stereowide_ros.ros.diagnostics import ERROR, OK, WARN, HealthMonitor, diagnostic_array
 
 
 class Clock:

@@ -64,7 +64,7 @@ def test_a_stale_readme_is_detected(tmp_path):
 
 
 def test_the_running_node_declares_the_table(weights):
-    from stereowide_ros.node import StereoWideNode
+    from stereowide_ros.ros.node import StereoWideNode
 
     ctx = rclpy.Context()
     rclpy.init(context=ctx)

@@ -15,7 +15,7 @@ from stereowide_ros.data.synthetic_bag import write_synthetic_bag
 from stereowide_ros.image_msgs import decode_disparity
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
 from stereowide_ros.model.checkpoint import default_weights_path
-from stereowide_ros.node import StereoWideNode
+from stereowide_ros.ros.node import StereoWideNode
 
 from test_bag import TS, _messages
 

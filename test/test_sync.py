@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from stereowide_ros.sync import ApproximateTimeSync, PairSynchronizer, SyncConfig
+from stereowide_ros.ros.sync import ApproximateTimeSync, PairSynchronizer, SyncConfig
 
 S = 10**9  # the cases' time unit: one second
 

@@ -21,7 +21,7 @@ from rclpy.signals import SignalHandlerOptions
 from ..cli_args import add_param_arguments, nonneg_float
 from ..memory import reuse_freed_memory
 from ..params import PARAMETERS, NodeParams
-from ..ros_env import apply_dds_profile
+from ..ros.ros_env import apply_dds_profile
 from .io import STORAGES, BagError, BagTopics
 from .play import PlayConfig, play_bag
 from .process import ProcessConfig, process_bag

@@ -32,7 +32,7 @@ from ..pipeline import (
     compute_disparity_msg,
     valid_camera_info,
 )
-from ..sync import PairSynchronizer, StampCache
+from ..ros.sync import PairSynchronizer, StampCache
 from .io import (
     BAG_VERSION,
     DISPARITY_TYPE,

@@ -36,9 +36,9 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
 from .diagnostics import HealthMonitor, diagnostic_array
-from .image_msgs import ImageConversionError
-from .memory import reuse_freed_memory
-from .pipeline import (
+from ..image_msgs import ImageConversionError
+from ..memory import reuse_freed_memory
+from ..pipeline import (
     BY_NAME,
     PARAMETERS,
     Calibration,
@@ -331,7 +331,7 @@ class StereoWideNode(Node):
     # ------------------------------------------------------------------ diagnostics
     def _precision(self, p: NodeParams | None = None) -> str:
         """What the features really run in: the parameter and, for auto, what it resolved to."""
-        from .model.network import autocast_dtype
+        from ..model.network import autocast_dtype
 
         p = p or self.params
         dtype = autocast_dtype(p.precision, self.matcher.device)
