@@ -5,7 +5,9 @@
 Prints, in one run: per-frame time split into features / correlation / readout at KITTI size
 (1242x375, D=228) and VGA (640x480, D=128); the learned / inner ratio; the materialised-Psi
 reference vs the fast path on a size the reference can run; FLOPs per frame, achieved GFLOP/s and
-torch's fp32 matmul GFLOP/s (the practical ceiling); peak RSS; the node's overhead at VGA (message
+torch's fp32 and bf16 matmul GFLOP/s (the practical ceilings); fp32 against bf16 (features in
+bf16 through oneDNN, the learned correlation in the bf16 AMX kernel, and that kernel against the
+fp32 kernel on the same bf16 features); peak RSS; the node's overhead at VGA (message
 in to message out minus model time, real DDS, in-process node).  Untrained weights: speed does not
 depend on them.  The first call per shape (torch.compile) is a warm-up and not timed."""
 
@@ -16,6 +18,7 @@ import os
 import resource
 import statistics
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -34,6 +37,7 @@ from stereowide_ros import (
 )  # noqa: E402
 from stereowide_ros.memory import reuse_freed_memory  # noqa: E402
 from stereowide_ros.model.correlation import learned_fast, learned_reference  # noqa: E402
+from stereowide_ros.model.native import corr as native_corr  # noqa: E402
 from stereowide_ros.model.readout import readout  # noqa: E402
 
 
@@ -167,12 +171,83 @@ def node_overhead(matcher_cfg: InferenceConfig, frames: int = 10) -> tuple[float
     return r, m, statistics.median([a - b for a, b in zip(rt, model)]) * 1e3
 
 
+def node_round_trip(
+    data: Path, frame: str, frames: int, timeout_s: float = 300.0
+) -> tuple[int, list[float]]:
+    """(D, round trips in s) of a real frame through the installed node, started as its own
+    process with its defaults (only ``max_disparity`` set: the dataset's range), this process being
+    the camera driver and the consumer over real DDS: publish -> DisparityImage received, one frame
+    at a time, after one untimed warm-up frame."""
+    from stereowide_ros.data.datasets import load_entry
+    from stereowide_ros.demo import Client
+    from stereowide_ros.evaluate import search_range
+    from stereowide_ros.image_msgs import header_at, numpy_to_image, stereo_camera_infos
+    from stereowide_ros.ros.node_process import NodeProcess
+    from stereowide_ros.ros.ros_env import apply_dds_profile, use_local_discovery
+
+    use_local_discovery(87)
+    apply_dds_profile()
+    s = load_entry(data, frame)
+    D = search_range(frame)
+    h, w = s.left.shape[:2]
+    enc = "rgb8" if s.left.ndim == 3 else "mono8"
+    trips = []
+    client = Client()
+    node = NodeProcess({"max_disparity": D}, profile_from_env=True)
+    node.start()
+    try:
+        client.wait_for_node(120.0, node)
+        for i in range(frames + 1):
+            stamp = 2000 * 10**9 + i * 10**8
+            li, ri = stereo_camera_infos(stamp, w, h, 0.8 * w, 0.12)
+            client.pub["left/camera_info"].publish(li)
+            client.pub["right/camera_info"].publish(ri)
+            t0 = time.monotonic()
+            for side, img, info in (("left", s.left, li), ("right", s.right, ri)):
+                hdr = header_at(stamp, info.header.frame_id)
+                client.pub[f"{side}/image_rect"].publish(
+                    numpy_to_image(np.ascontiguousarray(img), enc, hdr)
+                )
+            got = client.wait_for(stamp, timeout_s)
+            if got is None:
+                raise RuntimeError(f"no DisparityImage within {timeout_s:g} s")
+            if i > 0:  # frame 0 builds the kernels and maps the pages
+                trips.append(got[1] - t0)
+    finally:
+        node.stop()
+        client.close()
+    return D, trips
+
+
+def report_node_round_trip(args) -> None:
+    D, trips = node_round_trip(args.data, args.frame, max(1, args.node_frames))
+    print(
+        f"node in its own process, defaults, {args.frame} (D={D}), real DDS: publish -> "
+        f"DisparityImage median {statistics.median(trips):.2f} s (range "
+        f"{min(trips):.2f}-{max(trips):.2f} s over {len(trips)} frames)"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--repeats", type=int, default=2, help="timed runs per configuration (median)")
     ap.add_argument("--skip-node", action="store_true", help="skip the node overhead measurement")
+    ap.add_argument(
+        "--node-frames",
+        type=int,
+        default=0,
+        help="also time this many frames of --frame through the installed node in its own "
+        "process (its defaults; needs AMENT_PREFIX_PATH to find it); 0 = skip (default)",
+    )
+    ap.add_argument("--frame", default="kitti2015/000004", help="split entry for --node-frames")
+    ap.add_argument(
+        "--data",
+        type=Path,
+        default=Path(__file__).resolve().parents[2] / "shared" / "data",
+        help="data folder for --node-frames",
+    )
     ap.add_argument("--quick", action="store_true", help="VGA only (skip KITTI size)")
     ap.add_argument("--eager", action="store_true", help="disable torch.compile")
     ap.add_argument(
@@ -180,7 +255,11 @@ def main() -> None:
         action="store_true",
         help="disable the C correlation kernel (torch paths only)",
     )
+    ap.add_argument("--node-only", action="store_true", help="only the --node-frames measurement")
     args = ap.parse_args()
+    if args.node_only:
+        report_node_round_trip(args)
+        return
     from stereowide_ros.model import native
 
     native_ok = not args.no_native and native.library() is not None
@@ -196,8 +275,8 @@ def main() -> None:
         "measured again at the end)"
     )
     print(
-        f"torch bf16 matmul 2048^3, best of 10: {ceiling_bf16:.1f} GFLOP/s (the bf16 features' "
-        "ceiling)"
+        f"torch bf16 matmul 2048^3, best of 10: {ceiling_bf16:.1f} GFLOP/s (the ceiling of the "
+        "bf16 features and of the bf16 correlation kernel's products)"
     )
     torch.manual_seed(0)
     icfg = InferenceConfig(use_compile=not args.eager, native_kernel=native_ok, precision="fp32")
@@ -213,6 +292,20 @@ def main() -> None:
     nets["learned-bf16-sgm"] = StereoMatcher(nets["learned"].model, inference=bcfg)
     nets["learned-sgm"] = StereoMatcher(nets["learned"].model, inference=icfg)
     readouts["learned-bf16-sgm"] = readouts["learned-sgm"] = ReadoutConfig(refine="sgm")
+    with torch.no_grad():
+        bf16_kernel = native_corr.serves_bf16(torch.zeros(1, 1, 1, 1, dtype=torch.bfloat16), 128)
+    # the bf16 features through the fp32 correlation kernel (what a CPU without AMX runs), timed
+    # beside the bf16 kernel: what the kernel buys
+    fp32_kernel = set()
+    if native_ok and bf16_kernel:
+        for c in ("learned-bf16", "learned-bf16-sgm"):
+            nets[c + "-fp32k"] = StereoMatcher(nets["learned"].model, inference=bcfg)
+            fp32_kernel.add(c + "-fp32k")
+        readouts["learned-bf16-sgm-fp32k"] = readouts["learned-bf16-sgm"]
+    print(
+        "bf16 learned-correlation kernel (AMX-BF16): "
+        f"{'used by the -bf16 rows' if bf16_kernel and native_ok else 'unavailable here'}"
+    )
     if native_ok:
         # the same learned network through the torch.compile kernel, to show what the C kernel buys
         nets["learned-torch"] = StereoMatcher(
@@ -262,16 +355,23 @@ def main() -> None:
         right = np.roll(left, -10, axis=1)
         res = {}
         for c, m in nets.items():
+            native_corr.use_bf16_kernel(c not in fp32_kernel)
             t = time_frame(m, left, right, d, args.repeats, readouts.get(c))
+            native_corr.use_bf16_kernel(True)
             ff = 2 * feature_flops(m.model, h, w)
             cf = correlation_flops(c.split("-")[0], h, w, d)
             res[c] = t
-            # the features' ceiling is the bf16 matmul's when they run in bf16; the correlation
-            # stays fp32
-            t_ceil = ff / (ceiling_bf16 if "bf16" in c else ceiling) / 1e9 + cf / ceiling / 1e9
+            # the features' ceiling is the bf16 matmul's when they run in bf16; so is the learned
+            # correlation's where the bf16 kernel runs it (its products are AMX tile products;
+            # the max before them is not counted), else the fp32 one
+            bf16_corr = bf16_kernel and native_ok and "learned-bf16" in c and c not in fp32_kernel
+            t_ceil = (
+                ff / (ceiling_bf16 if "bf16" in c else ceiling) / 1e9
+                + cf / (ceiling_bf16 if bf16_corr else ceiling) / 1e9
+            )
             stage = "readout/SGM" if "sgm" in c else "readout"
             print(
-                f"{name} {w}x{h} D={d} S7+{c:16s}: total {t['total_s']:.2f} s = features "
+                f"{name} {w}x{h} D={d} S7+{c:22s}: total {t['total_s']:.2f} s = features "
                 f"{t['features_s']:.2f} + "
                 f"correlation {t['correlation_s']:.2f} + {stage} {t['readout_s']:.2f} | "
                 f"{(ff + cf) / 1e9:.0f} GFLOP ({ff / 1e9:.0f} features + {cf / 1e9:.0f} corr), "
@@ -287,6 +387,21 @@ def main() -> None:
             f"{res['learned-bf16']['features_s'] / res['learned']['features_s']:.2f}; "
             f"SGM adds {res['learned-sgm']['total_s'] - res['learned']['total_s']:+.2f} s (fp32), "
             f"{res['learned-bf16-sgm']['total_s'] - res['learned-bf16']['total_s']:+.2f} s (bf16)"
+        )
+        if fp32_kernel:
+            corr_s = {k: r["correlation_s"] for k, r in res.items()}
+            print(
+                f"{name}: learned correlation on the same bf16 features, bf16 kernel vs fp32 "
+                f"kernel: {corr_s['learned-bf16-fp32k']:.2f} s / {corr_s['learned-bf16']:.2f} s "
+                f"= {corr_s['learned-bf16-fp32k'] / corr_s['learned-bf16']:.2f}x faster (raw "
+                "readout); with SGM: "
+                f"{corr_s['learned-bf16-sgm-fp32k'] / corr_s['learned-bf16-sgm']:.2f}x"
+            )
+        tot = {k: r["total_s"] for k, r in res.items()}
+        print(
+            f"{name}: S7+learned+SGM per frame, fp32 {tot['learned-sgm']:.2f} s vs bf16 "
+            f"{tot['learned-bf16-sgm']:.2f} s "
+            f"= {tot['learned-sgm'] / tot['learned-bf16-sgm']:.2f}x"
         )
         if "learned-torch" in res:
             print(
@@ -334,11 +449,23 @@ def main() -> None:
             f"{ref_flops / correlation_flops('learned', h, w, d):.0f}x; "
             f"max |diff| {float((ref - fast).abs().max()):.1e})"
         )
+        if native_ok and bf16_kernel:
+            with torch.inference_mode():
+                flb, frb = fl.bfloat16(), fr.bfloat16()
+                ref_b = learned_reference(flb.float(), frb.float(), d, corr)
+                fast_b = learned_fast(flb, frb, d, corr, native=True)
+            rel = float((ref_b - fast_b).abs().max() / ref_b.abs().max())
+            print(
+                f"  bf16 kernel on the bf16-rounded features vs the reference on the same: max "
+                f"|diff| {rel:.1e} of the largest |score|"
+            )
         del ref
     print(
         "peak RSS including the reference runs: "
         f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GB"
     )
+    if args.node_frames > 0:
+        report_node_round_trip(args)
     if not args.skip_node:
         r, m, o = node_overhead(icfg)
         print(

@@ -1,6 +1,6 @@
-"""The features' precision (InferenceConfig.precision): bf16 changes the errors on a real frame by
-no more than the stated 0.15 percentage points, raw and regularised; auto resolves as
-documented."""
+"""InferenceConfig.precision: bf16 (the features in bf16, and on CPUs with AMX-BF16 the learned
+correlation in the bf16 kernel) changes the errors on a real frame by no more than the stated 0.15
+percentage points, raw and regularised; auto resolves as documented."""
 
 from pathlib import Path
 
@@ -11,6 +11,7 @@ import torch
 from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
 from stereowide_ros.data.datasets import load_entry
 from stereowide_ros.metrics import evaluate_frame, interpolate_background
+from stereowide_ros.model.native import corr as native_corr
 from stereowide_ros.model.network import autocast_dtype, cpu_has_bf16
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -34,7 +35,7 @@ def tsukuba():
 
 
 @pytest.mark.parametrize("refine", ["none", "sgm"])
-def test_bf16_keeps_the_errors_on_a_real_frame(tsukuba, refine):
+def test_bf16_keeps_the_errors_on_a_real_frame(tsukuba, refine, monkeypatch):
     fp32 = StereoMatcher.from_checkpoint(
         inference=InferenceConfig(use_compile=False, precision="fp32")
     )
@@ -42,7 +43,15 @@ def test_bf16_keeps_the_errors_on_a_real_frame(tsukuba, refine):
         fp32.model, inference=InferenceConfig(use_compile=False, precision="bf16")
     )
     rc = ReadoutConfig(refine=refine)
+    calls = []
+    real = native_corr.learned_scores_bf16
+    monkeypatch.setattr(
+        native_corr, "learned_scores_bf16", lambda *a, **k: (calls.append(1), real(*a, **k))[1]
+    )
     rows, results = [], [m.compute(tsukuba.left, tsukuba.right, 16, rc) for m in (fp32, bf16)]
+    with torch.no_grad():
+        kernel = native_corr.serves_bf16(torch.zeros(1, 1, 1, 1, dtype=torch.bfloat16), 128)
+    assert bool(calls) == kernel  # where the bf16 kernel can run, this measured it
     for r in results:
         pred = np.where(r.valid, r.disparity, np.nan)
         rows.append(

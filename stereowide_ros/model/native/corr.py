@@ -5,6 +5,7 @@ them (model/correlation.py dispatches here for CPU inference; docs/design.md, "C
 from __future__ import annotations
 
 import ctypes
+import os
 
 import torch
 import torch.nn.functional as F
@@ -45,6 +46,16 @@ def serves(fl: torch.Tensor) -> bool:
 
 
 _bf16_ok: bool | None = None
+# STEREOWIDE_BF16_KERNEL=0: bf16 features take the fp32 kernel instead (upcast exactly), as on a
+# CPU without AMX
+_bf16_enabled = os.environ.get("STEREOWIDE_BF16_KERNEL", "1") != "0"
+
+
+def use_bf16_kernel(enabled: bool) -> None:
+    """Switch the bf16 kernel on or off for this process (benchmarks time it against the fp32
+    kernel on the same bf16 features, side by side)."""
+    global _bf16_enabled
+    _bf16_enabled = bool(enabled)
 
 
 def serves_bf16(fl: torch.Tensor, hidden: int) -> bool:
@@ -53,7 +64,8 @@ def serves_bf16(fl: torch.Tensor, hidden: int) -> bool:
     kernel granted the AMX tile state (checked at run time, once)."""
     global _bf16_ok
     if (
-        fl.device.type != "cpu"
+        not _bf16_enabled
+        or fl.device.type != "cpu"
         or fl.dtype != torch.bfloat16
         or torch.is_grad_enabled()
         or hidden > BF16_MAX_HIDDEN
@@ -447,8 +459,8 @@ def learned_bf16(
     """``learned`` for bf16 features (the caller checks ``serves_bf16``): the projections are
     bf16 GEMMs (oneDNN, bf16 out), their taps and the bias summed in fp32 and rounded to bf16
     (learned_prep_bf16), the per-(pixel, d) pass is the AMX kernel learned_scores_bf16 (bf16
-    inputs, fp32 accumulation); fp32 scores out.  Layouts are channels-last throughout (the features' own), so
-    no transpose is needed."""
+    inputs, fp32 accumulation); fp32 scores out.  Layouts are channels-last throughout (the
+    features' own), so no transpose is needed."""
     b, c_in, h, w = fl.shape
     wr = fr.shape[-1]
     D = max_disp
