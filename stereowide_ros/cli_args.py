@@ -6,10 +6,11 @@ from __future__ import annotations
 
 import argparse
 import math
+from dataclasses import replace
 from typing import Iterable
 
 from .model.sgm import SgmConfig
-from .params import BY_NAME, ParamSpec
+from .params import BY_NAME, NodeParams, ParamSpec
 
 SGM_PARAMETERS = ("sgm_p1", "sgm_p2", "sgm_paths", "sgm_p2_gradient", "fill_holes")
 
@@ -74,12 +75,8 @@ def add_sgm_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def sgm_config(a: argparse.Namespace) -> SgmConfig:
-    """The SgmConfig of add_sgm_arguments' flags (ValueError for inconsistent ones, e.g. P2 <
-    P1)."""
-    return SgmConfig(
-        p1=a.sgm_p1,
-        p2=a.sgm_p2,
-        paths=a.sgm_paths,
-        p2_gradient=a.sgm_p2_gradient,
-        fill_holes=a.fill_holes,
-    )
+    """The SgmConfig of add_sgm_arguments' flags, by the node's own rule (NodeParams.sgm_config;
+    ValueError for inconsistent ones, e.g. P2 < P1)."""
+    return replace(
+        NodeParams(), **{name: getattr(a, name) for name in SGM_PARAMETERS}
+    ).sgm_config()

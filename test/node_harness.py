@@ -168,6 +168,18 @@ class ParamClient:
         return fut.result().results
 
 
+def colour_pair(left: np.ndarray, right: np.ndarray) -> list[np.ndarray]:
+    """A colour version of a gray pair whose three channels differ (so an RGB/BGR mix-up shows)."""
+    rng = np.random.default_rng(3)
+    gains = rng.uniform(0.4, 1.0, 3)
+    return [
+        np.clip(im[..., None] * gains[None, None, :] + rng.integers(0, 40, 3), 0, 255).astype(
+            np.uint8
+        )
+        for im in (left, right)
+    ]
+
+
 def disparity_array(msg: DisparityImage) -> np.ndarray:
     im = msg.image
     assert im.encoding == "32FC1"

@@ -14,7 +14,16 @@ from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
 from stereowide_ros.image_msgs import numpy_to_image
 
-from node_harness import BASELINE, FX, Driver, NodeProcess, ParamClient, disparity_array, stamp
+from node_harness import (
+    BASELINE,
+    FX,
+    Driver,
+    NodeProcess,
+    ParamClient,
+    colour_pair,
+    disparity_array,
+    stamp,
+)
 
 
 @pytest.fixture(scope="module")
@@ -558,18 +567,6 @@ def test_principal_point_shift_is_applied(rig, library, pair):
     assert np.array_equal(disparity_array(m), np.where(valid, want - 3.0, -4.0).astype(np.float32))
 
 
-def _colour(pair):
-    """A colour version of the pair whose three channels differ (so an RGB/BGR mix-up shows)."""
-    rng = np.random.default_rng(3)
-    gains = rng.uniform(0.4, 1.0, 3)
-    return [
-        np.clip(im[..., None] * gains[None, None, :] + rng.integers(0, 40, 3), 0, 255).astype(
-            np.uint8
-        )
-        for im in (pair.left, pair.right)
-    ]
-
-
 @pytest.mark.parametrize("encoding", ["mono8", "rgb8", "bgr8", "rgba8", "bgra8"])
 def test_8bit_encodings_equal_the_library(rig, library, pair, encoding):
     """The grey pair as mono8; a colour pair in the colour encodings (channel order converted to
@@ -579,7 +576,7 @@ def test_8bit_encodings_equal_the_library(rig, library, pair, encoding):
         left, right = pair.left, pair.right
         sent = (left, right)
     else:
-        left, right = _colour(pair)
+        left, right = colour_pair(pair.left, pair.right)
         order = {
             "rgb8": [0, 1, 2],
             "bgr8": [2, 1, 0],

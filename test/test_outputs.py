@@ -19,6 +19,7 @@ from node_harness import (
     Driver,
     NodeProcess,
     camera_info,
+    colour_pair,
     disparity_array,
     stamp,
 )
@@ -122,23 +123,12 @@ def pair():
     return make_pair(SyntheticConfig(height=64, width=96, max_disp=20, n_objects=2), seed=7)
 
 
-def _colour(pair):
-    rng = np.random.default_rng(3)
-    gains = rng.uniform(0.4, 1.0, 3)
-    return [
-        np.clip(im[..., None] * gains[None, None, :] + rng.integers(0, 40, 3), 0, 255).astype(
-            np.uint8
-        )
-        for im in (pair.left, pair.right)
-    ]
-
-
 def test_colour_max_range_and_mono(weights, pair):
     """rgb8 left image: an rgb field with its colours (bgr8 reordered); max_range NaNs the far
     points and leaves the depth image alone; mono8: x y z only."""
     max_range = 2.0
     drv = Driver(ns="/o2")
-    left, right = _colour(pair)
+    left, right = colour_pair(pair.left, pair.right)
     try:
         with NodeProcess(
             _base(

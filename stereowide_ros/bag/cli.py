@@ -28,6 +28,17 @@ from .process import ProcessConfig, process_bag
 
 # every node parameter a bag run can use (diagnostics are the running node's only)
 TOOL_PARAMETERS = tuple(s.name for s in PARAMETERS if s.flag is not None)
+# (flag, BagTopics field, what it is)
+TOPIC_FLAGS = (
+    ("left-topic", "left_image", "left rectified image topic"),
+    ("right-topic", "right_image", "right rectified image topic"),
+    ("left-info-topic", "left_info", "left camera_info topic"),
+    ("right-info-topic", "right_info", "right camera_info topic"),
+    ("output-topic", "disparity", "DisparityImage topic written"),
+    ("confidence-topic", "confidence", "confidence topic written with --confidence"),
+    ("depth-topic", "depth", "depth topic written with --depth"),
+    ("points-topic", "points", "point cloud topic written with --points"),
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -69,46 +80,11 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="write a colorized PNG per frame here",
     )
-    pr.add_argument(
-        "--left-topic",
-        default=t.left_image,
-        help=f"left rectified image topic (default {t.left_image})",
-    )
-    pr.add_argument(
-        "--right-topic",
-        default=t.right_image,
-        help=f"right rectified image topic (default {t.right_image})",
-    )
-    pr.add_argument(
-        "--left-info-topic",
-        default=t.left_info,
-        help=f"left camera_info topic (default {t.left_info})",
-    )
-    pr.add_argument(
-        "--right-info-topic",
-        default=t.right_info,
-        help=f"right camera_info topic (default {t.right_info})",
-    )
-    pr.add_argument(
-        "--output-topic",
-        default=t.disparity,
-        help=f"DisparityImage topic written (default {t.disparity})",
-    )
-    pr.add_argument(
-        "--confidence-topic",
-        default=t.confidence,
-        help=f"confidence topic written with --confidence (default {t.confidence})",
-    )
-    pr.add_argument(
-        "--depth-topic",
-        default=t.depth,
-        help=f"depth topic written with --depth (default {t.depth})",
-    )
-    pr.add_argument(
-        "--points-topic",
-        default=t.points,
-        help=f"point cloud topic written with --points (default {t.points})",
-    )
+    for flag, name, what in TOPIC_FLAGS:
+        default = getattr(t, name)
+        pr.add_argument(
+            f"--{flag}", dest=name, default=default, help=f"{what} (default {default})"
+        )
     pr.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     pl = sub.add_parser(
@@ -167,16 +143,7 @@ def _process_main(a: argparse.Namespace) -> int:
     if a.max_range > 0 and not a.publish_points:
         raise BagError("--max-range needs --points")
     params = NodeParams(**{name: getattr(a, name) for name in TOOL_PARAMETERS})
-    topics = BagTopics(
-        a.left_topic,
-        a.right_topic,
-        a.left_info_topic,
-        a.right_info_topic,
-        a.output_topic,
-        a.confidence_topic,
-        a.depth_topic,
-        a.points_topic,
-    )
+    topics = BagTopics(**{name: getattr(a, name) for _, name, _ in TOPIC_FLAGS})
     cfg = ProcessConfig(
         a.input,
         a.output,
