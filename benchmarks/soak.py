@@ -9,24 +9,21 @@ camera driver (best-effort-compatible reliable publisher, shipped DDS profile) a
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
-import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import psutil
 import rclpy
-from ament_index_python.packages import get_package_prefix
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image
 from stereo_msgs.msg import DisparityImage
 
 from stereowide_ros.image_msgs import numpy_to_image
+from stereowide_ros.ros.node_process import NodeProcess
 from stereowide_ros.ros.ros_env import apply_dds_profile, use_local_discovery
 
 
@@ -42,25 +39,10 @@ def main() -> None:
     args = ap.parse_args()
     use_local_discovery(91)  # DDS stays on this machine, in a domain of its own
     apply_dds_profile()  # the driver side publishes large images too
-    exe = Path(get_package_prefix("stereowide_ros")) / "lib" / "stereowide_ros" / "node"
-    env = {k: v for k, v in os.environ.items() if k != "FASTRTPS_DEFAULT_PROFILES_FILE"}
-    cmd = [
-        str(exe),
-        "--ros-args",
-        "-p",
-        f"max_disparity:={args.max_disparity}",
-        "-p",
-        f"downscale:={args.downscale}",
-    ]
+    params = {"max_disparity": args.max_disparity, "downscale": args.downscale}
     if args.weights:
-        cmd += ["-p", f"weights:={args.weights}"]
-    node = subprocess.Popen(
-        cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-    )
-    log: list[str] = []
-    threading.Thread(
-        target=lambda: log.extend(iter(node.stdout.readline, "")), daemon=True
-    ).start()
+        params["weights"] = args.weights
+    node = NodeProcess(params).start()  # the node applies its own shipped profile
     rclpy.init()
     drv = rclpy.create_node("soak_driver")
     qos = QoSProfile(depth=5)
@@ -84,7 +66,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     left = rng.integers(0, 255, (480, 640), dtype=np.uint8)
     right = np.roll(left, -8, axis=1)
-    proc = psutil.Process(node.pid)
+    proc = psutil.Process(node.proc.pid)
     # warm-up: the first frame pays for torch.compile; RSS is measured from after it
     i = 1
     sent_at[0] = time.monotonic()
@@ -124,11 +106,10 @@ def main() -> None:
             break
         n_end = len(lat)
     rss1 = proc.memory_info().rss
-    node.send_signal(2)
-    node.wait(60)
+    node.stop(timeout=60)
     ex.shutdown()
     rclpy.try_shutdown()
-    summary = [line for line in log if "shutting down" in line]
+    summary = [line for line in node.output.splitlines() if "shutting down" in line]
     sent = i - 1
     got = len(lat)
     lats = [v for _, v in lat]
@@ -163,7 +144,7 @@ def main() -> None:
         f"node RSS after warm-up {rss0 / 2**20:.0f} MB, at the end {rss1 / 2**20:.0f} MB, growth "
         f"{(rss1 - rss0) / 2**20:+.1f} MB "
         "(idle after a frame, both; goal < 50 MB); max during run (mid-frame) "
-        f"{max(rss_samples + [rss1]) / 2**20:.0f} MB; exit code {node.returncode}"
+        f"{max(rss_samples + [rss1]) / 2**20:.0f} MB; exit code {node.proc.returncode}"
     )
 
 
