@@ -7,7 +7,8 @@ import textwrap
 
 import pytest
 
-from stereowide_ros import evaluate, node
+from stereowide_ros import evaluate
+from stereowide_ros.ros import node
 
 # Allocates, fills and frees a 256 MB tensor WARMUP + CYCLES times, as frames do, and prints the
 # minor page faults of the last CYCLES fills: ~65k per fill (one per 4 kB page) when each block
