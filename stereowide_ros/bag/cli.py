@@ -83,7 +83,11 @@ def build_parser() -> argparse.ArgumentParser:
     for flag, name, what in TOPIC_FLAGS:
         default = getattr(t, name)
         pr.add_argument(
-            f"--{flag}", dest=name, default=default, help=f"{what} (default {default})"
+            f"--{flag}",
+            dest=name,
+            default=default,
+            metavar="TOPIC",
+            help=f"{what} (default {default})",
         )
     pr.add_argument("--no-progress", action="store_true", help="no progress bar")
 
