@@ -249,6 +249,15 @@ def main() -> None:
         help="data folder for --node-frames",
     )
     ap.add_argument("--quick", action="store_true", help="VGA only (skip KITTI size)")
+    ap.add_argument("--kitti-only", action="store_true", help="KITTI size only (skip VGA)")
+    ap.add_argument(
+        "--skip-torch-kernel",
+        action="store_true",
+        help="skip the torch.compile learned-correlation row (the slowest one)",
+    )
+    ap.add_argument(
+        "--skip-reference", action="store_true", help="skip the materialised-Psi reference runs"
+    )
     ap.add_argument("--eager", action="store_true", help="disable torch.compile")
     ap.add_argument(
         "--no-native",
@@ -306,7 +315,7 @@ def main() -> None:
         "bf16 learned-correlation kernel (AMX-BF16): "
         f"{'used by the -bf16 rows' if bf16_kernel and native_ok else 'unavailable here'}"
     )
-    if native_ok:
+    if native_ok and not args.skip_torch_kernel:
         # the same learned network through the torch.compile kernel, to show what the C kernel buys
         nets["learned-torch"] = StereoMatcher(
             nets["learned"].model,
@@ -314,7 +323,9 @@ def main() -> None:
                 use_compile=not args.eager, native_kernel=False, precision="fp32"
             ),
         )
-    sizes = [("VGA", 480, 640, 128)] + ([] if args.quick else [("KITTI", 375, 1242, 228)])
+    sizes = ([] if args.kitti_only else [("VGA", 480, 640, 128)]) + (
+        [] if args.quick else [("KITTI", 375, 1242, 228)]
+    )
     rng = np.random.default_rng(0)
     # the allocator setting the node applies (memory.py), side by side: glibc's default first (it
     # cannot be undone in-process), then the setting, which stays on for everything below
@@ -427,7 +438,7 @@ def main() -> None:
     # advantage grows with D: by the counts of correlation_flops and the reference's 2 (2 theta)^2
     # 3 FLOPs per (p, d), the FLOP ratio is ~37x at D = 64 and ~62x at D = 228 (printed below)
     corr = nets["learned"].model.corr
-    for h, w, d in ((48, 160, 64), (96, 320, 64), (48, 160, 228)):
+    for h, w, d in () if args.skip_reference else ((48, 160, 64), (96, 320, 64), (48, 160, 228)):
         fl, fr = torch.randn(1, 64, h, w), torch.randn(1, 64, h, w)
         with torch.inference_mode():
             t = time.perf_counter()
