@@ -23,6 +23,7 @@ from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
 from stereowide_ros.memory import reuse_freed_memory
 from stereowide_ros.model.checkpoint import default_weights_path
+from stereowide_ros.model.native import corr as native_corr
 from stereowide_ros.model.sgm import SgmConfig
 from stereowide_ros.sgbm import run_sgbm, stereo_image_proc_defaults, tuned
 
@@ -36,6 +37,22 @@ PROFILES = {  # name: (weights file, precision, downscale, refine, sgm paths)
     "S4-learned bf16 downscale 3": ("s4_learned.pt", "bf16", 3, "sgm", 4),
     "S7-learned bf16 downscale 3": ("s7_learned.pt", "bf16", 3, "sgm", 4),
 }
+# the learned bf16 profiles again with the fp32 correlation kernel on the same bf16 features (what
+# a CPU without AMX runs), interleaved with the rest: what the bf16 kernel buys each profile
+FP32_KERNEL = (
+    "S7-learned bf16 full",
+    "S7-learned bf16 downscale 2",
+    "S4-learned bf16 downscale 2",
+    "S4-learned bf16 downscale 3",
+)
+
+
+def _fp32_kernel(run):
+    native_corr.use_bf16_kernel(False)
+    try:
+        return run()
+    finally:
+        native_corr.use_bf16_kernel(True)
 
 
 def main() -> None:
@@ -64,6 +81,11 @@ def main() -> None:
         )
         rc = ReadoutConfig(refine=refine, sgm=SgmConfig(paths=paths))
         runners[name] = lambda m=m, rc=rc, ds=ds: m.compute_downscaled(left, right, D, ds, rc)
+    with torch.no_grad():
+        bf16_kernel = native_corr.serves_bf16(torch.zeros(1, 1, 1, 1, dtype=torch.bfloat16), 128)
+    if bf16_kernel:
+        for name in FP32_KERNEL:
+            runners[name + ", fp32 kernel"] = lambda run=runners[name]: _fp32_kernel(run)
     runners["OpenCV SGBM tuned"] = lambda: run_sgbm(left, right, tuned(), D)
     runners["OpenCV SGBM stereo_image_proc defaults"] = lambda: run_sgbm(
         left, right, stereo_image_proc_defaults(), D
@@ -82,7 +104,7 @@ def main() -> None:
     for name, ts in times.items():
         t = statistics.median(ts)
         print(
-            f"{name:48s}: {t:.3f} s per frame = {1 / t:5.1f} Hz ({t / sgbm:.1f}x tuned SGBM's "
+            f"{name:62s}: {t:.3f} s per frame = {1 / t:5.1f} Hz ({t / sgbm:.1f}x tuned SGBM's "
             "time; "
             f"range {min(ts):.3f}-{max(ts):.3f} s)"
         )
