@@ -308,7 +308,12 @@ def test_replay_through_the_running_node_with_sim_time(tmp_path, weights, ament_
             )
             assert play.returncode == 0, play.stdout + play.stderr
             assert "published 12 message(s)" in play.stdout
-            assert _wait(lambda: len(listener.disparities) >= 3, 30), node.output
+            if not _wait(lambda: len(listener.disparities) >= 3, 30):
+                node.stop()  # its shutdown line counts what it published and dropped
+                raise AssertionError(
+                    f"{len(listener.disparities)} of 3 disparities received; node:\n"
+                    f"{node.output}\nplayer:\n{play.stdout}{play.stderr}"
+                )
         stamps = [_stamp(m.header) for m in listener.disparities]
         assert stamps == bag.stamps_ns
         assert listener.clock, "no /clock received"
