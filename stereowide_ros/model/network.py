@@ -61,12 +61,12 @@ class InferenceConfig:
 
     memory_budget_mb: float = 512.0  # row-chunk budget of the learned correlation's hidden layer
     use_compile: bool = True  # torch.compile the fused kernel (eager fallback if no compiler)
-    native_kernel: bool = (
-        True  # CPU: the C kernel of model/corr_kernel.c first (built on first use)
-    )
-    # the siamese features' arithmetic: fp32, bf16 (oneDNN on AMX / AVX-512 BF16; fp16 or bf16
-    # autocast on CUDA), or auto = bf16 where the CPU has bf16 units, half precision on CUDA, else
-    # fp32.  The correlation and the readout stay fp32 (their inputs are the rounded features).
+    # CPU: the C kernels of model/native/corr_kernel.c first (built on first use)
+    native_kernel: bool = True
+    # the network's arithmetic: fp32, bf16 (oneDNN on AMX / AVX-512 BF16; fp16 or bf16 autocast on
+    # CUDA), or auto = bf16 where the CPU has bf16 units, half precision on CUDA, else fp32.  With
+    # bf16 the learned correlation takes bf16 inputs with fp32 accumulation where the CPU has
+    # AMX-BF16 (docs/design.md); the scores and the readout are fp32.
     precision: str = "auto"
 
     def __post_init__(self) -> None:

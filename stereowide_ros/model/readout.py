@@ -96,7 +96,8 @@ def readout(
 ) -> Readout:
     """Masked argmax (+ optional sub-pixel, confidence threshold, left-right check).  ``fused``:
     the mask, max and logsumexp as one compiled pass over the volume (no masked copy).
-    ``native``: that pass in C first (model/corr_kernel.c), for the volumes the C paths write."""
+    ``native``: that pass in C first (model/native/corr_kernel.c), for the volumes the C paths
+    write."""
     config = config or ReadoutConfig()
     cost = cost.float()
     global _peak_compile_failed
