@@ -159,6 +159,7 @@ class StereoClient:
         }
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
+        self._thread: threading.Thread | None = None
 
     def start_spinning(self) -> None:
         """After the subclass created its subscriptions."""
@@ -195,5 +196,9 @@ class StereoClient:
         import rclpy
 
         self.executor.shutdown()
+        # the spin thread must have left rcl before the node and context go: a daemon thread
+        # still inside a wait when the interpreter exits can abort it (std::terminate)
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.ctx)
