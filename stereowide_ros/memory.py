@@ -7,7 +7,17 @@ by ``benchmarks/bench_inference.py``: a KITTI frame's features take 1.14 s that 
 with the setting.
 
 ``mallopt(M_MMAP_MAX, 0)`` sends those blocks to the heap, and a high trim threshold keeps the
-freed heap mapped.  After the first few frames (up to four in test_memory's probe: the heap grows
+freed heap mapped.  Threads other than the main one need one more thing: glibc gives them arenas
+of their own, made of 64 MB heaps that cannot hold these blocks, so the node's inference thread
+faulted every block in again on every frame (KITTI 2015 000004, shipped weights, in a worker
+thread: ~280 000 faults and 2.28 s per frame; with one arena for all threads no faults after the
+first frame and 1.73 s).  One arena (``M_ARENA_MAX`` = 1) must be set before any thread has
+allocated, which in practice means the environment at process start: the node's launcher
+(``ros2 run stereowide_ros node``) exports ``MALLOC_ARENA_MAX=1``, the node warns at start when
+it runs without it, and ``mallopt(M_ARENA_MAX, 1)`` here covers processes that call this before
+starting threads.
+
+After the first few frames (up to four in test_memory's probe: the heap grows
 until freed chunks fit the requests), each frame reuses earlier frames' pages without a single
 fault. The cost: the process keeps its peak heap instead of shrinking between frames, 1.5 GB at
 KITTI size against 1.1 GB without (``benchmarks/bench_memory.py``, three frames).  A robot node
@@ -30,8 +40,15 @@ log = logging.getLogger(__name__)
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_MAX = -4
+_M_ARENA_MAX = -8
 _TRIM_THRESHOLD = 2**31 - 1  # mallopt takes an int: keep up to 2 GB of free heap mapped
 _applied = False
+
+
+def single_arena() -> bool:
+    """Whether this process was started with one malloc arena (``MALLOC_ARENA_MAX=1``), which the
+    node's inference thread needs to reuse freed memory; see the module docstring."""
+    return os.environ.get("MALLOC_ARENA_MAX") == "1"
 
 
 def reuse_freed_memory() -> bool:
@@ -48,7 +65,11 @@ def reuse_freed_memory() -> bool:
         return False
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int
-    if mallopt(_M_MMAP_MAX, 0) != 1 or mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD) != 1:
+    if (
+        mallopt(_M_MMAP_MAX, 0) != 1
+        or mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD) != 1
+        or mallopt(_M_ARENA_MAX, 1) != 1
+    ):
         log.warning("mallopt refused the allocator setting; large blocks stay mmap-backed")
         return False
     _applied = True

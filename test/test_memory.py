@@ -17,23 +17,30 @@ from stereowide_ros.ros import node
 # from then on, with no faults at all: the steady state a stream of frames sees.
 WARMUP, CYCLES = 6, 4
 _PROBE = textwrap.dedent(f"""
-    import resource, sys, torch
+    import resource, sys, threading, torch
     from stereowide_ros.memory import reuse_freed_memory
     applied = reuse_freed_memory() if sys.argv[1] == "1" else False
     n = 64 * 2**20
-    for _ in range({WARMUP}):
-        x = torch.empty(n); x.fill_(1.0); del x
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    for _ in range({CYCLES}):
-        y = torch.empty(n); y.fill_(2.0); del y
-    print(applied, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    out = []
+    def frames(warmup):
+        for _ in range(warmup):
+            x = torch.empty(n); x.fill_(1.0); del x
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        for _ in range({CYCLES}):
+            y = torch.empty(n); y.fill_(2.0); del y
+        out.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    if sys.argv[2] == "thread":  # as the node's inference thread
+        t = threading.Thread(target=frames, args=(2 * {WARMUP},)); t.start(); t.join()
+    else:
+        frames({WARMUP})
+    print(applied, out[0])
 """)
 
 
-def _probe(apply: bool, env_extra: dict | None = None) -> tuple[bool, int]:
+def _probe(apply: bool, env_extra: dict | None = None, where: str = "main") -> tuple[bool, int]:
     env = dict(os.environ, **(env_extra or {}))
     out = subprocess.run(
-        [sys.executable, "-c", _PROBE, "1" if apply else "0"],
+        [sys.executable, "-c", _PROBE, "1" if apply else "0", where],
         capture_output=True,
         text=True,
         env=env,
@@ -53,6 +60,15 @@ def test_freed_blocks_are_reused():
         "the probe must see glibc's mmap/munmap of large blocks by default"
     )
     assert faults < pages // 4
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc allocator setting")
+def test_freed_blocks_are_reused_by_a_worker_thread_too():
+    """The node infers in a worker thread: without one arena for all threads, glibc serves its
+    blocks from a thread arena and every frame faults them in again (measured: all 4 fills)."""
+    applied, faults = _probe(True, where="thread")
+    assert applied
+    assert faults < 256 * 2**20 // 4096 // 4
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc allocator setting")
@@ -81,3 +97,19 @@ def test_entry_points_apply_it(monkeypatch, tmp_path):
     with pytest.raises(_Stop):
         evaluate.main(["--split", str(tmp_path / "split.txt"), "--out", str(tmp_path)])
     assert calls == ["node", "eval"]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc allocator setting")
+@pytest.mark.parametrize("tuning", ["1", "0"])
+def test_the_node_launcher_starts_the_node_with_one_malloc_arena(weights, tuning):
+    """glibc reads MALLOC_ARENA_MAX only at process start: `ros2 run`'s launcher sets it (unless
+    the tuning is switched off), and the node says so when it runs without it."""
+    from stereowide_ros.ros.node_process import NodeProcess
+
+    env = {"STEREOWIDE_MALLOC_TUNING": tuning}
+    with NodeProcess({"weights": weights, "use_compile": False}, env=env) as node:
+        assert node.wait_for_output("ready:", 60), node.output
+        environ = open(f"/proc/{node.proc.pid}/environ", "rb").read().split(b"\0")
+        node.stop()
+    assert (b"MALLOC_ARENA_MAX=1" in environ) == (tuning == "1")
+    assert "MALLOC_ARENA_MAX is not 1" not in node.output

@@ -37,7 +37,7 @@ from stereo_msgs.msg import DisparityImage
 
 from .diagnostics import HealthMonitor, diagnostic_array
 from ..image_msgs import ImageConversionError
-from ..memory import reuse_freed_memory
+from ..memory import reuse_freed_memory, single_arena
 from ..pipeline import (
     BY_NAME,
     PARAMETERS,
@@ -404,7 +404,7 @@ def ros_session(args=None, signal_handlers: bool = True):
 
 
 def main(args=None) -> int:
-    reuse_freed_memory()  # frame n + 1 reuses frame n's pages (memory.py)
+    tuned = reuse_freed_memory()  # frame n + 1 reuses frame n's pages (memory.py)
     note = apply_dds_profile()
     # Our own SIGINT/SIGTERM handling: a flag checked by a spin loop that returns to Python every
     # 0.1 s, so shutdown is deterministic (rclpy's handler shuts the context down under the node,
@@ -419,6 +419,12 @@ def main(args=None) -> int:
             print(f"[stereowide] cannot start: {exc}", file=sys.stderr, flush=True)
             return 2
         node.get_logger().info(note)
+        if tuned and not single_arena():
+            node.get_logger().warning(
+                "MALLOC_ARENA_MAX is not 1: the inference thread page-faults its frame memory in "
+                "again on every frame (~0.5 s at KITTI size); `ros2 run stereowide_ros node` sets "
+                "it, or export MALLOC_ARENA_MAX=1 before starting the node"
+            )
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         try:
