@@ -113,3 +113,21 @@ def test_the_node_launcher_starts_the_node_with_one_malloc_arena(weights, tuning
         node.stop()
     assert (b"MALLOC_ARENA_MAX=1" in environ) == (tuning == "1")
     assert "MALLOC_ARENA_MAX is not 1" not in node.output
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc allocator setting")
+def test_the_node_started_without_one_arena_says_so(weights):
+    """stereowide-node (pip's console script) cannot set MALLOC_ARENA_MAX before glibc reads it;
+    the node warns, naming the fix."""
+    from pathlib import Path
+
+    from stereowide_ros.ros.node_process import NodeProcess
+
+    exe = Path(sys.executable).with_name("stereowide-node")
+    if not exe.is_file():
+        pytest.skip("stereowide-node is not installed beside this interpreter")
+    env = {k: v for k, v in os.environ.items() if k != "MALLOC_ARENA_MAX"}
+    node = NodeProcess({"weights": weights, "use_compile": False}, exe=exe)
+    node.env = {**env, "PYTHONUNBUFFERED": "1"}
+    with node:
+        assert node.wait_for_output("MALLOC_ARENA_MAX is not 1", 60), node.output
