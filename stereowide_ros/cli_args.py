@@ -30,12 +30,9 @@ def _converter(spec: ParamSpec):
             v = spec.type(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"not a{'n int' if spec.type is int else ' number'}")
-        if spec.type is float and not math.isfinite(v):
-            raise argparse.ArgumentTypeError(f"must be finite, got {text}")
-        if spec.range is not None:
-            lo, hi, step = spec.range
-            if not lo <= v <= hi or (step and (v - lo) % step):
-                raise argparse.ArgumentTypeError(f"must be {spec.allowed()}, got {text}")
+        problem = spec.problem(v)
+        if problem:
+            raise argparse.ArgumentTypeError(problem)
         return v
 
     convert.__name__ = spec.type.__name__  # argparse names the type in its messages

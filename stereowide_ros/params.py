@@ -31,6 +31,21 @@ class ParamSpec:
     choices: tuple[str, ...] | None
     flag: str | None  # the tools' flag (without "--"); None: node only
 
+    def problem(self, v: Any) -> str | None:
+        """What is wrong with ``v`` for this parameter (type, finiteness, choices, range), or
+        None; the node, the bag tool and the command-line flags all check values with this."""
+        if type(v) is not self.type:
+            return f"must be {self.type.__name__}, got {type(v).__name__}"
+        if self.type is float and not math.isfinite(v):
+            return f"must be finite, got {v}"
+        if self.choices and v not in self.choices:
+            return f"{v!r} is not one of {', '.join(self.choices)}"
+        if self.range:
+            lo, hi, step = self.range
+            if not lo <= v <= hi or (step and (v - lo) % step):
+                return f"= {v} is outside {self.allowed()}"
+        return None
+
     def allowed(self) -> str:
         """The range or choices in words ("" when any value of the type goes)."""
         if self.choices:
@@ -280,17 +295,9 @@ def check_params(p: NodeParams) -> str | None:
     the rules between parameters.  The node refuses such values at start and at runtime, the bag
     tool before it reads a bag."""
     for s in PARAMETERS:
-        v = getattr(p, s.name)
-        if type(v) is not s.type:
-            return f"{s.name} must be {s.type.__name__}, got {type(v).__name__}"
-        if s.type is float and not math.isfinite(v):
-            return f"{s.name} must be finite, got {v}"
-        if s.choices and v not in s.choices:
-            return f"{s.name} {v!r} is not one of {', '.join(s.choices)}"
-        if s.range:
-            lo, hi, step = s.range
-            if not lo <= v <= hi or (step and (v - lo) % step):
-                return f"{s.name} = {v} is outside {s.allowed()}"
+        problem = s.problem(getattr(p, s.name))
+        if problem:
+            return f"{s.name} {problem}"
     if p.device not in ("cpu", "cuda", "auto") and not (
         p.device.startswith("cuda:") and p.device[5:].isdigit()
     ):

@@ -154,11 +154,8 @@ def _process_main(a: argparse.Namespace) -> int:
         params,
         topics,
         a.storage,
-        a.publish_confidence,
         a.png_dir,
         not a.no_progress,
-        a.publish_depth,
-        a.publish_points,
     )
     report = process_bag(cfg)
     print(report.summary(a.output))

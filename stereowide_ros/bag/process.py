@@ -55,11 +55,21 @@ class ProcessConfig:
     params: NodeParams  # the node's parameters: the same computation as the node
     topics: BagTopics = BagTopics()
     storage: str | None = None  # None: the input's storage
-    confidence: bool = False
     png_dir: Path | None = None
     progress: bool = True
-    depth: bool = False  # also write the node's stereo/depth
-    points: bool = False  # also write the node's stereo/points2
+
+    # what is written besides the disparities: the node's publish_* parameters
+    @property
+    def confidence(self) -> bool:
+        return self.params.publish_confidence
+
+    @property
+    def depth(self) -> bool:
+        return self.params.publish_depth
+
+    @property
+    def points(self) -> bool:
+        return self.params.publish_points
 
 
 @dataclass
