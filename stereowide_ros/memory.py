@@ -32,6 +32,7 @@ switches it off, and it does nothing where the C library is not glibc.
 from __future__ import annotations
 
 import ctypes
+import functools
 import ctypes.util
 import logging
 import os
@@ -43,6 +44,23 @@ _M_MMAP_MAX = -4
 _M_ARENA_MAX = -8
 _TRIM_THRESHOLD = 2**31 - 1  # mallopt takes an int: keep up to 2 GB of free heap mapped
 _applied = False
+
+
+@functools.lru_cache(maxsize=None)  # find_library runs ldconfig: once per name
+def _glibc_function(name: str):
+    """``name`` from the C library, or None where it is not glibc (musl, macOS)."""
+    try:
+        return getattr(ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6"), name)
+    except (OSError, AttributeError):
+        return None
+
+
+def give_back_freed_memory() -> None:
+    """glibc's malloc_trim(0): hand the freed heap back to the OS (the next frame then faults it
+    in again, so the node does this only when idle or rarely; a no-op elsewhere)."""
+    trim = _glibc_function("malloc_trim")
+    if trim is not None:
+        trim(0)
 
 
 def single_arena() -> bool:
@@ -58,10 +76,8 @@ def reuse_freed_memory() -> bool:
         return True
     if os.environ.get("STEREOWIDE_MALLOC_TUNING", "1") == "0":
         return False
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):  # not glibc (musl, macOS): leave the allocator alone
+    mallopt = _glibc_function("mallopt")
+    if mallopt is None:  # not glibc: leave the allocator alone
         return False
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int

@@ -37,7 +37,7 @@ from stereo_msgs.msg import DisparityImage
 
 from .diagnostics import HealthMonitor, diagnostic_array
 from ..image_msgs import ImageConversionError
-from ..memory import reuse_freed_memory, single_arena
+from ..memory import give_back_freed_memory, reuse_freed_memory, single_arena
 from ..pipeline import (
     BY_NAME,
     PARAMETERS,
@@ -54,27 +54,6 @@ from ..pipeline import (
 )
 from .ros_env import apply_dds_profile
 from .sync import PairSynchronizer, StampCache
-
-
-def _malloc_trim_fn():
-    """glibc's malloc_trim, or None elsewhere.  A frame allocates and frees hundreds of MB from
-    several threads; without giving it back, glibc's per-thread arenas keep growing the RSS."""
-    import ctypes
-    import ctypes.util
-
-    name = ctypes.util.find_library("c")
-    try:
-        return ctypes.CDLL(name).malloc_trim if name else None
-    except (OSError, AttributeError):
-        return None
-
-
-_malloc_trim = _malloc_trim_fn()
-
-
-def _trim() -> None:
-    if _malloc_trim is not None:
-        _malloc_trim(0)
 
 
 def descriptor(spec: ParamSpec) -> ParameterDescriptor:
@@ -259,7 +238,7 @@ class StereoWideNode(Node):
                 while self._pending is None and not self._stop:
                     if not self._cv.wait(timeout=1.0) and dirty:
                         # idle for a second: give the last frames' freed memory back to the OS
-                        _trim()
+                        give_back_freed_memory()
                         last_trim, dirty = time.monotonic(), False
                 if self._stop:
                     return
@@ -275,7 +254,7 @@ class StereoWideNode(Node):
             dirty = True
             # under continuous load too, but rarely (it costs ~40 ms)
             if time.monotonic() - last_trim > 30.0:
-                _trim()
+                give_back_freed_memory()
                 last_trim, dirty = time.monotonic(), False
 
     def _process(self, left_item, right_item, stamp_ns: int) -> None:
