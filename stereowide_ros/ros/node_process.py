@@ -44,6 +44,7 @@ class NodeProcess:
             base.pop(PROFILE_ENV, None)
         self.env = {**base, **(env or {}), "PYTHONUNBUFFERED": "1"}
         self._own_log = log_path is None
+        self._final_output: str | None = None
         if log_path is None:
             fd, name = tempfile.mkstemp(prefix="stereowide-node-", suffix=".log")
             os.close(fd)
@@ -72,6 +73,8 @@ class NodeProcess:
     @property
     def output(self) -> str:
         """Everything the node printed so far."""
+        if self._final_output is not None:
+            return self._final_output
         try:
             return self.log_path.read_text(errors="replace")
         except OSError:
@@ -110,6 +113,9 @@ class NodeProcess:
         if self._log is not None:
             self._log.close()
             self._log = None
+        if self._own_log:  # a temporary log: keep its text, not the file
+            self._final_output = self.output
+            self.log_path.unlink(missing_ok=True)
         return self.proc.returncode
 
     def _shutting_down(self, within_s: float) -> bool:
