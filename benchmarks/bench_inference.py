@@ -23,22 +23,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = (
-    "LOCALHOST"  # the node part must not leave the machine
-)
-os.environ.setdefault("ROS_DOMAIN_ID", "89")
-
 from stereowide_ros import (
     InferenceConfig,
     NetworkConfig,
     ReadoutConfig,
     StereoMatcher,
     StereoNetwork,
-)  # noqa: E402
-from stereowide_ros.memory import reuse_freed_memory  # noqa: E402
-from stereowide_ros.model.correlation import learned_fast, learned_reference  # noqa: E402
-from stereowide_ros.model.native import corr as native_corr  # noqa: E402
-from stereowide_ros.model.readout import readout  # noqa: E402
+)
+from stereowide_ros.memory import reuse_freed_memory
+from stereowide_ros.model.correlation import learned_fast, learned_reference
+from stereowide_ros.model.native import corr as native_corr
+from stereowide_ros.model.readout import readout
+from stereowide_ros.ros.ros_env import use_local_discovery
 
 
 def feature_flops(net: StereoNetwork, h: int, w: int) -> float:
@@ -183,9 +179,8 @@ def node_round_trip(
     from stereowide_ros.evaluate import search_range
     from stereowide_ros.image_msgs import header_at, numpy_to_image, stereo_camera_infos
     from stereowide_ros.ros.node_process import NodeProcess
-    from stereowide_ros.ros.ros_env import apply_dds_profile, use_local_discovery
+    from stereowide_ros.ros.ros_env import apply_dds_profile
 
-    use_local_discovery(87)
     apply_dds_profile()
     s = load_entry(data, frame)
     D = search_range(frame)
@@ -266,6 +261,7 @@ def main() -> None:
     )
     ap.add_argument("--node-only", action="store_true", help="only the --node-frames measurement")
     args = ap.parse_args()
+    use_local_discovery(89)  # the node runs here and in a child: DDS stays on this machine
     if args.node_only:
         report_node_round_trip(args)
         return

@@ -48,9 +48,8 @@ class DemoConfig:
     timeout_s: float = 180.0  # node start-up, and the wait for each frame's disparity
     compile: bool = False  # torch.compile in the node: faster frames after a slow first one
     seed: int = 0
-    refine: str = (
-        "sgm"  # the node's readout: "sgm" (its default) or "none" (the paper's raw argmax)
-    )
+    # the node's readout: "sgm" (its default) or "none" (the paper's raw argmax)
+    refine: str = "sgm"
 
 
 @dataclass

@@ -51,9 +51,8 @@ class SgmConfig:
     p1: float = 10.0  # penalty for a 1 px disparity change between neighbours (score units)
     p2: float = 96.0  # penalty for larger changes (score units, >= p1)
     paths: int = 4  # aggregation directions: 4 (rows, columns) or 8 (+ diagonals)
-    p2_gradient: float = (
-        8.0  # P2 / (1 + p2_gradient * |dI|) across intensity steps dI in [0, 1]; 0 = off
-    )
+    # P2 / (1 + p2_gradient * |dI|) across intensity steps dI in [0, 1]; 0 = off
+    p2_gradient: float = 8.0
     cost_cap: float = 4.0  # matching costs (best score - score) are capped here (score units)
     band_margin: int = 6  # left band: see left_band_mask; < 0 = off
     fill_holes: bool = False  # publish filled pixels as valid (else as invalid)

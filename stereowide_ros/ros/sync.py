@@ -79,9 +79,8 @@ class ApproximateTimeSync:
         self._has_dropped = [False] * n
         self.added = 0
         self.emitted = 0  # sets
-        self.out_of_order = (
-            0  # messages older than their topic's previous one (message_filters warns)
-        )
+        # messages older than their topic's previous one (message_filters warns)
+        self.out_of_order = 0
         self._last_stamp: list[int | None] = [None] * n
 
     # -------------------------------------------------------------------- public
