@@ -55,6 +55,19 @@
     approximate_sync_tolerance_seconds: 0.0
     # unmatched images kept per side while waiting for their partner [1..100]
     queue_size: 5
+    # raw: subscribe to sensor_msgs/Image on stereo/{left,right}/image_rect; compressed: to
+    # sensor_msgs/CompressedImage (JPEG / PNG, image_transport's compressed format) on
+    # stereo/{left,right}/image_rect/compressed, decoded on intake [one of raw, compressed]
+    # (read-only: set at start)
+    input_transport: "raw"
+    # rectify both images from their camera_info (K, D, R, P; plumb_bob, rational_polynomial,
+    # equidistant) before matching, as image_proc's rectify node; outputs then refer to the
+    # rectified left camera P; pairs without camera_info are rejected
+    rectify: false
+    # every this many published frames, estimate the vertical misalignment of the rectified
+    # pair from sparse matches (/diagnostics calibration status: WARN from 0.5 px); 0 = off
+    # [0..100000]
+    calibration_check_period: 30
     # period of the DiagnosticArray on /diagnostics [0.1..60] (read-only: set at start)
     diagnostics_period_seconds: 1.0
     # /diagnostics: WARN when images arrive but nothing was published for this long, ERROR when

@@ -190,6 +190,28 @@ class NodeParams:
         "unmatched images kept per side while waiting for their partner",
         range=(1, 100, 1),
     )
+    input_transport: str = param(
+        "raw",
+        "`raw`: subscribe to `sensor_msgs/Image` on `stereo/{left,right}/image_rect`; "
+        "`compressed`: to `sensor_msgs/CompressedImage` (JPEG / PNG, image_transport's "
+        "compressed format) on `stereo/{left,right}/image_rect/compressed`, decoded on intake",
+        runtime=False,
+        choices=("raw", "compressed"),
+        flag=None,
+    )
+    rectify: bool = param(
+        False,
+        "rectify both images from their camera_info (K, D, R, P; `plumb_bob`, "
+        "`rational_polynomial`, `equidistant`) before matching, as image_proc's rectify node; "
+        "outputs then refer to the rectified left camera P; pairs without camera_info are "
+        "rejected",
+    )
+    calibration_check_period: int = param(
+        30,
+        "every this many published frames, estimate the vertical misalignment of the rectified "
+        "pair from sparse matches (`/diagnostics` calibration status: WARN from 0.5 px); 0 = off",
+        range=(0, 100000, 1),
+    )
     diagnostics_period_seconds: float = param(
         1.0,
         "period of the DiagnosticArray on `/diagnostics`",

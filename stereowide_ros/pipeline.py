@@ -25,6 +25,7 @@ from .params import (  # noqa: F401 - the pipeline's parameters, re-exported
     check_params,
     with_values,
 )
+from .rectify import NO_INFO, RectifyCache, rectify_image
 from .pointcloud import (
     StereoGeometry,
     depth_from_disparity,
@@ -75,6 +76,22 @@ class Calibration:
 def valid_camera_info(msg: CameraInfo) -> bool:
     p = list(msg.p)
     return len(p) == 12 and all(math.isfinite(v) for v in p) and p[0] != 0.0
+
+
+def rectify_pair(
+    lmsg: Image,
+    rmsg: Image,
+    left_info: CameraInfo | None,
+    right_info: CameraInfo | None,
+    cache: RectifyCache,
+) -> tuple[Image, Image]:
+    """``rectify: true``: both images rectified with their camera_info (rectify.py), the maps
+    cached in ``cache``; the Calibration of the same infos then describes the rectified pair (P).
+    ImageConversionError when a camera_info is missing or does not fit its image: nothing is
+    rectified by guess."""
+    if left_info is None or right_info is None:
+        raise ImageConversionError("rectify: no camera_info for the pair's cameras", NO_INFO)
+    return rectify_image(lmsg, left_info, cache), rectify_image(rmsg, right_info, cache)
 
 
 # ------------------------------------------------------------------------------- one pair

@@ -30,8 +30,8 @@ from .process import ProcessConfig, process_bag
 TOOL_PARAMETERS = tuple(s.name for s in PARAMETERS if s.flag is not None)
 # (flag, BagTopics field, what it is)
 TOPIC_FLAGS = (
-    ("left-topic", "left_image", "left rectified image topic"),
-    ("right-topic", "right_image", "right rectified image topic"),
+    ("left-topic", "left_image", "left image topic (Image or CompressedImage)"),
+    ("right-topic", "right_image", "right image topic (Image or CompressedImage)"),
     ("left-info-topic", "left_info", "left camera_info topic"),
     ("right-info-topic", "right_info", "right camera_info topic"),
     ("output-topic", "disparity", "DisparityImage topic written"),
@@ -90,6 +90,13 @@ def build_parser() -> argparse.ArgumentParser:
             help=f"{what} (default {default})",
         )
     pr.add_argument("--no-progress", action="store_true", help="no progress bar")
+    pr.add_argument(
+        "--report",
+        action="store_true",
+        help="also print the calibration health of the bag: the vertical misalignment of the "
+        "(rectified) pairs, checked every --calibration-check-period pairs, as the node's "
+        "/diagnostics calibration status",
+    )
 
     pl = sub.add_parser(
         "play",
@@ -146,6 +153,8 @@ def _process_main(a: argparse.Namespace) -> int:
         raise BagError("--tolerance needs --approximate-sync")
     if a.max_range > 0 and not a.publish_points:
         raise BagError("--max-range needs --points")
+    if a.report and a.calibration_check_period == 0:
+        raise BagError("--report needs --calibration-check-period > 0")
     params = NodeParams(**{name: getattr(a, name) for name in TOOL_PARAMETERS})
     topics = BagTopics(**{name: getattr(a, name) for _, name, _ in TOPIC_FLAGS})
     cfg = ProcessConfig(
@@ -156,9 +165,13 @@ def _process_main(a: argparse.Namespace) -> int:
         a.storage,
         a.png_dir,
         not a.no_progress,
+        a.report,
     )
     report = process_bag(cfg)
     print(report.summary(a.output))
+    if a.report:
+        level, text = report.calibration()
+        print(f"calibration {'OK' if level == 0 else 'WARN'}: {text}")
     return 0
 
 

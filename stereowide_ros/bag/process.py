@@ -3,7 +3,12 @@ recorded bag (sqlite3 or mcap), written to a new bag at the input stamps.
 
 Pairs are formed by the node's synchroniser and computed by pipeline.compute_disparity_msg (and
 compute_3d_msgs for ``--depth`` / ``--points``), so a bag's output equals what the running node
-would publish for the same frames; unlike the node, no pair is dropped for being stale."""
+would publish for the same frames; unlike the node, no pair is dropped for being stale.
+
+Image topics may hold ``sensor_msgs/Image`` or ``sensor_msgs/CompressedImage`` (told by the
+message type; a missing ``<topic>`` whose ``<topic>/compressed`` exists is read from there), and
+``--rectify`` rectifies them from their camera_info first, as the node does.  ``--report`` adds
+the node's calibration health (calib_health.py) over the frames of the bag."""
 
 from __future__ import annotations
 
@@ -14,15 +19,23 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
+import numpy as np
 from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.interfaces import Connection
 from rosbags.rosbag2 import Reader, ReaderError, Writer, WriterError
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from tqdm import tqdm
 
-from .. import pipeline
+from .. import calib_health, pipeline
 from ..colorize import colorize_disparity, save_png
-from ..image_msgs import ENCODINGS, ImageConversionError, decode_disparity, stamp_ns
+from ..compressed import decode_compressed, parse_format
+from ..image_msgs import (
+    ENCODINGS,
+    ImageConversionError,
+    decode_disparity,
+    image_to_numpy,
+    stamp_ns,
+)
 from ..pipeline import (
     Calibration,
     NodeParams,
@@ -30,11 +43,14 @@ from ..pipeline import (
     check_params,
     compute_3d_msgs,
     compute_disparity_msg,
+    rectify_pair,
     valid_camera_info,
 )
+from ..rectify import RectifyCache
 from ..ros.sync import PairSynchronizer, StampCache
 from .io import (
     BAG_VERSION,
+    COMPRESSED_TYPE,
     DISPARITY_TYPE,
     IMAGE_TYPE,
     INFO_TYPE,
@@ -57,6 +73,8 @@ class ProcessConfig:
     storage: str | None = None  # None: the input's storage
     png_dir: Path | None = None
     progress: bool = True
+    # the calibration health over the bag (every params.calibration_check_period-th pair)
+    calibration_report: bool = False
 
     # what is written besides the disparities: the node's publish_* parameters
     @property
@@ -85,6 +103,16 @@ class ProcessReport:
     points_written: int = 0
     no_geometry: int = 0  # pairs whose depth / points could not be computed
     storage: str = ""
+    rejected_images: Counter = field(default_factory=Counter)  # reason -> undecodable images
+    calib_dy: list = field(default_factory=list)  # row offsets of every checked pair's matches
+    calib_checks: int = 0  # pairs checked
+
+    def calibration(self) -> tuple[int, str]:
+        """The calibration health of the checked pairs, all their matches pooled: (level,
+        message) as the node's /diagnostics calibration status."""
+        dy = np.concatenate(self.calib_dy) if self.calib_dy else np.empty(0)
+        level, text = calib_health.assess(calib_health.summarise(dy), int(dy.size))
+        return level, f"{text} over {self.calib_checks} checked pair(s)"
 
     def summary(self, out: Path) -> str:
         lines = [
@@ -92,6 +120,11 @@ class ProcessReport:
             f"{out} "
             f"({self.storage})"
         ]
+        if self.rejected_images:
+            lines.append(
+                f"skipped {sum(self.rejected_images.values())} undecodable compressed image(s): "
+                + "; ".join(f"{n} x {r}" for r, n in self.rejected_images.most_common())
+            )
         if self.skipped:
             lines.append(
                 f"skipped {sum(self.skipped.values())} pair(s): "
@@ -144,9 +177,17 @@ def _check_paths(inp: Path, out: Path) -> None:
 
 
 def _topic_connection(
-    reader: Reader, topic: str, msgtype: str, required: bool
+    reader: Reader, topic: str, msgtype: str | tuple[str, ...], required: bool
 ) -> Connection | None:
+    msgtypes = (msgtype,) if isinstance(msgtype, str) else msgtype
     conns = [c for c in reader.connections if c.topic == topic]
+    if not conns and COMPRESSED_TYPE in msgtypes:
+        # image_transport records the compressed stream of <topic> as <topic>/compressed
+        conns = [
+            c
+            for c in reader.connections
+            if c.topic == topic + "/compressed" and c.msgtype == COMPRESSED_TYPE
+        ]
     if not conns:
         if not required:
             return None
@@ -154,20 +195,28 @@ def _topic_connection(
             f"{c.topic} [{c.msgtype}]" for c in sorted(reader.connections, key=lambda c: c.topic)
         )
         raise BagError(f"topic {topic} not found in the bag; topics present: {present or 'none'}")
-    typed = [c for c in conns if c.msgtype == msgtype]
+    typed = [c for c in conns if c.msgtype in msgtypes]
     if not typed:
-        raise BagError(f"topic {topic} holds {conns[0].msgtype}, expected {msgtype}")
+        raise BagError(
+            f"topic {conns[0].topic} holds {conns[0].msgtype}, expected {' or '.join(msgtypes)}"
+        )
     return typed[0]
 
 
 def _first_image(reader: Reader, conn: Connection):
+    """The topic's first message as stored (Image or CompressedImage)."""
     gen = reader.messages([conn])
     try:
         for _, _, raw in gen:
-            return deserialize_message(bytes(raw), Image)
+            return _deserialize_image(conn, raw)
     finally:
         gen.close()
     raise BagError(f"topic {conn.topic} has no messages")
+
+
+def _deserialize_image(conn: Connection, raw) -> Image | CompressedImage:
+    typ = CompressedImage if conn.msgtype == COMPRESSED_TYPE else Image
+    return deserialize_message(bytes(raw), typ)
 
 
 def _load_infos(
@@ -210,15 +259,23 @@ class _Inputs:
 
 def _open_inputs(reader: Reader, t: BagTopics, report: ProcessReport) -> _Inputs:
     """Topic and encoding checks (BagError naming the problem), then every camera_info."""
-    lconn = _topic_connection(reader, t.left_image, IMAGE_TYPE, required=True)
-    rconn = _topic_connection(reader, t.right_image, IMAGE_TYPE, required=True)
+    image_types = (IMAGE_TYPE, COMPRESSED_TYPE)
+    lconn = _topic_connection(reader, t.left_image, image_types, required=True)
+    rconn = _topic_connection(reader, t.right_image, image_types, required=True)
     iconns = {
         "left": _topic_connection(reader, t.left_info, INFO_TYPE, required=False),
         "right": _topic_connection(reader, t.right_info, INFO_TYPE, required=False),
     }
     for conn in (lconn, rconn):
         # the first image decides whether the bag is usable at all; later bad pairs are skipped
-        enc = _first_image(reader, conn).encoding
+        first = _first_image(reader, conn)
+        if isinstance(first, CompressedImage):
+            try:  # its format (a corrupt payload is skipped like any later one)
+                parse_format(first.format)
+            except ImageConversionError as exc:
+                raise BagError(f"{conn.topic}: {exc}") from exc
+            continue
+        enc = first.encoding
         if enc not in ENCODINGS:
             raise BagError(
                 f"{conn.topic}: unsupported encoding {enc!r} (supported: {', '.join(ENCODINGS)})"
@@ -239,26 +296,34 @@ def _open_inputs(reader: Reader, t: BagTopics, report: ProcessReport) -> _Inputs
     return _Inputs(lconn, rconn, _load_infos(reader, iconns, report))
 
 
-def _calibration(inputs: _Inputs, stamp_ns: int, report: ProcessReport) -> Calibration:
+def _infos(inputs: _Inputs, stamp_ns: int, report: ProcessReport):
+    """The (left, right) camera_info of a pair (None where there is none), counted."""
     li, l_exact = inputs.infos["left"].get(stamp_ns)
     ri, r_exact = inputs.infos["right"].get(stamp_ns)
     if li is None or ri is None:
         report.no_info += 1
     elif not (l_exact and r_exact):
         report.inexact_info += 1
-    return Calibration.from_infos(li, ri)
+    return li, ri
 
 
 def _pairs(
-    reader: Reader, inputs: _Inputs, sync: PairSynchronizer, bar
+    reader: Reader, inputs: _Inputs, sync: PairSynchronizer, bar, report: ProcessReport
 ) -> Iterator[tuple[int, Image, Image, int]]:
-    """(left bag timestamp, left, right, left stamp) for every pair, in bag order."""
+    """(left bag timestamp, left, right, left stamp) for every pair, in bag order; compressed
+    images are decoded first (undecodable ones counted in ``report`` and left out)."""
     side_of = {inputs.left.id: "left", inputs.right.id: "right"}
     for conn, bag_ts, raw in reader.messages([inputs.left, inputs.right]):
         side = side_of[conn.id]
         if side == "left":
             bar.update(1)
-        msg = deserialize_message(bytes(raw), Image)
+        msg = _deserialize_image(conn, raw)
+        if isinstance(msg, CompressedImage):
+            try:
+                msg = decode_compressed(msg)
+            except ImageConversionError as exc:
+                report.rejected_images[f"{exc.reason} ({conn.topic})"] += 1
+                continue
         for (lbag_ts, lmsg), (_, rmsg), stamp in sync.add(
             side, stamp_ns(msg.header), (bag_ts, msg)
         ):
@@ -295,15 +360,20 @@ def _write_disparities(
     )
     # the node's synchroniser; unlike the node, every pair it yields is computed (no stale drop)
     sync = PairSynchronizer(cfg.params.sync_config())
+    cache = RectifyCache(4)
+    period = cfg.params.calibration_check_period
     with tqdm(
         total=report.left_images,
         unit="frame",
         desc="disparity",
         disable=None if cfg.progress else True,
     ) as bar:
-        for bag_ts, lmsg, rmsg, stamp in _pairs(reader, inputs, sync, bar):
-            calib = _calibration(inputs, stamp, report)
+        for bag_ts, lmsg, rmsg, stamp in _pairs(reader, inputs, sync, bar, report):
+            li, ri = _infos(inputs, stamp, report)
+            calib = Calibration.from_infos(li, ri)
             try:
+                if cfg.params.rectify:  # the node's rule: no camera_info pair, no rectification
+                    lmsg, rmsg = rectify_pair(lmsg, rmsg, li, ri, cache)
                 dmsg, conf = compute_disparity_msg(
                     matcher, lmsg, rmsg, calib, cfg.params, cfg.confidence
                 )
@@ -330,6 +400,14 @@ def _write_disparities(
                         report.points_written += 1
             if cfg.png_dir is not None:
                 _write_png(cfg.png_dir, report.written, stamp, dmsg)
+            if cfg.calibration_report and period and report.written % period == 0:
+                # the node's schedule: the first pair, then every period-th
+                report.calib_dy.append(
+                    calib_health.match_dy(
+                        image_to_numpy(lmsg), image_to_numpy(rmsg), cfg.params.max_disparity
+                    )
+                )
+                report.calib_checks += 1
             report.written += 1
     pend = sync.pending()
     report.unpaired = sync.dropped + pend["left"] + pend["right"]
@@ -354,7 +432,7 @@ def process_bag(cfg: ProcessConfig, matcher=None) -> ProcessReport:
     keep = opened = False
     try:
         inputs = _open_inputs(reader, cfg.topics, report)
-        report.left_images = reader.topics[cfg.topics.left_image].msgcount
+        report.left_images = reader.topics[inputs.left.topic].msgcount
         matcher = matcher if matcher is not None else load_matcher(cfg.params)
         writer = Writer(cfg.output, version=BAG_VERSION, storage_plugin=STORAGES[storage])
         writer.open()

@@ -1,6 +1,7 @@
 """Synthetic stereo bags with exact ground truth: the scenes of synthetic.py written as a rosbag2
 recording (left/right Image + CameraInfo), for the tests and for trying the bag tools without a
-recording."""
+recording.  On request the recording looks like a generic rig's: image_transport's compressed
+topics, unrectified images with their distortion models, a drifted calibration."""
 
 from __future__ import annotations
 
@@ -11,9 +12,11 @@ import cv2
 import numpy as np
 from rclpy.serialization import serialize_message
 from rosbags.rosbag2 import Writer
+from sensor_msgs.msg import CameraInfo
 
 from ..bag.io import (
     BAG_VERSION,
+    COMPRESSED_TYPE,
     DEFAULT_START_NS,
     IMAGE_TYPE,
     INFO_TYPE,
@@ -23,7 +26,9 @@ from ..bag.io import (
     bag_qos,
     typestore,
 )
+from ..compressed import encode_compressed
 from ..image_msgs import ENCODINGS, header_at, numpy_to_image, stereo_camera_infos
+from ..rectify import CameraModel, distort_image
 from .datasets import StereoSample
 from .synthetic import SyntheticConfig, make_pair
 
@@ -49,6 +54,38 @@ def encode_image(img: np.ndarray, encoding: str) -> np.ndarray:
             f"cannot synthesise encoding {encoding!r} (supported: {', '.join(table)})"
         )
     return np.ascontiguousarray(table[encoding]())
+
+
+def generic_rig_infos(rectified: list) -> list:
+    """Unrectified CameraInfos of a plausible rig whose rectification gives the ``rectified``
+    pair (stereo_camera_infos): raw intrinsics a little off the rectified ones, barrel distortion
+    (``plumb_bob`` left, ``rational_polynomial`` right) and rotations of about half a degree."""
+    out = []
+    for side, info in zip(("left", "right"), rectified):
+        m = CameraInfo()
+        m.header = info.header
+        m.width, m.height = info.width, info.height
+        fx, cx, cy = info.p[0], info.p[2], info.p[6]
+        sign = 1.0 if side == "left" else -1.0
+        m.k = [1.04 * fx, 0.0, cx + 1.5 * sign, 0.0, 1.03 * fx, cy - sign, 0.0, 0.0, 1.0]
+        if side == "left":
+            m.distortion_model, m.d = "plumb_bob", [-0.12, 0.03, 0.0005, -0.0004, 0.0]
+        else:
+            m.distortion_model = "rational_polynomial"
+            m.d = [-0.1, 0.02, -0.0003, 0.0005, 0.001, 0.01, 0.0, 0.002]
+        rot, _ = cv2.Rodrigues(np.array([0.006 * sign, -0.008, 0.005 * sign]))
+        m.r = [float(v) for v in rot.ravel()]
+        m.p = list(info.p)
+        out.append(m)
+    return out
+
+
+def shift_down(img: np.ndarray, px: float) -> np.ndarray:
+    """``img`` moved ``px`` rows down (sub-pixel: bilinear; the top rows reflected in): a right
+    camera whose calibration drifted."""
+    h, w = img.shape[:2]
+    m = np.float32([[1, 0, 0], [0, 1, px]])
+    return cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
 
 
 @dataclass(frozen=True)
@@ -80,15 +117,25 @@ def write_synthetic_bag(
     baseline_m: float = 0.12,
     receive_delay_ns: int = 2_000_000,
     n_objects: int = 3,
+    compression: str | None = None,
+    unrectified: bool = False,
+    right_shift_px: float = 0.0,
 ) -> SyntheticBag:
     """A bag of ``n_frames`` synthetic rectified pairs (left/right Image + CameraInfo) from
     ``make_pair``; returns the stamps and the exact GT.  Bag timestamps lag the header stamps by
-    ``receive_delay_ns``, as a recorder's receive times do, so the two can be told apart."""
+    ``receive_delay_ns``, as a recorder's receive times do, so the two can be told apart.
+
+    ``compression`` (``jpeg`` / ``png``): CompressedImage on ``<image topic>/compressed``, as
+    image_transport records; ``unrectified``: the images as generic_rig_infos' cameras see them,
+    with those CameraInfos (the GT stays that of the rectified pair); ``right_shift_px``: the
+    right image moved down that many rows before all that (a drifted calibration)."""
     if storage not in STORAGES:
         raise ValueError(f"storage must be one of {sorted(STORAGES)}, got {storage!r}")
     if n_frames < 1 or rate_hz <= 0:
         raise ValueError("need n_frames >= 1 and rate_hz > 0")
     encode_image(np.zeros((8, 8), np.uint8), encoding)  # fail before creating the bag
+    if compression not in (None, "jpeg", "png"):
+        raise ValueError(f"compression must be None, jpeg or png, got {compression!r}")
     colour = ENCODINGS[encoding][0] >= 3
     cfg = SyntheticConfig(
         height=height,
@@ -103,15 +150,19 @@ def write_synthetic_bag(
     qos = [bag_qos(reliable=True, depth=PLAYBACK_DEPTH)]
     samples, stamps, bag_stamps = [], [], []
     with Writer(Path(path), version=BAG_VERSION, storage_plugin=STORAGES[storage]) as w:
+        suffix, image_type = ("/compressed", COMPRESSED_TYPE) if compression else ("", IMAGE_TYPE)
         conn = {
             name: w.add_connection(
-                getattr(topics, name), typ, typestore=ts, offered_qos_profiles=qos
+                getattr(topics, name) + (suffix if "image" in name else ""),
+                typ,
+                typestore=ts,
+                offered_qos_profiles=qos,
             )
             for name, typ in (
                 ("left_info", INFO_TYPE),
                 ("right_info", INFO_TYPE),
-                ("left_image", IMAGE_TYPE),
-                ("right_image", IMAGE_TYPE),
+                ("left_image", image_type),
+                ("right_image", image_type),
             )
         }
         for i in range(n_frames):
@@ -119,11 +170,17 @@ def write_synthetic_bag(
             st = int(start_ns + round(i * 1e9 / rate_hz))
             t_bag = st + receive_delay_ns
             li, ri = stereo_camera_infos(st, width, height, fx, baseline_m)
-            lm = numpy_to_image(
-                encode_image(s.left, encoding), encoding, header_at(st, li.header.frame_id)
+            left, right = (
+                s.left,
+                shift_down(s.right, right_shift_px) if right_shift_px else s.right,
             )
-            rm = numpy_to_image(
-                encode_image(s.right, encoding), encoding, header_at(st, ri.header.frame_id)
+            if unrectified:
+                li, ri = generic_rig_infos([li, ri])
+                left = distort_image(left, CameraModel.from_info(li))
+                right = distort_image(right, CameraModel.from_info(ri))
+            lm, rm = (
+                _image_message(img, encoding, compression, header_at(st, info.header.frame_id))
+                for img, info in ((left, li), (right, ri))
             )
             for name, msg in (
                 ("left_info", li),
@@ -136,3 +193,12 @@ def write_synthetic_bag(
             stamps.append(st)
             bag_stamps.append(t_bag)
     return SyntheticBag(Path(path), stamps, bag_stamps, samples, fx, baseline_m)
+
+
+def _image_message(img: np.ndarray, encoding: str, compression: str | None, header):
+    data = encode_image(img, encoding)
+    if compression is None:
+        return numpy_to_image(data, encoding, header)
+    msg = encode_compressed(data, encoding, compression)
+    msg.header = header
+    return msg

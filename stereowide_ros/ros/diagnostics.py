@@ -40,6 +40,7 @@ class HealthMonitor:
         self.images = Counter()  # side -> images received
         self.published = Counter()  # output -> messages published
         self.rejected = Counter()  # reason -> pairs rejected
+        self.rejected_images = Counter()  # reason -> single images rejected before pairing
         self.rejected_infos = 0
         self.stale = 0
         self.pairs = 0  # pairs the synchroniser produced
@@ -85,6 +86,15 @@ class HealthMonitor:
         with self._lock:
             now = self.clock()
             self.rejected[reason] += 1
+            self._events["rejected"].append(now)
+            self._trim(now)
+
+    def reject_image(self, reason: str) -> None:
+        """One image that never reached the synchroniser (an undecodable CompressedImage); it
+        counts towards the ERROR rule like a rejected pair."""
+        with self._lock:
+            now = self.clock()
+            self.rejected_images[reason] += 1
             self._events["rejected"].append(now)
             self._trim(now)
 
@@ -136,7 +146,9 @@ class HealthMonitor:
                 if self._first_image_since_publish is not None
                 else 0.0
             )
-            reasons = ", ".join(f"{n} x {r}" for r, n in self.rejected.most_common())
+            reasons = ", ".join(
+                f"{n} x {r}" for r, n in (self.rejected + self.rejected_images).most_common()
+            )
             if arriving and rejected and not published:
                 level, msg = (
                     ERROR,
@@ -182,20 +194,31 @@ class HealthMonitor:
                 ("rejected pairs", str(sum(self.rejected.values()))),
             ]
             values += [(f"rejected: {r}", str(n)) for r, n in sorted(self.rejected.items())]
+            values.append(("rejected images", str(sum(self.rejected_images.values()))))
+            values += [
+                (f"rejected image: {r}", str(n)) for r, n in sorted(self.rejected_images.items())
+            ]
             values.append(("rejected camera_info", str(self.rejected_infos)))
             values += list((info or {}).items())
             return Report(level, msg, values)
 
 
-def diagnostic_array(report: Report, name: str, hardware_id: str, stamp):
-    """diagnostic_msgs/DiagnosticArray with the one status."""
-    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+def diagnostic_status(report: Report, name: str, hardware_id: str):
+    """diagnostic_msgs/DiagnosticStatus of a report."""
+    from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 
     st = DiagnosticStatus()
     st.level = bytes([report.level])
     st.name, st.message, st.hardware_id = name, report.message, hardware_id
     st.values = [KeyValue(key=k, value=v) for k, v in report.values]
+    return st
+
+
+def diagnostic_array(report: Report, name: str, hardware_id: str, stamp):
+    """diagnostic_msgs/DiagnosticArray with the one status."""
+    from diagnostic_msgs.msg import DiagnosticArray
+
     arr = DiagnosticArray()
     arr.header.stamp = stamp
-    arr.status = [st]
+    arr.status = [diagnostic_status(report, name, hardware_id)]
     return arr

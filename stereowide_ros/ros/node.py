@@ -32,11 +32,13 @@ from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.time import Time
 from diagnostic_msgs.msg import DiagnosticArray
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
-from .diagnostics import HealthMonitor, diagnostic_array
-from ..image_msgs import ImageConversionError
+from .. import calib_health
+from .diagnostics import HealthMonitor, Report, diagnostic_array, diagnostic_status
+from ..compressed import decode_compressed
+from ..image_msgs import ImageConversionError, image_to_numpy
 from ..memory import give_back_freed_memory, reuse_freed_memory, single_arena
 from ..pipeline import (
     BY_NAME,
@@ -49,9 +51,11 @@ from ..pipeline import (
     compute_3d_msgs,
     compute_disparity_msg,
     load_matcher,
+    rectify_pair,
     valid_camera_info,
     with_values,
 )
+from ..rectify import NO_INFO, RectifyCache
 from .ros_env import apply_dds_profile
 from .sync import PairSynchronizer, StampCache
 
@@ -104,19 +108,26 @@ class StereoWideNode(Node):
         self._cv = threading.Condition()
         self._pending = None
         self._stop = False
+        self.rectify_cache = RectifyCache(4)  # worker thread only
+        # (Misalignment or None, matches, check seconds, checks so far): one reference swap
+        self._calib_check: tuple | None = None
 
         qos_in = qos_profile_sensor_data
         ov = QoSOverridingOptions.with_default_policies()
+        # image_transport's naming: the compressed stream of <topic> is <topic>/compressed
+        compressed = self.params.input_transport == "compressed"
+        image_type, suffix = (CompressedImage, "/compressed") if compressed else (Image, "")
+        self.image_topic = "stereo/left/image_rect" + suffix
         self.create_subscription(
-            Image,
-            "stereo/left/image_rect",
+            image_type,
+            "stereo/left/image_rect" + suffix,
             lambda m: self._on_image("left", m),
             qos_in,
             qos_overriding_options=ov,
         )
         self.create_subscription(
-            Image,
-            "stereo/right/image_rect",
+            image_type,
+            "stereo/right/image_rect" + suffix,
             lambda m: self._on_image("right", m),
             qos_in,
             qos_overriding_options=ov,
@@ -165,7 +176,7 @@ class StereoWideNode(Node):
             f"ready: {self.matcher.model.config.name} on {self.matcher.device}, "
             f"D={self.params.max_disparity}, "
             f"{'approximate' if self.params.approximate_sync else 'exact'} sync; "
-            f"in: {self.resolve_topic_name('stereo/left/image_rect')}, out: "
+            f"in: {self.resolve_topic_name(self.image_topic)}, out: "
             f"{self.resolve_topic_name('stereo/disparity')}"
         )
 
@@ -212,9 +223,18 @@ class StereoWideNode(Node):
             return
         self.info[side].add(Time.from_msg(msg.header.stamp).nanoseconds, msg)
 
-    def _on_image(self, side: str, msg: Image) -> None:
+    def _on_image(self, side: str, msg: Image | CompressedImage) -> None:
         self.frames_in += 1
         self.health.image(side)
+        if isinstance(msg, CompressedImage):
+            # decoded here, on the executor thread (OpenCV releases the GIL): the worker only
+            # ever sees Images
+            try:
+                msg = decode_compressed(msg)
+            except ImageConversionError as exc:
+                self.health.reject_image(exc.reason)
+                self._reject("compressed", f"{side} compressed image dropped: {exc}")
+                return
         stamp = Time.from_msg(msg.header.stamp).nanoseconds
         for pair in self.sync.add(side, stamp, (msg, time.monotonic())):
             self.health.pair()
@@ -260,7 +280,10 @@ class StereoWideNode(Node):
     def _process(self, left_item, right_item, stamp_ns: int) -> None:
         (lmsg, t_arrival), (rmsg, _) = left_item, right_item
         p = self.params
-        calib = self._calibration(stamp_ns)
+        li, ri = self._infos(stamp_ns, p.rectify)
+        if p.rectify:
+            lmsg, rmsg = rectify_pair(lmsg, rmsg, li, ri, self.rectify_cache)
+        calib = Calibration.from_infos(li, ri)
         msg, conf = compute_disparity_msg(self.matcher, lmsg, rmsg, calib, p, p.publish_confidence)
         self.last_model_s = sum(self.matcher.last_timings.values())
         self.pub.publish(msg)
@@ -290,11 +313,33 @@ class StereoWideNode(Node):
             self.health.output("depth")
         if cloud is not None:
             self.health.output("points")
+        if p.calibration_check_period and (self.frames_out - 1) % p.calibration_check_period == 0:
+            self._check_calibration(lmsg, rmsg, p.max_disparity)
 
-    def _calibration(self, stamp_ns: int) -> Calibration:
+    def _check_calibration(self, lmsg: Image, rmsg: Image, max_disparity: int) -> None:
+        """After the frame's outputs went out: the vertical misalignment of the (rectified)
+        pair, for the calibration status of /diagnostics."""
+        t0 = time.perf_counter()
+        m, n = calib_health.estimate(image_to_numpy(lmsg), image_to_numpy(rmsg), max_disparity)
+        checks = (self._calib_check[3] if self._calib_check else 0) + 1
+        self._calib_check = (m, n, time.perf_counter() - t0, checks)
+
+    def _infos(self, stamp_ns: int, rectify: bool):
+        """The (left, right) camera_info for a pair stamped ``stamp_ns`` (None: none yet);
+        without one, rectification cannot run (the pair is rejected), plain matching publishes
+        f = t = 0."""
         li, l_exact = self.info["left"].get(stamp_ns)
         ri, r_exact = self.info["right"].get(stamp_ns)
         if li is None or ri is None:
+            if rectify:
+                self._warn_once(
+                    "no_info_rectify",
+                    "rectify: no valid camera_info on stereo/{left,right}/camera_info: pairs are "
+                    "rejected until both cameras have one (images are never rectified by guess)",
+                )
+                raise ImageConversionError(
+                    "rectify: no camera_info for the pair's cameras yet", NO_INFO
+                )
             self._warn_once(
                 "no_info",
                 "no valid camera_info on stereo/{left,right}/camera_info: publishing with "
@@ -305,7 +350,7 @@ class StereoWideNode(Node):
                 "inexact_info",
                 "camera_info stamps do not match the images; using the nearest ones",
             )
-        return Calibration.from_infos(li, ri)
+        return li, ri
 
     # ------------------------------------------------------------------ diagnostics
     def _precision(self, p: NodeParams | None = None) -> str:
@@ -335,12 +380,38 @@ class StereoWideNode(Node):
         )
         info["max_disparity"] = str(p.max_disparity)
         info["refine"] = p.refine
+        info["input transport"] = p.input_transport
+        info["rectify"] = "on" if p.rectify else "off"
+        info["rectification maps built"] = str(self.rectify_cache.builds)
         info["images waiting for a partner"] = str(sum(self.sync.pending().values()))
         report = self.health.report(self.unmatched(), info)
         name = f"{self.get_fully_qualified_name()}: stereo matching"
-        self.pub_diag.publish(
-            diagnostic_array(report, name, info["device"], self.get_clock().now().to_msg())
-        )
+        arr = diagnostic_array(report, name, info["device"], self.get_clock().now().to_msg())
+        if p.calibration_check_period:
+            arr.status.append(
+                diagnostic_status(
+                    self._calibration_report(p.calibration_check_period),
+                    f"{self.get_fully_qualified_name()}: stereo calibration",
+                    info["device"],
+                )
+            )
+        self.pub_diag.publish(arr)
+
+    def _calibration_report(self, period: int) -> Report:
+        check = self._calib_check
+        m, n, seconds, checks = check if check is not None else (None, 0, float("nan"), 0)
+        level, text = calib_health.assess(m, n)
+        fmt = lambda v: f"{v:.3f}" if m is not None else "nan"  # noqa: E731
+        values = [
+            ("vertical misalignment (px)", fmt(m.median_abs_dy if m else 0.0)),
+            ("vertical offset median (px)", fmt(m.median_dy if m else 0.0)),
+            ("vertical offset spread (px)", fmt(m.spread if m else 0.0)),
+            ("matches", str(n)),
+            ("checks", str(checks)),
+            ("check time (ms)", f"{seconds * 1e3:.1f}"),
+            ("frames between checks", str(period)),
+        ]
+        return Report(level, text, values)
 
     # ------------------------------------------------------------------ logging
     def _throttled(self, key: str, text: str, period: float = 2.0) -> None:
