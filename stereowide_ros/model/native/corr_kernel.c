@@ -11,14 +11,16 @@
  *     s(d) = b2 + g_0(d - 1) + g_1(d) + g_2(d + 1)                                       (zero outside 0..D)
  *
  * Why C and not inductor: the channel sum has to stay in registers while the loop runs along d.
- * Register tile: P pixels x 3 taps x one 16-disparity vector = 18 accumulators; per channel that
- * is 3 + P broadcasts and P x (max + 3 FMA).  Loop order: groups of XG pixels, then disparity
- * blocks, then pixel tiles, then channels.  Neighbouring pixels' windows overlap all but one
- * column, so a block's slice of c for the whole group (Hd x (XG + 16) floats) is read from L2 once
- * and then from L1; walking each pixel's whole window first (the previous kernel) streamed
- * Hd x (D + 1) floats per pixel from L2 and ran at half this speed.
- * GCC vector extensions keep it portable: 16-float vectors are split into whatever SIMD width
- * -march=native offers (AVX-512, AVX2, NEON).
+ * Register tile: P pixels x 3 taps x one vector of VL disparities = 3P accumulators; per channel
+ * that is 3 + P broadcasts and P x (max + 3 FMA).  The vector width and P are the variant's
+ * (native/isa.py): 16 lanes x 6 pixels on AVX-512 (32 zmm), 8 x 3 on AVX2 (16 ymm: a 6-pixel tile
+ * of 16-float vectors needed 36 and spilled), 4 x 6 on NEON, 4 x 3 generic.  Loop order: groups
+ * of XG pixels, then disparity blocks, then pixel tiles, then channels.  Neighbouring pixels'
+ * windows overlap all but one column, so a block's slice of c for the whole group
+ * (Hd x (XG + VL) floats) is read from L2 once and then from L1; walking each pixel's whole window
+ * first (an earlier kernel) streamed Hd x (D + 1) floats per pixel from L2 and ran at half this
+ * speed.  GCC vector extensions keep the C one file for every variant; only vmax and the AVX-512
+ * transpose use intrinsics, each with a portable fallback.
  *
  * Layouts (float32), for rows r of a chunk, channels ch < Hd:
  *     a, a0, aD  [ch * a_cs + r * W + x]        left terms, channel-major (straight from a GEMM)
@@ -32,19 +34,39 @@
 #include <stdlib.h>
 #include <string.h>
 #include <math.h>
-#ifdef __AVX512F__
+#if defined(__AVX__) || defined(__AVX512F__)
 #include <immintrin.h>
 #endif
+#if defined(__ARM_NEON)
+#include <arm_neon.h>
+#endif
 
-typedef float vf __attribute__((vector_size(64)));
-typedef float vfu __attribute__((vector_size(64), aligned(4)));   /* unaligned loads */
-typedef int vi __attribute__((vector_size(64)));
+/* One variant per instruction set (native/isa.py): the build sets the vector width and the pixel
+ * tile; the defaults are the generic build's. */
+#ifndef SW_VBYTES
+#define SW_VBYTES 16
+#endif
+#ifndef SW_ISA_NAME
+#define SW_ISA_NAME "generic"
+#endif
+#define VL (SW_VBYTES / 4)
 
-#define VL 16
+typedef float vf __attribute__((vector_size(SW_VBYTES)));
+typedef float vfu __attribute__((vector_size(SW_VBYTES), aligned(4)));   /* unaligned loads */
+typedef int vi __attribute__((vector_size(SW_VBYTES)));
 
+/* Which variant this library is (the loader and the tests check it). */
+const char *kernel_variant(void) { return SW_ISA_NAME; }
+
+/* max(x, y), y where either is NaN (as x86's max instructions; NEON's gives NaN, nearer to the
+ * torch reference, and only differs on NaN inputs) */
 static inline vf vmax(vf x, vf y) {
-#ifdef __AVX512F__
+#if VL == 16 && defined(__AVX512F__)
     return (vf)_mm512_max_ps((__m512)x, (__m512)y);   /* one uop instead of compare + blend */
+#elif VL == 8 && defined(__AVX__)
+    return (vf)_mm256_max_ps((__m256)x, (__m256)y);
+#elif VL == 4 && defined(__ARM_NEON)
+    return (vf)vmaxq_f32((float32x4_t)x, (float32x4_t)y);
 #else
     vi keep = x > y;
     return (vf)(((vi)x & keep) | ((vi)y & ~keep));
@@ -52,7 +74,7 @@ static inline vf vmax(vf x, vf y) {
 }
 
 static inline vf bcast(float s) {
-    return (vf){s, s, s, s, s, s, s, s, s, s, s, s, s, s, s, s};
+    return (vf){} + s;
 }
 
 /* exp(x) for x <= 0 (the terms of a log-sum-exp after subtracting the maximum): Cephes' expf
@@ -123,9 +145,10 @@ static void pixel_peak(const float *s, int m, float *best, long *idx, float *lse
     *best = b; *idx = bi; *lse = b + logf(sum);
 }
 
-#ifndef TILE_P
-#define TILE_P 6
+#ifndef SW_TILE_P
+#define SW_TILE_P 3
 #endif
+#define TILE_P SW_TILE_P
 #ifndef XG
 #define XG 48   /* pixels per group (a multiple of TILE_P): the slice of c and nA stay in L1 (see top) */
 #endif
@@ -292,7 +315,7 @@ int inner_scores(const float *a, long a_cs, long a_rs, long a_xs, const float *c
 /* dst[ch * d_cs + r * d_rs + x] = src[ch * s_cs + r * s_rs + x * s_xs] for ch < C, r in [r0, r1),
  * x < W: channels_last features into the channel-major layouts above.  torch's strided copy does
  * this transpose at ~1 GB/s; 16 x 16 register blocks run it near memory speed. */
-#ifdef __AVX512F__
+#if VL == 16 && defined(__AVX512F__)
 static inline void transpose16(const float *src, long s_xs, float *dst, long d_cs) {
     __m512 r[16], t[16];
     for (int i = 0; i < 16; i++) r[i] = _mm512_loadu_ps(src + i * s_xs);   /* row i = pixel x0 + i */
@@ -326,7 +349,7 @@ int to_channel_major(const float *src, long s_cs, long s_rs, long s_xs, float *d
         const float *s = src + r * s_rs;
         float *d = dst + r * d_rs;
         int x0 = 0;
-#ifdef __AVX512F__
+#if VL == 16 && defined(__AVX512F__)
         if (s_cs == 1 && C % 16 == 0)
             for (; x0 + 16 <= W; x0 += 16)
                 for (int c0 = 0; c0 < C; c0 += 16) transpose16(s + x0 * s_xs + c0, s_xs, d + c0 * d_cs + x0, d_cs);

@@ -1,13 +1,22 @@
 """Build, cache and load the package's C kernels (corr_kernel.c, sgm_kernel.c beside this file).
 
-Each C file is compiled once per machine with the system compiler and loaded with ctypes.  Why not
-a torch C++ extension: it needs torch's headers, ninja and a minute of compiling, and a build-time
-torch dependency that would make ``pip install .`` fetch a CUDA wheel.  The kernels only need
-plain pointers, so a C file built in under a second does it.  ctypes releases the GIL during the
-call, so ``split_rows`` runs the rows of a call on ``torch.get_num_threads()`` Python threads.
+Each C file has one build per instruction-set variant (isa.py: generic, avx2, avx512, amx, neon),
+each with fixed target flags; the process loads the best variant the running CPU has (or the one
+STEREOWIDE_ISA forces).  Where a library comes from, in order:
 
-Anything that goes wrong (no compiler, a failed build, an unloadable library) is logged once and
-reported as ``None``: the callers then use the torch / numpy paths, which give the same results.
+1. installed: ``pip install`` / ``colcon build`` compile every variant of this architecture into
+   ``native/lib/`` (setup.py), so a robot needs no compiler and no cache;
+2. built on first use with the system compiler into a private cache (a source checkout, or an
+   install whose compiler failed).
+
+Why ctypes and not a torch C++ extension: that needs torch's headers, ninja and a minute of
+compiling, and a build-time torch dependency that would make ``pip install .`` fetch a CUDA wheel.
+The kernels only need plain pointers.  ctypes releases the GIL during the call, so ``split_rows``
+runs the rows of a call on ``torch.get_num_threads()`` Python threads.
+
+Anything that goes wrong (no compiler, a failed build, an unloadable library) is logged once at
+WARN and reported as ``None``: the callers then use the torch / numpy paths, which give the same
+results, slower; ``status()`` tells which variant (or fallback, and why) each kernel runs.
 """
 
 from __future__ import annotations
@@ -27,14 +36,17 @@ from pathlib import Path
 
 import torch
 
+from . import isa
+
 log = logging.getLogger(__name__)
 
 PACKAGE = __package__  # the C sources are package data of this folder
 SOURCE = "corr_kernel.c"  # build()'s default source
-CFLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fPIC", "-shared", "-std=gnu11"]
-LIBS = ["-lm"]
+INSTALLED = "lib"  # the folder of this package that setup.py builds the variants into
 
-_loaded: dict[str, ctypes.CDLL | None] = {}  # source file -> its library, None once it failed
+# (source file, variant) -> its library, None once it failed; the reason of each failure
+_loaded: dict[tuple[str, str], ctypes.CDLL | None] = {}
+_failed: dict[tuple[str, str], str] = {}
 _pool: ThreadPoolExecutor | None = None
 _pool_size = 0
 
@@ -46,18 +58,6 @@ def cache_dir() -> Path:
         or str(Path.home() / ".cache")
     )
     return Path(root) / "stereowide_ros"
-
-
-def _cpu_signature() -> str:
-    # -march=native bakes the CPU's instruction set into the library: a cache shared between
-    # machines (an NFS home, a copied image) must not hand one CPU's build to another
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("flags", "Features")):
-                return line
-    except OSError:
-        pass
-    return platform.processor()
 
 
 def _compiler() -> str | None:
@@ -158,38 +158,60 @@ def _loadable(so: Path) -> bool:
     return True
 
 
-def build(src: Path | None = None) -> Path:
-    """Compile the kernel into the cache (once per source, compiler and CPU); returns the .so."""
-    src = src or Path(str(resources.files(PACKAGE) / SOURCE))
+def _source(name: str) -> Path:
+    return Path(str(resources.files(PACKAGE) / name))
+
+
+def installed(src: Path, variant: isa.Variant) -> Path | None:
+    """The library setup.py built at install time for this source text and variant, if it is
+    there and nobody but its owner can write it (the folder is the package's own, as trusted as
+    the Python files beside it)."""
+    so = Path(str(resources.files(PACKAGE) / INSTALLED)) / isa.library_name(
+        src, variant, src.read_bytes()
+    )
+    try:
+        st = so.lstat()
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+    if not stat.S_ISREG(st.st_mode) or st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        log.warning(
+            "not loading installed kernel %s (not a regular file only its owner writes)", so
+        )
+        return None
+    return so
+
+
+def build(src: Path | None = None, variant: isa.Variant | None = None) -> Path:
+    """Compile ``src`` for ``variant`` (default: the one isa.choose picks here) into the cache,
+    once per source text, flags and compiler; returns the .so."""
+    src = src or _source(SOURCE)
+    variant = variant or isa.choose(src.name if src.name in isa.SOURCES else SOURCE)
     cc = _compiler()
     if cc is None:
         raise RuntimeError("no C compiler found (set CC or install gcc)")
     text = src.read_bytes()
     version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout
+    flags = isa.compile_command("cc", src, variant, Path("out"))
+    # the flags fix the target: no CPU in the key, the loader checks the CPU's features instead
     key = hashlib.sha256(
-        b"\0".join(
-            [
-                text,
-                " ".join(CFLAGS + LIBS).encode(),
-                version.encode(),
-                platform.machine().encode(),
-                _cpu_signature().encode(),
-            ]
-        )
+        b"\0".join([text, " ".join(flags).encode(), version.encode(), platform.machine().encode()])
     ).hexdigest()[:16]
     out_dir = _out_dir()
-    so = out_dir / f"{src.stem}-{key}.so"  # corr_kernel-<key>.so, sgm_kernel-<key>.so
+    so = out_dir / f"{src.stem}-{variant.name}-{key}.so"  # corr_kernel-avx2-<key>.so, ...
     if _loadable(so):
         return so
     fd, tmp = tempfile.mkstemp(prefix=f".{src.stem}-", suffix=".so", dir=out_dir)
     os.close(fd)
     try:
         res = subprocess.run(
-            [cc, *CFLAGS, "-o", tmp, str(src), *LIBS], capture_output=True, text=True, check=False
+            isa.compile_command(cc, src, variant, Path(tmp)),
+            capture_output=True,
+            text=True,
+            check=False,
         )
         if res.returncode != 0:
             raise RuntimeError(
-                f"{Path(cc).name} failed: "
+                f"{Path(cc).name} failed for the {variant.name} variant: "
                 f"{res.stderr.strip().splitlines()[-1] if res.stderr.strip() else res.returncode}"
             )
         os.chmod(
@@ -206,24 +228,47 @@ def build(src: Path | None = None) -> Path:
 
 
 def load(source: str, signatures: dict[str, list], what: str, fallback: str) -> ctypes.CDLL | None:
-    """The C file ``source`` of this package built (``build``) and loaded, each function of
-    ``signatures`` (name -> argtypes) typed, returning int; None where it cannot be (no compiler, a
-    failed build, STEREOWIDE_NATIVE=0): logged once per source as "``what`` unavailable (...);
-    ``fallback``", and not retried."""
-    if source in _loaded:
-        return _loaded[source]
+    """The C file ``source`` of this package for the variant isa.choose picks (STEREOWIDE_ISA
+    forces one: isa.IsaError if this CPU cannot run it), installed or built (``build``) and
+    loaded, each function of ``signatures`` (name -> argtypes) typed, returning int; None where it
+    cannot be (no compiler, a failed build, STEREOWIDE_NATIVE=0): logged once per source and
+    variant at WARN as "``what`` unavailable (...); ``fallback``", and not retried."""
+    variant = isa.choose(source)
+    key = (source, variant.name)
+    if key in _loaded:
+        return _loaded[key]
     lib = None
-    if os.environ.get("STEREOWIDE_NATIVE", "1") != "0":
+    if os.environ.get("STEREOWIDE_NATIVE", "1") == "0":
+        _failed[key] = "switched off by STEREOWIDE_NATIVE=0"
+    else:
         try:
-            lib = ctypes.CDLL(str(build(Path(str(resources.files(PACKAGE) / source)))))
+            src = _source(source)
+            lib = ctypes.CDLL(str(installed(src, variant) or build(src, variant)))
+            lib.kernel_variant.restype = ctypes.c_char_p
+            got = lib.kernel_variant().decode()
+            if got != variant.name:  # a library of another build under this name
+                raise RuntimeError(f"the library says it is the {got} variant")
             for name, argtypes in signatures.items():
                 f = getattr(lib, name)
                 f.argtypes, f.restype = argtypes, ctypes.c_int
-        except (OSError, RuntimeError) as exc:
+        except (OSError, RuntimeError, AttributeError) as exc:
             lib = None
-            log.warning("%s unavailable (%s); %s", what, exc, fallback)
-    _loaded[source] = lib
+            _failed[key] = str(exc)
+            log.warning("%s unavailable (%s variant: %s); %s", what, variant.name, exc, fallback)
+    _loaded[key] = lib
     return lib
+
+
+def status(source: str) -> str:
+    """The variant of ``source`` this process runs ("avx2"), or why none runs ("unavailable:
+    ..."): what /diagnostics and the benchmarks' headers report."""
+    variant = isa.choose(source)
+    key = (source, variant.name)
+    if key not in _loaded:
+        return f"{variant.name} (not loaded yet)"
+    if _loaded[key] is None:
+        return f"unavailable: {_failed.get(key, 'unknown reason')}"
+    return variant.name
 
 
 def _threads() -> ThreadPoolExecutor:

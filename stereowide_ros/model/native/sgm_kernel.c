@@ -8,8 +8,9 @@
  *   S     uint16  sum over the paths of L_r
  * Integer arithmetic throughout: the caller bounds cost <= 1024 and P2 <= 4096 (quantised), so
  * L_r <= cost_max + P2 <= 5120 and 8 paths sum to <= 40960 < 65536.
- * Plain loops over d: with -O3 -march=native GCC vectorises them (vpminuw over 32 uint16 lanes
- * with AVX-512BW, 8-16 elsewhere).
+ * Plain loops over d: with -O3 and the variant's target flags (native/isa.py) GCC vectorises them
+ * (vpminuw over 16 uint16 lanes with AVX2, 32 with AVX-512BW, 8 with NEON).  Built with
+ * -ffp-contract=off: sgm_costs must round as the numpy reference, never through an FMA.
  */
 #include <math.h>
 #include <stdint.h>
@@ -22,10 +23,19 @@
  *   cost(d) = nearbyint(min(best - s(d), cap) * q)   for d <= x with s(d) finite
  *           = nearbyint(cap * q)                       otherwise (d > x looks past the border)
  * best = the largest finite score over d <= min(D, x); pbest gets it (NAN when there is none). */
-typedef float vf __attribute__((vector_size(64)));
-typedef int vi __attribute__((vector_size(64)));
-typedef uint16_t vu16 __attribute__((vector_size(32)));
-#define VL 16
+#ifndef SW_VBYTES
+#define SW_VBYTES 16
+#endif
+#ifndef SW_ISA_NAME
+#define SW_ISA_NAME "generic"
+#endif
+typedef float vf __attribute__((vector_size(SW_VBYTES)));
+typedef int vi __attribute__((vector_size(SW_VBYTES)));
+typedef uint16_t vu16 __attribute__((vector_size(SW_VBYTES / 2)));
+#define VL (SW_VBYTES / 4)
+
+/* Which variant this library is (the loader and the tests check it). */
+const char *kernel_variant(void) { return SW_ISA_NAME; }
 
 static inline vf vload(const float *p) {
     vf v;
@@ -74,7 +84,6 @@ int sgm_costs(const float *vol, uint16_t *cost, float *pbest, int r0, int r1, in
             vi ok = (v - v == 0.0f) & ((lane + d) <= m);
             vf t = vbest - v;
             t = vsel(t < vcap, t, vcap) * vq;
-            __asm__("" : "+v"(t));   /* keep t rounded to float before the add: no FMA here */
             t = (t + magic) - magic;
             t = vsel(ok, t, vcapq);
             vu16 u = __builtin_convertvector(t, vu16);
