@@ -22,8 +22,11 @@
     # filled (occluded: background side; mismatched: median of 16 neighbours) as valid; false:
     # as invalid. Their confidence is 0 either way
     fill_holes: false
-    # parabolic sub-pixel refinement, quantised to 1/16 px (delta_d = 1/16)
-    subpixel: false
+    # sub-pixel disparities, quantised to 1/16 px (delta_d = 1/16): with sgm, the parabola on
+    # SGM's aggregated cost averaged along the surface (a bilateral filter of 7 px, 2 px in
+    # disparity); with none, the parabola on the network's scores; false: integers (delta_d =
+    # 1)
+    subpixel: true
     # refine: none only: invalidate pixels failing the left-right check of the raw volume (sgm
     # always runs its own)
     lr_check: false

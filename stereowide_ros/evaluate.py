@@ -35,10 +35,12 @@ from .cli_args import add_precision_argument, add_sgm_arguments, sgm_config
 from .model.network import InferenceConfig
 from .model.readout import ReadoutConfig
 from .model.sgm import REFINES
+from .params import NodeParams
 from .sgbm import run_sgbm, stereo_image_proc_defaults, tuned
 
 log = logging.getLogger(__name__)
 _READOUT = ReadoutConfig()  # the node's raw-readout defaults (this module must not import rclpy)
+_NODE = NodeParams()  # the node's parameter defaults (params.py imports neither rclpy nor torch)
 
 
 class EvalError(ValueError):
@@ -66,6 +68,9 @@ SEARCH_RANGES: dict[str, int] = {
 }
 
 METRIC_COLUMNS: tuple[tuple[str, str], ...] = (
+    # below one pixel first: what a point cloud shows (> 3 px hides it)
+    ("EPE all", "EPE All (px)"),
+    (">1px all", ">1px All"),
     (">2px noc", ">2px Non-Occ"),
     (">2px all", ">2px All"),
     (">3px noc", ">3px Non-Occ"),
@@ -415,7 +420,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="output folder for results.md, results.json and pictures (default: runs/eval)",
     )
     p.add_argument(
-        "--subpixel", action="store_true", help="networks: parabola sub-pixel refinement"
+        "--subpixel",
+        action=argparse.BooleanOptionalAction,
+        default=_NODE.subpixel,
+        help="networks: sub-pixel disparities (SGM: the parabola on its aggregated cost, "
+        f"smoothed along the surface; raw: the parabola on the scores); default {_NODE.subpixel}, "
+        "as the node",
     )
     p.add_argument(
         "--lr-check",

@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
-THRESHOLDS = (2.0, 3.0, 5.0)
+# > 3 px is the benchmarks' figure; 0.5 / 1 px tell the sub-pixel accuracy, which > 3 px hides
+THRESHOLDS = (0.5, 1.0, 2.0, 3.0, 5.0)
 
 
 def _mask(gt: np.ndarray, mask: np.ndarray | None) -> np.ndarray:

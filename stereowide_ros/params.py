@@ -125,7 +125,11 @@ class NodeParams:
         "false: as invalid. Their confidence is 0 either way",
     )
     subpixel: bool = param(
-        False, "parabolic sub-pixel refinement, quantised to 1/16 px (`delta_d` = 1/16)"
+        True,
+        "sub-pixel disparities, quantised to 1/16 px (`delta_d` = 1/16): with `sgm`, the "
+        "parabola on SGM's aggregated cost averaged along the surface (a bilateral filter of "
+        "7 px, 2 px in disparity); with `none`, the parabola on the network's scores; false: "
+        "integers (`delta_d` = 1)",
     )
     lr_check: bool = param(
         False,

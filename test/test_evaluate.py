@@ -239,15 +239,15 @@ def test_format_table_layout_and_nan():
     table = evaluate.format_table(rows)
     lines = table.splitlines()
     assert lines[0] == (
-        "| method | >2px Non-Occ | >2px All | >3px Non-Occ | >3px All | >5px Non-Occ | "
-        ">5px All | D1 All | density % | runtime (s) |"
+        "| method | EPE All (px) | >1px All | >2px Non-Occ | >2px All | >3px Non-Occ | "
+        ">3px All | >5px Non-Occ | >5px All | D1 All | density % | runtime (s) |"
     )
-    assert lines[1].startswith("|---|") and lines[1].count("---:") == 9
-    assert (
-        lines[2] == "| net | 5.00 | 16.00 | 4.00 | 15.00 | 3.00 | 14.00 | 7.50 | 80.00 | 2.000 |"
+    assert lines[1].startswith("|---|") and lines[1].count("---:") == 11
+    assert lines[2] == (
+        "| net | 1.00 | n/a | 5.00 | 16.00 | 4.00 | 15.00 | 3.00 | 14.00 | 7.50 | 80.00 | 2.000 |"
     )
-    assert lines[3].startswith("| sgbm | 21.00 | 41.00 | 20.00 | 40.00 |")
-    assert lines[4] == "| empty | " + " | ".join(["n/a"] * 9) + " |"
+    assert lines[3].startswith("| sgbm | 1.00 | n/a | 21.00 | 41.00 | 20.00 | 40.00 |")
+    assert lines[4] == "| empty | " + " | ".join(["n/a"] * 11) + " |"
     assert len(lines) == 5
 
 
@@ -331,7 +331,7 @@ def test_end_to_end(tiny_split, tmp_path, capsys):
     assert rc == 0
     printed = capsys.readouterr().out
     md = (out / "results.md").read_text()
-    assert "| method | >2px Non-Occ |" in printed
+    assert "| method | EPE All (px) | >1px All | >2px Non-Occ |" in printed
     labels = ["S4-learned", "untrained", "SGBM (stereo_image_proc defaults)", "SGBM (tuned)"]
     rows = [ln for ln in md.splitlines() if ln.startswith("| ")]
     for label in labels:

@@ -27,7 +27,7 @@ MAX_CAP = 64.0  # bounds that keep every sum inside uint16 (see native/sgm_kerne
 MAX_P1 = 64.0
 MAX_P2 = 256.0
 MAX_P2_GRADIENT = 64.0
-SUBPIXEL_STEP = 1.0 / 16.0
+SUBPIXEL_STEP = 1.0 / 16.0  # published sub-pixel disparities are multiples of this (delta_d)
 
 PATHS = {
     4: ((0, 1), (0, -1), (1, 0), (-1, 0)),
@@ -364,6 +364,22 @@ def left_band_mask(dl: np.ndarray, max_disp: int, margin: int) -> np.ndarray:
     return x <= last[:, None]
 
 
+def refine_subpixel(dl: np.ndarray, off: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Sub-pixel disparities: the parabola through S(d-1), S(d), S(d+1) at the integer minimum
+    (``off``, from the readout), then averaged along the surface over the valid pixels
+    (model/subpixel.py, ``smooth``: OpenCV's bilateral filter on both paths, tested against its
+    per-pixel reference there), rounded to SUBPIXEL_STEP.  Chosen on the train split
+    (docs/accuracy.md, "Sub-pixel"): the S parabola beat the network's own scores and the
+    soft-argmax at EPE and > 1 px, the smoothing improved every threshold."""
+    from . import subpixel as sp
+
+    disp = dl.astype(np.float32) + off
+    disp = sp.smooth(disp, valid, sp.SMOOTH_DIAMETER, sp.SMOOTH_SIGMA_DISP)
+    return (np.rint(disp / np.float32(SUBPIXEL_STEP)) * np.float32(SUBPIXEL_STEP)).astype(
+        np.float32
+    )
+
+
 def regularise(
     vol: np.ndarray,
     gray: np.ndarray,
@@ -389,8 +405,11 @@ def regularise(
     if config.band_margin >= 0:
         kind[left_band_mask(dl, n - 1, config.band_margin)] = OCCLUDED
     kind[~np.isfinite(best_s)] = MISMATCH  # no usable score at all
-    disp = dl.astype(np.float32) + (off if subpixel else np.float32(0.0))
     valid = kind == VALID
+    if subpixel:
+        disp = refine_subpixel(dl, off, valid)
+    else:
+        disp = dl.astype(np.float32)
     if valid.all():
         return SgmResult(disp, valid, np.zeros((h, w), dtype=bool), kind, dl)
     disp, filled = f_fill(disp, kind)
