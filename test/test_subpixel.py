@@ -93,3 +93,36 @@ def test_config_refuses_bad_values():
         SubpixelConfig(source="cost", fit="soft_argmax")
     with pytest.raises(ValueError, match="smooth_diameter"):
         SubpixelConfig(smooth_diameter=4)
+
+
+# ------------------------------------------------------------------------------------------------
+# through the node
+# ------------------------------------------------------------------------------------------------
+def test_slanted_plane_through_the_node_is_sub_pixel():
+    """The shipped weights through the running node over real DDS with its defaults, on a slanted
+    plane whose disparity is never an integer (data/slanted_plane.py).  Measured at the commit
+    that made sub-pixel the default: mean error of the pixels within 1 px 0.12 px, EPE 0.19 px;
+    integer output: 0.29 / 0.37 px, so the bounds below fail without sub-pixel."""
+    from stereowide_ros.data.slanted_plane import make_slanted_plane, subpixel_errors
+
+    from node_harness import Driver, NodeProcess, disparity_array, stamp
+
+    s = make_slanted_plane(seed=0)
+    ns = "/subpix1"
+    drv = Driver(ns=ns)
+    try:
+        with NodeProcess({"use_compile": False, "max_disparity": 64}, ns=ns) as node:
+            drv.wait_for_node()
+            drv.publish_pair(s.left, s.right, stamp(1))
+            assert drv.wait_for(1, 120), node.output
+    finally:
+        drv.close()
+    m = drv.received[0]
+    assert m.delta_d == pytest.approx(1.0 / 16)
+    d = disparity_array(m).astype(np.float64)
+    pred = np.where(d >= m.min_disparity, d, np.nan)
+    e = subpixel_errors(pred, s.disparity)
+    assert e["coverage"] > 95.0, e
+    assert e["mean_within_1px"] <= 0.16 and e["epe"] <= 0.25, e
+    q = pred[np.isfinite(pred)] * 16
+    assert np.array_equal(q, np.round(q)) and (q % 16 != 0).mean() > 0.5  # on the 1/16 grid
