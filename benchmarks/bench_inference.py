@@ -33,8 +33,20 @@ from stereowide_ros import (
 from stereowide_ros.memory import reuse_freed_memory
 from stereowide_ros.model.correlation import learned_fast, learned_reference
 from stereowide_ros.model.native import corr as native_corr
+from stereowide_ros.model.native import kernels as native_kernels
 from stereowide_ros.model.readout import readout
 from stereowide_ros.ros.ros_env import use_local_discovery
+
+
+def cpu_name() -> str:
+    """/proc/cpuinfo's model name: every speed figure names its CPU."""
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown CPU"
 
 
 def feature_flops(net: StereoNetwork, h: int, w: int) -> float:
@@ -269,10 +281,10 @@ def main() -> None:
 
     native_ok = not args.no_native and native.library() is not None
     print(
-        f"machine: {os.cpu_count()} CPUs, torch {torch.__version__}, {torch.get_num_threads()} "
-        "threads, "
-        f"compile={not args.eager}, native C kernel={native_ok}"
+        f"machine: {cpu_name()}, {os.cpu_count()} CPUs, torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads, compile={not args.eager}, native C kernel={native_ok}"
     )
+    print(native_kernels.header())
     ceiling = matmul_gflops()
     ceiling_bf16 = matmul_gflops(dtype=torch.bfloat16)
     print(

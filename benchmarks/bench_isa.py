@@ -44,19 +44,9 @@ def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
 
 def network_flops(matcher: StereoMatcher, h: int, w: int, d: int) -> tuple[float, float]:
     """(features of both images, learned correlation) FLOPs, as bench_inference counts them."""
-    from bench_inference import correlation_flops, feature_flops
+    from bench_inference import correlation_flops, feature_flops  # the same FLOP accounting
 
     return 2 * feature_flops(matcher.model, h, w), correlation_flops("learned", h, w, d)
-
-
-def cpu_name() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown CPU"
 
 
 def textured_pair(h: int, w: int, shift: int = 20) -> tuple[np.ndarray, np.ndarray]:
@@ -65,6 +55,12 @@ def textured_pair(h: int, w: int, shift: int = 20) -> tuple[np.ndarray, np.ndarr
     rng = np.random.default_rng(0)
     left = cv2.GaussianBlur(rng.random((h, w + shift)).astype(np.float32), (0, 0), 1.2)
     return left[:, shift:].copy(), left[:, :w].copy()
+
+
+def cpu_name() -> str:
+    from bench_inference import cpu_name as name
+
+    return name()
 
 
 def main() -> None:

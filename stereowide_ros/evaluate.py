@@ -25,6 +25,8 @@ from typing import Any, Callable, Sequence
 import numpy as np
 from tqdm import tqdm
 
+from .model.native import kernels as native_kernels
+from .model.native.isa import IsaError
 from .colorize import colorize_disparity, error_image, save_png, side_by_side
 from .data.datasets import DatasetError, StereoSample, load_split
 from .matcher import StereoMatcher
@@ -545,8 +547,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     reuse_freed_memory()  # frame n + 1 reuses frame n's pages (memory.py)
     try:
+        # which kernel variant each stage runs (a fallback is logged at WARN as it loads)
+        print(native_kernels.header(), file=sys.stderr)
         _, _, report = run(args)
-    except (DatasetError, CheckpointError, EvalError, OSError) as exc:
+    except (DatasetError, CheckpointError, EvalError, OSError, IsaError) as exc:
         print(f"stereowide-eval: error: {exc}", file=sys.stderr)
         return 2
     print(report)

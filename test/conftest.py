@@ -31,3 +31,31 @@ def weights(tmp_path_factory) -> str:
         StereoNetwork(NetworkConfig(siamese=SiameseConfig(variant="S4"))), path, train_max_disp=16
     )
     return str(path)
+
+
+def _variant_fixture(source: str, library: str):
+    """Every kernel variant of ``source`` (native/isa.py), forced through STEREOWIDE_ISA; those
+    this CPU cannot run are skipped with the reason (the aarch64 ones run under qemu in
+    test_isa.py instead)."""
+    import importlib
+
+    from stereowide_ros.model.native import isa, loader
+
+    @pytest.fixture(params=isa.SOURCES[source])
+    def fixture(request, monkeypatch):
+        v = isa.VARIANTS[request.param]
+        why = isa.missing(v)
+        if why:
+            pytest.skip(f"the {v.name} kernels cannot run here: {why}")
+        monkeypatch.setenv(isa.ENV, v.name)
+        assert isa.choose(source) is v
+        lib = importlib.import_module(library).library()
+        assert lib is not None, f"{source} must build for {v.name} here: {loader.status(source)}"
+        assert lib.kernel_variant() == v.name.encode()  # the library really is that build
+        return v.name
+
+    return fixture
+
+
+corr_variant = _variant_fixture("corr_kernel.c", "stereowide_ros.model.native.corr")
+sgm_variant = _variant_fixture("sgm_kernel.c", "stereowide_ros.model.native.sgm")

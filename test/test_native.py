@@ -45,7 +45,7 @@ def _corr(theta, seed=0):
 @pytest.mark.parametrize("width", [5, 37, 90])
 @pytest.mark.parametrize("offset", [0, 6])
 @pytest.mark.parametrize("budget", [1e-4, 512.0])
-def test_native_matches_reference(max_disp, width, offset, budget):
+def test_native_matches_reference(max_disp, width, offset, budget, corr_variant):
     theta = 16
     corr = _corr(theta)
     torch.manual_seed(1)
@@ -69,7 +69,9 @@ def test_native_matches_reference(max_disp, width, offset, budget):
 @pytest.mark.parametrize("width", [5, 90])
 @pytest.mark.parametrize("offset", [0, 6])
 @pytest.mark.parametrize("channels_last", [False, True])
-def test_native_inner_product_matches_reference(max_disp, width, offset, channels_last):
+def test_native_inner_product_matches_reference(
+    max_disp, width, offset, channels_last, corr_variant
+):
     torch.manual_seed(2)
     fl, fr = torch.randn(2, 16, 5, width), torch.randn(2, 16, 5, width + offset)
     if channels_last:
@@ -219,7 +221,7 @@ def test_native_can_be_switched_off_by_environment(tmp_path):
 
 @pytest.mark.parametrize("max_disp", [1, 16, 64, 228])
 @pytest.mark.parametrize("width", [5, 40, 300])
-def test_native_peak_matches_torch(max_disp, width):
+def test_native_peak_matches_torch(max_disp, width, corr_variant):
     from stereowide_ros.model.readout import _peak
 
     torch.manual_seed(3)
@@ -280,7 +282,7 @@ def test_readout_uses_native_peak(monkeypatch):
 
 @pytest.mark.parametrize("corr_kind", ["learned", "inner"])
 @pytest.mark.parametrize("max_disp,width", [(1, 9), (20, 37), (64, 50), (100, 130), (228, 300)])
-def test_peak_only_kernels_match_volume_peak(corr_kind, max_disp, width):
+def test_peak_only_kernels_match_volume_peak(corr_kind, max_disp, width, corr_variant):
     from stereowide_ros.model.correlation import inner_product_peak, learned_peak
 
     corr = _corr(16)

@@ -29,7 +29,7 @@ CASES = [  # (H, W, D, paths, P2 gradient)
 
 
 @pytest.mark.parametrize("h,w,D,paths,grad", CASES)
-def test_kernels_match_the_reference(h, w, D, paths, grad):
+def test_kernels_match_the_reference(h, w, D, paths, grad, sgm_variant):
     rng = np.random.default_rng(h * 1000 + w * 10 + D)
     vol = _volume(rng, h, w, D)
     gray = rng.integers(0, 256, (h, w)).astype(np.uint8)

@@ -120,9 +120,12 @@ class HealthMonitor:
     def _count(self, kind: str, now: float, window: float) -> int:
         return sum(1 for t in self._events[kind] if now - t <= window)
 
-    def report(self, unmatched: int = 0, info: dict[str, str] | None = None) -> Report:
+    def report(
+        self, unmatched: int = 0, info: dict[str, str] | None = None, degraded: str = ""
+    ) -> Report:
         """``unmatched``: images the synchroniser discarded; ``info``: static key/values
-        (device...)."""
+        (device...); ``degraded``: a slow fallback in use (a kernel that could not be loaded),
+        which makes an otherwise OK report WARN."""
         with self._lock:
             now = self.clock()
             self._trim(now)
@@ -173,6 +176,8 @@ class HealthMonitor:
                 )
             else:
                 level, msg = OK, f"publishing at {rate('disparity'):.2f} Hz"
+            if degraded and level == OK:
+                level, msg = WARN, f"{degraded}; {msg}"
             ms = lambda s: f"{s * 1e3:.1f}" if s == s else "nan"  # noqa: E731
             values = [
                 ("left images received", str(self.images["left"])),

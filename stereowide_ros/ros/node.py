@@ -40,6 +40,7 @@ from .diagnostics import HealthMonitor, Report, diagnostic_array, diagnostic_sta
 from ..compressed import decode_compressed
 from ..image_msgs import ImageConversionError, image_to_numpy
 from ..memory import give_back_freed_memory, reuse_freed_memory, single_arena
+from ..model.native import kernels as native_kernels
 from ..pipeline import (
     BY_NAME,
     PARAMETERS,
@@ -91,6 +92,12 @@ class StereoWideNode(Node):
             raise ValueError(f"invalid parameter: {problem}")
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.matcher = load_matcher(self.params)
+        # which kernel each CPU stage runs; loading them now makes a bad STEREOWIDE_ISA a start
+        # error and a slow fallback a warning before the first frame, not a silent slow robot
+        self.kernels = native_kernels.in_use(
+            self.matcher.device.type, self.matcher.inference.native_kernel
+        )
+        self._kernel_warnings = [k.warning() for k in self.kernels if k.fallback]
 
         self.sync = PairSynchronizer(self.params.sync_config())
         # images the synchronisers replaced by parameter changes had discarded
@@ -167,6 +174,9 @@ class StereoWideNode(Node):
             "precision": self._precision(),
             "network": self.matcher.model.config.name,
         }
+        self._diag_info.update({f"{k.stage} kernel": k.describe() for k in self.kernels})
+        for text in self._kernel_warnings:
+            self.get_logger().warning(text)
         self.create_timer(self.params.diagnostics_period_seconds, self._publish_diagnostics)
         self._worker = threading.Thread(
             target=self._work, name="stereowide-inference", daemon=True
@@ -384,7 +394,9 @@ class StereoWideNode(Node):
         info["rectify"] = "on" if p.rectify else "off"
         info["rectification maps built"] = str(self.rectify_cache.builds)
         info["images waiting for a partner"] = str(sum(self.sync.pending().values()))
-        report = self.health.report(self.unmatched(), info)
+        report = self.health.report(
+            self.unmatched(), info, degraded="; ".join(self._kernel_warnings)
+        )
         name = f"{self.get_fully_qualified_name()}: stereo matching"
         arr = diagnostic_array(report, name, info["device"], self.get_clock().now().to_msg())
         if p.calibration_check_period:

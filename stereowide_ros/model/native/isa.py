@@ -83,8 +83,9 @@ COMMON_CFLAGS = ("-O3", "-fPIC", "-shared", "-std=gnu11")
 LIBS = ("-lm",)
 
 
-class IsaError(RuntimeError):
-    """STEREOWIDE_ISA names a variant this CPU cannot run, or no variant at all."""
+class IsaError(ValueError):
+    """STEREOWIDE_ISA names a variant this CPU cannot run, or no variant at all (a configuration
+    error: the node and the command-line tools refuse to start, exit code 2)."""
 
 
 def machine() -> str:

@@ -1,0 +1,289 @@
+"""The kernels' instruction-set variants (model/native/isa.py): the choice per CPU, the
+STEREOWIDE_ISA override and its refusals, every variant against the generic C (natively, and the
+aarch64 ones under qemu-user), the libraries an install builds, and what the node says about the
+kernels it runs (its log and /diagnostics, over real DDS)."""
+
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from stereowide_ros.model.native import corr, isa, kernels, loader
+from stereowide_ros.model.native import sgm as native_sgm
+
+# /proc/cpuinfo flags of the machines we meet (abridged to what matters)
+EPYC_AVX2 = frozenset(
+    "fpu sse sse2 ssse3 sse4_1 sse4_2 avx avx2 fma bmi1 bmi2 f16c abm movbe xsave".split()
+)
+SKYLAKE_AVX512 = EPYC_AVX2 | {"avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"}
+SAPPHIRE_RAPIDS = SKYLAKE_AVX512 | {"amx_tile", "amx_bf16", "avx512_bf16", "avx512_vnni"}
+OLD_X86 = frozenset("fpu sse sse2 ssse3 sse4_1 sse4_2 avx".split())  # Sandy Bridge: no AVX2
+GRAVITON = frozenset("fp asimd evtstrm aes pmull sha1 sha2 crc32 atomics".split())
+
+NATIVE = Path(corr.__file__).parent
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize(
+    "flags,mach,want_corr,want_sgm",
+    [
+        (EPYC_AVX2, "x86_64", "avx2", "avx2"),
+        (SKYLAKE_AVX512, "x86_64", "avx512", "avx512"),
+        (SAPPHIRE_RAPIDS, "x86_64", "amx", "avx512"),  # AMX only helps the correlation
+        (OLD_X86, "x86_64", "generic", "generic"),
+        (GRAVITON, "aarch64", "neon", "neon"),
+        (SAPPHIRE_RAPIDS, "aarch64", "generic", "generic"),  # x86 flags never pick x86 code on ARM
+        (frozenset(), "riscv64", "generic", "generic"),
+    ],
+)
+def test_the_best_variant_the_cpu_runs_is_chosen(flags, mach, want_corr, want_sgm):
+    assert isa.choose("corr_kernel.c", flags, mach).name == want_corr
+    assert isa.choose("sgm_kernel.c", flags, mach).name == want_sgm
+
+
+def test_cpu_flags_are_read_from_cpuinfo():
+    x86 = "processor\t: 0\nflags\t\t: fpu avx2 fma avx512f\nbugs\t\t: spectre_v1\n"
+    arm = "processor\t: 0\nFeatures\t: fp asimd evtstrm\nCPU implementer\t: 0x41\n"
+    assert isa.cpu_flags(x86) == {"fpu", "avx2", "fma", "avx512f"}
+    assert isa.cpu_flags(arm) == {"fp", "asimd", "evtstrm"}
+
+
+@pytest.fixture
+def epyc(monkeypatch):
+    """This process believes it runs on the AVX2 EPYC."""
+    monkeypatch.setattr(isa, "_flags_cache", EPYC_AVX2)
+    monkeypatch.setattr(isa, "machine", lambda: "x86_64")
+
+
+def test_forcing_a_variant_the_cpu_lacks_is_refused(epyc, monkeypatch):
+    monkeypatch.setenv(isa.ENV, "avx512")
+    with pytest.raises(isa.IsaError, match="avx512 cannot run here: this CPU lacks avx512bw"):
+        isa.choose("corr_kernel.c")
+    monkeypatch.setenv(isa.ENV, "neon")
+    with pytest.raises(isa.IsaError, match="it is for aarch64/arm64, this machine is x86_64"):
+        isa.choose("sgm_kernel.c")
+    monkeypatch.setenv(isa.ENV, "sse9")
+    with pytest.raises(isa.IsaError, match="choose one of generic, avx2, avx512, amx, neon"):
+        isa.choose("corr_kernel.c")
+    # and the loader refuses too, instead of quietly taking another variant
+    with pytest.raises(isa.IsaError):
+        corr.library()
+
+
+def test_forcing_caps_the_choice(monkeypatch):
+    monkeypatch.setattr(isa, "_flags_cache", SAPPHIRE_RAPIDS)
+    monkeypatch.setattr(isa, "machine", lambda: "x86_64")
+    monkeypatch.setenv(isa.ENV, "amx")
+    assert isa.choose("corr_kernel.c").name == "amx"
+    assert isa.choose("sgm_kernel.c").name == "avx512"  # the SGM's best below amx
+    monkeypatch.setenv(isa.ENV, "avx2")
+    assert isa.choose("corr_kernel.c").name == isa.choose("sgm_kernel.c").name == "avx2"
+    monkeypatch.setenv(isa.ENV, "generic")
+    assert isa.choose("corr_kernel.c").name == "generic"
+
+
+def test_a_cpu_without_avx512_never_loads_an_avx512_library(epyc, tmp_path, monkeypatch):
+    """The same cache folder, first filled on this CPU, then read on the EPYC: the EPYC loads the
+    avx2 build (the library says which build it is), never the AVX-512 one beside it."""
+    if not isa.runnable(isa.VARIANTS["avx2"], isa.cpu_flags(Path("/proc/cpuinfo").read_text())):
+        pytest.skip("this CPU cannot run the avx2 variant")
+    monkeypatch.setenv("STEREOWIDE_CACHE", str(tmp_path))
+    monkeypatch.setattr(loader, "_loaded", {})
+    monkeypatch.setattr(loader, "installed", lambda src, v: None)  # only the cache
+    so = loader.build(variant=isa.VARIANTS["avx512"])  # what an AVX-512 machine left there
+    assert so.exists()
+    lib = corr.library()
+    assert lib is not None and lib.kernel_variant() == b"avx2"
+    assert loader.status(corr.SOURCE) == "avx2"
+
+
+def _compile(cc: str, source: Path, variant: isa.Variant, out: Path) -> Path:
+    res = subprocess.run(
+        isa.compile_command(cc, source, variant, out), capture_output=True, text=True
+    )
+    assert res.returncode == 0, f"{variant.name} of {source.name} does not build:\n{res.stderr}"
+    return out
+
+
+def _check_driver(cc: str, tmp_path: Path, candidate: str, runner: list[str]) -> str:
+    """Builds the generic and ``candidate`` kernels with ``cc`` and the comparison driver, runs
+    it (through ``runner``), returns its output; fails on any difference."""
+    libs = []
+    for name in ("generic", candidate):
+        v = isa.VARIANTS[name]
+        for source in ("corr_kernel.c", "sgm_kernel.c"):
+            libs.append(_compile(cc, NATIVE / source, v, tmp_path / f"{source[:4]}_{name}.so"))
+    exe = tmp_path / "native_check"
+    res = subprocess.run(
+        [
+            cc,
+            "-O2",
+            "-o",
+            str(exe),
+            str(Path(__file__).with_name("native_check.c")),
+            "-ldl",
+            "-lm",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert res.returncode == 0, res.stderr
+    run = subprocess.run(
+        [*runner, str(exe), *map(str, libs)], capture_output=True, text=True, timeout=600
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert f"candidate: {candidate} / {candidate}" in run.stdout
+    assert " 0 failed" in run.stdout and "FAIL" not in run.stdout
+    return run.stdout
+
+
+@pytest.mark.parametrize("candidate", ["avx2", "avx512", "amx"])
+def test_x86_variants_match_the_generic_c(candidate, tmp_path):
+    """The same fixed inputs through the generic build and each x86 build this CPU runs:
+    correlation within 1e-4, argmax and every SGM output identical (test/native_check.c)."""
+    cc = shutil.which("gcc")
+    if cc is None or isa.machine() not in ("x86_64", "amd64"):
+        pytest.skip("needs gcc on x86-64")
+    why = isa.missing(isa.VARIANTS[candidate])
+    if why:
+        pytest.skip(f"the {candidate} kernels cannot run here: {why}")
+    _check_driver(cc, tmp_path, candidate, [])
+
+
+def test_aarch64_neon_kernels_match_the_generic_c_under_qemu(tmp_path):
+    """The aarch64 builds, cross-compiled with Debian's gcc-aarch64-linux-gnu and run under
+    qemu-user (both installed by .ci/run): NEON against the generic C on the same inputs.  Speed
+    cannot be measured this way, only correctness."""
+    cc, qemu = shutil.which("aarch64-linux-gnu-gcc"), shutil.which("qemu-aarch64")
+    sysroot = Path("/usr/aarch64-linux-gnu")
+    if cc is None or qemu is None or not sysroot.is_dir():
+        if os.environ.get("CI"):
+            pytest.fail("CI must check the ARM kernels: .ci/run installs gcc-aarch64-linux-gnu")
+        pytest.skip("apt-get install gcc-aarch64-linux-gnu qemu-user to check the ARM kernels")
+    out = _check_driver(cc, tmp_path, "neon", [qemu, "-L", str(sysroot)])
+    assert "learned_scores volume W=300 Hd=128 D=228" in out  # the KITTI-sized case ran
+
+
+def test_every_variant_has_its_own_vector_width_and_tile():
+    for v in isa.VARIANTS.values():
+        flags = " ".join(v.defines())
+        assert f"SW_VBYTES={v.vector_bytes}" in flags and f"SW_TILE_P={v.tile_pixels}" in flags
+        assert 48 % v.tile_pixels == 0  # the kernel's pixel group XG is a multiple of the tile
+    # 3 accumulators per pixel + 3 taps + the hidden unit fit the register file
+    regs = {"generic": 16, "avx2": 16, "avx512": 32, "amx": 32, "neon": 32}
+    for name, n in regs.items():
+        assert 3 * isa.VARIANTS[name].tile_pixels + 4 <= n
+
+
+def _installed_python(code: str, cwd: Path, **env) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)],
+        capture_output=True,
+        text=True,
+        cwd=cwd,  # outside the checkout: the installed package is imported
+        env={**os.environ, **env},
+        timeout=300,
+    )
+
+
+def test_the_install_ships_every_variant_and_needs_no_compiler(tmp_path):
+    """pip install (setup.py's build_py) compiled each variant of this architecture into the
+    package: the installed package loads its best one with no compiler and no cache."""
+    probe = _installed_python(
+        "import stereowide_ros, pathlib; print(pathlib.Path(stereowide_ros.__file__).parent)",
+        tmp_path,
+    )
+    pkg = Path(probe.stdout.strip())
+    if probe.returncode != 0 or pkg == REPO / "stereowide_ros":
+        pytest.skip("stereowide_ros is not installed in this interpreter (make install does it)")
+    built = {p.name.split("-")[1] for p in (pkg / "model/native/lib").glob("*.so")}
+    assert {v.name for v in isa.buildable("corr_kernel.c")} <= built
+    r = _installed_python(
+        """
+        from stereowide_ros.model.native import corr, isa, loader, sgm
+        assert corr.library() is not None and sgm.library() is not None
+        print(loader.status(corr.SOURCE), loader.status(sgm.SOURCE))
+        """,
+        tmp_path,
+        CC=str(tmp_path / "no-such-cc"),
+        STEREOWIDE_CACHE=str(tmp_path / "cache"),
+    )
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == [isa.choose("corr_kernel.c").name, isa.choose("sgm_kernel.c").name]
+    assert not (tmp_path / "cache").exists()  # nothing was compiled or cached
+
+
+def test_kernel_report_names_variants_and_fallbacks(monkeypatch):
+    uses = {u.stage: u for u in kernels.in_use("cpu", True)}
+    assert uses["correlation"].kernel == f"{isa.choose('corr_kernel.c').name} (C)"
+    assert not uses["correlation"].fallback and not uses["correlation"].warning()
+    assert "correlation" in kernels.header() and "SGM" in kernels.header()
+    assert kernels.in_use("cpu", False)[0].kernel == "torch (native_kernel: false)"
+    assert kernels.in_use("cuda", True)[0].kernel == "torch (cuda)"
+    # the libraries unavailable: each stage names the fallback, the reason and its cost
+    monkeypatch.setattr(loader, "_loaded", {})
+    monkeypatch.setenv("STEREOWIDE_NATIVE", "0")
+    uses = {u.stage: u for u in kernels.in_use("cpu", True)}
+    assert uses["correlation"].kernel == "torch" and uses["SGM"].kernel == "numpy reference"
+    for u in uses.values():
+        assert "STEREOWIDE_NATIVE=0" in u.fallback
+        assert "slower" in u.warning() and "kernel unavailable" in u.warning()
+    assert native_sgm.library() is None
+
+
+# ---------------------------------------------------------------------------------- the node
+def test_node_reports_its_kernels_and_warns_on_a_fallback(weights):
+    """Over real DDS: /diagnostics names each stage's kernel variant; with the kernels switched
+    off the node logs the fallback at WARN with its cost and /diagnostics goes WARN."""
+    import numpy as np
+
+    from stereowide_ros.ros.node_process import NodeProcess
+
+    from node_harness import Driver, stamp
+
+    best = isa.choose("corr_kernel.c").name
+    for ns, env in (("/isa1", {}), ("/isa2", {"STEREOWIDE_NATIVE": "0"})):
+        drv = Driver(ns=ns)
+        name = f"{ns}/stereowide: stereo matching"
+        try:
+            params = {"weights": weights, "use_compile": False, "max_disparity": 16}
+            with NodeProcess(params, ns=ns, env=env) as node:
+                drv.wait_for_node(node=node)
+                rng = np.random.default_rng(0)
+                img = (rng.random((48, 64)) * 255).astype(np.uint8)
+                drv.publish_pair(img, np.roll(img, -3, axis=1), stamp(5))
+                assert drv.wait_for(1, 60), node.output
+                assert drv.wait_until(lambda: drv.status(name) is not None, 15), node.output
+                st = drv.status(name)
+                v = {kv.key: kv.value for kv in st.values}
+                if not env:
+                    assert v["correlation kernel"] == f"{best} (C)", v
+                    assert v["SGM kernel"] == f"{isa.choose('sgm_kernel.c').name} (C)", v
+                    assert st.level == b"\x00", st.message
+                    assert "kernel unavailable" not in node.output
+                else:
+                    assert v["correlation kernel"].startswith("torch: ")
+                    assert v["SGM kernel"].startswith("numpy reference: ")
+                    assert st.level == b"\x01" and "kernel unavailable" in st.message
+                    out = node.output
+                    assert "[WARN]" in out and "correlation kernel unavailable" in out
+                    assert "SGM kernel unavailable" in out and "slower" in out
+        finally:
+            drv.close()
+
+
+def test_node_refuses_a_variant_the_cpu_lacks(weights):
+    from stereowide_ros.ros.node_process import NodeProcess
+
+    forced = "neon" if isa.machine() in ("x86_64", "amd64") else "avx2"
+    node = NodeProcess({"weights": weights}, env={isa.ENV: forced})
+    node.start()
+    code = node.proc.wait(120)
+    out = node.output
+    node.stop()
+    assert code == 2, out
+    assert f"{isa.ENV}={forced} cannot run here" in out and "Traceback" not in out
