@@ -17,7 +17,7 @@ from rosbags.interfaces import Qos, QosDurability, QosReliability
 from rosbags.rosbag2 import Reader, ReaderError
 from rosgraph_msgs.msg import Clock
 
-from .io import IMAGE_TYPE, PLAYBACK_DEPTH, BagError, ros_message_type
+from .io import COMPRESSED_TYPE, IMAGE_TYPE, PLAYBACK_DEPTH, BagError, ros_message_type
 
 
 @dataclass(frozen=True)
@@ -151,7 +151,7 @@ def play_bag(cfg: PlayConfig, context=None) -> int:
             images = {
                 t: p
                 for t, p in pubs.items()
-                if any(c.msgtype == IMAGE_TYPE for c in conns if c.topic == t)
+                if any(c.msgtype in (IMAGE_TYPE, COMPRESSED_TYPE) for c in conns if c.topic == t)
             }
             _wait_subscribers(images or pubs, cfg.wait_for_subscribers, cfg.wait_timeout_s)
         bag_time.t0 = time.monotonic() + cfg.delay_s
