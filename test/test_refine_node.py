@@ -62,15 +62,18 @@ def test_sgm_is_the_default_and_runtime_changes_apply(weights, pair):
     assert all(not r.successful and r.reason for r in refused)
     assert "p2" in refused[1].reason and "refine" in refused[2].reason
     first, second, third = drv.received[:3]
-    want1, lib1 = _library(weights, pair, ReadoutConfig(refine="sgm"))
+    want1, lib1 = _library(weights, pair, ReadoutConfig(refine="sgm", subpixel=True))
     assert np.array_equal(disparity_array(first), want1)
     dense_cfg = ReadoutConfig(
-        lr_check=True, refine="sgm", sgm=SgmConfig(p1=2.0, p2=24.0, paths=8, fill_holes=True)
+        lr_check=True,
+        refine="sgm",
+        subpixel=True,
+        sgm=SgmConfig(p1=2.0, p2=24.0, paths=8, fill_holes=True),
     )
     want2, lib2 = _library(weights, pair, dense_cfg)
     assert np.array_equal(disparity_array(second), want2)
     assert lib2.filled.any()  # the LR check found holes, and the node published them filled
-    want3, _ = _library(weights, pair, ReadoutConfig(lr_check=True))
+    want3, _ = _library(weights, pair, ReadoutConfig(lr_check=True, subpixel=True))
     assert np.array_equal(disparity_array(third), want3)
     assert not np.array_equal(want1, want3)
     assert len(drv.confidence) == 3

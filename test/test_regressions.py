@@ -112,17 +112,17 @@ def test_bag_output_inside_the_input_is_refused(tmp_path, weights, capsys):
         (["--refine", "none", "--subpixel"], ReadoutConfig(subpixel=True), 1),
         (
             ["--refine", "none", "--lr-check", "--confidence-threshold", "0.2"],
-            ReadoutConfig(lr_check=True, confidence_threshold=0.2),
+            ReadoutConfig(lr_check=True, confidence_threshold=0.2, subpixel=True),
             1,
         ),
         (["--refine", "sgm", "--fill-holes"], None, 1),
-        (["--refine", "none", "--downscale", "2"], ReadoutConfig(), 2),
+        (["--refine", "none", "--downscale", "2"], ReadoutConfig(subpixel=True), 2),
     ],
 )
 def test_bag_process_readout_flags_equal_the_library(tmp_path, weights, flags, rc, downscale):
     from stereowide_ros import SgmConfig
 
-    rc = rc or ReadoutConfig(refine="sgm", sgm=SgmConfig(fill_holes=True))
+    rc = rc or ReadoutConfig(refine="sgm", subpixel=True, sgm=SgmConfig(fill_holes=True))
     bag = write_synthetic_bag(tmp_path / "in", 1, height=48, width=64, max_disp=10)
     out = tmp_path / "out"
     assert (
