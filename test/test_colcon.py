@@ -55,6 +55,11 @@ def test_colcon_build_and_run(tmp_path):
         / "packages"
         / "stereowide_ros"
     ).is_file()
+    # colcon's install ran setup.py's build_py: every kernel variant of this machine is prebuilt
+    from stereowide_ros.model.native import isa
+
+    built = {p.name.split("-")[1] for p in (ws / "install").rglob("model/native/lib/*.so")}
+    assert {v.name for v in isa.buildable("corr_kernel.c")} <= built, r.stdout
 
     # what `source install/setup.bash && ros2 run stereowide_ros node` does, minus the ros2 CLI
     weights = tmp_path / "s4.pt"
