@@ -150,9 +150,10 @@ def compute_3d_msgs(
     Points: the left optical frame and header, organised, NaN where invalid or beyond
     ``max_range``; rgb from the left image when it has colour (pointcloud.py: the conventions)."""
     d, valid = disparity_values(dmsg.image, dmsg.min_disparity)
-    depth_msg = (
-        float_image(depth_from_disparity(d, valid, dmsg.f, dmsg.t), dmsg.header) if depth else None
-    )
+    # f and t as the message carries them (float32 fields): a consumer that recomputes depth from
+    # the published DisparityImage gets these bytes, also for sub-pixel disparities
+    f, t = float(np.float32(dmsg.f)), float(np.float32(dmsg.t))
+    depth_msg = float_image(depth_from_disparity(d, valid, f, t), dmsg.header) if depth else None
     cloud = None
     if points:
         xyz = points_from_disparity(d, valid, geom, p.max_range)

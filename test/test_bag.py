@@ -338,7 +338,7 @@ def test_process_writes_depth_and_points(tmp_path, weights, capsys):
     out = tmp_path / "out"
     assert (
         _process(
-            bag.path, out, weights, "--depth", "--points", "--max-range", "5", "--storage", "mcap"
+            bag.path, out, weights, "--depth", "--points", "--max-range", "10", "--storage", "mcap"
         )
         == 0
     )
@@ -354,7 +354,7 @@ def test_process_writes_depth_and_points(tmp_path, weights, capsys):
     _, left = _messages(bag.path, "/stereo/left/image_rect")
     _, linfo = _messages(bag.path, "/stereo/left/camera_info")
     _, rinfo = _messages(bag.path, "/stereo/right/camera_info")
-    params = NodeParams(max_disparity=D, weights=weights, use_compile=False, max_range=5.0)
+    params = NodeParams(max_disparity=D, weights=weights, use_compile=False, max_range=10.0)
     for i in range(2):
         dmsg = deserialize_message(disp[i][1], DisparityImage)
         lm = deserialize_message(left[i][1], Image)
@@ -369,7 +369,11 @@ def test_process_writes_depth_and_points(tmp_path, weights, capsys):
         assert bytes(got_d.data) == bytes(want_d.data) and bytes(got_p.data) == bytes(want_p.data)
         a = cloud_arrays(got_p)
         assert np.array_equal(unpack_rgb(a["rgb"]), bag.samples[i].left)
-        assert np.nanmax(a["z"]) <= 5.0
+        # the untrained weights' sub-pixel disparities (0.2-1.1 px here, f T = 6.1 m px) put
+        # points on both sides of the range: some kept, the deeper ones NaN
+        assert np.isfinite(a["z"]).any() and np.nanmax(a["z"]) <= 10.0
+        dep = np.frombuffer(bytes(got_d.data), "<f4")  # depth is not range-limited: the cloud is
+        assert (dep[np.isfinite(dep)] > 10.0).any()
         TS.deserialize_cdr(points[i][1], "sensor_msgs/msg/PointCloud2")  # rosbags reads it too
     # no camera_info (an info topic that is not in the bag): disparities only, the reason printed
     out2 = tmp_path / "out2"

@@ -62,7 +62,8 @@ def test_publishes_disparity_as_the_library_computes(weights, pair):
     assert m.image.header == m.header
     assert (m.image.width, m.image.height, m.image.encoding) == (96, 64, "32FC1")
     assert m.f == pytest.approx(FX) and m.t == pytest.approx(BASELINE)
-    assert m.min_disparity == 0.0 and m.max_disparity == 24.0 and m.delta_d == 1.0
+    assert m.min_disparity == 0.0 and m.max_disparity == 24.0
+    assert m.delta_d == (1 / 16 if _node_default_readout().subpixel else 1.0)  # sub-pixel default
     vw = m.valid_window
     assert (vw.x_offset, vw.y_offset, vw.width, vw.height) == (24, 0, 96 - 24, 64)
     d = disparity_array(m)
