@@ -42,6 +42,7 @@ class HealthMonitor:
         self.rejected = Counter()  # reason -> pairs rejected
         self.rejected_images = Counter()  # reason -> single images rejected before pairing
         self.rejected_infos = 0
+        self.output_errors = Counter()  # reason -> depth / points lost after a published disparity
         self.stale = 0
         self.pairs = 0  # pairs the synchroniser produced
         self.last_model_s = float("nan")
@@ -97,6 +98,11 @@ class HealthMonitor:
             self.rejected_images[reason] += 1
             self._events["rejected"].append(now)
             self._trim(now)
+
+    def output_error(self, reason: str) -> None:
+        """The pair's disparity went out but its depth / points failed: not a rejected pair."""
+        with self._lock:
+            self.output_errors[reason] += 1
 
     def reject_info(self) -> None:
         with self._lock:
@@ -204,6 +210,7 @@ class HealthMonitor:
                 (f"rejected image: {r}", str(n)) for r, n in sorted(self.rejected_images.items())
             ]
             values.append(("rejected camera_info", str(self.rejected_infos)))
+            values.append(("3D outputs failed", str(sum(self.output_errors.values()))))
             values += list((info or {}).items())
             return Report(level, msg, values)
 

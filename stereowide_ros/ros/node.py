@@ -113,7 +113,8 @@ class StereoWideNode(Node):
         self._log_times: dict[str, float] = {}
         self._warned: set[str] = set()
         self._cv = threading.Condition()
-        self._pending = None
+        self._pending = None  # (pair, the parameters in force when it was formed)
+        self._in_progress = 0  # 1 while the worker computes a pair (the books' fourth term)
         self._stop = False
         self.rectify_cache = RectifyCache(4)  # worker thread only
         # (Misalignment or None, matches, check seconds, checks so far): one reference swap
@@ -207,16 +208,8 @@ class StereoWideNode(Node):
             # its queued images are lost
             self._unmatched_before += old.dropped + sum(old.pending().values())
         self.health.stall_s = new.diagnostics_stall_seconds
-        if (new.memory_budget_mb, new.precision) != (
-            self.params.memory_budget_mb,
-            self.params.precision,
-        ):
-            # the matcher reads its InferenceConfig once per frame: a swap applies to the next one
-            self.matcher.inference = replace(
-                self.matcher.inference,
-                memory_budget_mb=new.memory_budget_mb,
-                precision=new.precision,
-            )
+        if new.precision != self.params.precision:
+            # the worker applies it with the pairs that arrive from now on (_process)
             self._diag_info["precision"] = self._precision(new)
         self.params = new  # one reference swap: the worker reads a consistent snapshot per frame
         return SetParametersResult(successful=True)
@@ -257,7 +250,9 @@ class StereoWideNode(Node):
                         f"inference slower than input: dropped {self.dropped_stale} stale pair(s) "
                         "so far",
                     )
-                self._pending = pair
+                # the parameters in force when the pair arrived are the ones it is computed with,
+                # whatever changes while it waits
+                self._pending = (pair, self.params)
                 self._cv.notify()
 
     # ------------------------------------------------------------------ inference (worker thread)
@@ -272,24 +267,40 @@ class StereoWideNode(Node):
                         last_trim, dirty = time.monotonic(), False
                 if self._stop:
                     return
-                pair, self._pending = self._pending, None
+                (pair, params), self._pending = self._pending, None
+                self._in_progress = 1
+            published = [False]  # set once the disparity went out: later errors are not rejections
             try:
-                self._process(*pair)
+                self._process(*pair, params, published)
             except ImageConversionError as exc:
                 self.health.reject(exc.reason)
                 self._reject("image", f"image pair skipped: {exc}")
             except Exception as exc:  # noqa: BLE001 - one bad frame must never stop the node
-                self.health.reject(f"error {type(exc).__name__}")
-                self._reject("error", f"frame skipped after {type(exc).__name__}: {exc}")
+                if published[0]:
+                    self.health.output_error(f"error {type(exc).__name__}")
+                    self._reject("error", f"3D outputs skipped after {type(exc).__name__}: {exc}")
+                else:
+                    self.health.reject(f"error {type(exc).__name__}")
+                    self._reject("error", f"frame skipped after {type(exc).__name__}: {exc}")
+            finally:
+                with self._cv:
+                    self._in_progress = 0
             dirty = True
             # under continuous load too, but rarely (it costs ~40 ms)
             if time.monotonic() - last_trim > 30.0:
                 give_back_freed_memory()
                 last_trim, dirty = time.monotonic(), False
 
-    def _process(self, left_item, right_item, stamp_ns: int) -> None:
+    def _process(
+        self, left_item, right_item, stamp_ns: int, p: NodeParams, published: list
+    ) -> None:
         (lmsg, t_arrival), (rmsg, _) = left_item, right_item
-        p = self.params
+        inference = replace(
+            self.matcher.inference, memory_budget_mb=p.memory_budget_mb, precision=p.precision
+        )
+        if inference != self.matcher.inference:
+            # the matcher reads its InferenceConfig once per frame (worker thread only)
+            self.matcher.inference = inference
         li, ri = self._infos(stamp_ns, p.rectify)
         if p.rectify:
             lmsg, rmsg = rectify_pair(lmsg, rmsg, li, ri, self.rectify_cache)
@@ -297,9 +308,12 @@ class StereoWideNode(Node):
         msg, conf = compute_disparity_msg(self.matcher, lmsg, rmsg, calib, p, p.publish_confidence)
         self.last_model_s = sum(self.matcher.last_timings.values())
         self.pub.publish(msg)
+        self.frames_out += 1
+        published[0] = True
+        self.last_latency_s = time.monotonic() - t_arrival
+        self.health.output("disparity", self.last_model_s, self.last_latency_s)
         if conf is not None:
             self.pub_conf.publish(conf)
-        self.frames_out += 1
         depth = cloud = None
         if p.publish_depth or p.publish_points:
             if calib.geometry is None:
@@ -317,8 +331,6 @@ class StereoWideNode(Node):
                     self.pub_depth.publish(depth)
                 if cloud is not None:
                     self.pub_points.publish(cloud)
-        self.last_latency_s = time.monotonic() - t_arrival
-        self.health.output("disparity", self.last_model_s, self.last_latency_s)
         if depth is not None:
             self.health.output("depth")
         if cloud is not None:
@@ -394,6 +406,11 @@ class StereoWideNode(Node):
         info["rectify"] = "on" if p.rectify else "off"
         info["rectification maps built"] = str(self.rectify_cache.builds)
         info["images waiting for a partner"] = str(sum(self.sync.pending().values()))
+        with self._cv:
+            # pairs matched = disparity published + stale + rejected + these (the books)
+            info["pairs waiting or in progress"] = str(
+                (self._pending is not None) + self._in_progress
+            )
         report = self.health.report(
             self.unmatched(), info, degraded="; ".join(self._kernel_warnings)
         )
