@@ -22,7 +22,9 @@ import argparse
 import hashlib
 import json
 import logging
+import math
 import os
+import re
 import time
 from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field, fields
@@ -32,7 +34,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .data.datasets import StereoSample, load_split
+from .cli_errors import OneLineParser, fail
+from .data.datasets import DatasetError, StereoSample, load_entry, read_split
 from .data.patches import DEFAULT_PATCH, PatchBatch, PatchConfig, PatchSampler, soft_targets
 from .data.synthetic import SyntheticConfig, make_dataset
 from .matcher import resolve_device
@@ -44,20 +47,40 @@ from .model.siamese import SiameseConfig
 log = logging.getLogger("stereowide.train")
 
 
+class ConfigError(ValueError):
+    """A ``TrainConfig`` value out of range, named by its ``stereowide-train`` flag."""
+
+
+class TrainError(RuntimeError):
+    """A run that cannot start: ``--resume`` without a checkpoint, an ``--out`` that cannot be
+    created, a checkpoint that does not fit."""
+
+
 def _flag(
-    default, help: str, flag: str | None = None, parse=None, cli_default=None, **argparse_kw
+    default,
+    help: str,
+    flag: str | None = None,
+    parse=None,
+    cli_default=None,
+    check=None,
+    **argparse_kw,
 ):
-    """A ``TrainConfig`` field together with its ``stereowide-train`` flag.
+    """A ``TrainConfig`` field together with its ``stereowide-train`` flag and its value check.
 
     The help text and the ``add_argument`` keywords live in the field's metadata, so that
     ``build_parser`` and ``config_from_args`` are generated from the one declaration. ``flag``
     names a flag other than ``--field-name`` (e.g. ``--no-augment`` for ``augment``); ``parse``
     maps the parsed value back to the field's (e.g. a list to a tuple, "on" to True), and
-    ``cli_default`` is then the flag's default when it differs from the field's.
+    ``cli_default`` is then the flag's default when it differs from the field's.  ``check(value)``
+    says what is wrong with a value ("must be >= 1") or returns None; ``TrainConfig`` runs it for
+    library callers and the command line alike (``choices`` are checked without one).
     """
     if cli_default is not None:
         argparse_kw["default"] = cli_default
-    meta = {"help": help, "flag": flag, "parse": parse, "argparse": argparse_kw}
+    choices = argparse_kw.get("choices")
+    if check is None and choices is not None and parse is None:
+        check = _one_of(choices)
+    meta = {"help": help, "flag": flag, "parse": parse, "argparse": argparse_kw, "check": check}
     return field(default=default, metadata=meta)
 
 
@@ -65,43 +88,125 @@ def _on(value: str) -> bool:
     return value == "on"
 
 
+def _one_of(choices):
+    return lambda v: None if v in choices else "must be one of " + ", ".join(choices)
+
+
+def _int_min(lo: int):
+    return lambda v: None if v >= lo else f"must be >= {lo}"
+
+
+def _float_min(lo: float, strict: bool = False):
+    def check(v: float) -> str | None:
+        ok = math.isfinite(v) and (v > lo if strict else v >= lo)
+        return None if ok else f"must be a finite number {'>' if strict else '>='} {lo:g}"
+
+    return check
+
+
+def _fraction(v: float) -> str | None:
+    return None if 0.0 <= v <= 1.0 else "must be in 0..1"
+
+
+def _optional(check):
+    """None passes (the field's "not given": a default chosen elsewhere)."""
+    return lambda v: None if v is None else check(v)
+
+
+def _each(check):
+    def each(vs) -> str | None:
+        return next((f"{p} (each value)" for p in map(check, vs) if p), None)
+
+    return each
+
+
+def _scale_range(v: tuple[float, float]) -> str | None:
+    lo, hi = v
+    if math.isfinite(hi) and 0 < lo <= hi:
+        return None
+    return "must be MIN MAX with 0 < MIN <= MAX"
+
+
+def _device(v: str) -> str | None:
+    return (
+        None if re.fullmatch(r"auto|cpu|cuda(:\d+)?", v) else "must be cpu, cuda, cuda:N or auto"
+    )
+
+
+def _frame_weights_problem(v: str) -> str | None:
+    try:
+        parse_frame_weights(v)
+    except ValueError:
+        return "must be PREFIX=W,... with finite weights W >= 0"
+    return None
+
+
+def flag_name(f) -> str:
+    """The ``stereowide-train`` flag of a ``TrainConfig`` field."""
+    return f.metadata["flag"] or "--" + f.name.replace("_", "-")
+
+
+def _shown(v) -> str:
+    if isinstance(v, (tuple, list)):
+        return " ".join(map(str, v)) or "nothing"
+    return repr(v) if isinstance(v, str) else str(v)
+
+
 @dataclass
 class TrainConfig:
     variant: str = _flag("S7", "siamese architecture", choices=["S4", "S7", "S9"])
     correlation: str = _flag("learned", "correlation layer", choices=["inner", "learned"])
     # None: the paper's size for the variant
-    patch: int | None = _flag(None, "left patch size (default: 10/28/56 for S4/S7/S9)", type=int)
+    patch: int | None = _flag(
+        None,
+        "left patch size (default: 10/28/56 for S4/S7/S9)",
+        type=int,
+        check=_optional(_int_min(1)),
+    )
     # training D (inference may use any D)
-    max_disp: int = _flag(128, "training max disparity D", type=int)
-    context: int = _flag(12, "real-image margin around each crop (px)", type=int)
-    pixels_per_patch: int = _flag(64, "GT pixels per patch in the loss", type=int)
-    batch: int = _flag(16, "patches per step (per process)", type=int)
-    iterations: int = _flag(1000, "training steps", type=int)
-    lr: float = _flag(1e-3, "Adam learning rate (paper: 1e-3)", type=float)
+    max_disp: int = _flag(128, "training max disparity D", type=int, check=_int_min(1))
+    context: int = _flag(
+        12, "real-image margin around each crop (px)", type=int, check=_int_min(0)
+    )
+    pixels_per_patch: int = _flag(
+        64, "GT pixels per patch in the loss", type=int, check=_int_min(1)
+    )
+    batch: int = _flag(16, "patches per step (per process)", type=int, check=_int_min(1))
+    iterations: int = _flag(1000, "training steps", type=int, check=_int_min(1))
+    lr: float = _flag(
+        1e-3, "Adam learning rate (paper: 1e-3)", type=float, check=_float_min(0, strict=True)
+    )
     lr_drops: tuple[float, ...] = _flag(
         (0.6, 0.85),
         "fractions of the run at which the lr is divided by 5",
         parse=tuple,
+        check=_each(_fraction),
         type=float,
         nargs="*",
     )
-    seed: int = _flag(0, "random seed", type=int)
+    seed: int = _flag(0, "random seed", type=int, check=_int_min(0))
     data_root: str | None = _flag(
         None, "dataset root (default: the split file's parent folder's parent)"
     )
     train_split: str | None = _flag(None, "split file of training frames (e.g. splits/train.txt)")
     val_split: str | None = _flag(None, "split file for periodic validation (monitoring only)")
-    synthetic: int = _flag(0, "number of synthetic pairs to generate and mix in", type=int)
+    synthetic: int = _flag(
+        0, "number of synthetic pairs to generate and mix in", type=int, check=_int_min(0)
+    )
     # 1.0 if there is no real data
-    synthetic_fraction: float = _flag(0.0, "share of each batch from synthetic pairs", type=float)
-    val_every: int = _flag(500, "validate every N steps", type=int)
-    val_batches: int = _flag(8, "validation batches (fixed crops)", type=int)
-    checkpoint_every: int = _flag(500, "checkpoint every N steps", type=int)
+    synthetic_fraction: float = _flag(
+        0.0, "share of each batch from synthetic pairs", type=float, check=_fraction
+    )
+    val_every: int = _flag(500, "validate every N steps", type=int, check=_int_min(1))
+    val_batches: int = _flag(8, "validation batches (fixed crops)", type=int, check=_int_min(1))
+    checkpoint_every: int = _flag(500, "checkpoint every N steps", type=int, check=_int_min(1))
     out: str = _flag("runs/train", "output folder (last.pt, history.json, curves.png)")
     resume: bool = _flag(False, "continue from <out>/last.pt", action="store_true")
-    device: str = _flag("auto", "cpu, cuda, cuda:N or auto")
+    device: str = _flag("auto", "cpu, cuda, cuda:N or auto", check=_device)
     bf16: str = _flag("auto", "bf16 autocast of the siamese pass", choices=["auto", "on", "off"])
-    threads: int | None = _flag(None, "torch intra-op threads", type=int)
+    threads: int | None = _flag(
+        None, "torch intra-op threads", type=int, check=_optional(_int_min(1))
+    )
     augment: bool = _flag(
         True, "disable photometric/flip augmentation", flag="--no-augment", action="store_false"
     )
@@ -123,6 +228,7 @@ class TrainConfig:
         "train only the correlation head for the first N steps (with --init-features)",
         type=int,
         metavar="N",
+        check=_int_min(0),
     )
     init: str | None = _flag(
         None,
@@ -145,17 +251,27 @@ class TrainConfig:
         choices=["on", "off"],
     )
     # batch still counts patches
-    strip: int = _flag(1, "patches side by side per crop (sharing context and range)", type=int)
+    strip: int = _flag(
+        1,
+        "patches side by side per crop (sharing context and range)",
+        type=int,
+        check=_int_min(1),
+    )
     scale: tuple[float, float] = _flag(
         (1.0, 1.0),
         "scale augmentation range (both views and the GT disparity), e.g. 0.5 1.2",
         parse=tuple,
+        check=_scale_range,
         type=float,
         nargs=2,
         metavar=("MIN", "MAX"),
     )
-    scale_prob: float = _flag(1.0, "share of crops drawn at a random scale", type=float)
-    v_jitter: float = _flag(0.0, "max vertical shift of the right view (px)", type=float)
+    scale_prob: float = _flag(
+        1.0, "share of crops drawn at a random scale", type=float, check=_fraction
+    )
+    v_jitter: float = _flag(
+        0.0, "max vertical shift of the right view (px)", type=float, check=_float_min(0)
+    )
     # asymmetric: each view independently
     photometric: str = _flag(
         "basic",
@@ -163,31 +279,41 @@ class TrainConfig:
         choices=["basic", "strong"],
     )
     hard_fraction: float = _flag(
-        0.0, "share of crops centred on textureless, large-disparity or x < D pixels", type=float
+        0.0,
+        "share of crops centred on textureless, large-disparity or x < D pixels",
+        type=float,
+        check=_fraction,
     )
     # the last matching prefix wins, 1 where none matches
     frame_weights: str = _flag(
         "",
         "sampling weights of frames by name prefix, e.g. flyingthings3d=0.3",
         metavar="PREFIX=W,...",
+        check=_frame_weights_problem,
     )
 
     def __post_init__(self) -> None:
+        """Every field by its flag's check, then the rules between fields (ConfigError, naming
+        the flags)."""
+        for f in fields(self):
+            check = f.metadata.get("check")
+            problem = check(getattr(self, f.name)) if check is not None else None
+            if problem:
+                raise ConfigError(f"{flag_name(f)} {problem}, got {_shown(getattr(self, f.name))}")
         if self.patch is None:
             self.patch = DEFAULT_PATCH[SiameseConfig(variant=self.variant).variant]
-        if not 0.0 <= self.synthetic_fraction <= 1.0:
-            raise ValueError("synthetic_fraction must be in [0, 1]")
         if self.train_split is None and self.synthetic == 0:
-            raise ValueError("nothing to train on: give a train split and/or synthetic pairs")
-        if self.iterations < 1 or self.batch < 1 or self.lr <= 0:
-            raise ValueError("iterations and batch must be >= 1 and lr > 0")
-        if self.bf16 not in ("auto", "on", "off"):
-            raise ValueError("bf16 must be auto, on or off")
-        if self.head_warmup < 0:
-            raise ValueError("head_warmup must be >= 0")
-        if self.strip < 1 or self.batch % self.strip:
-            raise ValueError("batch must be a multiple of strip")
-        parse_frame_weights(self.frame_weights)  # raises on a bad spec
+            raise ConfigError(
+                "nothing to train on: give --train-split FILE and/or --synthetic N (N >= 1)"
+            )
+        if self.batch % self.strip:
+            raise ConfigError(
+                f"--batch must be a multiple of --strip ({self.strip}), got {self.batch}"
+            )
+        if self.init and self.init_features:
+            raise ConfigError(
+                "--init and --init-features exclude each other (--init loads the towers too)"
+            )
 
 
 def parse_frame_weights(spec: str) -> list[tuple[str, float]]:
@@ -199,7 +325,7 @@ def parse_frame_weights(spec: str) -> list[tuple[str, float]]:
             val = float(w)
         except ValueError:
             val = -1.0
-        if not sep or not name or val < 0:
+        if not sep or not name or not math.isfinite(val) or val < 0:
             raise ValueError(f"bad frame weight {part!r}: expected prefix=weight (weight >= 0)")
         out.append((name, val))
     return out
@@ -522,11 +648,31 @@ def _plot(history: list[dict], path: Path) -> None:
     os.replace(tmp, path)
 
 
+def _split_samples(split: str, data_root: str | None, patch: int) -> list[StereoSample]:
+    """A split file's frames (load_split's data-root rule), each error naming the split file and
+    its entry, and frames smaller than a patch refused."""
+    path = Path(split)
+    root = Path(data_root) if data_root is not None else path.parent.parent
+    samples = []
+    for entry in read_split(path):
+        try:
+            s = load_entry(root, entry)
+        except DatasetError as exc:
+            raise DatasetError(f"{path}: entry {entry!r}: {exc}") from exc
+        h, w = s.disparity.shape
+        if min(h, w) < patch:
+            raise DatasetError(
+                f"{path}: entry {entry!r}: frame is {w}x{h} px, smaller than the {patch} px patch"
+            )
+        samples.append(s)
+    return samples
+
+
 def _samples(
     cfg: TrainConfig,
 ) -> tuple[list[StereoSample], list[StereoSample], list[StereoSample]]:
-    real = load_split(cfg.train_split, cfg.data_root) if cfg.train_split else []
-    val = load_split(cfg.val_split, cfg.data_root) if cfg.val_split else []
+    real = _split_samples(cfg.train_split, cfg.data_root, cfg.patch) if cfg.train_split else []
+    val = _split_samples(cfg.val_split, cfg.data_root, cfg.patch) if cfg.val_split else []
     syn = []
     if cfg.synthetic:
         scfg = SyntheticConfig(height=160, width=320, max_disp=min(float(cfg.max_disp), 100.0))
@@ -534,22 +680,57 @@ def _samples(
     return real, val, syn
 
 
+def _sampler(
+    samples: list[StereoSample], pcfg: PatchConfig, seed: int, split: str | None, weights=None
+) -> PatchSampler:
+    try:
+        return PatchSampler(samples, pcfg, seed, weights)
+    except ValueError as exc:  # no frame with GT in range (or all weights 0)
+        raise DatasetError(f"{split or 'synthetic pairs'}: {exc}") from exc
+
+
+def _checkpoint_for(path: str | os.PathLike, cfg: TrainConfig) -> dict:
+    """A checkpoint to continue or fine-tune from, refused unless of this run's architecture."""
+    ck = read_checkpoint(path)
+    variant = ck["config"].get("siamese", {}).get("variant")
+    correlation = ck["config"].get("correlation", cfg.correlation)
+    if (variant, correlation) != (cfg.variant, cfg.correlation):
+        raise CheckpointError(
+            f"{path}: an {variant}-{correlation} checkpoint, this run is {cfg.variant}-"
+            f"{cfg.correlation} (--variant / --correlation)"
+        )
+    return ck
+
+
 def train(cfg: TrainConfig) -> TrainResult:
+    """Train as ``cfg`` says.  Everything a run starts from (the resumed checkpoint, the data,
+    the checkpoints of --init / --init-features) is read and checked before anything is written
+    to ``cfg.out`` and before the ranks of a torchrun launch meet: bad input raises ConfigError,
+    DatasetError, CheckpointError or TrainError on every rank alike, with ``cfg.out`` untouched."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     device = resolve_device(cfg.device)
-    if world > 1:
-        import torch.distributed as dist
-
-        if device.type == "cuda":
-            device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
-            torch.cuda.set_device(device)
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    if world > 1 and device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(device)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    last = out / "last.pt"
+    if out.exists() and not out.is_dir():
+        raise TrainError(f"--out {out} is a file, not a folder")
+    resumed = None
+    if cfg.resume:
+        if not last.is_file():
+            # a mistyped --out must not restart a long run from step 0
+            raise TrainError(f"--resume: no checkpoint {last} to continue from")
+        resumed = _checkpoint_for(last, cfg)
+        if not {"step", "optimizer"} <= resumed["extra"].keys():
+            raise TrainError(
+                f"--resume: {last} holds no training state (a release file?); --init CKPT "
+                "fine-tunes from one"
+            )
     real, val, syn = _samples(cfg)
     pcfg = PatchConfig(
         cfg.patch,
@@ -570,22 +751,17 @@ def train(cfg: TrainConfig) -> TrainResult:
     crops = cfg.batch // cfg.strip
     n_syn = int(round(crops * frac)) if syn else 0
     if real and crops - n_syn > 0:
-        samplers.append(
-            (
-                PatchSampler(
-                    real, pcfg, seed, frame_weights([s.name for s in real], cfg.frame_weights)
-                ),
-                crops - n_syn,
-            )
-        )
+        weights = frame_weights([s.name for s in real], cfg.frame_weights)
+        samplers.append((_sampler(real, pcfg, seed, cfg.train_split, weights), crops - n_syn))
     if n_syn:
-        samplers.append((PatchSampler(syn, pcfg, seed + 1), n_syn))
+        samplers.append((_sampler(syn, pcfg, seed + 1, None), n_syn))
     val_batches = []
     if val:
-        vs = PatchSampler(
+        vs = _sampler(
             val,
             PatchConfig(cfg.patch, cfg.max_disp, cfg.context, cfg.pixels_per_patch, False),
             12345,
+            cfg.val_split,
         )
         val_batches = [vs.sample(cfg.batch) for _ in range(cfg.val_batches)]
 
@@ -604,11 +780,9 @@ def train(cfg: TrainConfig) -> TrainResult:
     )
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     step, history = 0, []
-    last = out / "last.pt"
-    if cfg.resume and last.is_file():
-        ck = read_checkpoint(last)
-        net.load_state_dict(ck["state_dict"])
-        ex = ck["extra"]
+    if resumed is not None:
+        net.load_state_dict(resumed["state_dict"])
+        ex = resumed["extra"]
         opt.load_state_dict(ex["optimizer"])
         step, history = int(ex["step"]), list(ex.get("history", []))
         states = ex.get("sampler_states", [])
@@ -618,23 +792,31 @@ def train(cfg: TrainConfig) -> TrainResult:
         if rank == 0:
             log.info("resumed from %s at step %d", last, step)
     elif cfg.init:
-        ck = read_checkpoint(cfg.init)
-        if (
-            ck["config"].get("siamese", {}).get("variant") != cfg.variant
-            or ck["config"].get("correlation", cfg.correlation) != cfg.correlation
-        ):
-            raise CheckpointError(f"{cfg.init}: not an {cfg.variant}-{cfg.correlation} checkpoint")
-        net.load_state_dict(ck["state_dict"])
+        try:
+            net.load_state_dict(_checkpoint_for(cfg.init, cfg)["state_dict"])
+        except CheckpointError as exc:
+            raise CheckpointError(f"--init: {exc}") from exc
         if rank == 0:
             log.info("network initialised from %s (fine-tuning)", cfg.init)
     elif cfg.init_features:
-        n = init_features_from(net, cfg.init_features)
+        try:
+            n = init_features_from(net, cfg.init_features)
+        except CheckpointError as exc:
+            raise CheckpointError(f"--init-features: {exc}") from exc
         if rank == 0:
             log.info(
                 "siamese towers initialised from %s (%d tensors); correlation head starts fresh",
                 cfg.init_features,
                 n,
             )
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise TrainError(f"--out {out}: cannot create the folder: {exc.strerror}") from exc
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     model = fwd
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel as DDP
@@ -760,7 +942,7 @@ def _jsonable(cfg: TrainConfig) -> dict:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``stereowide-train`` flags, one per ``TrainConfig`` field (from its metadata)."""
-    ap = argparse.ArgumentParser(
+    ap = OneLineParser(
         prog="stereowide-train",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -768,8 +950,7 @@ def build_parser() -> argparse.ArgumentParser:
     for f in fields(TrainConfig):
         meta = f.metadata
         kw = {"default": f.default, **meta["argparse"]}
-        name = meta["flag"] or "--" + f.name.replace("_", "-")
-        ap.add_argument(name, dest=f.name, help=meta["help"], **kw)
+        ap.add_argument(flag_name(f), dest=f.name, help=meta["help"], **kw)
     return ap
 
 
@@ -783,14 +964,14 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Bad flags, data or checkpoints: one line naming them, exit code 2 (cli_errors), before
+    anything is written."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    cfg = config_from_args(args)
     try:
-        res = train(cfg)
-    except CheckpointError as exc:
-        print(f"error: {exc}")
-        return 2
+        res = train(config_from_args(args))
+    except (ConfigError, DatasetError, CheckpointError, TrainError) as exc:
+        return fail("stereowide-train", exc)
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"done: {res.step} steps, checkpoint {res.checkpoint}")
     return 0

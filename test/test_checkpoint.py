@@ -174,7 +174,7 @@ def test_hostile_checkpoint_cli_exits_2_with_a_message(tmp_path, s4_ckpt, capsys
     path = _hostile(tmp_path, s4_ckpt, _sia(theta=10**9))
     assert main(["info", str(path)]) == 2
     assert main(["export", str(path), str(tmp_path / "out.pt")]) == 2
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert (
         out.count("error: ") == 2
         and "theta = 1000000000 is out of range" in out

@@ -175,7 +175,7 @@ def test_torchrun_two_processes_identical_weights(tmp_path):
 def test_config_errors():
     with pytest.raises(ValueError, match="nothing to train on"):
         TrainConfig()
-    with pytest.raises(ValueError, match="synthetic_fraction"):
+    with pytest.raises(ValueError, match="--synthetic-fraction"):
         TrainConfig(synthetic=2, synthetic_fraction=2.0)
 
 
@@ -303,5 +303,5 @@ def test_train_with_strips_and_augmentation_runs(tmp_path):
         )
     )
     assert res.step == 4 and np.isfinite(res.history[-1]["loss"])
-    with pytest.raises(ValueError, match="multiple of strip"):
+    with pytest.raises(ValueError, match="multiple of --strip"):
         TrainConfig(synthetic=2, batch=6, strip=4)

@@ -232,11 +232,12 @@ def export_checkpoint(src: str | os.PathLike, dst: str | os.PathLike) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
+    """A bad command line, an unreadable checkpoint or an unwritable destination: one line, exit
+    code 2 (cli_errors)."""
+    from ..cli_errors import OneLineParser, fail
 
-    ap = argparse.ArgumentParser(
-        prog="python -m stereowide_ros.model.checkpoint", description="checkpoint utilities"
-    )
+    prog = "python -m stereowide_ros.model.checkpoint"
+    ap = OneLineParser(prog=prog, description="checkpoint utilities")
     sub = ap.add_subparsers(dest="cmd", required=True)
     ex = sub.add_parser(
         "export", help="strip a training checkpoint to weights + metadata for shipping"
@@ -264,8 +265,9 @@ def main(argv: list[str] | None = None) -> int:
                 }
             )
     except CheckpointError as exc:
-        print(f"error: {exc}")
-        return 2
+        return fail(prog, exc)
+    except OSError as exc:  # the destination of export: a missing or read-only folder
+        return fail(prog, f"cannot write {args.dst}: {exc.strerror}")
     return 0
 
 
