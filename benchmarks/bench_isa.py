@@ -1,32 +1,47 @@
 """The kernel variants side by side on this CPU: every instruction-set build it can run, and
 torch's own kernels (``native_kernel: false``), for S7 + learned + SGM at KITTI size.
 
-    python benchmarks/bench_isa.py [--repeats 2] [--size KITTI|VGA] [--variants avx2,avx512]
+    python benchmarks/bench_isa.py [--repeats 2] [--size KITTI|VGA] [--rows avx2,torch-avx2]
 
-Prints the CPU, torch's fp32 2048^3 matmul rate (the machine's practical ceiling, measured at the
-start and the end), then per variant the median stage times of ``StereoMatcher.compute`` (features,
-correlation, SGM readout), the correlation's GFLOP/s as a share of the matmul rate, and the frame
-as a multiple of its fp32 FLOP floor (network FLOPs / matmul rate).  Rows are interleaved (round
-robin over the variants, ``--repeats`` rounds) so that a slow minute of this shared machine hits
-all of them alike.  The shipped S7 + learned weights on a synthetic textured pair shifted 20 px;
-the variant is switched in-process through STEREOWIDE_ISA (native/isa.py).
+Each row runs in a child process with its instruction set capped for *everything* in it: our C
+kernels through STEREOWIDE_ISA, and torch's through MKL_ENABLE_INSTRUCTIONS, ONEDNN_MAX_CPU_ISA and
+ATEN_CPU_CAPABILITY.  So on an AVX-512 machine the ``avx2`` rows emulate an AVX2-only CPU of the
+same clock: features, GEMM ceiling and kernels all limited to AVX2 (a real AVX2 CPU has its own
+caches and ports: the emulation is an estimate, the CPU it ran on is printed).  Per row: torch's
+fp32 2048^3 matmul rate under the same cap (the ceiling of that instruction set), the median stage
+times of ``StereoMatcher.compute`` (features, correlation, SGM readout), the correlation's GFLOP/s
+as a share of that ceiling, and the frame as a multiple of its fp32 FLOP floor (network FLOPs /
+ceiling).  Rows are run twice, in one order and then in the reverse, so that a slow minute of a
+shared machine hits all of them alike.  The shipped S7 + learned weights, fp32, on a synthetic
+textured pair shifted 20 px.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
+import subprocess
+import sys
 import time
 
 import numpy as np
 import torch
 
-from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
-from stereowide_ros.model.native import isa, loader
-from stereowide_ros.model.native import sgm as native_sgm
+from stereowide_ros.model.native import isa
 
 SIZES = {"KITTI": (375, 1242, 228), "VGA": (480, 640, 128)}
+# torch's own instruction-set caps for a row whose kernels are capped at ``variant``
+TORCH_CAPS = {
+    "generic": {"MKL_ENABLE_INSTRUCTIONS": "AVX2", "ONEDNN_MAX_CPU_ISA": "AVX2",
+                "ATEN_CPU_CAPABILITY": "avx2"},
+    "avx2": {"MKL_ENABLE_INSTRUCTIONS": "AVX2", "ONEDNN_MAX_CPU_ISA": "AVX2",
+             "ATEN_CPU_CAPABILITY": "avx2"},
+    "avx512": {},
+    "amx": {},
+    "neon": {},
+}  # fmt: skip
 
 
 def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
@@ -42,19 +57,65 @@ def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
     return 2 * n**3 / best / 1e9
 
 
-def network_flops(matcher: StereoMatcher, h: int, w: int, d: int) -> tuple[float, float]:
-    """(features of both images, learned correlation) FLOPs, as bench_inference counts them."""
-    from bench_inference import correlation_flops, feature_flops  # the same FLOP accounting
-
-    return 2 * feature_flops(matcher.model, h, w), correlation_flops("learned", h, w, d)
-
-
 def textured_pair(h: int, w: int, shift: int = 20) -> tuple[np.ndarray, np.ndarray]:
     import cv2
 
     rng = np.random.default_rng(0)
     left = cv2.GaussianBlur(rng.random((h, w + shift)).astype(np.float32), (0, 0), 1.2)
     return left[:, shift:].copy(), left[:, :w].copy()
+
+
+def child(row: str, size: str, frames: int) -> None:
+    """One row in this process (its caps already in the environment): prints one JSON line."""
+    from bench_inference import correlation_flops, feature_flops  # the same FLOP accounting
+
+    from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
+    from stereowide_ros.model.native import kernels
+
+    h, w, d = SIZES[size]
+    left, right = textured_pair(h, w)
+    torch.manual_seed(0)
+    gemm = matmul_gflops()
+    m = StereoMatcher.from_checkpoint(
+        inference=InferenceConfig(precision="fp32", native_kernel=not row.startswith("torch"))
+    )
+    uses = {u.stage: u.describe() for u in kernels.in_use("cpu", m.inference.native_kernel)}
+    rc = ReadoutConfig(refine="sgm")
+    m.compute(left, right, d, rc)  # warm-up: torch.compile, first-use builds, page mapping
+    runs = []
+    for _ in range(frames):
+        t0 = time.perf_counter()
+        r = m.compute(left, right, d, rc)
+        runs.append(dict(r.timings, total_s=time.perf_counter() - t0))
+    med = {k: statistics.median(x[k] for x in runs) for k in runs[0]}
+    print(
+        json.dumps(
+            {
+                "row": row,
+                "gemm": max(gemm, matmul_gflops()),
+                "features_flops": 2 * feature_flops(m.model, h, w),
+                "corr_flops": correlation_flops("learned", h, w, d),
+                "kernels": uses,
+                **med,
+            }
+        )
+    )
+
+
+def run_row(row: str, size: str, frames: int) -> dict:
+    variant = row.split("-")[-1] if row.startswith("torch") else row
+    env = {**os.environ, **TORCH_CAPS[variant]}
+    env[isa.ENV] = variant
+    out = subprocess.run(
+        [sys.executable, __file__, "--child", row, "--size", size, "--frames", str(frames)],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    if out.returncode != 0:
+        raise RuntimeError(f"row {row} failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def cpu_name() -> str:
@@ -67,81 +128,59 @@ def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--repeats", type=int, default=2, help="interleaved timed rounds (median)")
+    ap.add_argument("--repeats", type=int, default=2, help="timed frames per row and pass")
     ap.add_argument("--size", choices=sorted(SIZES), default="KITTI", help="frame size and D")
     ap.add_argument(
-        "--variants",
+        "--rows",
         default="",
-        help="comma-separated variants to time (default: every one this CPU runs) plus 'torch'",
+        help="comma-separated rows: a variant (generic, avx2, avx512, amx, neon) or torch-VARIANT "
+        "(torch's correlation under that variant's caps); default: every variant this CPU runs, "
+        "and torch under the best and under avx2",
     )
-    ap.add_argument(
-        "--skip-torch",
-        action="store_true",
-        help="skip the torch-kernel row (its first call compiles)",
-    )
+    ap.add_argument("--child", default="", help=argparse.SUPPRESS)
+    ap.add_argument("--frames", type=int, default=1, help=argparse.SUPPRESS)
     args = ap.parse_args()
-    flags = isa.cpu_flags()
+    if args.child:
+        child(args.child, args.size, args.frames)
+        return
     runnable = [n for n in isa.SOURCES["corr_kernel.c"] if isa.runnable(isa.VARIANTS[n])]
-    names = [v for v in args.variants.split(",") if v] or runnable + ["torch"]
-    if args.skip_torch and "torch" in names:
-        names.remove("torch")
+    rows = [r for r in args.rows.split(",") if r] or (
+        runnable + [f"torch-{runnable[-1]}"] + (["torch-avx2"] if "avx2" in runnable[:-1] else [])
+    )
+    flags = isa.cpu_flags()
     wide = sorted(f for f in flags if f in {"avx2", "fma", "avx512f", "amx_bf16", "asimd"})
     print(
         f"CPU: {cpu_name()} ({' '.join(wide)}), {os.cpu_count()} CPUs, torch {torch.__version__}"
     )
-    print(f"variants this CPU runs: {', '.join(runnable)}; timing: {', '.join(names)}")
+    print(f"load average at the start: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
     h, w, d = SIZES[args.size]
-    left, right = textured_pair(h, w)
-    rc = ReadoutConfig(refine="sgm")
-    torch.manual_seed(0)
-    ceiling0 = matmul_gflops()
-    print(f"torch fp32 matmul 2048^3 (best of 10): {ceiling0:.1f} GFLOP/s")
-    base = StereoMatcher.from_checkpoint(inference=InferenceConfig(precision="fp32"))
-    matchers = {}
-    for name in names:
-        if name == "torch":
-            cfg = InferenceConfig(precision="fp32", native_kernel=False)
-        else:
-            cfg = InferenceConfig(precision="fp32")
-        matchers[name] = StereoMatcher(base.model, inference=cfg)
-    ff, fc = network_flops(base, h, w, d)
-    runs: dict[str, list[dict]] = {n: [] for n in names}
-    for rnd in range(args.repeats + 1):  # round 0 warms up (compiles, first-use builds)
-        for name in names:
-            # the torch row keeps the default variant for the SGM (its correlation is torch's)
-            os.environ[isa.ENV] = "" if name == "torch" else name
-            t0 = time.perf_counter()
-            r = matchers[name].compute(left, right, d, rc)
-            tt = dict(r.timings, total_s=time.perf_counter() - t0)
-            tt["sgm_variant"] = loader.status(native_sgm.SOURCE)
-            tt["corr_variant"] = "torch" if name == "torch" else loader.status("corr_kernel.c")
-            if rnd:
-                runs[name].append(tt)
-    os.environ.pop(isa.ENV, None)
-    ceiling1 = matmul_gflops()
-    ceiling = max(ceiling0, ceiling1)
-    floor_s = (ff + fc) / (ceiling * 1e9)
-    print(f"torch fp32 matmul at the end: {ceiling1:.1f} GFLOP/s; ratios below use {ceiling:.1f}")
+    results: dict[str, list[dict]] = {r: [] for r in rows}
+    for order in (rows, rows[::-1]):  # forth and back: drift in the machine's speed evens out
+        for row in order:
+            results[row].append(run_row(row, args.size, args.repeats))
+    print(f"load average at the end: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
+    first = results[rows[0]][0]
+    ff, fc = first["features_flops"], first["corr_flops"]
     print(
         f"{args.size} {w}x{h}, D = {d}, S7 + learned + SGM, fp32: {(ff + fc) / 1e9:.0f} GFLOP "
-        f"(features {ff / 1e9:.0f}, correlation {fc / 1e9:.0f}); FLOP floor {floor_s:.2f} s"
+        f"(features {ff / 1e9:.0f}, correlation {fc / 1e9:.0f}); each row's FLOP floor = that / "
+        "its own GEMM rate; times are medians over both passes"
     )
     print(
-        f"{'row':<8} {'corr kernel':<12} {'SGM kernel':<12} {'features':>9} {'corr':>8} "
-        f"{'SGM':>7} {'total':>8} {'corr % GEMM':>12} {'x floor':>8}"
+        f"{'row':<12} {'correlation':<28} {'SGM':<10} {'GEMM GF/s':>9} {'features':>9} "
+        f"{'corr':>8} {'SGM':>7} {'total':>8} {'corr%GEMM':>9} {'x floor':>8}"
     )
-    for name in names:
-        med = {
-            k: statistics.median(r[k] for r in runs[name])
-            for k in runs[name][0]
-            if k.endswith("_s")
-        }
-        last = runs[name][-1]
+    for row in rows:
+        rs = results[row]
+        med = {k: statistics.median(r[k] for r in rs) for k in rs[0] if k.endswith("_s")}
+        gemm = max(r["gemm"] for r in rs)
+        floor_s = (ff + fc) / (gemm * 1e9)
         corr_rate = fc / med["correlation_s"] / 1e9
+        k = rs[-1]["kernels"]
         print(
-            f"{name:<8} {last['corr_variant']:<12} {last['sgm_variant']:<12} "
+            f"{row:<12} {k['correlation'][:28]:<28} {k['SGM'][:10]:<10} {gemm:>9.1f} "
             f"{med['features_s']:>8.2f}s {med['correlation_s']:>7.2f}s {med['readout_s']:>6.2f}s "
-            f"{med['total_s']:>7.2f}s {100 * corr_rate / ceiling:>11.1f}% "
+            f"{med['total_s']:>7.2f}s {100 * corr_rate / gemm:>8.1f}% "
             f"{med['total_s'] / floor_s:>7.2f}x"
         )
 

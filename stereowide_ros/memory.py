@@ -63,6 +63,26 @@ def give_back_freed_memory() -> None:
         trim(0)
 
 
+# When the node gives freed memory back (its next frame then faults it in again: ~0.5 s of a
+# KITTI frame on the AMX Xeon, more on slower CPUs).  Idle means the stream has stopped, not that
+# it is slow: a camera at one pair per 5 s would otherwise pay the faults on every frame.  Under
+# load at most once per 10 frames, so the re-faulting stays below ~5 % of the frame time whatever
+# the frame time (a time-only rule trimmed after every frame of a 45 s AVX2 frame).
+IDLE_TRIM_S = 10.0
+BUSY_TRIM_FRAMES = 10
+BUSY_TRIM_S = 30.0
+
+
+def trim_due(idle_s: float, frames_since_trim: int, since_trim_s: float) -> bool:
+    """Whether the node should call give_back_freed_memory now: ``idle_s`` since its last frame
+    ended, ``frames_since_trim`` frames and ``since_trim_s`` seconds since the last trim."""
+    if frames_since_trim == 0:
+        return False  # nothing was freed since
+    if idle_s >= IDLE_TRIM_S:
+        return True
+    return frames_since_trim >= BUSY_TRIM_FRAMES and since_trim_s >= BUSY_TRIM_S
+
+
 def single_arena() -> bool:
     """Whether this process was started with one malloc arena (``MALLOC_ARENA_MAX=1``), which the
     node's inference thread needs to reuse freed memory; see the module docstring."""

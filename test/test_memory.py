@@ -131,3 +131,21 @@ def test_the_node_started_without_one_arena_says_so(weights):
     node.env = {**env, "PYTHONUNBUFFERED": "1"}
     with node:
         assert node.wait_for_output("MALLOC_ARENA_MAX is not 1", 60), node.output
+
+
+def test_trim_policy_bounds_the_refaulting_whatever_the_frame_time():
+    """The node gives freed memory back when the stream has stopped (10 s idle), and under load at
+    most once per 10 frames: a slow frame (45 s on an AVX2 CPU) no longer trims after every frame,
+    and a slow camera (a pair every 5 s) no longer trims between every pair."""
+    from stereowide_ros.memory import BUSY_TRIM_FRAMES, IDLE_TRIM_S, trim_due
+
+    assert not trim_due(idle_s=1e6, frames_since_trim=0, since_trim_s=1e6)  # nothing freed since
+    assert trim_due(idle_s=IDLE_TRIM_S, frames_since_trim=1, since_trim_s=0.0)  # stream stopped
+    assert not trim_due(idle_s=4.0, frames_since_trim=1, since_trim_s=5.0)  # a slow camera
+    # 45 s frames back to back: the old 30 s rule trimmed after each one
+    assert not trim_due(idle_s=0.0, frames_since_trim=1, since_trim_s=45.0)
+    assert not trim_due(idle_s=0.0, frames_since_trim=BUSY_TRIM_FRAMES - 1, since_trim_s=405.0)
+    assert trim_due(idle_s=0.0, frames_since_trim=BUSY_TRIM_FRAMES, since_trim_s=450.0)
+    # fast frames: the 30 s floor keeps trims rare too
+    assert not trim_due(idle_s=0.0, frames_since_trim=100, since_trim_s=10.0)
+    assert trim_due(idle_s=0.0, frames_since_trim=100, since_trim_s=31.0)

@@ -39,7 +39,7 @@ from .. import calib_health
 from .diagnostics import HealthMonitor, Report, diagnostic_array, diagnostic_status
 from ..compressed import decode_compressed
 from ..image_msgs import ImageConversionError, image_to_numpy
-from ..memory import give_back_freed_memory, reuse_freed_memory, single_arena
+from ..memory import give_back_freed_memory, reuse_freed_memory, single_arena, trim_due
 from ..model.native import kernels as native_kernels
 from ..pipeline import (
     BY_NAME,
@@ -257,14 +257,19 @@ class StereoWideNode(Node):
 
     # ------------------------------------------------------------------ inference (worker thread)
     def _work(self) -> None:
-        last_trim, dirty = time.monotonic(), False
+        # give freed frame memory back to the OS when the stream stopped, or rarely under load
+        # (memory.trim_due: the next frame faults it all in again)
+        last_trim = last_end = time.monotonic()
+        frames = 0
         while True:
             with self._cv:
                 while self._pending is None and not self._stop:
-                    if not self._cv.wait(timeout=1.0) and dirty:
-                        # idle for a second: give the last frames' freed memory back to the OS
+                    now = time.monotonic()
+                    if not self._cv.wait(timeout=1.0) and trim_due(
+                        now - last_end, frames, now - last_trim
+                    ):
                         give_back_freed_memory()
-                        last_trim, dirty = time.monotonic(), False
+                        last_trim, frames = time.monotonic(), 0
                 if self._stop:
                     return
                 (pair, params), self._pending = self._pending, None
@@ -285,11 +290,11 @@ class StereoWideNode(Node):
             finally:
                 with self._cv:
                     self._in_progress = 0
-            dirty = True
-            # under continuous load too, but rarely (it costs ~40 ms)
-            if time.monotonic() - last_trim > 30.0:
+            frames += 1
+            last_end = time.monotonic()
+            if trim_due(0.0, frames, last_end - last_trim):
                 give_back_freed_memory()
-                last_trim, dirty = time.monotonic(), False
+                last_trim, frames = time.monotonic(), 0
 
     def _process(
         self, left_item, right_item, stamp_ns: int, p: NodeParams, published: list
