@@ -414,6 +414,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--device",
         default="cpu",
+        type=_device,
         help="torch device for the networks: cpu, cuda, cuda:N or auto (default: cpu)",
     )
     p.add_argument(
@@ -539,6 +540,13 @@ def run(args: argparse.Namespace) -> tuple[dict, list[dict], str]:
         json.dumps(_jsonable(payload), indent=2, allow_nan=False) + "\n"
     )
     return agg, per_frame, report
+
+
+def _device(text: str) -> str:
+    """--device's check at parse time (a bad name is a usage error, exit 2, not a traceback)."""
+    if text in ("cpu", "auto", "cuda") or re.fullmatch(r"cuda:\d+", text):
+        return text
+    raise argparse.ArgumentTypeError(f"expected cpu, cuda, cuda:N or auto, got {text!r}")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

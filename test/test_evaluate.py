@@ -420,3 +420,12 @@ def test_no_images_and_usage_errors(tiny_split, tmp_path):
         )
         == 2
     )
+
+
+def test_bad_device_is_a_usage_error_not_a_traceback(capsys):
+    with pytest.raises(SystemExit) as exc:
+        evaluate.main(["--device", "gpu"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "--device: expected cpu, cuda, cuda:N or auto, got 'gpu'" in err
+    assert "Traceback" not in err
