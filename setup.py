@@ -112,6 +112,7 @@ setup(
             "stereowide-eval = stereowide_ros.evaluate:main",
             "stereowide-bag = stereowide_ros.bag.cli:main",
             "stereowide-adapt = stereowide_ros.adapt:main",
+            "stereowide-adapt = stereowide_ros.adapt:main",
         ],
     },
 )

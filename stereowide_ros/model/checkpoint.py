@@ -262,6 +262,16 @@ def main(argv: list[str] | None = None) -> int:
                     "train_max_disp": ck["train_max_disp"],
                     "step": ex_.get("step"),
                     "normalization": ck.get("normalization"),
+                    # stereowide-adapt's provenance (history left out: it is long)
+                    **(
+                        {
+                            "adaptation": {
+                                k: v for k, v in ex_["adaptation"].items() if k != "history"
+                            }
+                        }
+                        if isinstance(ex_.get("adaptation"), dict)
+                        else {}
+                    ),
                 }
             )
     except CheckpointError as exc:

@@ -1,0 +1,518 @@
+"""``stereowide-adapt``: fine-tune the weights on a robot's own unlabeled stereo frames.
+
+    stereowide-adapt recording/ --out adapted.pt --max-disparity 128 --minutes 20
+    stereowide-node --ros-args -p weights:=adapted.pt          # the node loads the result
+
+SRC is a rosbag2 bag (topics and pairing as ``stereowide-bag process``) or a folder with
+``left/`` and ``right/`` holding same-named images.  Recipe (after Tonioni et al., ICCV 2017):
+
+  1. pseudo-labels from the node's own computation: ``refine: sgm`` with its left-right check, no
+     filled pixels, only pixels whose confidence reaches ``--confidence`` (chosen on the train
+     split, docs/adaptation.md);
+  2. the trainer's patch loss on those labels (stereowide_ros.train: fast head, ``--strip``
+     patches per crop), BatchNorm statistics frozen by default;
+  3. optionally, self-training rounds: labels recomputed by the adapting model every
+     ``--refresh-every`` steps;
+  4. a guard: a share of SRC's frames is held out, scored without GT every ``--eval-every`` steps
+     (stereowide_ros.self_score: left-right consistent and photometrically confirmed pixels of the
+     node's output); the best-scoring weights are written only if they beat the starting weights
+     there, else nothing is written (exit code 1).
+
+The state is kept in ``<out>.resume`` while the run lasts (``--resume`` continues it); the written
+checkpoint records its starting weights, the source and the recipe (``python -m
+stereowide_ros.model.checkpoint info adapted.pt``).  Usage errors: one line, exit code 2, nothing
+written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import logging
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .adapt_source import SourceError, SourceFrame, read_source, source_digest
+from .data.datasets import StereoSample
+from .data.patches import DEFAULT_PATCH, PatchConfig, PatchSampler
+from .matcher import StereoMatcher
+from .model.checkpoint import (
+    CheckpointError,
+    default_weights_path,
+    load_checkpoint,
+    read_checkpoint,
+    save_checkpoint,
+)
+from .model.network import InferenceConfig, cpu_has_bf16
+from .pseudo_labels import LabelCache, NodeOutput, cached_node_output, labels_from, node_output
+from .self_score import frame_score, mean_score
+from .train import _Forward, masked_loss, params_digest
+
+log = logging.getLogger("stereowide.adapt")
+
+# chosen on the train split (docs/adaptation.md, "Choosing the threshold")
+DEFAULT_CONFIDENCE = 0.3
+SCORE_KEY = "confirmed"  # the guard's figure (higher is better), see self_score
+
+
+class AdaptError(ValueError):
+    """A usage problem: one line, exit code 2, nothing written."""
+
+
+@dataclass(frozen=True)
+class AdaptConfig:
+    out: str
+    weights: str | None = None  # starting checkpoint; None: the shipped S7 + learned
+    minutes: float = 20.0  # wall-clock budget of the whole run (labels, steps, checks)
+    max_steps: int | None = None  # stop after this many steps even with time left
+    lr: float = 1e-4
+    # sgd: a converged network's weights move only along informative gradients (a fresh Adam moves
+    # every weight by about lr per step, whatever its gradient)
+    optimizer: str = "adam"
+    batch: int = 16  # patches per step
+    strip: int = 4  # patches side by side per crop (the trainer's --strip)
+    confidence: float = DEFAULT_CONFIDENCE
+    holdout: float = 0.2  # share of the frames held out for the guard
+    max_holdout: int = 8  # at most this many held-out frames (each check runs the node on them)
+    eval_every: int = 100  # steps between held-out checks
+    refresh_every: int = 0  # steps between label refreshes by the adapting model; 0: never
+    train_disp: int = 128  # training D (labels above it are not used)
+    bn: str = "frozen"  # "frozen": BatchNorm keeps its statistics; "train": batch statistics
+    seed: int = 0
+    precision: str = "auto"  # of the node computation that makes labels and scores
+    cache_dir: str | None = "runs/adapt/cache"
+    resume: bool = False
+    threads: int | None = None
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        problems = [
+            (self.minutes > 0, f"--minutes must be > 0, got {self.minutes}"),
+            (self.max_steps is None or self.max_steps >= 1, "--max-steps must be >= 1"),
+            (self.lr > 0, f"--lr must be > 0, got {self.lr}"),
+            (self.batch >= 1 and self.strip >= 1, "--batch and --strip must be >= 1"),
+            (self.batch % self.strip == 0, "--batch must be a multiple of --strip"),
+            (0.0 <= self.confidence <= 1.0, "--confidence must be in [0, 1]"),
+            (0.0 < self.holdout < 1.0, "--holdout must be in (0, 1)"),
+            (self.max_holdout >= 1, "--max-holdout must be >= 1"),
+            (self.eval_every >= 1, "--eval-every must be >= 1"),
+            (self.refresh_every >= 0, "--refresh-every must be >= 0"),
+            (1 <= self.train_disp <= 1024, "--train-disparity must be in 1..1024"),
+            (self.bn in ("frozen", "train"), "--bn must be frozen or train"),
+            (self.optimizer in ("adam", "sgd"), "--optimizer must be adam or sgd"),
+            (self.threads is None or self.threads >= 1, "--threads must be >= 1"),
+        ]
+        for ok, text in problems:
+            if not ok:
+                raise AdaptError(text)
+
+    def recipe(self) -> dict:
+        """What decides the result (a resumed run must have the same)."""
+        d = asdict(self)
+        for k in ("out", "minutes", "max_steps", "cache_dir", "resume", "threads", "progress"):
+            d.pop(k)
+        return d
+
+
+@dataclass
+class AdaptResult:
+    written: bool
+    out: str
+    start_score: dict
+    best_score: dict
+    best_step: int
+    steps: int
+    held_out: list[str]
+    history: list[dict] = field(default_factory=list)
+    message: str = ""
+
+
+def split_frames(n: int, share: float, cap: int) -> list[int]:
+    """Indices of the held-out frames: round(share * n) of them (>= 1, <= cap, leaving >= 1 to
+    adapt on), evenly spread over the source (a bag's frames are in time order)."""
+    if n < 2:
+        raise AdaptError(
+            f"the source has {n} usable frame(s): adaptation needs at least 2 "
+            "(frames to adapt on and frames held out to guard against drift)"
+        )
+    k = min(max(1, round(share * n)), cap, n - 1)
+    return sorted({int((i + 0.5) * n / k) for i in range(k)})
+
+
+def _matcher(net, precision: str) -> StereoMatcher:
+    # a copy: StereoMatcher moves its model to channels_last and eval mode
+    return StereoMatcher(
+        copy.deepcopy(net), "cpu", InferenceConfig(use_compile=False, precision=precision)
+    )
+
+
+def _outputs(matcher, frames, cache: LabelCache | None, digest: str) -> list[NodeOutput]:
+    if cache is None:
+        return [node_output(matcher, f.left, f.right, f.max_disp) for f in frames]
+    return [
+        cached_node_output(matcher, cache, digest, f.left, f.right, f.max_disp) for f in frames
+    ]
+
+
+def _score(frames, outs) -> dict:
+    return mean_score([frame_score(f.left, f.right, o.disparity) for f, o in zip(frames, outs)])
+
+
+def _sampler(frames, labels, pcfg: PatchConfig, seed: int) -> PatchSampler:
+    samples = [StereoSample(f.name, f.left, f.right, lab, None) for f, lab in zip(frames, labels)]
+    return PatchSampler(samples, pcfg, seed)
+
+
+def _density(labels) -> float:
+    return 100.0 * float(np.mean([np.isfinite(lab).mean() for lab in labels]))
+
+
+def resume_path(out: str | os.PathLike) -> Path:
+    out = Path(out)
+    return out.with_name(out.name + ".resume")
+
+
+def adapt(
+    frames: list[SourceFrame],
+    cfg: AdaptConfig,
+    source: str = "",
+    on_step: Callable[[int], None] | None = None,
+) -> AdaptResult:
+    """Adapt the starting weights to ``frames`` (see the module doc).  ``on_step(step)`` is called
+    after every step (tests interrupt a run through it)."""
+    t_start = time.perf_counter()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    held = split_frames(len(frames), cfg.holdout, cfg.max_holdout)
+    train_f = [f for i, f in enumerate(frames) if i not in held]
+    hold_f = [frames[i] for i in held]
+    start_path = Path(cfg.weights) if cfg.weights else default_weights_path()
+    try:
+        net, ck = load_checkpoint(start_path)
+    except CheckpointError as exc:
+        raise AdaptError(str(exc)) from exc
+    variant = net.config.siamese.variant
+    pcfg = PatchConfig(DEFAULT_PATCH[variant], cfg.train_disp, 12, 64, True, strip=cfg.strip)
+    state_file = resume_path(cfg.out)
+    src_digest = source_digest(frames)
+    state = None
+    if cfg.resume:
+        if not state_file.is_file():
+            raise AdaptError(f"--resume: no interrupted run to continue ({state_file} not found)")
+        try:
+            state = read_checkpoint(state_file)["extra"]
+        except CheckpointError as exc:
+            raise AdaptError(f"--resume: {exc}") from exc
+        if state.get("source_digest") != src_digest:
+            raise AdaptError(f"--resume: {state_file} was made from another source")
+        if state.get("recipe") != json.loads(json.dumps(cfg.recipe())):
+            raise AdaptError(f"--resume: {state_file} was made with another recipe")
+    elif state_file.exists():
+        raise AdaptError(
+            f"{state_file} holds an interrupted run: continue it with --resume or remove it"
+        )
+    cache = LabelCache(cfg.cache_dir) if cfg.cache_dir else None
+    start_digest = params_digest(net)
+    start_matcher = _matcher(net, cfg.precision)
+    bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and cpu_has_bf16())
+    fwd = _Forward(net, cfg.train_disp, bf16, slice(pcfg.context, pcfg.context + pcfg.patch))
+    opt = (
+        torch.optim.Adam(net.parameters(), lr=cfg.lr)
+        if cfg.optimizer == "adam"
+        else torch.optim.SGD(net.parameters(), lr=cfg.lr, momentum=0.9)
+    )
+
+    if state is None:
+        outs = _outputs(start_matcher, frames, cache, start_digest)
+        labels = [
+            labels_from(outs[i], cfg.confidence) for i in range(len(frames)) if i not in held
+        ]
+        start_score = _score(hold_f, [outs[i] for i in held])
+        best_score, best_step, best_sd = start_score, 0, None
+        step, elapsed0, history, rnd = 0, 0.0, [], 0
+    else:
+        net.load_state_dict(read_checkpoint(state_file)["state_dict"])
+        opt.load_state_dict(state["optimizer"])
+        labels = [t.numpy() for t in state["labels"]]
+        start_score, best_score = state["start_score"], state["best_score"]
+        best_step, best_sd = state["best_step"], state["best_state_dict"]
+        step, elapsed0, history = state["step"], state["elapsed_s"], state["history"]
+        rnd = state["round"]
+        log.info("resumed %s at step %d", state_file, step)
+    if not any(np.isfinite(lab).any() for lab in labels):
+        raise AdaptError(
+            f"no pseudo-label in the frames to adapt on (no pixel passed the left-right check "
+            f"with confidence >= {cfg.confidence})"
+        )
+    try:
+        sampler = _sampler(train_f, labels, pcfg, cfg.seed * 7919 + rnd)
+    except ValueError as exc:
+        raise AdaptError(f"no usable pseudo-label: {exc}") from exc
+    if state is not None:
+        sampler.rng.bit_generator.state = json.loads(state["sampler_state"])
+
+    def save_state() -> None:
+        extra = {
+            "step": step,
+            "elapsed_s": spent(),
+            "optimizer": opt.state_dict(),
+            "labels": [torch.from_numpy(np.ascontiguousarray(lab)) for lab in labels],
+            "start_score": start_score,
+            "best_score": best_score,
+            "best_step": best_step,
+            "best_state_dict": best_sd,
+            "history": history,
+            "round": rnd,
+            "sampler_state": json.dumps(sampler.rng.bit_generator.state),
+            "source_digest": src_digest,
+            "recipe": cfg.recipe(),
+        }
+        save_checkpoint(net, state_file, cfg.train_disp, extra)
+
+    budget = cfg.minutes * 60.0
+
+    def spent() -> float:
+        """Seconds of this run so far, with those of the runs it resumes."""
+        return elapsed0 + time.perf_counter() - t_start
+
+    bar = tqdm(
+        total=cfg.max_steps,
+        initial=step,
+        desc="adapt",
+        unit="step",
+        mininterval=2.0,
+        disable=None if cfg.progress else True,
+    )
+
+    def postfix() -> None:
+        bar.set_postfix(
+            labels=f"{_density(labels):.1f}%",
+            held=f"{history[-1]['score'][SCORE_KEY]:.2f}" if history else "-",
+            start=f"{start_score[SCORE_KEY]:.2f}",
+            best=f"{best_score[SCORE_KEY]:.2f}",
+        )
+
+    postfix()
+    run_loss, run_n = 0.0, 0
+    while True:
+        if spent() >= budget or (cfg.max_steps is not None and step >= cfg.max_steps):
+            break
+        net.train(cfg.bn == "train")
+        batch = sampler.sample(cfg.batch // cfg.strip)
+        scores = fwd(batch.left, batch.right, batch.bi, batch.yi, batch.xi)
+        loss, _ = masked_loss(scores, batch, True)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        run_loss += float(loss.detach())
+        run_n += 1
+        bar.update(1)
+        if step % cfg.eval_every == 0:
+            net.eval()
+            m = _matcher(net, cfg.precision)
+            sc = _score(hold_f, _outputs(m, hold_f, None, ""))
+            history.append({"step": step, "loss": run_loss / run_n, "score": sc})
+            run_loss, run_n = 0.0, 0
+            if sc[SCORE_KEY] > best_score[SCORE_KEY]:
+                best_score, best_step = sc, step
+                best_sd = {k: v.detach().clone() for k, v in net.state_dict().items()}
+            if cfg.refresh_every and step % cfg.refresh_every == 0:
+                rnd += 1
+                labels = [labels_from(o, cfg.confidence) for o in _outputs(m, train_f, None, "")]
+                sampler = _sampler(train_f, labels, pcfg, cfg.seed * 7919 + rnd)
+            postfix()
+            save_state()
+        if on_step is not None:
+            on_step(step)
+    bar.close()
+    net.eval()
+    seconds = spent()
+    result = AdaptResult(
+        False, cfg.out, start_score, best_score, best_step, step, [f.name for f in hold_f], history
+    )
+    if best_sd is None:
+        result.message = (
+            f"not written: no held-out check scored better than the starting weights "
+            f"({SCORE_KEY} {start_score[SCORE_KEY]:.2f} % on {len(hold_f)} held-out frame(s), "
+            f"{step} steps); nothing was written"
+        )
+        state_file.unlink(missing_ok=True)
+        return result
+    net.load_state_dict(best_sd)
+    extra = {
+        "step": best_step,
+        "adaptation": {
+            "start_weights": str(start_path),
+            "start_weights_sha256": start_digest,
+            "start_train_config": ck.get("extra", {}).get("train_config"),
+            "source": str(source),
+            "source_sha256": src_digest,
+            "frames": len(frames),
+            "held_out": result.held_out,
+            "recipe": cfg.recipe(),
+            "start_score": start_score,
+            "best_score": best_score,
+            "best_step": best_step,
+            "steps": step,
+            "seconds": seconds,
+            "history": history,
+        },
+    }
+    save_checkpoint(net, cfg.out, ck.get("train_max_disp", cfg.train_disp), extra)
+    state_file.unlink(missing_ok=True)
+    result.written = True
+    result.message = (
+        f"wrote {cfg.out}: held-out {SCORE_KEY} {start_score[SCORE_KEY]:.2f} % -> "
+        f"{best_score[SCORE_KEY]:.2f} % (step {best_step} of {step}, {seconds / 60:.1f} min)"
+    )
+    return result
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .bag.io import BagTopics
+
+    d, t = AdaptConfig(out=""), BagTopics()
+    ap = argparse.ArgumentParser(
+        prog="stereowide-adapt",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ap.add_argument("src", metavar="SRC", help="rosbag2 bag, or a folder with left/ and right/")
+    ap.add_argument("--out", required=True, help="adapted checkpoint to write (must not exist)")
+    ap.add_argument(
+        "--max-disparity", type=int, default=128, help="D of the source's camera (default 128)"
+    )
+    ap.add_argument(
+        "--weights", default=None, help="starting checkpoint (default: the shipped S7 + learned)"
+    )
+    ap.add_argument(
+        "--minutes", type=float, default=d.minutes, help=f"time budget (default {d.minutes:g})"
+    )
+    ap.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
+    ap.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    ap.add_argument(
+        "--confidence",
+        type=float,
+        default=d.confidence,
+        help=f"pseudo-label confidence threshold (default {d.confidence:g}, chosen on the "
+        "train split)",
+    )
+    ap.add_argument("--lr", type=float, default=d.lr, help=f"learning rate ({d.lr:g})")
+    ap.add_argument(
+        "--optimizer",
+        choices=("adam", "sgd"),
+        default=d.optimizer,
+        help="adam, or sgd (momentum 0.9)",
+    )
+    ap.add_argument("--batch", type=int, default=d.batch, help=f"patches per step ({d.batch})")
+    ap.add_argument("--strip", type=int, default=d.strip, help=f"patches per crop ({d.strip})")
+    ap.add_argument(
+        "--holdout", type=float, default=d.holdout, help=f"held-out share ({d.holdout:g})"
+    )
+    ap.add_argument("--max-holdout", type=int, default=d.max_holdout, help="most held-out frames")
+    ap.add_argument(
+        "--eval-every", type=int, default=d.eval_every, help="steps between held-out checks"
+    )
+    ap.add_argument(
+        "--refresh-every",
+        type=int,
+        default=d.refresh_every,
+        help="steps between label refreshes by the adapting model (self-training; 0 = off)",
+    )
+    ap.add_argument(
+        "--train-disparity", type=int, default=d.train_disp, help="training D (default 128)"
+    )
+    ap.add_argument("--bn", choices=("frozen", "train"), default=d.bn, help="BatchNorm statistics")
+    ap.add_argument(
+        "--max-frames", type=int, default=64, help="at most this many frames, evenly spread"
+    )
+    ap.add_argument(
+        "--precision",
+        choices=("auto", "fp32", "bf16"),
+        default=d.precision,
+        help="arithmetic of the node computation that makes labels and scores",
+    )
+    ap.add_argument(
+        "--cache-dir", default=d.cache_dir, help=f"pseudo-label cache (default {d.cache_dir})"
+    )
+    ap.add_argument("--seed", type=int, default=d.seed, help="random seed")
+    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    for flag, name, what in (
+        ("left-topic", "left_image", "left rectified image topic"),
+        ("right-topic", "right_image", "right rectified image topic"),
+    ):
+        ap.add_argument(
+            f"--{flag}",
+            dest=name,
+            default=getattr(t, name),
+            metavar="TOPIC",
+            help=f"bag source: {what} (default {getattr(t, name)})",
+        )
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+
+    def fail(text: str) -> int:
+        print(f"stereowide-adapt: error: {text}", file=sys.stderr)
+        return 2
+
+    try:
+        cfg = AdaptConfig(
+            out=args.out,
+            weights=args.weights,
+            minutes=args.minutes,
+            max_steps=args.max_steps,
+            lr=args.lr,
+            optimizer=args.optimizer,
+            batch=args.batch,
+            strip=args.strip,
+            confidence=args.confidence,
+            holdout=args.holdout,
+            max_holdout=args.max_holdout,
+            eval_every=args.eval_every,
+            refresh_every=args.refresh_every,
+            train_disp=args.train_disparity,
+            bn=args.bn,
+            seed=args.seed,
+            precision=args.precision,
+            cache_dir=args.cache_dir or None,
+            resume=args.resume,
+            threads=args.threads,
+            progress=not args.no_progress,
+        )
+        if not 1 <= args.max_disparity <= 1024:
+            raise AdaptError(f"--max-disparity must be in 1..1024, got {args.max_disparity}")
+        out = Path(cfg.out)
+        if out.exists():
+            raise AdaptError(f"refusing to overwrite existing {out}; choose a new --out")
+        if not out.parent.is_dir():
+            raise AdaptError(f"--out: folder {out.parent} does not exist")
+        if cfg.weights is not None:
+            read_checkpoint(cfg.weights)  # a bad file is refused before the source is read
+        from .bag.io import BagTopics
+
+        topics = replace(BagTopics(), left_image=args.left_image, right_image=args.right_image)
+        frames = read_source(args.src, args.max_disparity, args.max_frames, topics)
+        res = adapt(frames, cfg, source=os.path.abspath(args.src))
+    except (AdaptError, SourceError, CheckpointError) as exc:
+        return fail(str(exc).splitlines()[0])
+    print(res.message)
+    return 0 if res.written else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
