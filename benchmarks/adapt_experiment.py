@@ -6,7 +6,8 @@ raw and + SGM errors of the starting and the adapted weights on a split, per fra
         --score ../shared/data/splits/val.txt --minutes 15 --out runs/adapt/val
     # held out inside a domain: adapt on KITTI train frames' images, score the KITTI val frames
     .venv/bin/python benchmarks/adapt_experiment.py --adapt runs/adapt/kitti_train.txt \
-        --score runs/adapt/kitti_val.txt --minutes 10 --out runs/adapt/kitti
+        --score runs/adapt/kitti_val.txt --data-root ../shared/data --minutes 10 \
+        --out runs/adapt/kitti
 
 Each frame's search range is the one stereowide-eval uses (evaluate.SEARCH_RANGES).  The score
 is stereowide-eval's: > 3 px All after KITTI background interpolation, the node's readout (holes
