@@ -112,7 +112,6 @@ setup(
             "stereowide-eval = stereowide_ros.evaluate:main",
             "stereowide-bag = stereowide_ros.bag.cli:main",
             "stereowide-adapt = stereowide_ros.adapt:main",
-            "stereowide-adapt = stereowide_ros.adapt:main",
         ],
     },
 )
