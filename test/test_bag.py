@@ -216,9 +216,11 @@ def test_bad_pair_is_skipped_and_reported(tmp_path, weights, capsys):
             right.data = bytes(right.data)[:-7]  # truncated in transport
         pairs.append((left, right))
     _write_pairs(tmp_path / "in", pairs)
-    assert _process(tmp_path / "in", tmp_path / "out", weights) == 0
+    # the other pairs are written; the refused one makes it exit 2, named in one error line
+    assert _process(tmp_path / "in", tmp_path / "out", weights) == 2
     cap = capsys.readouterr()
     assert "skipped 1 pair(s): 1 x image: truncated data" in cap.out
+    assert "error: pair 2 (stamp" in cap.err and "kept in" in cap.err
     assert "without camera_info" in cap.out and "camera_info" in cap.err
     _, msgs = _messages(tmp_path / "out", "/stereo/disparity")
     assert [_stamp(deserialize_message(raw, DisparityImage).header) for _, raw in msgs] == [

@@ -91,6 +91,12 @@ def build_parser() -> argparse.ArgumentParser:
         )
     pr.add_argument("--no-progress", action="store_true", help="no progress bar")
     pr.add_argument(
+        "--resume",
+        action="store_true",
+        help="finish the partial OUTPUT_BAG of an interrupted run of the same command: its "
+        "complete pairs are kept, the rest computed",
+    )
+    pr.add_argument(
         "--report",
         action="store_true",
         help="also print the calibration health of the bag: the vertical misalignment of the "
@@ -166,12 +172,17 @@ def _process_main(a: argparse.Namespace) -> int:
         a.png_dir,
         not a.no_progress,
         a.report,
+        a.resume,
     )
     report = process_bag(cfg)
+    if report.resumed:
+        print(f"resumed: {report.resumed} pair(s) kept from the interrupted run")
     print(report.summary(a.output))
     if a.report:
         level, text = report.calibration()
         print(f"calibration {'OK' if level == 0 else 'WARN'}: {text}")
+    if report.errors:  # refused frames or a damaged input: the output holds the rest
+        raise BagError(report.error_line(a.output))
     return 0
 
 

@@ -12,10 +12,13 @@ the node's calibration health (calib_health.py) over the frames of the bag."""
 
 from __future__ import annotations
 
+import json
+import os
 import shutil
+import sqlite3
 import sys
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Iterator
 
@@ -62,6 +65,11 @@ from .io import (
     bag_storage,
     typestore,
 )
+from .salvage import SalvageReader
+
+# inside an output bag while it is being written (removed when it is complete): the settings a
+# --resume must repeat
+SIDECAR = "stereowide-process.json"
 
 
 @dataclass(frozen=True)
@@ -75,6 +83,8 @@ class ProcessConfig:
     progress: bool = True
     # the calibration health over the bag (every params.calibration_check_period-th pair)
     calibration_report: bool = False
+    # finish the partial output of an interrupted run of the same command
+    resume: bool = False
 
     # what is written besides the disparities: the node's publish_* parameters
     @property
@@ -106,6 +116,16 @@ class ProcessReport:
     rejected_images: Counter = field(default_factory=Counter)  # reason -> undecodable images
     calib_dy: list = field(default_factory=list)  # row offsets of every checked pair's matches
     calib_checks: int = 0  # pairs checked
+    resumed: int = 0  # pairs found complete in an interrupted run's output and kept
+    errors: list = field(default_factory=list)  # frames refused and damage, named (exit code 2)
+
+    def error_line(self, out: Path) -> str:
+        """One line for the exit-2 error: what was refused, and that the rest is kept."""
+        more = f" (and {len(self.errors) - 1} more)" if len(self.errors) > 1 else ""
+        return (
+            f"{self.errors[0]}{more}; the {self.written} disparity image(s) computed before and "
+            f"around it are kept in {out}"
+        )
 
     def calibration(self) -> tuple[int, str]:
         """The calibration health of the checked pairs, all their matches pooled: (level,
@@ -164,7 +184,13 @@ class ProcessReport:
         return "\n".join(lines)
 
 
-def _check_paths(inp: Path, out: Path) -> None:
+def _interrupted(out: Path) -> Path:
+    """Where --resume keeps an interrupted output while it copies its complete pairs over."""
+    return out.with_name(out.name + ".interrupted")
+
+
+def _check_paths(inp: Path, out: Path, resume: bool = False) -> bool:
+    """True when there is an interrupted output to resume."""
     if not inp.exists():
         raise BagError(f"input bag {inp} does not exist")
     ri, ro = inp.resolve(), out.resolve()
@@ -172,8 +198,73 @@ def _check_paths(inp: Path, out: Path) -> None:
         raise BagError(
             f"refusing to write {out}: it is (or contains, or is inside) the input bag {inp}"
         )
-    if out.exists():
+    if not (out.exists() or _interrupted(out).exists()):
+        return False
+    # ours, unfinished: its settings file is written right after the bag is created (anything
+    # else in the way is someone's folder, never moved or resumed into)
+    partial = _interrupted(out).exists() or (out / SIDECAR).exists()
+    if not partial:
+        if resume:
+            raise BagError(f"{out} is a complete bag: nothing to resume")
         raise BagError(f"refusing to overwrite existing {out}; choose a new output path")
+    if not resume:
+        raise BagError(
+            f"{out} is the partial output of an interrupted run: rerun the same command with "
+            "--resume to finish it, or remove it"
+        )
+    return True
+
+
+def _settings(cfg: ProcessConfig, storage: str) -> dict:
+    """What must be the same for a resumed run to continue an interrupted one."""
+    return {
+        "input": str(cfg.input.resolve()),
+        "storage": storage,
+        "params": {k: v for k, v in asdict(cfg.params).items()},
+        "topics": asdict(cfg.topics),
+    }
+
+
+def _recover(cfg: ProcessConfig, storage: str) -> list[tuple[str, int, bytes]]:
+    """The complete pairs of an interrupted run's output, (topic, bag time, raw) in write order;
+    the output is moved aside first (``_interrupted``) and stays there until they are copied."""
+    src = _interrupted(cfg.output)
+    if src.exists():  # a resume was itself interrupted while copying: its source is complete
+        shutil.rmtree(cfg.output, ignore_errors=True)
+    else:
+        os.replace(cfg.output, src)
+    try:
+        saved = json.loads((src / SIDECAR).read_text())
+    except (OSError, ValueError):
+        saved = None
+    now = json.loads(json.dumps(_settings(cfg, storage)))
+    if saved != now:
+        if saved is None:
+            why = f"it has no readable {SIDECAR}"
+        else:
+            diff = [k for k in now if saved.get(k) != now[k]]
+            for k in ("params", "topics"):
+                if k in diff:
+                    diff.remove(k)
+                    diff += [f"{k}.{n}" for n in now[k] if saved[k].get(n) != now[k][n]]
+            why = "these settings differ: " + ", ".join(diff)
+        os.replace(src, cfg.output)
+        raise BagError(
+            f"cannot resume {cfg.output}: {why}; rerun the interrupted command unchanged with "
+            "--resume, or remove the output"
+        )
+    try:
+        with SalvageReader(src, writable=True) as r:
+            msgs = [(c.topic, ts, raw) for c, ts, raw in r.messages()]
+    except OSError:
+        msgs = []  # killed before the first pair was written: start from scratch
+    # a pair is written as its disparity then its other outputs, all at the left image's bag
+    # time: the last pair's messages may be incomplete (mcap writes a chunk at a time), so it is
+    # computed again
+    if msgs:
+        last = msgs[-1][1]
+        msgs = [m for m in msgs if m[1] != last]
+    return msgs
 
 
 def _topic_connection(
@@ -214,9 +305,16 @@ def _first_image(reader: Reader, conn: Connection):
     raise BagError(f"topic {conn.topic} has no messages")
 
 
+class _Unreadable(ValueError):
+    """A stored message that is not the CDR of its connection's type."""
+
+
 def _deserialize_image(conn: Connection, raw) -> Image | CompressedImage:
     typ = CompressedImage if conn.msgtype == COMPRESSED_TYPE else Image
-    return deserialize_message(bytes(raw), typ)
+    try:
+        return deserialize_message(bytes(raw), typ)
+    except Exception as exc:  # noqa: BLE001 - rclpy raises plain Exceptions for bad CDR
+        raise _Unreadable(f"not a readable {conn.msgtype} ({exc})") from exc
 
 
 def _load_infos(
@@ -227,7 +325,11 @@ def _load_infos(
     if not by_id:
         return idx
     for conn, _, raw in reader.messages([c for c in conns.values() if c is not None]):
-        msg = deserialize_message(bytes(raw), CameraInfo)
+        try:
+            msg = deserialize_message(bytes(raw), CameraInfo)
+        except Exception:  # noqa: BLE001 - unreadable CDR: an info like any invalid one
+            report.rejected_infos += 1
+            continue
         if not valid_camera_info(msg):
             report.rejected_infos += 1
             continue
@@ -255,6 +357,7 @@ class _Inputs:
     left: Connection
     right: Connection
     infos: dict[str, StampCache]
+    foreign: tuple = ()  # connections of another message type on the image topics
 
 
 def _open_inputs(reader: Reader, t: BagTopics, report: ProcessReport) -> _Inputs:
@@ -266,6 +369,11 @@ def _open_inputs(reader: Reader, t: BagTopics, report: ProcessReport) -> _Inputs
         "left": _topic_connection(reader, t.left_info, INFO_TYPE, required=False),
         "right": _topic_connection(reader, t.right_info, INFO_TYPE, required=False),
     }
+    foreign = tuple(
+        c
+        for c in reader.connections
+        if c.topic in (lconn.topic, rconn.topic) and c.msgtype not in image_types
+    )
     for conn in (lconn, rconn):
         # the first image decides whether the bag is usable at all; later bad pairs are skipped
         first = _first_image(reader, conn)
@@ -293,7 +401,7 @@ def _open_inputs(reader: Reader, t: BagTopics, report: ProcessReport) -> _Inputs
             "with f = t = 0 (depth cannot be computed from them)",
             file=sys.stderr,
         )
-    return _Inputs(lconn, rconn, _load_infos(reader, iconns, report))
+    return _Inputs(lconn, rconn, _load_infos(reader, iconns, report), foreign)
 
 
 def _infos(inputs: _Inputs, stamp_ns: int, report: ProcessReport):
@@ -313,16 +421,35 @@ def _pairs(
     """(left bag timestamp, left, right, left stamp) for every pair, in bag order; compressed
     images are decoded first (undecodable ones counted in ``report`` and left out)."""
     side_of = {inputs.left.id: "left", inputs.right.id: "right"}
-    for conn, bag_ts, raw in reader.messages([inputs.left, inputs.right]):
+    index = {"left": 0, "right": 0}
+    for conn, bag_ts, raw in reader.messages([inputs.left, inputs.right, *inputs.foreign]):
+        if conn.id not in side_of:
+            report.skipped[f"foreign message type {conn.msgtype} on {conn.topic}"] += 1
+            report.errors.append(
+                f"a {conn.msgtype} message on the image topic {conn.topic} at bag time {bag_ts} "
+                "ns (refused)"
+            )
+            continue
         side = side_of[conn.id]
+        index[side] += 1
         if side == "left":
             bar.update(1)
-        msg = _deserialize_image(conn, raw)
+        try:
+            msg = _deserialize_image(conn, raw)
+        except _Unreadable as exc:
+            report.skipped[f"unreadable {conn.msgtype}"] += 1
+            report.errors.append(
+                f"{side} image {index[side]} of {conn.topic} (bag time {bag_ts} ns) is {exc}"
+            )
+            continue
         if isinstance(msg, CompressedImage):
             try:
                 msg = decode_compressed(msg)
             except ImageConversionError as exc:
                 report.rejected_images[f"{exc.reason} ({conn.topic})"] += 1
+                report.errors.append(
+                    f"{side} image {index[side]} of {conn.topic} (bag time {bag_ts} ns): {exc}"
+                )
                 continue
         for (lbag_ts, lmsg), (_, rmsg), stamp in sync.add(
             side, stamp_ns(msg.header), (bag_ts, msg)
@@ -334,9 +461,8 @@ def _pairs(
         yield lbag_ts, lmsg, rmsg, stamp
 
 
-def _write_disparities(
-    reader: Reader, inputs: _Inputs, w: Writer, cfg: ProcessConfig, matcher, report: ProcessReport
-) -> None:
+def _connections(w: Writer, cfg: ProcessConfig) -> dict:
+    """The output topics, in the order a pair's messages are written."""
     ts = typestore()
     # the node's publisher QoS (reliable, keep last 10): `play` then offers what the node offers
     qos = [bag_qos(reliable=True, depth=10)]
@@ -358,6 +484,38 @@ def _write_disparities(
         if cfg.points
         else None
     )
+    return {c.topic: c for c in (out_conn, conf_conn, depth_conn, points_conn) if c is not None}
+
+
+def _durable(w: Writer) -> None:
+    """Every message written so far survives a kill: rosbags commits sqlite3 only at close and
+    buffers an mcap chunk of up to 1 MiB, so commit / close the chunk after each pair (rosbags'
+    internals: test_bag_resume kills runs to check that this still holds)."""
+    st = w.storage
+    if hasattr(st, "conn"):  # Sqlite3Writer
+        st.conn.commit()
+    else:  # McapWriter
+        if st.chunk.bio.tell():
+            st.close_chunk()
+        st.bio.flush()
+
+
+class _WriteFailed(RuntimeError):
+    """The output could not be written (a full disk...)."""
+
+
+def _write_disparities(
+    reader,
+    inputs: _Inputs,
+    w: Writer,
+    cfg: ProcessConfig,
+    matcher,
+    report: ProcessReport,
+    conns: dict,
+    skip: set,
+) -> None:
+    """Every pair not in ``skip`` (bag times of pairs kept from an interrupted run) computed and
+    written, durably pair by pair."""
     # the node's synchroniser; unlike the node, every pair it yields is computed (no stale drop)
     sync = PairSynchronizer(cfg.params.sync_config())
     cache = RectifyCache(4)
@@ -369,6 +527,9 @@ def _write_disparities(
         disable=None if cfg.progress else True,
     ) as bar:
         for bag_ts, lmsg, rmsg, stamp in _pairs(reader, inputs, sync, bar, report):
+            if bag_ts in skip:
+                report.written += 1
+                continue
             li, ri = _infos(inputs, stamp, report)
             calib = Calibration.from_infos(li, ri)
             try:
@@ -380,24 +541,12 @@ def _write_disparities(
             except ValueError as exc:  # ImageConversionError and the matcher's own input checks
                 kind = "image" if isinstance(exc, ImageConversionError) else "input"
                 report.skipped[f"{kind}: {exc}"] += 1
+                report.errors.append(f"pair {report.written + 1} (stamp {stamp} ns): {exc}")
                 continue
-            w.write(out_conn, bag_ts, serialize_message(dmsg))
-            if conf is not None:
-                w.write(conf_conn, bag_ts, serialize_message(conf))
-            if cfg.depth or cfg.points:
-                # the node's rule: nothing 3D without a usable camera_info pair
-                if calib.geometry is None:
-                    report.no_geometry += 1
-                else:
-                    depth, cloud = compute_3d_msgs(
-                        dmsg, lmsg, calib.geometry, cfg.params, cfg.depth, cfg.points
-                    )
-                    if depth is not None:
-                        w.write(depth_conn, bag_ts, serialize_message(depth))
-                        report.depth_written += 1
-                    if cloud is not None:
-                        w.write(points_conn, bag_ts, serialize_message(cloud))
-                        report.points_written += 1
+            try:
+                _write_pair(w, cfg, report, bag_ts, lmsg, dmsg, conf, calib, conns)
+            except (OSError, sqlite3.Error, WriterError) as exc:
+                raise _WriteFailed(f"pair {report.written + 1} (stamp {stamp} ns): {exc}") from exc
             if cfg.png_dir is not None:
                 _write_png(cfg.png_dir, report.written, stamp, dmsg)
             if cfg.calibration_report and period and report.written % period == 0:
@@ -413,38 +562,98 @@ def _write_disparities(
     report.unpaired = sync.dropped + pend["left"] + pend["right"]
 
 
+def _write_pair(w, cfg, report, bag_ts, lmsg, dmsg, conf, calib, conns) -> None:
+    """One pair's messages, then made durable."""
+    t = cfg.topics
+    out_conn, conf_conn = conns[t.disparity], conns.get(t.confidence)
+    depth_conn, points_conn = conns.get(t.depth), conns.get(t.points)
+    w.write(out_conn, bag_ts, serialize_message(dmsg))
+    if conf is not None:
+        w.write(conf_conn, bag_ts, serialize_message(conf))
+    if cfg.depth or cfg.points:
+        # the node's rule: nothing 3D without a usable camera_info pair
+        if calib.geometry is None:
+            report.no_geometry += 1
+        else:
+            depth, cloud = compute_3d_msgs(
+                dmsg, lmsg, calib.geometry, cfg.params, cfg.depth, cfg.points
+            )
+            if depth is not None:
+                w.write(depth_conn, bag_ts, serialize_message(depth))
+                report.depth_written += 1
+            if cloud is not None:
+                w.write(points_conn, bag_ts, serialize_message(cloud))
+                report.points_written += 1
+    _durable(w)
+
+
+def _open_reader(path: Path):
+    """rosbags' Reader; for a storage file it refuses whole (cut short: no index, no summary), the
+    salvage reader, which reads up to the damage."""
+    try:
+        reader = Reader(path)
+        reader.open()
+        return reader
+    except (ReaderError, FileNotFoundError) as exc:
+        first = exc
+    try:
+        salvage = SalvageReader(path)
+        salvage.open()
+    except (OSError, sqlite3.Error) as exc:
+        raise BagError(f"cannot read {path}: {first}") from exc
+    return salvage
+
+
 def process_bag(cfg: ProcessConfig, matcher=None) -> ProcessReport:
     """Every synchronised pair of ``cfg.input`` -> DisparityImage in a new bag ``cfg.output``.
-    Raises BagError for unusable input; on any failure the partial output is removed."""
+    Raises BagError for unusable input (nothing computed: the output is removed) and for an output
+    that cannot be written (the pairs written so far stay, to be finished with ``resume``).  Frames
+    refused and input damage are named in ``report.errors``; the output then holds every pair
+    that could be computed."""
     problem = check_params(cfg.params)  # the node's own parameter rules
     if problem:
         raise BagError(f"invalid parameters: {problem}")
-    _check_paths(cfg.input, cfg.output)
+    resuming = _check_paths(cfg.input, cfg.output, cfg.resume)
     storage = cfg.storage or bag_storage(cfg.input)
     if storage not in STORAGES:
         raise BagError(f"storage must be one of {sorted(STORAGES)}, got {storage!r}")
     report = ProcessReport(storage=storage)
-    try:
-        reader = Reader(cfg.input)
-        reader.open()
-    except (ReaderError, FileNotFoundError) as exc:
-        raise BagError(f"cannot read {cfg.input}: {exc}") from exc
+    reader = _open_reader(cfg.input)
     keep = opened = False
     try:
         inputs = _open_inputs(reader, cfg.topics, report)
         report.left_images = reader.topics[inputs.left.topic].msgcount
         matcher = matcher if matcher is not None else load_matcher(cfg.params)
+        kept = _recover(cfg, storage) if resuming else []
         writer = Writer(cfg.output, version=BAG_VERSION, storage_plugin=STORAGES[storage])
         writer.open()
         opened = True
+        (cfg.output / SIDECAR).write_text(json.dumps(_settings(cfg, storage)))
+        conns = _connections(writer, cfg)
+        for topic, ts, raw in kept:
+            writer.write(conns[topic], ts, raw)
+        _durable(writer)
+        shutil.rmtree(_interrupted(cfg.output), ignore_errors=True)  # all it held is in cfg.output
+        skip = {ts for topic, ts, _ in kept if topic == cfg.topics.disparity}
+        report.resumed = len(skip)
+        keep = bool(skip)
         try:
-            _write_disparities(reader, inputs, writer, cfg, matcher, report)
-        finally:
-            writer.close()
+            _write_disparities(reader, inputs, writer, cfg, matcher, report, conns, skip)
+        except _WriteFailed as exc:
+            keep = True  # the pairs before it are durable: --resume finishes the bag
+            raise BagError(
+                f"cannot write {cfg.output} at {exc}; the {report.written} pair(s) before it are "
+                "kept: make room and rerun the same command with --resume"
+            ) from exc
+        writer.close()
+        (cfg.output / SIDECAR).unlink()
+        damage = getattr(reader, "damage", None)
+        if damage:
+            report.errors.insert(0, f"input bag {cfg.input} is damaged: {damage}")
         if report.written == 0:
             why = (
-                "; ".join(report.skipped)
-                if report.skipped
+                "; ".join(report.errors or report.skipped)
+                if report.errors or report.skipped
                 else "no left/right pair with matching stamps"
             )
             raise BagError(f"no disparity image could be computed ({why})")

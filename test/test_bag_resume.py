@@ -1,0 +1,239 @@
+"""stereowide-bag process killed and resumed, and damaged or hostile input bags: the output holds
+every pair once, in stamp order, identical to an uninterrupted run; damage is named, exit code 2,
+and the frames before it are kept."""
+
+import random
+import resource
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from rclpy.serialization import deserialize_message, serialize_message
+from rosbags.rosbag2 import Reader, Writer
+from sensor_msgs.msg import Image
+from std_msgs.msg import String
+from stereo_msgs.msg import DisparityImage
+
+from stereowide_ros.bag.cli import main
+from stereowide_ros.bag.io import BAG_VERSION, STORAGES, bag_qos, typestore
+from stereowide_ros.bag.salvage import SalvageReader
+from stereowide_ros.data.synthetic_bag import write_synthetic_bag
+
+TOPIC = "/stereo/disparity"
+LEFT = "/stereo/left/image_rect"
+
+
+def _cmd(inp, out, weights, *extra):
+    return [
+        sys.executable,
+        "-m",
+        "stereowide_ros.bag",
+        "process",
+        str(inp),
+        str(out),
+        "--weights",
+        weights,
+        "--no-compile",
+        "--max-disparity",
+        "16",
+        "--no-progress",
+        "--depth",
+        *extra,
+    ]
+
+
+def _run(cmd, **kw):
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=300, **kw)
+
+
+def _outputs(path):
+    """(topic, bag time, header stamp, raw) of every message, as rosbags reads the bag."""
+    with Reader(path) as r:
+        out = []
+        for c, ts, raw in r.messages():
+            out.append((c.topic, ts, bytes(raw)))
+    return out
+
+
+def _written(out) -> int:
+    """Disparities an unfinished output holds so far (the salvage reader, as --resume reads)."""
+    try:
+        with SalvageReader(out) as r:
+            return sum(1 for c, _, _ in r.messages() if c.topic == TOPIC)
+    except (OSError, FileNotFoundError):
+        return 0
+
+
+def _payloads(path):
+    """(topic, bag time, the message's image bytes and fields) of every message: what must be
+    identical (the CDR bytes themselves differ between two identical runs)."""
+    out = []
+    for topic, ts, raw in _outputs(path):
+        if topic == TOPIC:
+            m = deserialize_message(raw, DisparityImage)
+            fields = (m.header, m.f, m.t, m.min_disparity, m.max_disparity, m.delta_d)
+            out.append((topic, ts, bytes(m.image.data), fields))
+        else:
+            m = deserialize_message(raw, Image)
+            out.append((topic, ts, bytes(m.data), m.header))
+    return out
+
+
+def _disparities(path):
+    return [(ts, raw) for topic, ts, raw in _outputs(path) if topic == TOPIC]
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_killed_run_resumes_to_identical_output(tmp_path, weights, storage):
+    bag = write_synthetic_bag(tmp_path / "in", 30, storage=storage)
+    ref = tmp_path / "ref"
+    t0 = time.monotonic()
+    assert _run(_cmd(bag.path, ref, weights)).returncode == 0
+    took = time.monotonic() - t0
+    want = _outputs(ref)
+    assert len(_disparities(ref)) == 30
+    out = tmp_path / "out"
+    proc = subprocess.Popen(_cmd(bag.path, out, weights), stderr=subprocess.DEVNULL)
+    # kill at a random point after a random number of pairs were written (seeded)
+    rnd = random.Random(storage)
+    n_kill = rnd.randint(2, 20)
+    end = time.monotonic() + 2 * took
+    while proc.poll() is None and time.monotonic() < end and _written(out) < n_kill:
+        time.sleep(0.05)
+    time.sleep(rnd.uniform(0.0, 0.2))
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    if proc.returncode == 0:
+        pytest.skip("the run finished before the kill (machine too fast for this bag)")
+    assert out.exists()
+    refused = _run(_cmd(bag.path, out, weights))
+    assert refused.returncode == 2
+    assert "interrupted run" in refused.stderr and "--resume" in refused.stderr
+    assert refused.stderr.count("\n") == 1
+    # another setting: refused, the partial output untouched
+    other = _run(_cmd(bag.path, out, weights, "--resume", "--max-disparity", "8"))
+    assert other.returncode == 2 and "max_disparity" in other.stderr, other.stderr
+    done = _run(_cmd(bag.path, out, weights, "--resume"))
+    assert done.returncode == 0, done.stderr
+    assert "resumed:" in done.stdout
+    got = _outputs(out)
+    assert [(t, ts) for t, ts, _ in got] == [(t, ts) for t, ts, _ in want]  # once, in order
+    assert _payloads(out) == _payloads(ref)  # identical to the uninterrupted run's
+    stamps = [ts for ts, _ in _disparities(out)]
+    assert stamps == sorted(stamps) and len(set(stamps)) == 30
+    for _, raw in _disparities(out):
+        deserialize_message(raw, DisparityImage)  # no partial message
+    assert not (out / "stereowide-process.json").exists()
+    assert not out.with_name("out.interrupted").exists()
+    again = _run(_cmd(bag.path, out, weights, "--resume"))
+    assert again.returncode == 2 and "complete" in again.stderr
+
+
+def _rewrite(src, dst, storage, change):
+    """A copy of bag ``src`` where ``change(topic, index, msg_raw)`` returns the messages to write
+    instead of the i-th message of a topic: a list of (connection key, raw)."""
+    ts_store = typestore()
+    qos = [bag_qos(reliable=True, depth=10)]
+    with Reader(src) as r, Writer(dst, version=BAG_VERSION, storage_plugin=STORAGES[storage]) as w:
+        conns = {
+            c.topic: w.add_connection(
+                c.topic, c.msgtype, typestore=ts_store, offered_qos_profiles=qos
+            )
+            for c in r.connections
+        }
+        conns["foreign"] = w.add_connection(
+            LEFT, "std_msgs/msg/String", typestore=ts_store, offered_qos_profiles=qos
+        )
+        seen = {}
+        for c, ts, raw in r.messages():
+            i = seen[c.topic] = seen.get(c.topic, -1) + 1
+            for key, data in change(c.topic, i, bytes(raw)) or [(c.topic, bytes(raw))]:
+                w.write(conns[key], ts, data)
+
+
+def _left_at(k, make):
+    def change(topic, i, raw):
+        if topic == LEFT and i == k:
+            return make(deserialize_message(raw, Image))
+        return None
+
+    return change
+
+
+def _zero(m):
+    m.height = m.width = m.step = 0
+    m.data = []
+    return [(LEFT, serialize_message(m))]
+
+
+def _huge(m):
+    m.height, m.width, m.step = 65536, 65536, 65536  # declares 4 GiB, holds a few kB
+    return [(LEFT, serialize_message(m))]
+
+
+def _foreign(m):
+    return [("foreign", serialize_message(String(data="not an image")))]
+
+
+def _garbage(m):
+    return [(LEFT, serialize_message(m)[:40])]  # an Image cut inside its data
+
+
+@pytest.mark.parametrize(
+    "case,expect",
+    [
+        ("zero", "pair 4 (stamp 1000000000300000000 ns)"),  # named by place and stamp
+        ("huge", "pair 4 (stamp 1000000000300000000 ns)"),
+        ("foreign", "std_msgs/msg/String"),
+        ("garbage", "not a readable"),
+        ("truncated_sqlite3", "cut short"),
+        ("truncated_mcap", "cut short at byte offset"),
+    ],
+)
+def test_damaged_input_is_named_and_frames_before_kept(tmp_path, weights, capsys, case, expect):
+    storage = "mcap" if case.endswith("mcap") else "sqlite3"
+    bag = write_synthetic_bag(tmp_path / "in", 8, storage=storage, height=120, width=160)
+    src = tmp_path / "bad"
+    if case.startswith("truncated"):
+        shutil.copytree(bag.path, src)
+        f = next(p for p in src.iterdir() if p.suffix in (".db3", ".mcap"))
+        with open(f, "r+b") as fh:
+            fh.truncate(int(f.stat().st_size * 0.6))
+    else:
+        make = {"zero": _zero, "huge": _huge, "foreign": _foreign, "garbage": _garbage}[case]
+        _rewrite(bag.path, src, storage, _left_at(3, make))
+    out = tmp_path / "out"
+    code = main(_cmd(src, out, weights)[3:])  # in-process: no interpreter start per case
+    text = capsys.readouterr().err
+    assert code == 2, text
+    assert text.count("\n") == 1 and expect in text, text
+    got = [deserialize_message(raw, DisparityImage) for _, raw in _disparities(out)]
+    stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in got]
+    assert stamps[:3] == bag.stamps_ns[:3]  # every frame before the damage processed and kept
+    if not case.startswith("truncated"):
+        assert len(got) == 7  # the bad frame refused, the others computed
+
+
+def test_full_disk_keeps_pairs_and_resumes(tmp_path, weights):
+    """A write that fails (a file size limit: no tmpfs mount needed) -> exit 2 naming the pair,
+    the pairs before it kept; --resume after the space is back finishes the bag."""
+    bag = write_synthetic_bag(tmp_path / "in", 12, height=120, width=160)
+    ref = tmp_path / "ref"
+    assert _run(_cmd(bag.path, ref, weights)).returncode == 0
+    size = sum(p.stat().st_size for p in ref.iterdir())
+    out = tmp_path / "out"
+
+    def limit():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails (EFBIG)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (size // 2, size // 2))
+
+    r = _run(_cmd(bag.path, out, weights), preexec_fn=limit)
+    assert r.returncode == 2, r.stderr
+    assert "cannot write" in r.stderr and "--resume" in r.stderr and "pair" in r.stderr
+    assert r.stderr.count("\n") == 1
+    done = _run(_cmd(bag.path, out, weights, "--resume"))
+    assert done.returncode == 0, done.stderr
+    assert _payloads(out) == _payloads(ref)
