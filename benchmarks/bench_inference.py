@@ -181,11 +181,13 @@ def node_overhead(matcher_cfg: InferenceConfig, frames: int = 10) -> tuple[float
 
 def node_round_trip(
     data: Path, frame: str, frames: int, timeout_s: float = 300.0
-) -> tuple[int, list[float]]:
-    """(D, round trips in s) of a real frame through the installed node, started as its own
-    process with its defaults (only ``max_disparity`` set: the dataset's range), this process being
-    the camera driver and the consumer over real DDS: publish -> DisparityImage received, one frame
-    at a time, after one untimed warm-up frame."""
+) -> tuple[int, list[float], list[float]]:
+    """(D, round trips in s, library times in s) of a real frame through the installed node,
+    started as its own process with its defaults (only ``max_disparity`` set: the dataset's
+    range), this process being the camera driver and the consumer over real DDS: publish ->
+    DisparityImage received, one frame at a time, after one untimed warm-up frame.  After each
+    node frame, the same pair through the library in this process with the node's settings
+    (NodeParams' inference and readout), while the node idles: the node's overhead, interleaved."""
     from stereowide_ros.data.datasets import load_entry
     from stereowide_ros.demo import Client
     from stereowide_ros.evaluate import search_range
@@ -198,7 +200,12 @@ def node_round_trip(
     D = search_range(frame)
     h, w = s.left.shape[:2]
     enc = "rgb8" if s.left.ndim == 3 else "mono8"
-    trips = []
+    from stereowide_ros.params import NodeParams
+    from stereowide_ros.pipeline import load_matcher
+
+    params = NodeParams(max_disparity=D)
+    matcher = load_matcher(params)
+    trips, library = [], []
     client = Client()
     node = NodeProcess({"max_disparity": D}, profile_from_env=True)
     node.start()
@@ -218,20 +225,30 @@ def node_round_trip(
             got = client.wait_for(stamp, timeout_s)
             if got is None:
                 raise RuntimeError(f"no DisparityImage within {timeout_s:g} s")
+            t1 = time.perf_counter()
+            matcher.compute(s.left, s.right, D, params.readout_config())
             if i > 0:  # frame 0 builds the kernels and maps the pages
                 trips.append(got[1] - t0)
+                library.append(time.perf_counter() - t1)
     finally:
         node.stop()
         client.close()
-    return D, trips
+    return D, trips, library
 
 
 def report_node_round_trip(args) -> None:
-    D, trips = node_round_trip(args.data, args.frame, max(1, args.node_frames))
+    reuse_freed_memory()  # as the node does (memory.py)
+    D, trips, library = node_round_trip(args.data, args.frame, max(1, args.node_frames))
+    node_s, lib_s = statistics.median(trips), statistics.median(library)
     print(
         f"node in its own process, defaults, {args.frame} (D={D}), real DDS: publish -> "
-        f"DisparityImage median {statistics.median(trips):.2f} s (range "
+        f"DisparityImage median {node_s:.2f} s (range "
         f"{min(trips):.2f}-{max(trips):.2f} s over {len(trips)} frames)"
+    )
+    print(
+        f"the library on the same pair with the node's settings, interleaved: median "
+        f"{lib_s:.2f} s (range {min(library):.2f}-{max(library):.2f} s); the node's overhead "
+        f"{node_s - lib_s:+.2f} s = {100 * (node_s - lib_s) / node_s:+.1f} % of its frame"
     )
 
 

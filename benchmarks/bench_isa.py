@@ -44,19 +44,6 @@ TORCH_CAPS = {
 }  # fmt: skip
 
 
-def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
-    """Best 2048^3 fp32 matmul of ``repeats`` (the best: this machine's rate swings between runs,
-    and a ceiling taken in a slow moment would flatter the kernels)."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    a @ b
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        a @ b
-        best = min(best, time.perf_counter() - t)
-    return 2 * n**3 / best / 1e9
-
-
 def textured_pair(h: int, w: int, shift: int = 20) -> tuple[np.ndarray, np.ndarray]:
     import cv2
 
@@ -67,7 +54,8 @@ def textured_pair(h: int, w: int, shift: int = 20) -> tuple[np.ndarray, np.ndarr
 
 def child(row: str, size: str, frames: int) -> None:
     """One row in this process (its caps already in the environment): prints one JSON line."""
-    from bench_inference import correlation_flops, feature_flops  # the same FLOP accounting
+    # the same FLOP accounting and the same ceiling (best of 10 2048^3 matmuls)
+    from bench_inference import correlation_flops, feature_flops, matmul_gflops
 
     from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
     from stereowide_ros.model.native import kernels
