@@ -13,7 +13,7 @@
  * Why C and not inductor: the channel sum has to stay in registers while the loop runs along d.
  * Register tile: P pixels x 3 taps x one vector of VL disparities = 3P accumulators; per channel
  * that is 3 + P broadcasts and P x (max + 3 FMA).  The vector width and P are the variant's
- * (native/isa.py): 16 lanes x 6 pixels on AVX-512 (32 zmm), 8 x 3 on AVX2 (16 ymm: a 6-pixel tile
+ * (native/isa.py): 16 lanes x 8 pixels on AVX-512 (32 zmm), 8 x 3 on AVX2 (16 ymm: a 6-pixel tile
  * of 16-float vectors needed 36 and spilled), 4 x 6 on NEON, 4 x 3 generic.  Loop order: groups
  * of XG pixels, then disparity blocks, then pixel tiles, then channels.  Neighbouring pixels'
  * windows overlap all but one column, so a block's slice of c for the whole group
