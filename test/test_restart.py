@@ -48,7 +48,7 @@ def test_node_killed_mid_stream_answers_again_after_each_restart(weights, tmp_pa
                 while len(drv.received) <= n:
                     sec += 1
                     drv.publish_pair(img, right, stamp(sec))
-                    assert drv.wait_for(n + 1, 5.0) or node.alive(), node.output
+                    assert drv.wait_for(n + 1, 1.0) or node.alive(), node.output
                     assert time.monotonic() - t0 < 300, f"no answer after start:\n{node.output}"
                 times.append(time.monotonic() - t0)
                 got = drv.received[-1]
