@@ -2,6 +2,7 @@
 every pair once, in stamp order, identical to an uninterrupted run; damage is named, exit code 2,
 and the frames before it are kept."""
 
+import os
 import random
 import resource
 import shutil
@@ -86,8 +87,11 @@ def _disparities(path):
     return [(ts, raw) for topic, ts, raw in _outputs(path) if topic == TOPIC]
 
 
+# kill points per storage: CI runs one of each; STEREOWIDE_RESUME_CYCLES=3 gives the 6 runs of
+# docs/reliability.md
+@pytest.mark.parametrize("cycle", range(int(os.environ.get("STEREOWIDE_RESUME_CYCLES", "1"))))
 @pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
-def test_killed_run_resumes_to_identical_output(tmp_path, weights, storage):
+def test_killed_run_resumes_to_identical_output(tmp_path, weights, storage, cycle):
     bag = write_synthetic_bag(tmp_path / "in", 30, storage=storage)
     ref = tmp_path / "ref"
     t0 = time.monotonic()
@@ -98,7 +102,7 @@ def test_killed_run_resumes_to_identical_output(tmp_path, weights, storage):
     out = tmp_path / "out"
     proc = subprocess.Popen(_cmd(bag.path, out, weights), stderr=subprocess.DEVNULL)
     # kill at a random point after a random number of pairs were written (seeded)
-    rnd = random.Random(storage)
+    rnd = random.Random(f"{storage}-{cycle}")
     n_kill = rnd.randint(2, 20)
     end = time.monotonic() + 2 * took
     while proc.poll() is None and time.monotonic() < end and _written(out) < n_kill:

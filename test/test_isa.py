@@ -287,3 +287,16 @@ def test_node_refuses_a_variant_the_cpu_lacks(weights):
     node.stop()
     assert code == 2, out
     assert f"{isa.ENV}={forced} cannot run here" in out and "Traceback" not in out
+
+
+def test_bag_tool_refuses_a_variant_the_cpu_lacks(tmp_path, weights, monkeypatch, capsys):
+    from stereowide_ros.bag.cli import main
+    from stereowide_ros.data.synthetic_bag import write_synthetic_bag
+
+    bag = write_synthetic_bag(tmp_path / "in", 1, height=32, width=48, max_disp=8)
+    forced = "neon" if isa.machine() in ("x86_64", "amd64") else "avx2"
+    monkeypatch.setenv(isa.ENV, forced)
+    code = main(["process", str(bag.path), str(tmp_path / "out"), "--weights", weights])
+    err = capsys.readouterr().err
+    assert code == 2 and f"{isa.ENV}={forced} cannot run here" in err, err
+    assert "Traceback" not in err and not (tmp_path / "out").exists()

@@ -340,9 +340,16 @@ def _load_infos(
 def load_matcher(params: NodeParams):
     """The node's matcher for ``params``; BagError for weights that cannot be used.  torch is
     imported here, not at module level, so that ``play`` starts in a fraction of a second."""
+    from ..model.native import kernels
+    from ..model.native.isa import IsaError
+
     try:
-        return pipeline.load_matcher(params)
-    except WeightsError as exc:
+        matcher = pipeline.load_matcher(params)
+        # the kernels loaded now, as the node does: a STEREOWIDE_ISA the CPU lacks is refused
+        # before any pair, and a slow fallback is logged (WARN) at the start
+        kernels.in_use(matcher.device.type, matcher.inference.native_kernel)
+        return matcher
+    except (WeightsError, IsaError) as exc:
         raise BagError(str(exc)) from exc
 
 
