@@ -22,7 +22,10 @@ from test_bag import TS, _messages
 
 def test_runtime_memory_budget_and_precision_reach_the_matcher(weights):
     """A runtime set of memory_budget_mb (or precision) must change the InferenceConfig the next
-    frame is computed with, not only the parameter (it used to be built once at start)."""
+    frame is computed with, not only the parameter (it used to be built once at start).  The
+    worker applies the parameters a pair was formed under when it computes that pair."""
+    from stereowide_ros.image_msgs import numpy_to_image
+
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     try:
@@ -39,10 +42,14 @@ def test_runtime_memory_budget_and_precision_reach_the_matcher(weights):
                 [Parameter("memory_budget_mb", value=64.0), Parameter("precision", value="fp32")]
             )
             assert all(r.successful for r in res), [r.reason for r in res]
-            assert node.matcher.inference.memory_budget_mb == 64.0
-            assert node.matcher.inference.precision == "fp32"
             bad = node.set_parameters([Parameter("precision", value="fp8")])[0]
             assert not bad.successful and "precision" in bad.reason
+            assert node.params.memory_budget_mb == 64.0 and node.params.precision == "fp32"
+            # the next pair is computed with them (what the inference thread runs per pair)
+            s0 = make_pair(SyntheticConfig(height=24, width=40, max_disp=6), seed=2)
+            lm, rm = numpy_to_image(s0.left, "mono8"), numpy_to_image(s0.right, "mono8")
+            node._process((lm, 0.0), (rm, 0.0), 0, node.params, [False])
+            assert node.matcher.inference.memory_budget_mb == 64.0
             assert node.matcher.inference.precision == "fp32"
             # and a frame computed after the change runs with it: a tiny budget forces one-row
             # chunks
