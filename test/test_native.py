@@ -627,7 +627,9 @@ def test_bf16_path_matches_the_reference_within_bf16_rounding(
 def test_bf16_features_without_the_bf16_kernel_take_the_fp32_kernel_exactly(monkeypatch):
     """Where the bf16 kernel cannot run (no AMX, refused tile state, Hd > 128), bf16 features are
     cast to fp32 (exact) and go through today's fp32 kernel: the same scores as fp32 features."""
-    monkeypatch.setattr(native_corr, "_bf16_ok", False)
+    from stereowide_ros.model.native import isa
+
+    monkeypatch.setattr(native_corr, "_bf16_ok", dict.fromkeys(isa.VARIANTS, False))
     corr = _corr(16, seed=9)
     torch.manual_seed(10)
     fl = torch.randn(1, 16, 4, 50).bfloat16()

@@ -10,6 +10,7 @@ import os
 import torch
 import torch.nn.functional as F
 
+from . import isa
 from .loader import load, split_rows
 
 SOURCE = "corr_kernel.c"
@@ -45,7 +46,7 @@ def serves(fl: torch.Tensor) -> bool:
     )
 
 
-_bf16_ok: bool | None = None
+_bf16_ok: dict[str, bool] = {}  # per loaded variant (STEREOWIDE_ISA may switch it in tests)
 # STEREOWIDE_BF16_KERNEL=0: bf16 features take the fp32 kernel instead (upcast exactly), as on a
 # CPU without AMX
 _bf16_enabled = os.environ.get("STEREOWIDE_BF16_KERNEL", "1") != "0"
@@ -62,7 +63,6 @@ def serves_bf16(fl: torch.Tensor, hidden: int) -> bool:
     """Whether the bf16 learned-correlation kernel can serve bf16 features ``fl`` with ``hidden``
     channels: CPU inference, a built library compiled with AMX-BF16 for a CPU that has it, and the
     kernel granted the AMX tile state (checked at run time, once)."""
-    global _bf16_ok
     if (
         not _bf16_enabled
         or fl.device.type != "cpu"
@@ -71,10 +71,11 @@ def serves_bf16(fl: torch.Tensor, hidden: int) -> bool:
         or hidden > BF16_MAX_HIDDEN
     ):
         return False
-    if _bf16_ok is None:
+    variant = isa.choose(SOURCE).name
+    if variant not in _bf16_ok:
         lib = library()
-        _bf16_ok = lib is not None and bool(lib.bf16_kernel_available())
-    return _bf16_ok
+        _bf16_ok[variant] = lib is not None and bool(lib.bf16_kernel_available())
+    return _bf16_ok[variant]
 
 
 # ----------------------------------------------------------------------------------------------
