@@ -3,7 +3,8 @@ tiles: how the variants' tiles were chosen (docs/design.md, "One build per instr
 
     python benchmarks/bench_kernel_tiles.py [BUILD ...]
 
-A BUILD is NAME:VECTOR_BYTES:TILE_PIXELS:MARCH, e.g. ``avx2_p3:32:3:x86-64-v3``; the default set
+A BUILD is NAME:VECTOR_BYTES:TILE_PIXELS:MARCH[:MACRO=VALUE...], e.g. ``avx2_p3:32:3:x86-64-v3``
+(extra macros such as ``XG=24``, the pixel group, are passed as -D); the default set
 is every tile of 2-6 pixels for AVX2, the shipped AVX-512 and generic builds, and the build before
 the variants existed (64-byte vectors, 6-pixel tile) compiled for AVX2, which spills.  Builds the
 CPU cannot run are skipped.  Rows are interleaved over 3 timed rounds (best of 3 is printed); all
@@ -37,12 +38,22 @@ DEFAULT = [
 MARCH_NEEDS = {"x86-64-v4": "avx512", "x86-64-v3": "avx2", "x86-64": "generic"}
 
 
-def build(name: str, vbytes: int, tile: int, march: str, out: Path) -> ctypes.CDLL:
+def build(
+    name: str, vbytes: int, tile: int, march: str, out: Path, defines: tuple[str, ...] = ()
+) -> ctypes.CDLL:
     src = Path(corr.__file__).with_name(corr.SOURCE)
     so = out / f"{name}.so"
     cmd = [shutil.which("gcc") or "cc", "-O3", "-fPIC", "-shared", "-std=gnu11"]
     cmd += ["-ffp-contract=fast", f"-march={march}", f"-DSW_VBYTES={vbytes}"]
-    cmd += [f"-DSW_TILE_P={tile}", "-Wno-psabi", "-o", str(so), str(src), "-lm"]
+    cmd += [
+        f"-DSW_TILE_P={tile}",
+        *(f"-D{d}" for d in defines),
+        "-Wno-psabi",
+        "-o",
+        str(so),
+        str(src),
+        "-lm",
+    ]
     subprocess.run(cmd, check=True)
     lib = ctypes.CDLL(str(so))
     for fn, argtypes in corr._SIGNATURES.items():
@@ -55,7 +66,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("builds", nargs="*", default=DEFAULT, help="NAME:VECTOR_BYTES:TILE:MARCH")
+    ap.add_argument(
+        "builds",
+        nargs="*",
+        default=DEFAULT,
+        help="NAME:VECTOR_BYTES:TILE:MARCH[:MACRO=VALUE...], e.g. a512_xg16:64:8:x86-64-v4:XG=16",
+    )
     args = ap.parse_args()
     torch.set_num_threads(1)
     hd, rows, w, D = 128, 4, 1242, 228
@@ -66,12 +82,12 @@ def main() -> None:
     libs = {}
     with tempfile.TemporaryDirectory() as tmp:
         for spec in args.builds:
-            name, vb, tile, march = spec.split(":")
+            name, vb, tile, march, *defines = spec.split(":")
             needs = isa.VARIANTS[MARCH_NEEDS.get(march, "generic")]
             if not isa.runnable(needs):
                 print(f"{name}: skipped ({isa.missing(needs)})")
                 continue
-            libs[name] = build(name, int(vb), int(tile), march, Path(tmp))
+            libs[name] = build(name, int(vb), int(tile), march, Path(tmp), tuple(defines))
         times: dict[str, list[float]] = {n: [] for n in libs}
         ref = None
         real = corr.library

@@ -34,7 +34,7 @@
 #include <stdlib.h>
 #include <string.h>
 #include <math.h>
-#if defined(__AVX__) || defined(__AVX512F__)
+#if defined(__SSE__)
 #include <immintrin.h>
 #endif
 #if defined(__ARM_NEON)
@@ -67,14 +67,29 @@ static inline vf vmax(vf x, vf y) {
     return (vf)_mm256_max_ps((__m256)x, (__m256)y);
 #elif VL == 4 && defined(__ARM_NEON)
     return (vf)vmaxq_f32((float32x4_t)x, (float32x4_t)y);
+#elif VL == 4 && defined(__SSE__)
+    return (vf)_mm_max_ps((__m128)x, (__m128)y);   /* every x86-64 CPU: the generic build there */
 #else
     vi keep = x > y;
     return (vf)(((vi)x & keep) | ((vi)y & ~keep));
 #endif
 }
 
+/* A splat as a shuffle of lane 0, not (vf){} + s: GCC keeps that add (0 + -0 is +0, so it may
+ * not fold it), which cost an add and a register broadcast per use in the hot loop instead of one
+ * broadcast load (measured: bench_kernel_tiles.py).  A per-lane loop is worse still. */
+#if VL == 16
+#define SPLAT0 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0
+#elif VL == 8
+#define SPLAT0 0, 0, 0, 0, 0, 0, 0, 0
+#elif VL == 4
+#define SPLAT0 0, 0, 0, 0
+#else
+#error "SW_VBYTES must be 16, 32 or 64"
+#endif
 static inline vf bcast(float s) {
-    return (vf){} + s;
+    const vf r = {s};
+    return __builtin_shufflevector(r, r, SPLAT0);
 }
 
 /* exp(x) for x <= 0 (the terms of a log-sum-exp after subtracting the maximum): Cephes' expf

@@ -48,12 +48,13 @@ class Variant:
 # Register budgets behind the tiles (learned kernel: 3 accumulators per pixel + 3 broadcast taps +
 # the hidden unit): AVX2 has 16 ymm -> 3 pixels (13 live; 4 pixels measured no faster on the
 # Skylake and leave no spare register); AVX-512 has 32 zmm -> 8 (28 live; 7 % faster than 6 in
-# bench_kernel_tiles.py on the Skylake-SP); NEON has 32 -> 6; the generic build assumes nothing and
-# keeps 16-byte vectors with a 3-pixel tile.
+# bench_kernel_tiles.py on the Skylake-SP); NEON has 32 -> 6; the generic build keeps 16-byte
+# vectors and assumes the 16 registers every x86-64 has -> 4 pixels (16 live; 102 against 125 ms
+# for 3 pixels, bench_kernel_tiles.py on the Skylake-SP, SSE build).
 VARIANTS: dict[str, Variant] = {
     v.name: v
     for v in (
-        Variant("generic", (), frozenset(), (), 16, 3, 0),
+        Variant("generic", (), frozenset(), (), 16, 4, 0),
         Variant("avx2", _X86, _V3, ("-march=x86-64-v3",), 32, 3, 1),
         Variant("avx512", _X86, _V4, ("-march=x86-64-v4",), 64, 8, 2),
         Variant(
