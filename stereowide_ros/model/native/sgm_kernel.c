@@ -192,30 +192,33 @@ int sgm_aggregate(const uint16_t *cost, uint16_t *S, const uint8_t *gray, int H,
  *   dr[p]  first argmin over d <= min(D, W - 1 - x) of S(x + d, d): the right view's disparity
  *          (the right pixel x sees left pixel x + d at disparity d).  Gathered while walking the
  *          left pixels in order, so S is read sequentially once: for a right pixel, its candidates
- *          arrive in increasing d, and a strict < keeps the first argmin. */
-static void readout_row(const uint16_t *row, int W, int D, int32_t *dl, float *off, int32_t *drr, uint16_t *rbest) {
+ *          arrive in increasing d, and a strict < keeps the first argmin.
+ * The right pixel xr = x - d is kept at k = W - 1 - xr = (W - 1 - x) + d, so that one left pixel's
+ * candidates update a contiguous run rbest[k..k + m] in the order of its d: the loop vectorises
+ * (a scalar walk over rbest[x - d] did not, and took as long as the 4-path aggregation).
+ * scratch: 2 W uint16 (best value, its d). */
+static void readout_row(const uint16_t *row, int W, int D, int32_t *dl, float *off, int32_t *drr, uint16_t *scratch) {
     const int n = D + 1;
-    for (int x = 0; x < W; x++) {
-        rbest[x] = 0xFFFF;
-        drr[x] = 0;
+    uint16_t *restrict rbest = scratch, *restrict rd = scratch + W;
+    for (int k = 0; k < W; k++) {
+        rbest[k] = 0xFFFF;
+        rd[k] = 0;
     }
     for (int x = 0; x < W; x++) {
-        const uint16_t *s = row + (long)x * n;
+        const uint16_t *restrict s = row + (long)x * n;
         const int m = x < D ? x : D;
-        int bi = 0;
-        uint16_t bv = s[0];
-        for (int d = 1; d <= m; d++)
-            if (s[d] < bv) {
-                bv = s[d];
-                bi = d;
-            }
+        uint16_t *restrict rb = rbest + (W - 1 - x), *restrict rdd = rd + (W - 1 - x);
+        uint16_t bv = 0xFFFF;
         for (int d = 0; d <= m; d++) {
-            const int xr = x - d;
-            if (s[d] < rbest[xr]) {
-                rbest[xr] = s[d];
-                drr[xr] = d;
-            }
+            const uint16_t v = s[d], r = rb[d];
+            const int lt = v < r;
+            rb[d] = lt ? v : r;
+            rdd[d] = lt ? (uint16_t)d : rdd[d];
+            bv = v < bv ? v : bv;
         }
+        int bi = 0;
+        while (s[bi] != bv)   /* the first d holding the minimum: it is among d <= m */
+            bi++;
         dl[x] = bi;
         float o = 0.0f;
         if (bi > 0 && bi < m) {
@@ -229,10 +232,12 @@ static void readout_row(const uint16_t *row, int W, int D, int32_t *dl, float *o
         }
         off[x] = o;
     }
+    for (int xr = 0; xr < W; xr++)
+        drr[xr] = rd[W - 1 - xr];
 }
 
 int sgm_readout(const uint16_t *S, int r0, int r1, int W, int D, int32_t *dl, float *off, int32_t *dr) {
-    uint16_t *rbest = malloc(sizeof(uint16_t) * (size_t)W);
+    uint16_t *rbest = malloc(sizeof(uint16_t) * 2 * (size_t)W);
     if (!rbest)
         return 1;
     for (int r = r0; r < r1; r++)
@@ -279,7 +284,7 @@ int sgm_vertical(const uint16_t *cost, uint16_t *S, const uint8_t *gray, int H, 
 int sgm_rows(const uint16_t *cost, uint16_t *S, const uint8_t *gray, int r0, int r1, int W, int D, int p1, int p2,
              int kq, int32_t *dl, float *off, int32_t *dr) {
     const int n = D + 1;
-    uint16_t *buf = malloc(sizeof(uint16_t) * ((size_t)2 * (n + 2) + (size_t)W));
+    uint16_t *buf = malloc(sizeof(uint16_t) * ((size_t)2 * (n + 2) + 2 * (size_t)W));
     if (!buf)
         return 1;
     uint16_t *prev = buf, *cur = buf + n + 2, *rbest = buf + 2 * (n + 2);
