@@ -22,8 +22,6 @@ from .model.readout import (
     INVALID,
     SUBPIXEL_STEP,
     ReadoutConfig,
-    mask_left_border,
-    native_peak,
     readout,
     readout_from_peak,
 )
@@ -282,9 +280,8 @@ class StereoMatcher:
             lr_check=True,
             lr_tolerance=rc.lr_tolerance,
         )
-        v4 = vol.unsqueeze(0).permute(0, 3, 1, 2)
-        peak = native_peak(v4) if self.inference.native_kernel else None
-        lse = peak[2][0] if peak is not None else torch.logsumexp(mask_left_border(v4), 1)[0]
+        # the softmax's normaliser comes with the SGM costs (one pass over the volume)
+        lse = torch.from_numpy(r.lse)
         # the score of the chosen integer disparity (r.disparity may carry a sub-pixel offset)
         s_at = vol.gather(2, torch.from_numpy(r.index.astype(np.int64)).unsqueeze(-1))[..., 0]
         conf = torch.exp(s_at - lse).numpy().astype(np.float32)

@@ -55,6 +55,32 @@ def test_kernels_match_the_reference(h, w, D, paths, grad, sgm_variant):
             assert np.array_equal(getattr(fast, name), getattr(ref, name)), name
 
 
+@pytest.mark.parametrize("h,w,D,paths,grad", CASES)
+def test_costs_pass_gives_the_softmax_normaliser(h, w, D, paths, grad, sgm_variant):
+    """The log-sum-exp the confidence divides by comes from the costs pass: as the reference,
+    NaN where the reference is, and (finite volumes) as the raw readout's masked logsumexp."""
+    import torch
+
+    from stereowide_ros.model.readout import mask_left_border
+
+    rng = np.random.default_rng(h * 7 + w * 3 + D)
+    for vol in (_volume(rng, h, w, D, nan_frac=0.02), _volume(rng, h, w, D, nan_frac=0.0)):
+        c_ref, b_ref = sgm.costs_reference(vol, 6.0)
+        c, b, lse = sgm.costs(vol, 6.0, with_lse=True)
+        assert np.array_equal(c, c_ref) and np.array_equal(b, b_ref, equal_nan=True)
+        want = sgm.logsumexp_reference(vol)
+        assert np.array_equal(np.isnan(lse), np.isnan(want))
+        np.testing.assert_allclose(lse, want, rtol=1e-5, atol=1e-5, equal_nan=True)
+    finite = (rng.normal(size=(h, w, D + 1)) * 5).astype(np.float32)
+    finite[rng.random(finite.shape) < 0.1] = -np.inf  # excluded, as exp(-inf) = 0
+    finite[..., 0] = rng.normal(size=(h, w))  # d = 0 is always inside the image
+    v4 = torch.from_numpy(finite).permute(2, 0, 1)[None]
+    torch_lse = torch.logsumexp(mask_left_border(v4), 1)[0].numpy()
+    _, _, lse = sgm.costs(finite, 6.0, with_lse=True)
+    np.testing.assert_allclose(lse, torch_lse, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(sgm.logsumexp_reference(finite), torch_lse, rtol=1e-5, atol=1e-5)
+
+
 def test_reference_recursion_by_hand():
     """One row, left-to-right only: L(x, d) = C(x, d) + min(L', L'(d -+ 1) + P1, min L' + P2) - min
     L'."""

@@ -93,6 +93,9 @@ class SgmResult:
     index: (
         np.ndarray
     )  # (H, W) int32: the aggregated costs' argmin d_L (before sub-pixel and filling)
+    # (H, W) float32: log-sum-exp of the finite scores over d <= min(D, x) (logsumexp_reference),
+    # for the confidence; from the costs pass
+    lse: np.ndarray | None = None
 
 
 # ------------------------------------------------------------------------------------------------
@@ -112,6 +115,23 @@ def costs_reference(vol: np.ndarray, cost_cap: float) -> tuple[np.ndarray, np.nd
     c = np.where(ok, np.rint(v * np.float32(QUANT)), capq).astype(np.uint16)
     best = np.where(ok.any(-1), best, np.nan).astype(np.float32)
     return c, best
+
+
+def logsumexp_reference(vol: np.ndarray) -> np.ndarray:
+    """(H, W, D+1) float32 scores -> the log-sum-exp over each pixel's finite scores at
+    d <= min(D, x) (what its softmax normalises by), NaN where one of them is NaN or +inf or none
+    is finite."""
+    vol = np.asarray(vol, dtype=np.float64)
+    h, w, n = vol.shape
+    inside = np.arange(n)[None, None, :] <= np.arange(w)[None, :, None]
+    ok = inside & np.isfinite(vol)
+    bad = (inside & (np.isnan(vol) | (vol == np.inf))).any(-1) | ~ok.any(-1)
+    best = np.where(ok, vol, -np.inf).max(-1)
+    best_safe = np.where(bad, 0.0, best)
+    e = np.where(ok, np.exp(np.where(ok, vol, 0.0) - best_safe[..., None]), 0.0).sum(-1)
+    with np.errstate(divide="ignore"):
+        lse = best_safe + np.log(e)
+    return np.where(bad, np.nan, lse).astype(np.float32)
 
 
 def _p2_eff(p1: int, p2: int, kq: int, g: np.ndarray) -> np.ndarray:
@@ -283,12 +303,15 @@ def library():
     return native_sgm.library()
 
 
-def costs(vol: np.ndarray, cost_cap: float) -> tuple[np.ndarray, np.ndarray]:
-    """costs_reference through the C kernel (numpy reference where it is unavailable)."""
+def costs(vol: np.ndarray, cost_cap: float, with_lse: bool = False):
+    """costs_reference through the C kernel (numpy reference where it is unavailable); with
+    ``with_lse`` also logsumexp_reference's figure, from the same pass over the volume."""
     ns = _native()
     if ns is None:
-        return costs_reference(np.ascontiguousarray(vol, dtype=np.float32), cost_cap)
-    return ns.costs(vol, cost_cap, QUANT)
+        vol = np.ascontiguousarray(vol, dtype=np.float32)
+        c, best = costs_reference(vol, cost_cap)
+        return (c, best, logsumexp_reference(vol)) if with_lse else (c, best)
+    return ns.costs(vol, cost_cap, QUANT, with_lse=with_lse)
 
 
 def aggregate(cost: np.ndarray, gray: np.ndarray, config: SgmConfig) -> np.ndarray:
@@ -394,10 +417,11 @@ def regularise(
     h, w, n = vol.shape
     if reference:
         cost, best_s = costs_reference(vol, config.cost_cap)
+        lse = logsumexp_reference(vol)
         dl, off, dr = readout_reference(aggregate_reference(cost, gray, config))
         f_kind, f_fill = occlusion_kind_reference, fill_reference
     else:
-        cost, best_s = costs(vol, config.cost_cap)
+        cost, best_s, lse = costs(vol, config.cost_cap, with_lse=True)
         dl, off, dr = aggregate_readout(cost, gray, config)
         f_kind, f_fill = occlusion_kind, fill
     del cost
@@ -411,6 +435,6 @@ def regularise(
     else:
         disp = dl.astype(np.float32)
     if valid.all():
-        return SgmResult(disp, valid, np.zeros((h, w), dtype=bool), kind, dl)
+        return SgmResult(disp, valid, np.zeros((h, w), dtype=bool), kind, dl, lse)
     disp, filled = f_fill(disp, kind)
-    return SgmResult(disp, valid, filled, kind, dl)
+    return SgmResult(disp, valid, filled, kind, dl, lse)

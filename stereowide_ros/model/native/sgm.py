@@ -13,7 +13,7 @@ SOURCE = "sgm_kernel.c"
 
 _P, _I, _L, _F = ctypes.c_void_p, ctypes.c_int, ctypes.c_long, ctypes.c_float
 _SIGNATURES = {
-    "sgm_costs": [_P, _P, _P, _I, _I, _I, _I, _F, _F],
+    "sgm_costs": [_P, _P, _P, _P, _I, _I, _I, _I, _F, _F],
     "sgm_aggregate": [_P, _P, _P, _I, _I, _I, _I, _I, _L, _L, _I, _I, _I],
     "sgm_readout": [_P, _I, _I, _I, _I, _P, _P, _P],
     "sgm_vertical": [_P, _P, _P, _I, _I, _I, _I, _I, _I, _I, _I, _I, _I],
@@ -41,20 +41,32 @@ def _ptr(a: np.ndarray) -> int:
     return a.ctypes.data
 
 
-def costs(vol: np.ndarray, cost_cap: float, quant: float) -> tuple[np.ndarray, np.ndarray]:
-    """sgm.costs_reference: (H, W, D+1) float32 scores -> (uint16 costs, per-pixel best score)."""
+def costs(vol: np.ndarray, cost_cap: float, quant: float, with_lse: bool = False):
+    """sgm.costs_reference: (H, W, D+1) float32 scores -> (uint16 costs, per-pixel best score),
+    and with ``with_lse`` the per-pixel log-sum-exp (sgm.logsumexp_reference) from that pass."""
     lib = _lib()
     vol = np.ascontiguousarray(vol, dtype=np.float32)
     h, w, n = vol.shape
     cost = np.empty((h, w, n), dtype=np.uint16)
     best = np.empty((h, w), dtype=np.float32)
+    lse = np.empty((h, w), dtype=np.float32) if with_lse else None
+    lse_ptr = _ptr(lse) if with_lse else None
     split_rows(
         h,
         lambda r0, r1: lib.sgm_costs(
-            _ptr(vol), _ptr(cost), _ptr(best), r0, r1, w, n - 1, float(np.float32(cost_cap)), quant
+            _ptr(vol),
+            _ptr(cost),
+            _ptr(best),
+            lse_ptr,
+            r0,
+            r1,
+            w,
+            n - 1,
+            float(np.float32(cost_cap)),
+            quant,
         ),
     )
-    return cost, best
+    return (cost, best, lse) if with_lse else (cost, best)
 
 
 def _n_lines(h: int, w: int, dy: int, dx: int) -> int:

@@ -22,7 +22,10 @@
 /* Quantised cost of rows r0..r1 of a (rows, W, D + 1) float32 score volume:
  *   cost(d) = nearbyint(min(best - s(d), cap) * q)   for d <= x with s(d) finite
  *           = nearbyint(cap * q)                       otherwise (d > x looks past the border)
- * best = the largest finite score over d <= min(D, x); pbest gets it (NAN when there is none). */
+ * best = the largest finite score over d <= min(D, x); pbest gets it (NAN when there is none).
+ * plse (unless NULL) gets the log-sum-exp of the finite scores over d <= min(D, x), for the
+ * confidence, NAN where one of them is NaN or +inf or none is finite: computed here while the
+ * pixel's scores are in cache, instead of another pass over the whole float volume. */
 #ifndef SW_VBYTES
 #define SW_VBYTES 16
 #endif
@@ -47,7 +50,58 @@ static inline vf vsel(vi m, vf a, vf b) {
     return (vf)(((vi)a & m) | ((vi)b & ~m));
 }
 
-int sgm_costs(const float *vol, uint16_t *cost, float *pbest, int r0, int r1, int W, int D, float cap, float q) {
+/* exp(x) for x <= 0: corr_kernel.c's vexp_nonpos (Cephes' expf polynomial, ~1 ulp; 0 below
+ * -87.3), repeated because each library is built from its one source file (loader.py hashes it). */
+static inline vf vexp_nonpos(vf x) {
+    const vf lo = (vf){} - 87.33654f;
+    vi under = x < lo;
+    x = vsel(under, lo, x);
+    vf k = x * 1.44269504088896341f - 0.5f;
+    vi ki = __builtin_convertvector(k, vi);
+    ki -= (vi)(__builtin_convertvector(ki, vf) > k) & 1;
+    vf kf = __builtin_convertvector(ki, vf) + 1.0f;
+    vf f = x - kf * 0.693359375f + kf * 2.12194440e-4f;
+    vf p = (vf){} + 1.9875691500e-4f;
+    p = p * f + 1.3981999507e-3f;
+    p = p * f + 8.3334519073e-3f;
+    p = p * f + 4.1665795894e-2f;
+    p = p * f + 1.6666665459e-1f;
+    p = p * f + 5.0000001201e-1f;
+    p = p * f * f + f + 1.0f;
+    vi e = ((ki + 1) + 127) << 23;
+    vf r = p * (vf)e;
+    return (vf)((vi)r & ~under);
+}
+
+/* log-sum-exp of the finite s[0..m] (their maximum is best, finite), NAN when one of them is NaN
+ * or +inf.  A second walk over the pixel's scores while they are in L1; compiled with FMA
+ * contraction (the costs' rounding needs none of it, this polynomial runs at half speed without). */
+static __attribute__((noinline, optimize("fp-contract=fast"))) float pixel_lse(const float *s, int m, float best) {
+    const vf B = (vf){} + best, ninf = (vf){} - INFINITY;
+    vf acc = (vf){};
+    vi bad = (vi){};
+    int d = 0;
+    for (; d + VL <= m + 1; d += VL) {
+        const vf v = vload(s + d);
+        bad |= (v != v) | (v == INFINITY);
+        acc += vexp_nonpos(vsel(v - v == 0.0f, v - B, ninf));
+    }
+    float sum = 0.0f;
+    int isbad = 0;
+    for (int i = 0; i < VL; i++) {
+        sum += acc[i];
+        isbad |= bad[i];
+    }
+    for (; d <= m; d++) {
+        isbad |= s[d] != s[d] || s[d] == INFINITY;
+        if (s[d] - s[d] == 0.0f)
+            sum += expf(s[d] - best);
+    }
+    return isbad ? NAN : best + logf(sum);
+}
+
+int sgm_costs(const float *vol, uint16_t *cost, float *pbest, float *plse, int r0, int r1, int W, int D, float cap,
+              float q) {
     const int n = D + 1;
     const float capq = nearbyintf(cap * q);
     const vf ninf = (vf){} - INFINITY, vcap = (vf){} + cap, vq = (vf){} + q, vcapq = (vf){} + capq;
@@ -98,6 +152,8 @@ int sgm_costs(const float *vol, uint16_t *cost, float *pbest, int r0, int r1, in
                 c[d] = (uint16_t)nearbyintf(v * q);
             }
         }
+        if (plse)
+            plse[p] = any ? pixel_lse(s, m, best) : NAN;
     }
     return 0;
 }
