@@ -79,6 +79,11 @@ def test_costs_pass_gives_the_softmax_normaliser(h, w, D, paths, grad, sgm_varia
     _, _, lse = sgm.costs(finite, 6.0, with_lse=True)
     np.testing.assert_allclose(lse, torch_lse, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(sgm.logsumexp_reference(finite), torch_lse, rtol=1e-5, atol=1e-5)
+    for v in (finite, _volume(rng, h, w, D, nan_frac=0.02)):  # the numpy fallback's torch form
+        want = sgm.logsumexp_reference(v)
+        got = sgm._logsumexp_torch(v)
+        assert np.array_equal(np.isnan(got), np.isnan(want))
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5, equal_nan=True)
 
 
 def test_reference_recursion_by_hand():

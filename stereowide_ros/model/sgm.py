@@ -303,6 +303,19 @@ def library():
     return native_sgm.library()
 
 
+def _logsumexp_torch(vol: np.ndarray) -> np.ndarray:
+    """logsumexp_reference in float32 with torch: the fallback's path at full size (the
+    reference's float64 temporaries would take GBs on a KITTI volume)."""
+    import torch
+
+    v = torch.from_numpy(vol)
+    inside = torch.arange(v.shape[2])[None, None, :] <= torch.arange(v.shape[1])[None, :, None]
+    ok = inside & torch.isfinite(v)
+    bad = (inside & (torch.isnan(v) | (v == float("inf")))).any(-1) | ~ok.any(-1)
+    lse = torch.logsumexp(torch.where(ok, v, torch.tensor(float("-inf"))), -1)
+    return torch.where(bad, torch.tensor(float("nan")), lse).numpy()
+
+
 def costs(vol: np.ndarray, cost_cap: float, with_lse: bool = False):
     """costs_reference through the C kernel (numpy reference where it is unavailable); with
     ``with_lse`` also logsumexp_reference's figure, from the same pass over the volume."""
@@ -310,7 +323,7 @@ def costs(vol: np.ndarray, cost_cap: float, with_lse: bool = False):
     if ns is None:
         vol = np.ascontiguousarray(vol, dtype=np.float32)
         c, best = costs_reference(vol, cost_cap)
-        return (c, best, logsumexp_reference(vol)) if with_lse else (c, best)
+        return (c, best, _logsumexp_torch(vol)) if with_lse else (c, best)
     return ns.costs(vol, cost_cap, QUANT, with_lse=with_lse)
 
 
