@@ -21,7 +21,7 @@ typedef int (*inner_fn)(const float *, long, long, long, const float *, float *,
                         int, int, int, int);
 typedef int (*peak_fn)(const float *, int, int, int, int, float *, long *, float *);
 typedef int (*cm_fn)(const float *, long, long, long, float *, long, long, int, int, int, int);
-typedef int (*costs_fn)(const float *, uint16_t *, float *, int, int, int, int, float, float);
+typedef int (*costs_fn)(const float *, uint16_t *, float *, float *, int, int, int, int, float, float);
 typedef int (*agg_fn)(const uint16_t *, uint16_t *, const uint8_t *, int, int, int, int, int, long, long, int, int,
                       int);
 typedef int (*vert_fn)(const uint16_t *, uint16_t *, const uint8_t *, int, int, int, int, int, int, int, int, int,
@@ -106,6 +106,19 @@ static void close_floats(const char *what, const float *a, const float *b, size_
     report(what, worst <= 1e-4, d);
 }
 
+/* as close_floats, where both may be NaN at the same places (and nowhere else) */
+static void close_floats_nan(const char *what, const float *a, const float *b, size_t n) {
+    double worst = 0;
+    size_t at = 0;
+    for (size_t i = 0; i < n; i++) {
+        double e = isnan(a[i]) && isnan(b[i]) ? 0.0 : fabs((double)a[i] - b[i]) / (1.0 + fabs((double)a[i]));
+        if (!(e <= worst)) { worst = e; at = i; }
+    }
+    char d[128];
+    snprintf(d, sizeof d, "max relative difference %.2e at %zu", worst, at);
+    report(what, worst <= 1e-4, d);
+}
+
 static void same_bytes(const char *what, const void *a, const void *b, size_t n) {
     report(what, memcmp(a, b, n) == 0, "");
 }
@@ -182,11 +195,16 @@ static void check_sgm(kernels *r, kernels *c, int H, int W, int D) {
     int32_t *l1 = malloc(px * 4), *l2 = malloc(px * 4), *q1 = malloc(px * 4), *q2 = malloc(px * 4);
     uint8_t *k1 = malloc(px), *k2 = malloc(px);
     char what[96];
-    r->costs(vol, c1, b1, 0, H, W, D, 6.0f, 16.0f);
-    c->costs(vol, c2, b2, 0, H, W, D, 6.0f, 16.0f);
+    float *e1 = malloc(px * 4), *e2 = malloc(px * 4);
+    r->costs(vol, c1, b1, e1, 0, H, W, D, 6.0f, 16.0f);
+    c->costs(vol, c2, b2, e2, 0, H, W, D, 6.0f, 16.0f);
     snprintf(what, sizeof what, "sgm_costs %dx%d D=%d", W, H, D);
     same_bytes(what, c1, c2, vn * 2);
     same_bytes(what, b1, b2, px * 4);
+    snprintf(what, sizeof what, "sgm_costs log-sum-exp %dx%d D=%d", W, H, D);
+    close_floats_nan(what, e1, e2, px);
+    free(e1);
+    free(e2);
     static const int dirs[4][2] = {{1, 1}, {1, -1}, {-1, 1}, {-1, -1}};
     for (int init = 1; init >= 0; init--) {   /* vertical passes: S = L, then S += L */
         r->vert(c1, s1, gray, H, W, D, init ? 1 : -1, 0, W, 24, 160, 8, init);
