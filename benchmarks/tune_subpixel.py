@@ -10,7 +10,8 @@ disparity (--cache/<frame>/nb.npz): SGM's aggregated cost S at d-1..d+1 and the 
 at d-3..d+3, for the left view and the right view (for the sub-pixel left-right check).  Then
 every candidate (model/subpixel.py: parabola or equiangular fit on S or on the scores,
 soft-argmax of the softmax, each optionally smoothed along the surface; the left-right check on
-integer or sub-pixel disparities) is scored from those in seconds, with the node's defaults
+integer or sub-pixel disparities; the photometric alignment of model/photometric.py on the
+default, with the images) is scored from those in seconds, with the node's defaults
 otherwise (holes left empty), after KITTI background interpolation: EPE, > 0.5 / 1 / 2 / 3 px
 All, and the density and error of the pixels the check keeps.  Prints one line per candidate:
 means over all frames and over the real (non-synthetic) ones."""
@@ -27,7 +28,7 @@ from stereowide_ros.data.datasets import load_entry, read_split
 from stereowide_ros.evaluate import search_range
 from stereowide_ros.matcher import to_gray
 from stereowide_ros.metrics import evaluate_frame, interpolate_background
-from stereowide_ros.model import sgm, subpixel
+from stereowide_ros.model import photometric, sgm, subpixel
 
 SYNTHETIC = ("flyingthings3d/",)
 KEYS = ("EPE all", ">0.5px all", ">1px all", ">2px all", ">3px all")
@@ -78,6 +79,32 @@ CANDIDATES: dict[str, tuple] = {
         for sd in (1.0, 2.0, 3.0, 4.0)
     },
 }
+
+
+# photometric alignment (model/photometric.py) after the default's smoothing, then smoothed again:
+# name -> (window, iterations, max_correction); "node" is sgm.refine_subpixel as the node runs it
+PHOTOMETRIC: dict[str, tuple[int, int, float]] = {
+    **{
+        f"photometric {win} px, {it} it, <= {cl:g} px": (win, it, cl)
+        for win in (7, 9, 11)
+        for it in (1, 2, 3)
+        for cl in ((0.5,) if it == 1 else (0.5, 0.75, 1.0))
+    },
+}
+
+
+def photometric_disparity(
+    z: dict, gray: tuple[np.ndarray, np.ndarray], params: tuple[int, int, float] | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(disparity, valid) of the default (C parabola, smoothed) then aligned photometrically with
+    ``params`` and smoothed again; ``None``: sgm.refine_subpixel itself (the node's path)."""
+    valid = (z["kind"] == sgm.VALID) & ~z["unusable"]
+    if params is None:
+        return sgm.refine_subpixel(z["dl"], z["off_c"], valid, *gray), valid
+    sm = lambda d: subpixel.smooth(d, valid, subpixel.SMOOTH_DIAMETER, subpixel.SMOOTH_SIGMA_DISP)  # noqa: E731
+    d = sm(z["dl"].astype(np.float32) + z["off_c"])
+    win, it, cl = params
+    return sm(photometric.refine(*gray, d, valid, win, it, cl)), valid
 
 
 def lr_candidates(base: subpixel.SubpixelConfig) -> dict[str, tuple]:
@@ -265,6 +292,24 @@ def main() -> None:
         if args.per_frame:
             for e in entries:
                 print(f"    {e:24s} " + " ".join(f"{res[e][c]:7.3f}" for c in cols))
+    # the grey images as the matcher gives them to SGM (uint8)
+    gray = {}
+    for e in entries:
+        meta = np.load(args.cache / e.replace("/", "_") / "meta.npz")
+        gray[e] = tuple(
+            np.rint(to_gray(meta[k]) * np.float32(255.0)).astype(np.uint8)
+            for k in ("left", "right")
+        )
+    for name, params in {
+        "node: sgm.refine_subpixel with both images": None,
+        **PHOTOMETRIC,
+    }.items():
+        if args.only not in name:
+            continue
+        res = {e: score(z, *photometric_disparity(z, gray[e], params)) for e, z in frames.items()}
+        mean = lambda keys, c: np.mean([res[e][c] for e in keys])  # noqa: E731
+        cells = [f"{mean(entries, c):6.3f}/{mean(real, c):6.3f}" for c in cols]
+        print(f"{name:48s} | " + " | ".join(f"{c:>14s}" for c in cells), flush=True)
 
 
 if __name__ == "__main__":

@@ -197,7 +197,7 @@ class StereoMatcher:
             if rc.refine == "sgm":
                 cost = self._scores(left, right, max_disparity, timings, want_peak=False)[1]
                 t0 = time.perf_counter()
-                res = self._regularised(cost, left, rc)
+                res = self._regularised(cost, left, rc, right)
                 del cost
                 res.timings = {**timings, "readout_s": time.perf_counter() - t0}
                 self.last_timings = res.timings
@@ -260,7 +260,7 @@ class StereoMatcher:
         )
 
     def _regularised(
-        self, cost: torch.Tensor, left: np.ndarray, rc: ReadoutConfig
+        self, cost: torch.Tensor, left: np.ndarray, rc: ReadoutConfig, right: np.ndarray
     ) -> DisparityResult:
         """SGM on the (1, D+1, H, W) volume (model/sgm.py); the confidence of a pixel is the
         network's softmax probability of the disparity SGM chose (0 for filled pixels)."""
@@ -279,6 +279,7 @@ class StereoMatcher:
             subpixel=rc.subpixel,
             lr_check=True,
             lr_tolerance=rc.lr_tolerance,
+            right_gray=np.rint(to_gray(right) * np.float32(255.0)).astype(np.uint8),
         )
         # the softmax's normaliser comes with the SGM costs (one pass over the volume)
         lse = torch.from_numpy(r.lse)

@@ -100,9 +100,10 @@ def test_config_refuses_bad_values():
 # ------------------------------------------------------------------------------------------------
 def test_slanted_plane_through_the_node_is_sub_pixel():
     """The shipped weights through the running node over real DDS with its defaults, on a slanted
-    plane whose disparity is never an integer (data/slanted_plane.py).  Measured at the commit
-    that made sub-pixel the default: mean error of the pixels within 1 px 0.12 px, EPE 0.19 px;
-    integer output: 0.29 / 0.37 px, so the bounds below fail without sub-pixel."""
+    plane whose disparity is never an integer (data/slanted_plane.py).  Measured on this seed with
+    the photometric alignment (model/photometric.py): mean error of the pixels within 1 px
+    0.049 px, EPE 0.110 px; without it (SGM's parabola, smoothed) 0.124 / 0.201 px; integer
+    output: 0.29 / 0.37 px, so the bounds below fail without the alignment."""
     from stereowide_ros.data.slanted_plane import make_slanted_plane, subpixel_errors
 
     from node_harness import Driver, NodeProcess, disparity_array, stamp
@@ -123,6 +124,6 @@ def test_slanted_plane_through_the_node_is_sub_pixel():
     pred = np.where(d >= m.min_disparity, d, np.nan)
     e = subpixel_errors(pred, s.disparity)
     assert e["coverage"] > 95.0, e
-    assert e["mean_within_1px"] <= 0.16 and e["epe"] <= 0.25, e
+    assert e["mean_within_1px"] <= 0.07 and e["epe"] <= 0.14, e
     q = pred[np.isfinite(pred)] * 16
     assert np.array_equal(q, np.round(q)) and (q % 16 != 0).mean() > 0.5  # on the 1/16 grid

@@ -400,17 +400,30 @@ def left_band_mask(dl: np.ndarray, max_disp: int, margin: int) -> np.ndarray:
     return x <= last[:, None]
 
 
-def refine_subpixel(dl: np.ndarray, off: np.ndarray, valid: np.ndarray) -> np.ndarray:
+def refine_subpixel(
+    dl: np.ndarray,
+    off: np.ndarray,
+    valid: np.ndarray,
+    left: np.ndarray | None = None,
+    right: np.ndarray | None = None,
+) -> np.ndarray:
     """Sub-pixel disparities: the parabola through S(d-1), S(d), S(d+1) at the integer minimum
     (``off``, from the readout), then averaged along the surface over the valid pixels
     (model/subpixel.py, ``smooth``: OpenCV's bilateral filter on both paths, tested against its
-    per-pixel reference there), rounded to SUBPIXEL_STEP.  Chosen on the train split
-    (docs/accuracy.md, "Sub-pixel"): the S parabola beat the network's own scores and the
-    soft-argmax at EPE and > 1 px, the smoothing improved every threshold."""
+    per-pixel reference there); with both grey images (H, W), then aligned photometrically
+    (model/photometric.py: the shift that best matches each 9x9 window of the left image with the
+    interpolated right one, two Gauss-Newton steps, at most 0.75 px from the smoothed disparity)
+    and smoothed again; rounded to SUBPIXEL_STEP.  Chosen on the train split (docs/accuracy.md,
+    "Sub-pixel"): the S parabola beat the network's own scores and the soft-argmax at EPE and
+    > 1 px, the smoothing improved every threshold, the photometric step every one again."""
+    from . import photometric
     from . import subpixel as sp
 
     disp = dl.astype(np.float32) + off
     disp = sp.smooth(disp, valid, sp.SMOOTH_DIAMETER, sp.SMOOTH_SIGMA_DISP)
+    if left is not None and right is not None:
+        disp = photometric.refine(left, right, disp, valid)
+        disp = sp.smooth(disp, valid, sp.SMOOTH_DIAMETER, sp.SMOOTH_SIGMA_DISP)
     return (np.rint(disp / np.float32(SUBPIXEL_STEP)) * np.float32(SUBPIXEL_STEP)).astype(
         np.float32
     )
@@ -424,9 +437,12 @@ def regularise(
     lr_check: bool = True,
     lr_tolerance: float = 1.0,
     reference: bool = False,
+    right_gray: np.ndarray | None = None,
 ) -> SgmResult:
     """The whole regularisation of one image's (H, W, D+1) float32 score volume; ``gray`` is the
-    left image as uint8 (H, W) (for the adaptive P2).  ``reference``: the numpy path throughout."""
+    left image as uint8 (H, W) (for the adaptive P2).  ``reference``: the numpy path throughout.
+    ``right_gray`` (the right image as ``gray``): sub-pixel disparities are also aligned
+    photometrically (``refine_subpixel``)."""
     h, w, n = vol.shape
     if reference:
         cost, best_s = costs_reference(vol, config.cost_cap)
@@ -444,7 +460,9 @@ def regularise(
     kind[~np.isfinite(best_s)] = MISMATCH  # no usable score at all
     valid = kind == VALID
     if subpixel:
-        disp = refine_subpixel(dl, off, valid)
+        disp = refine_subpixel(
+            dl, off, valid, gray if right_gray is not None else None, right_gray
+        )
     else:
         disp = dl.astype(np.float32)
     if valid.all():
