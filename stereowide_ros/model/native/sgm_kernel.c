@@ -92,10 +92,15 @@ static __attribute__((noinline, optimize("fp-contract=fast"))) float pixel_lse(c
         sum += acc[i];
         isbad |= bad[i];
     }
-    for (; d <= m; d++) {
-        isbad |= s[d] != s[d] || s[d] == INFINITY;
-        if (s[d] - s[d] == 0.0f)
-            sum += expf(s[d] - best);
+    if (d <= m) {   /* the last m + 1 - d scores as one vector, the other lanes -inf (exp gives 0) */
+        vf v = ninf;
+        memcpy(&v, s + d, sizeof(float) * (size_t)(m + 1 - d));
+        vi b = (v != v) | (v == INFINITY);
+        vf e = vexp_nonpos(vsel(v - v == 0.0f, v - B, ninf));
+        for (int i = 0; i < VL; i++) {
+            sum += e[i];
+            isbad |= b[i];
+        }
     }
     return isbad ? NAN : best + logf(sum);
 }
@@ -140,7 +145,9 @@ int sgm_costs(const float *vol, uint16_t *cost, float *pbest, float *plse, int r
             t = vsel(t < vcap, t, vcap) * vq;
             t = (t + magic) - magic;
             t = vsel(ok, t, vcapq);
-            vu16 u = __builtin_convertvector(t, vu16);
+            /* through int32: GCC turns a float -> uint16 vector conversion into one scalar
+             * conversion per lane (5x the pass's time), float -> int32 -> uint16 into two */
+            vu16 u = __builtin_convertvector(__builtin_convertvector(t, vi), vu16);
             memcpy(c + d, &u, sizeof u);
         }
         for (; d < n; d++) {
