@@ -24,8 +24,9 @@
     fill_holes: false
     # sub-pixel disparities, quantised to 1/16 px (delta_d = 1/16): with sgm, the parabola on
     # SGM's aggregated cost averaged along the surface (a bilateral filter of 7 px, 2 px in
-    # disparity); with none, the parabola on the network's scores; false: integers (delta_d =
-    # 1)
+    # disparity), aligned with the images (the shift that best matches each 9x9 window of the
+    # left image with the interpolated right one, at most 0.75 px) and averaged again; with
+    # none, the parabola on the network's scores; false: integers (delta_d = 1)
     subpixel: true
     # refine: none only: invalidate pixels failing the left-right check of the raw volume (sgm
     # always runs its own)

@@ -128,8 +128,10 @@ class NodeParams:
         True,
         "sub-pixel disparities, quantised to 1/16 px (`delta_d` = 1/16): with `sgm`, the "
         "parabola on SGM's aggregated cost averaged along the surface (a bilateral filter of "
-        "7 px, 2 px in disparity); with `none`, the parabola on the network's scores; false: "
-        "integers (`delta_d` = 1)",
+        "7 px, 2 px in disparity), aligned with the images (the shift that best matches each "
+        "9x9 window of the left image with the interpolated right one, at most 0.75 px) and "
+        "averaged again; with `none`, the parabola on the network's scores; false: integers "
+        "(`delta_d` = 1)",
     )
     lr_check: bool = param(
         False,
