@@ -3,13 +3,15 @@ tiles: how the variants' tiles were chosen (docs/design.md, "One build per instr
 
     python benchmarks/bench_kernel_tiles.py [BUILD ...]
 
-A BUILD is NAME:VECTOR_BYTES:TILE_PIXELS:MARCH[:MACRO=VALUE...], e.g. ``avx2_p3:32:3:x86-64-v3``
-(extra macros such as ``XG=24``, the pixel group, are passed as -D); the default set
-is every tile of 2-6 pixels for AVX2, the shipped AVX-512 and generic builds, and the build before
-the variants existed (64-byte vectors, 6-pixel tile) compiled for AVX2, which spills.  Builds the
-CPU cannot run are skipped.  Rows are interleaved over 3 timed rounds (best of 3 is printed); all
-builds must give the same peaks as the first one (checked).  4 rows x 1242 px, D = 228, 128 hidden
-channels, peak mode (what the raw readout runs).
+A BUILD is NAME:VECTOR_BYTES:TILE_PIXELS:MARCH[:MACRO=VALUE...][:@FILE], e.g.
+``avx2_p3:32:3:x86-64-v3``; extra macros such as ``XG=24`` (the pixel group) are passed as -D, and
+``@FILE`` builds another version of the source (e.g. the output of
+``git show REV:stereowide_ros/model/native/corr_kernel.c``) for before/after rows.  The default
+set is every tile of 2-6 pixels for AVX2, the shipped AVX-512 and generic builds, and the build
+before the variants existed (64-byte vectors, 6-pixel tile) compiled for AVX2, which spills.
+Builds the CPU cannot run are skipped.  Rows are interleaved over 3 timed rounds (best of 3 is
+printed); all builds must give the same peaks as the first one (checked).  4 rows x 1242 px,
+D = 228, 128 hidden channels, peak mode (what the raw readout runs).
 """
 
 from __future__ import annotations
@@ -42,6 +44,10 @@ def build(
     name: str, vbytes: int, tile: int, march: str, out: Path, defines: tuple[str, ...] = ()
 ) -> ctypes.CDLL:
     src = Path(corr.__file__).with_name(corr.SOURCE)
+    for d in defines:  # "@path": another version of the kernel's source, for before/after rows
+        if d.startswith("@"):
+            src = Path(d[1:])
+    defines = tuple(d for d in defines if not d.startswith("@"))
     so = out / f"{name}.so"
     cmd = [shutil.which("gcc") or "cc", "-O3", "-fPIC", "-shared", "-std=gnu11"]
     cmd += ["-ffp-contract=fast", f"-march={march}", f"-DSW_VBYTES={vbytes}"]
@@ -70,7 +76,7 @@ def main() -> None:
         "builds",
         nargs="*",
         default=DEFAULT,
-        help="NAME:VECTOR_BYTES:TILE:MARCH[:MACRO=VALUE...], e.g. a512_xg16:64:8:x86-64-v4:XG=16",
+        help="NAME:VECTOR_BYTES:TILE:MARCH[:MACRO=VALUE...][:@SOURCE], e.g. a:64:8:x86-64-v4:XG=8",
     )
     args = ap.parse_args()
     torch.set_num_threads(1)
