@@ -74,6 +74,38 @@ def side_view(path: Path, clouds: dict[str, np.ndarray], gt: np.ndarray) -> None
     print(f"wrote {path}")
 
 
+def breakdown(outputs: dict[str, list], samples) -> None:
+    """Where the sub-pixel error lies: by the fractional part of the true disparity (a matcher
+    locked to integers errs towards the nearest one: negative above .5, positive below) and by
+    image rows (the border rows, where the network sees past the image)."""
+    bins = np.linspace(0.0, 1.0, 9)
+    for name, preds in outputs.items():
+        preds = [np.where(np.isfinite(p) & (p >= 0), p, np.nan) for p in preds]  # published only
+        e = np.concatenate([(p - s.disparity).ravel() for p, s in zip(preds, samples)])
+        gt = np.concatenate([s.disparity.ravel() for s in samples])
+        ok = np.isfinite(e) & np.isfinite(gt) & (np.abs(e) <= 1.0)
+        frac = gt - np.floor(gt)
+        cells = []
+        for lo, hi in zip(bins[:-1], bins[1:]):
+            sel = ok & (frac >= lo) & (frac < hi)
+            cells.append(f"{lo:.3f}: {e[sel].mean():+.3f} / {np.abs(e[sel]).mean():.3f}")
+        print(f"{name}: signed / absolute error within 1 px by fractional part")
+        print("    " + "; ".join(cells))
+        h = samples[0].disparity.shape[0]
+        rows = {
+            "rows 0-7": slice(0, 8),
+            f"rows 8-{h - 9}": slice(8, h - 8),
+            f"rows {h - 8}-{h - 1}": slice(h - 8, h),
+        }
+        parts = []
+        for label, sl in rows.items():
+            a = np.concatenate(
+                [np.abs(p[sl] - s.disparity[sl]).ravel() for p, s in zip(preds, samples)]
+            )
+            parts.append(f"{label}: EPE {np.nanmean(a):.3f}")
+        print("    " + "; ".join(parts))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -82,6 +114,12 @@ def main() -> int:
     ap.add_argument("--png", type=Path, default=None, help="write the side view picture here")
     ap.add_argument(
         "--out", type=Path, default=Path("runs/slanted_plane"), help="folder for node logs"
+    )
+    ap.add_argument(
+        "--breakdown",
+        action="store_true",
+        help="also print the signed and absolute error by the true disparity's fractional part "
+        "(pixels within 1 px) and the mean error by row band",
     )
     ap.add_argument(
         "--timeout", type=float, default=120.0, help="seconds to wait for each frame (default 120)"
@@ -116,6 +154,8 @@ def main() -> int:
         r = [subpixel_errors(p, s.disparity) for p, s in zip(preds, samples)]
         m = [float(np.mean([x[k] for x in r])) for k in keys]
         print(f"{name:34s} | {m[0]:20.3f} | {m[1]:8.3f} | {m[2]:10.2f} | {m[3]:16.1f}")
+    if args.breakdown:
+        breakdown(outputs, samples)
     if args.png is not None:
         side_view(
             args.png,
