@@ -279,7 +279,11 @@ class StereoMatcher:
             subpixel=rc.subpixel,
             lr_check=True,
             lr_tolerance=rc.lr_tolerance,
-            right_gray=np.rint(to_gray(right) * np.float32(255.0)).astype(np.uint8),
+            right_gray=(
+                np.rint(to_gray(right) * np.float32(255.0)).astype(np.uint8)
+                if rc.subpixel
+                else None
+            ),  # the sub-pixel step aligns the disparities with the images
         )
         # the softmax's normaliser comes with the SGM costs (one pass over the volume)
         lse = torch.from_numpy(r.lse)
