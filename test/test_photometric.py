@@ -30,10 +30,10 @@ def _pair(rng, h=24, w=40, shift=3.3, gain=1.0, offset=0.0, noise=0.0):
     return left, right.astype(np.float32)
 
 
-@pytest.mark.parametrize(
-    "window,iterations,max_correction", [(9, 2, 0.75), (5, 1, 0.5), (7, 3, 1.0)]
-)
-def test_refine_matches_reference(window, iterations, max_correction):
+_REF_CASES = [(9, 2, 0.75), (5, 1, 0.5), (7, 3, 1.0)]
+
+
+def _matches_reference(run, window, iterations, max_correction):
     rng = np.random.default_rng(window)
     h, w = 14, 26
     left, right = _pair(rng, h, w, shift=3.0, gain=1.05, offset=2.0, noise=2.0)
@@ -41,7 +41,7 @@ def test_refine_matches_reference(window, iterations, max_correction):
     disp = (3.0 + rng.uniform(-0.6, 0.6, (h, w))).astype(np.float32)
     disp[0, :5] = 7.5  # maps outside the right image for x < 7.5
     valid = rng.random((h, w)) > 0.15
-    fast = photometric.refine(left, right, disp, valid, window, iterations, max_correction)
+    fast = run(left, right, disp, valid, window, iterations, max_correction)
     ref = photometric.refine_reference(
         left, right, disp, valid, window, iterations, max_correction
     )
@@ -49,6 +49,21 @@ def test_refine_matches_reference(window, iterations, max_correction):
     assert np.array_equal(fast[~valid], disp[~valid])
     moved = np.abs(fast - disp)[valid]
     assert (moved > 1e-3).mean() > 0.3 and moved.max() <= max_correction + 1e-6
+
+
+@pytest.mark.parametrize("window,iterations,max_correction", _REF_CASES)
+def test_refine_matches_reference(window, iterations, max_correction, sgm_variant):
+    """The C kernels (once per variant this CPU runs) against the per-pixel reference."""
+    from stereowide_ros.model import sgm
+
+    assert sgm._native() is not None
+    _matches_reference(photometric.refine, window, iterations, max_correction)
+
+
+@pytest.mark.parametrize("window,iterations,max_correction", _REF_CASES)
+def test_numpy_refine_matches_reference(window, iterations, max_correction):
+    """The numpy path (where the C kernels are not built) against the per-pixel reference."""
+    _matches_reference(photometric.refine_numpy, window, iterations, max_correction)
 
 
 @pytest.mark.parametrize("shift", [3.3, 5.5, 7.85])

@@ -21,7 +21,8 @@ A pixel keeps its disparity where the fit is not defined: fewer than half of its
 no texture along x (var G_w <= MIN_GRADIENT_VAR), a singular system or a gain outside
 [MIN_GAIN, MAX_GAIN].
 
-``refine`` is the fast path (whole-image box filters, OpenCV, float32 with float64 sums);
+``refine`` is the fast path: the C kernels of native/sgm_kernel.c (running window sums in
+double), else ``refine_numpy`` (whole-image box filters, OpenCV, float32 with float64 sums);
 ``refine_reference`` the same one pixel and one window at a time in float64; the tests compare
 them.
 """
@@ -83,54 +84,113 @@ def refine(
     max_step: float = MAX_STEP,
 ) -> np.ndarray:
     """(H, W) grey images (any scale, e.g. 0..255), sub-pixel disparities and their valid mask ->
-    the refined (H, W) float32 disparities (invalid pixels unchanged)."""
-    import cv2
+    the refined (H, W) float32 disparities (invalid pixels unchanged).  The C kernels
+    (native/sgm_kernel.c) when they are built, else ``refine_numpy``; both against
+    ``refine_reference`` in the tests."""
+    from .sgm import _native
 
+    ns = _native()
+    if ns is None:
+        return refine_numpy(left, right, disp, valid, window, iterations, max_correction, max_step)
     _check(left, right, disp, valid)
+    _check_window(window)
+    d0 = np.asarray(disp, dtype=np.float32)
+    if not valid.any() or iterations < 1 or d0.shape[1] < 2:
+        return d0.copy()
+    st = _prepare(left, right, d0, valid, window, max_correction)
+    d = st["d"]
+    ns.photo_refine(st, window // 2, iterations, max_step, MIN_GRADIENT_VAR, MIN_GAIN, MAX_GAIN)
+    np.copyto(d, d0, where=~valid)
+    return d
+
+
+def _check_window(window: int) -> None:
     if window < 1 or window % 2 == 0:
         raise ValueError(f"window must be odd and positive, got {window}")
-    d0 = np.asarray(disp, dtype=np.float32)
+
+
+def _prepare(left, right, d0, valid, window, max_correction) -> dict:
+    """What every iteration reads, computed once: the centred images, R's x-gradient G, their
+    forward differences (for the linear interpolation v[x0] + a (v[x0 + 1] - v[x0])), the window
+    mask m and its normalised box sums, and the bounds of the correction."""
+    import cv2
+
     h, w = d0.shape
-    if not valid.any() or iterations < 1 or w < 2:
-        return d0.copy()
     f32 = np.float32
-    # Every array is allocated once and written in place: a fresh image-sized array costs more
-    # (its pages) than the arithmetic on it.  float32 on images centred at their mean (the window
-    # moments subtract squared means: centring keeps the cancellation far below the texture's
-    # variance); OpenCV's box filter sums float32 in float64.
+    # float32 on images centred at their mean (the window moments subtract squared means:
+    # centring keeps the cancellation far below the texture's variance); OpenCV's box filter sums
+    # float32 in float64.
     c = f32(np.mean(left, dtype=np.float64))
     L = np.asarray(left, dtype=np.float32) - c
     R = np.asarray(right, dtype=np.float32) - c
-    # linear interpolation as v[x0] + a (v[x0 + 1] - v[x0]): gathers from R, G and their forward
-    # differences
     G = np.empty_like(R)
     G[:, 1:-1] = R[:, 2:] - R[:, :-2]
     G[:, 1:-1] *= f32(0.5)
     G[:, 0] = R[:, 1] - R[:, 0]
     G[:, -1] = R[:, -1] - R[:, -2]
     fwd = lambda v: np.concatenate([v[:, 1:] - v[:, :-1], np.zeros((h, 1), np.float32)], 1)  # noqa: E731
-    tabs = [v.ravel() for v in (R, fwd(R), G, fwd(G))]
+    d = d0 * valid
+    # the window's pixels: valid ones whose starting disparity maps inside the right image
+    xr = np.arange(w, dtype=np.float32)[None, :] - d
+    m = (valid & (xr >= 0) & (xr <= w - 1)).astype(np.float32)
+    lm = L * m
+    box = lambda v: cv2.boxFilter(v, -1, (window, window), borderType=cv2.BORDER_CONSTANT)  # noqa: E731
+    # normalised window means over the whole window (zeros outside the image); dividing by the
+    # valid share n gives the means over the valid pixels
+    n = box(m)
+    # a window with one valid pixel has n = 1 / window^2; below that n is the float sums' residue
+    # of an empty window, whose inverse would overflow the float32 moments
+    inv = f32(1) / np.maximum(n, f32(0.5 / (window * window)))
+    return {
+        "R": R,
+        "fR": fwd(R),
+        "G": G,
+        "fG": fwd(G),
+        "d": d,
+        "m": m,
+        "lm": lm,
+        "inv": inv,
+        "enough": n >= MIN_VALID_SHARE,
+        "mean_l": box(lm) * inv,
+        # never below 0 (a disparity)
+        "lo": np.maximum(d - f32(max_correction), 0),
+        "hi": d + f32(max_correction),
+    }
+
+
+def refine_numpy(
+    left: np.ndarray,
+    right: np.ndarray,
+    disp: np.ndarray,
+    valid: np.ndarray,
+    window: int = WINDOW,
+    iterations: int = ITERATIONS,
+    max_correction: float = MAX_CORRECTION,
+    max_step: float = MAX_STEP,
+) -> np.ndarray:
+    """``refine`` with whole-image numpy / OpenCV operations (without the C kernels)."""
+    import cv2
+
+    _check(left, right, disp, valid)
+    _check_window(window)
+    d0 = np.asarray(disp, dtype=np.float32)
+    h, w = d0.shape
+    if not valid.any() or iterations < 1 or w < 2:
+        return d0.copy()
+    # Every array is allocated once and written in place: a fresh image-sized array costs more
+    # (its pages) than the arithmetic on it.
+    st = _prepare(left, right, d0, valid, window, max_correction)
+    d, m, lm, inv, enough, mean_l, lo, hi = (
+        st[k] for k in ("d", "m", "lm", "inv", "enough", "mean_l", "lo", "hi")
+    )
+    tabs = [st[k].ravel() for k in ("R", "fR", "G", "fG")]
     rows = (np.arange(h, dtype=np.int32) * np.int32(w))[:, None]
     xs = np.arange(w, dtype=np.float32)[None, :]
     box = lambda v, out: cv2.boxFilter(  # noqa: E731
         v, -1, (window, window), dst=out, borderType=cv2.BORDER_CONSTANT
     )
     buf = lambda: np.empty((h, w), np.float32)  # noqa: E731
-    d = d0 * valid
-    # the window's pixels: valid ones whose starting disparity maps inside the right image
-    xr = xs - d
-    m = (valid & (xr >= 0) & (xr <= w - 1)).astype(np.float32)
-    lm = L * m
-    # normalised window means over the whole window (zeros outside the image); dividing by the
-    # valid share n gives the means over the valid pixels
-    n = box(m, buf())
-    enough = n >= MIN_VALID_SHARE
-    # a window with one valid pixel has n = 1 / window^2; below that n is the float sums' residue
-    # of an empty window, whose inverse would overflow the float32 moments
-    inv = f32(1) / np.maximum(n, f32(0.5 / (window * window)))
-    mean_l = box(lm, buf()) * inv
-    # never below 0 (a disparity)
-    lo, hi = np.maximum(d - f32(max_correction), 0), d + f32(max_correction)
+    xr = buf()
     x0 = np.empty((h, w), np.int32)  # flat indices: images below 2^31 pixels
     gathered = [buf() for _ in range(4)]
     a, rw, gw, prod, tmp = buf(), buf(), buf(), buf(), buf()

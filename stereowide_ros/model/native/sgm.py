@@ -21,6 +21,8 @@ _SIGNATURES = {
     "sgm_lr_kind": [_P, _P, _P, _I, _I, _I, _I, _F],
     "sgm_fill_mismatch": [_P, _P, _P, _P, _I, _I, _I, _I],
     "sgm_fill_occluded": [_P, _P, _P, _I, _I, _I],
+    "sgm_photo_warp": [_P, _P, _P, _P, _P, _P, _P, _I, _I, _I],
+    "sgm_photo_step": [_P] * 10 + [_I, _I, _I, _I, _I, _F, _F, _F, _F],
 }
 
 
@@ -172,3 +174,50 @@ def fill(disp: np.ndarray, kind: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         h, lambda r0, r1: lib.sgm_fill_occluded(_ptr(out), _ptr(kind), _ptr(filled), r0, r1, w)
     )
     return out, filled.astype(bool)
+
+
+def photo_refine(
+    st: dict,
+    radius: int,
+    iterations: int,
+    max_step: float,
+    min_gvar: float,
+    min_gain: float,
+    max_gain: float,
+) -> None:
+    """photometric.refine's iterations on its prepared arrays ``st`` (photometric._prepare):
+    ``st["d"]`` is updated in place."""
+    lib = _lib()
+    f = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in st.items() if k != "enough"}
+    enough = np.ascontiguousarray(st["enough"], dtype=np.uint8)
+    d = st["d"]
+    if f["d"] is not d:
+        raise ValueError("photo_refine updates st['d'] in place: it must be contiguous float32")
+    h, w = d.shape
+    rw, gw = np.empty((h, w), np.float32), np.empty((h, w), np.float32)
+    for _ in range(iterations):
+        split_rows(
+            h,
+            lambda r0, r1: lib.sgm_photo_warp(
+                *(_ptr(f[k]) for k in ("R", "fR", "G", "fG", "d")), _ptr(rw), _ptr(gw), r0, r1, w
+            ),
+        )
+        split_rows(
+            h,
+            lambda r0, r1: lib.sgm_photo_step(
+                _ptr(rw),
+                _ptr(gw),
+                *(_ptr(f[k]) for k in ("m", "lm", "inv", "mean_l")),
+                _ptr(enough),
+                *(_ptr(f[k]) for k in ("lo", "hi", "d")),
+                r0,
+                r1,
+                h,
+                w,
+                radius,
+                float(max_step),
+                float(min_gvar),
+                float(min_gain),
+                float(max_gain),
+            ),
+        )

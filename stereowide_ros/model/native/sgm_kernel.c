@@ -473,3 +473,99 @@ int sgm_fill_occluded(float *disp, const uint8_t *kind, uint8_t *filled, int r0,
     }
     return 0;
 }
+
+/* Photometric sub-pixel alignment (model/photometric.py: the numpy form `refine_numpy`, whose
+ * steps these mirror, and the per-pixel reference).  One iteration is sgm_photo_warp over every
+ * row, then sgm_photo_step; images are (H, W) float32, centred grey levels. */
+
+/* rw, gw = R, G sampled at x - d (clamped to the image), linearly: v[x0] + a (v[x0 + 1] - v[x0]),
+ * with the forward differences fR, fG precomputed (0 in the last column). */
+int sgm_photo_warp(const float *R, const float *fR, const float *G, const float *fG, const float *d, float *rw,
+                   float *gw, int r0, int r1, int W) {
+    const float xmax = (float)(W - 1);
+    for (long y = r0; y < r1; y++) {
+        const long o = y * W;
+        for (int x = 0; x < W; x++) {
+            float xr = (float)x - d[o + x];
+            xr = xr < 0.0f ? 0.0f : xr > xmax ? xmax : xr;
+            const float f = floorf(xr);
+            const long i = o + (long)f;
+            const float a = xr - f;
+            rw[o + x] = R[i] + a * fR[i];
+            gw[o + x] = G[i] + a * fG[i];
+        }
+    }
+    return 0;
+}
+
+#define PHOTO_K 7   /* window sums of m rw, m gw, m rw^2, m rw gw, m gw^2, lm rw, lm gw */
+
+/* col[k][x] += sign * product k of row y (one loop over x per row: it vectorises) */
+static void photo_accumulate(const float *rw, const float *gw, const float *m, const float *lm, long o, int W,
+                             double *col, double sign) {
+    double *restrict c0 = col, *restrict c1 = col + W, *restrict c2 = col + 2 * W, *restrict c3 = col + 3 * W;
+    double *restrict c4 = col + 4 * W, *restrict c5 = col + 5 * W, *restrict c6 = col + 6 * W;
+    for (int x = 0; x < W; x++) {
+        const float r = rw[o + x], g = gw[o + x], mm = m[o + x], l = lm[o + x];
+        c0[x] += sign * (double)(mm * r);
+        c1[x] += sign * (double)(mm * g);
+        c2[x] += sign * (double)((r * r) * mm);
+        c3[x] += sign * (double)((r * g) * mm);
+        c4[x] += sign * (double)((g * g) * mm);
+        c5[x] += sign * (double)(l * r);
+        c6[x] += sign * (double)(l * g);
+    }
+}
+
+int sgm_photo_step(const float *rw, const float *gw, const float *m, const float *lm, const float *inv,
+                   const float *mean_l, const uint8_t *enough, const float *lo, const float *hi, float *d, int r0,
+                   int r1, int H, int W, int rad, float max_step, float min_gvar, float min_gain, float max_gain) {
+    double *col = malloc(sizeof(double) * PHOTO_K * (size_t)W);
+    if (!col)
+        return 1;
+    const int win = 2 * rad + 1;
+    const double area_inv = 1.0 / ((double)win * win);
+    memset(col, 0, sizeof(double) * PHOTO_K * (size_t)W);
+    /* column sums of row r0 - 1's window, rows r0 - rad - 1 .. r0 + rad - 1 (inside the image);
+     * each output row y adds row y + rad and drops row y - rad - 1 */
+    for (int py = r0 - rad - 1; py < r0 + rad; py++)
+        if (py >= 0 && py < H)
+            photo_accumulate(rw, gw, m, lm, (long)py * W, W, col, 1.0);
+    for (int y = r0; y < r1; y++) {
+        const int add = y + rad, drop = y - rad - 1;
+        if (add < H)
+            photo_accumulate(rw, gw, m, lm, (long)add * W, W, col, 1.0);
+        if (drop >= 0)
+            photo_accumulate(rw, gw, m, lm, (long)drop * W, W, col, -1.0);
+        double h[PHOTO_K] = {0};
+        for (int x = 0; x < rad && x < W; x++)
+            for (int k = 0; k < PHOTO_K; k++)
+                h[k] += col[k * W + x];
+        const long o = (long)y * W;
+        for (int x = 0; x < W; x++) {
+            if (x + rad < W)
+                for (int k = 0; k < PHOTO_K; k++)
+                    h[k] += col[k * W + x + rad];
+            if (x - rad - 1 >= 0)
+                for (int k = 0; k < PHOTO_K; k++)
+                    h[k] -= col[k * W + x - rad - 1];
+            float s[PHOTO_K];
+            for (int k = 0; k < PHOTO_K; k++)
+                s[k] = (float)(h[k] * area_inv) * inv[o + x];
+            const float mr = s[0], mg = s[1], ml = mean_l[o + x];
+            const float c_rr = s[2] - mr * mr, c_rg = s[3] - mr * mg, c_gg = s[4] - mg * mg;
+            const float c_lr = s[5] - ml * mr, c_lg = s[6] - ml * mg;
+            const float det = c_rr * c_gg - c_rg * c_rg;
+            const float a = c_lr * c_gg - c_lg * c_rg;
+            const int ok = c_gg > min_gvar && enough[o + x] && det > 0.0f && a > det * min_gain && a < det * max_gain;
+            float delta = ok ? -((c_rr * c_lg - c_rg * c_lr) / a) : 0.0f;
+            delta = delta < -max_step ? -max_step : delta > max_step ? max_step : delta;
+            float v = d[o + x] + delta;
+            v = v < lo[o + x] ? lo[o + x] : v;   /* np.clip: the lower bound, then the upper */
+            v = v > hi[o + x] ? hi[o + x] : v;
+            d[o + x] = v;
+        }
+    }
+    free(col);
+    return 0;
+}
