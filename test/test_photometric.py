@@ -128,3 +128,21 @@ def test_regularise_with_the_right_image_is_closer_on_a_slanted_plane():
         res[name] = subpixel_errors(np.where(r.valid, r.disparity, np.nan), s.disparity)
     assert res["with"]["mean_within_1px"] < 0.67 * res["without"]["mean_within_1px"], res
     assert res["with"]["epe"] < res["without"]["epe"], res
+
+
+def test_native_preparation_matches_numpy(sgm_variant):
+    """The C preparation (centred images, gradients, window mask and its box sums, bounds) gives
+    the arrays photometric._prepare computes, on rows split across threads."""
+    from stereowide_ros.model import sgm
+
+    rng = np.random.default_rng(5)
+    h, w = 23, 37
+    left, right = _pair(rng, h, w, shift=2.5, noise=1.0)
+    disp = (2.5 + rng.uniform(-0.6, 0.6, (h, w))).astype(np.float32)
+    disp[:3, :4] = 6.0  # outside the right image
+    valid = rng.random((h, w)) > 0.2
+    want = photometric._prepare(left, right, disp, valid, 7, 0.75)
+    got = sgm._native().photo_prepare(left, right, disp, valid, 7, 0.75, 0.5)
+    assert set(got) >= set(want)
+    for k, v in want.items():
+        np.testing.assert_allclose(got[k], v, rtol=1e-5, atol=1e-4, err_msg=k)

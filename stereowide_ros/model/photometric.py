@@ -97,7 +97,7 @@ def refine(
     d0 = np.asarray(disp, dtype=np.float32)
     if not valid.any() or iterations < 1 or d0.shape[1] < 2:
         return d0.copy()
-    st = _prepare(left, right, d0, valid, window, max_correction)
+    st = ns.photo_prepare(left, right, d0, valid, window, max_correction, MIN_VALID_SHARE)
     d = st["d"]
     ns.photo_refine(st, window // 2, iterations, max_step, MIN_GRADIENT_VAR, MIN_GAIN, MAX_GAIN)
     np.copyto(d, d0, where=~valid)

@@ -21,6 +21,8 @@ _SIGNATURES = {
     "sgm_lr_kind": [_P, _P, _P, _I, _I, _I, _I, _F],
     "sgm_fill_mismatch": [_P, _P, _P, _P, _I, _I, _I, _I],
     "sgm_fill_occluded": [_P, _P, _P, _I, _I, _I],
+    "sgm_photo_prepare": [_P, _P, _P, _P, _F, _F] + [_P] * 9 + [_I, _I, _I],
+    "sgm_photo_windows": [_P] * 5 + [_I, _I, _I, _I, _I, _F],
     "sgm_photo_warp": [_P, _P, _P, _P, _P, _P, _P, _I, _I, _I],
     "sgm_photo_step": [_P] * 10 + [_I, _I, _I, _I, _I, _F, _F, _F, _F],
 }
@@ -221,3 +223,58 @@ def photo_refine(
                 float(max_gain),
             ),
         )
+
+
+def photo_prepare(
+    left: np.ndarray,
+    right: np.ndarray,
+    d0: np.ndarray,
+    valid: np.ndarray,
+    window: int,
+    max_correction: float,
+    min_share: float,
+) -> dict:
+    """photometric._prepare in C: the same arrays, from float32 grey images."""
+    lib = _lib()
+    left = np.ascontiguousarray(left, dtype=np.float32)
+    right = np.ascontiguousarray(right, dtype=np.float32)
+    d0 = np.ascontiguousarray(d0, dtype=np.float32)
+    valid_u8 = np.ascontiguousarray(valid, dtype=np.uint8)
+    h, w = d0.shape
+    c = float(np.float32(np.mean(left, dtype=np.float64)))
+    names = ("R", "fR", "G", "fG", "d", "m", "lm", "lo", "hi", "inv", "mean_l")
+    st = {k: np.empty((h, w), np.float32) for k in names}
+    enough = np.empty((h, w), np.uint8)
+    split_rows(
+        h,
+        lambda r0, r1: lib.sgm_photo_prepare(
+            _ptr(left),
+            _ptr(right),
+            _ptr(d0),
+            _ptr(valid_u8),
+            c,
+            float(np.float32(max_correction)),
+            *(_ptr(st[k]) for k in names[:9]),
+            r0,
+            r1,
+            w,
+        ),
+    )
+    split_rows(
+        h,
+        lambda r0, r1: lib.sgm_photo_windows(
+            _ptr(st["m"]),
+            _ptr(st["lm"]),
+            _ptr(st["inv"]),
+            _ptr(enough),
+            _ptr(st["mean_l"]),
+            r0,
+            r1,
+            h,
+            w,
+            window // 2,
+            float(min_share),
+        ),
+    )
+    st["enough"] = enough.view(bool)
+    return st

@@ -569,3 +569,96 @@ int sgm_photo_step(const float *rw, const float *gw, const float *m, const float
     free(col);
     return 0;
 }
+
+/* photometric._prepare, rows r0..r1, the row-local part: centred images L, R (minus c), R's
+ * x-gradient G (central difference, one-sided at the ends), the forward differences fR, fG (0 in
+ * the last column), d = d0 where valid else 0, the window mask m (valid and x - d inside the
+ * right image), lm = L m, and the correction's bounds lo = max(d - maxc, 0), hi = d + maxc. */
+int sgm_photo_prepare(const float *left, const float *right, const float *d0, const uint8_t *valid, float c,
+                      float maxc, float *R, float *fR, float *G, float *fG, float *d, float *m, float *lm, float *lo,
+                      float *hi, int r0, int r1, int W) {
+    const float xmax = (float)(W - 1);
+    for (long y = r0; y < r1; y++) {
+        const long o = y * W;
+        for (int x = 0; x < W; x++)
+            R[o + x] = right[o + x] - c;
+        for (int x = 1; x < W - 1; x++)
+            G[o + x] = (R[o + x + 1] - R[o + x - 1]) * 0.5f;
+        G[o] = R[o + 1] - R[o];
+        G[o + W - 1] = R[o + W - 1] - R[o + W - 2];
+        for (int x = 0; x < W - 1; x++) {
+            fR[o + x] = R[o + x + 1] - R[o + x];
+            fG[o + x] = G[o + x + 1] - G[o + x];
+        }
+        fR[o + W - 1] = fG[o + W - 1] = 0.0f;
+        for (int x = 0; x < W; x++) {
+            const float dv = valid[o + x] ? d0[o + x] : 0.0f;
+            const float xr = (float)x - dv;
+            const float mv = valid[o + x] && xr >= 0.0f && xr <= xmax ? 1.0f : 0.0f;
+            d[o + x] = dv;
+            m[o + x] = mv;
+            lm[o + x] = (left[o + x] - c) * mv;
+            const float l = dv - maxc;
+            lo[o + x] = l > 0.0f ? l : 0.0f;
+            hi[o + x] = dv + maxc;
+        }
+    }
+    return 0;
+}
+
+/* photometric._prepare, rows r0..r1, the window part (after sgm_photo_prepare on every row): the
+ * normalised box sums n = box(m), inv = 1 / max(n, 0.5 / win^2), enough = n >= min_share,
+ * mean_l = box(lm) inv (running sums in double, as sgm_photo_step). */
+int sgm_photo_windows(const float *m, const float *lm, float *inv, uint8_t *enough, float *mean_l, int r0, int r1,
+                      int H, int W, int rad, float min_share) {
+    double *col = calloc(2 * (size_t)W, sizeof(double));
+    if (!col)
+        return 1;
+    const int win = 2 * rad + 1;
+    const double area_inv = 1.0 / ((double)win * win);
+    const float floor_n = 0.5f / (float)(win * win);
+    /* column sums of row r0 - 1's window (rows r0 - rad - 1 .. r0 + rad - 1 inside the image);
+     * each output row y adds row y + rad and drops row y - rad - 1 */
+    for (int py = r0 - rad - 1; py < r0 + rad; py++)
+        if (py >= 0 && py < H)
+            for (int x = 0; x < W; x++) {
+                col[x] += (double)m[(long)py * W + x];
+                col[W + x] += (double)lm[(long)py * W + x];
+            }
+    for (int y = r0; y < r1; y++) {
+        const int add = y + rad, drop = y - rad - 1;
+        if (add < H)
+            for (int x = 0; x < W; x++) {
+                col[x] += (double)m[(long)add * W + x];
+                col[W + x] += (double)lm[(long)add * W + x];
+            }
+        if (drop >= 0)
+            for (int x = 0; x < W; x++) {
+                col[x] -= (double)m[(long)drop * W + x];
+                col[W + x] -= (double)lm[(long)drop * W + x];
+            }
+        double hm = 0.0, hl = 0.0;
+        for (int x = 0; x < rad && x < W; x++) {
+            hm += col[x];
+            hl += col[W + x];
+        }
+        const long o = (long)y * W;
+        for (int x = 0; x < W; x++) {
+            if (x + rad < W) {
+                hm += col[x + rad];
+                hl += col[W + x + rad];
+            }
+            if (x - rad - 1 >= 0) {
+                hm -= col[x - rad - 1];
+                hl -= col[W + x - rad - 1];
+            }
+            const float n = (float)(hm * area_inv);
+            const float iv = 1.0f / (n > floor_n ? n : floor_n);
+            inv[o + x] = iv;
+            enough[o + x] = n >= min_share;
+            mean_l[o + x] = (float)(hl * area_inv) * iv;
+        }
+    }
+    free(col);
+    return 0;
+}
