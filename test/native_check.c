@@ -29,6 +29,14 @@ typedef int (*vert_fn)(const uint16_t *, uint16_t *, const uint8_t *, int, int, 
 typedef int (*rows_fn)(const uint16_t *, uint16_t *, const uint8_t *, int, int, int, int, int, int, int, int32_t *,
                        float *, int32_t *);
 typedef int (*lr_fn)(const int32_t *, const int32_t *, uint8_t *, int, int, int, int, float);
+typedef int (*pprep_fn)(const float *, const float *, const float *, const uint8_t *, float, float, float *, float *,
+                        float *, float *, float *, float *, float *, float *, float *, int, int, int);
+typedef int (*pwin_fn)(const float *, const float *, float *, uint8_t *, float *, int, int, int, int, int, float);
+typedef int (*pwarp_fn)(const float *, const float *, const float *, const float *, const float *, float *, float *,
+                        int, int, int);
+typedef int (*pstep_fn)(const float *, const float *, const float *, const float *, const float *, const float *,
+                        const uint8_t *, const float *, const float *, float *, int, int, int, int, int, float, float,
+                        float, float);
 typedef const char *(*name_fn)(void);
 
 typedef struct {
@@ -42,6 +50,10 @@ typedef struct {
     vert_fn vert;
     rows_fn rows;
     lr_fn lr;
+    pprep_fn pprep;
+    pwin_fn pwin;
+    pwarp_fn pwarp;
+    pstep_fn pstep;
 } kernels;
 
 static int passed, failed;
@@ -73,6 +85,10 @@ static kernels open_kernels(const char *corr, const char *sgm) {
     k.vert = (vert_fn)sym(hs, "sgm_vertical", sgm);
     k.rows = (rows_fn)sym(hs, "sgm_rows", sgm);
     k.lr = (lr_fn)sym(hs, "sgm_lr_kind", sgm);
+    k.pprep = (pprep_fn)sym(hs, "sgm_photo_prepare", sgm);
+    k.pwin = (pwin_fn)sym(hs, "sgm_photo_windows", sgm);
+    k.pwarp = (pwarp_fn)sym(hs, "sgm_photo_warp", sgm);
+    k.pstep = (pstep_fn)sym(hs, "sgm_photo_step", sgm);
     return k;
 }
 
@@ -231,6 +247,68 @@ static void check_sgm(kernels *r, kernels *c, int H, int W, int D) {
     free(f1); free(f2); free(l1); free(l2); free(q1); free(q2); free(k1); free(k2);
 }
 
+/* The photometric alignment's four kernels, two iterations, rows split in two as the threads do. */
+static void check_photo(kernels *r, kernels *c, int H, int W, int rad) {
+    const size_t px = (size_t)H * W;
+    float *left = frandn(px, 40.f), *right = frandn(px, 40.f), *d0 = malloc(px * 4);
+    uint8_t *valid = malloc(px);
+    for (size_t i = 0; i < px; i++) {   /* right(x) = left(x + 3) + noise: the true disparity 3 */
+        const int x = (int)(i % W);
+        d0[i] = 3.f + 0.6f * frand();
+        valid[i] = frand() > -0.6f;
+        right[i] = left[i - x + (x + 3 < W ? x + 3 : W - 1)] + 0.05f * right[i];
+    }
+    kernels *k2[2] = {r, c};
+    float *a[2][13];
+    uint8_t *en[2];
+    for (int v = 0; v < 2; v++) {
+        for (int j = 0; j < 13; j++) a[v][j] = malloc(px * 4);
+        en[v] = malloc(px);
+        /* R fR G fG d m lm lo hi | inv mean_l | rw gw */
+        float **t = a[v];
+        const int half = H / 2;
+        for (int part = 0; part < 2; part++) {
+            int r0 = part ? half : 0, r1 = part ? H : half;
+            k2[v]->pprep(left, right, d0, valid, 1.5f, 0.75f, t[0], t[1], t[2], t[3], t[4], t[5], t[6], t[7], t[8], r0, r1, W);
+        }
+        for (int part = 0; part < 2; part++) {
+            int r0 = part ? half : 0, r1 = part ? H : half;
+            k2[v]->pwin(t[5], t[6], t[9], en[v], t[10], r0, r1, H, W, rad, 0.5f);
+        }
+        for (int it = 0; it < 2; it++) {
+            for (int part = 0; part < 2; part++) {
+                int r0 = part ? half : 0, r1 = part ? H : half;
+                k2[v]->pwarp(t[0], t[1], t[2], t[3], t[4], t[11], t[12], r0, r1, W);
+            }
+            for (int part = 0; part < 2; part++) {
+                int r0 = part ? half : 0, r1 = part ? H : half;
+                k2[v]->pstep(t[11], t[12], t[5], t[6], t[9], t[10], en[v], t[7], t[8], t[4], r0, r1, H, W, rad, 0.5f,
+                             1e-3f, 0.5f, 2.0f);
+            }
+        }
+    }
+    char what[96];
+    snprintf(what, sizeof what, "sgm_photo windows %dx%d r=%d", W, H, rad);
+    close_floats(what, a[0][10], a[1][10], px);
+    same_bytes(what, en[0], en[1], px);
+    snprintf(what, sizeof what, "sgm_photo disparities %dx%d r=%d", W, H, rad);
+    close_floats(what, a[0][4], a[1][4], px);
+    size_t moved = 0, n_valid = 0;
+    for (size_t i = 0; i < px; i++) {
+        n_valid += valid[i];
+        moved += valid[i] && fabsf(a[0][4][i] - d0[i]) > 1e-3f;
+    }
+    char d[64];
+    snprintf(d, sizeof d, "%zu of %zu valid pixels moved", moved, n_valid);
+    snprintf(what, sizeof what, "sgm_photo moves most disparities %dx%d r=%d", W, H, rad);
+    report(what, 2 * moved > n_valid, d);
+    for (int v = 0; v < 2; v++) {
+        for (int j = 0; j < 13; j++) free(a[v][j]);
+        free(en[v]);
+    }
+    free(left); free(right); free(d0); free(valid);
+}
+
 int main(int argc, char **argv) {
     if (argc != 5) {
         fprintf(stderr, "usage: %s REF_CORR.so REF_SGM.so CAND_CORR.so CAND_SGM.so\n", argv[0]);
@@ -249,6 +327,8 @@ int main(int argc, char **argv) {
     check_sgm(&ref, &cand, 20, 31, 12);
     check_sgm(&ref, &cand, 9, 3, 6);
     check_sgm(&ref, &cand, 16, 120, 64);
+    check_photo(&ref, &cand, 17, 45, 4);
+    check_photo(&ref, &cand, 30, 80, 2);
     printf("%d passed, %d failed\n", passed, failed);
     return failed ? 1 : 0;
 }
