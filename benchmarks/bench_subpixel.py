@@ -66,12 +66,25 @@ def main() -> int:
     ]
     valid = (z["kind"] == sgm.VALID) & ~z["unusable"]
     print(f"frame {args.frame} {gray[0].shape[1]}x{gray[0].shape[0]}; load {os.getloadavg()}")
+    from stereowide_ros.model import photometric
+
     res = {}
-    for name, imgs in (("without", ()), ("with", gray)):
-        ts = _times(lambda: sgm.refine_subpixel(z["dl"], z["off_c"], valid, *imgs), args.repeats)
+    fast = photometric.refine
+    for name, imgs in (("without", ()), ("with", gray), ("with numpy", gray)):
+        # "with numpy": the alignment's numpy form, what runs where the C kernels are not built
+        photometric.refine = photometric.refine_numpy if name == "with numpy" else fast
+        try:
+            ts = _times(
+                lambda imgs=imgs: sgm.refine_subpixel(z["dl"], z["off_c"], valid, *imgs),
+                args.repeats,
+            )
+        finally:
+            photometric.refine = fast
         res[name] = float(np.median(ts))
         print(
-            f"refine_subpixel {name} the images: median {np.median(ts) * 1e3:.0f} ms, "
+            f"refine_subpixel {name.replace(' numpy', '')} the images"
+            + (" (numpy alignment)" if "numpy" in name else "")
+            + f": median {np.median(ts) * 1e3:.0f} ms, "
             f"min {min(ts) * 1e3:.0f} ms"
         )
     if args.frames:
