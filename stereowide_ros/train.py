@@ -250,10 +250,11 @@ class TrainConfig:
         cli_default="off",
         choices=["on", "off"],
     )
-    # batch still counts patches
+    # batch still counts patches; 4: 2.6x the patches per CPU second of 1 and as accurate at
+    # equal CPU time (docs/training.md, "Strip 4 against strip 1")
     strip: int = _flag(
-        1,
-        "patches side by side per crop (sharing context and range)",
+        4,
+        "patches side by side per crop, sharing context and range (default 4; 1: one per crop)",
         type=int,
         check=_int_min(1),
     )

@@ -76,8 +76,8 @@ import os, signal, sys
 import torch
 import stereowide_ros.model.checkpoint as ck
 from stereowide_ros.train import TrainConfig, train
-cfg = dict(variant="S4", synthetic=4, batch=2, max_disp=16, context=4, pixels_per_patch=8,
-           bf16="off", checkpoint_every=1, threads=1)
+cfg = dict(variant="S4", synthetic=4, batch=2, strip=1, max_disp=16, context=4,
+           pixels_per_patch=8, bf16="off", checkpoint_every=1, threads=1)
 train(TrainConfig(iterations=3, out=sys.argv[1], **cfg))
 real_save = torch.save
 def dying_save(obj, f, *a, **k):
@@ -105,6 +105,7 @@ def test_sigkill_mid_checkpoint_write_resumes_from_last_complete(tmp_path):
             variant="S4",
             synthetic=4,
             batch=2,
+            strip=1,
             max_disp=16,
             context=4,
             pixels_per_patch=8,
@@ -138,6 +139,8 @@ def test_torchrun_two_processes_identical_weights(tmp_path):
             "6",
             "--batch",
             "2",
+            "--strip",
+            "1",
             "--max-disp",
             "16",
             "--context",

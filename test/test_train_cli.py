@@ -87,6 +87,8 @@ def test_missing_split_file(tmp_path):
         ("--synthetic-fraction", "2", "--synthetic-fraction must be in 0..1, got 2.0"),
         ("--device", "gpu", "--device must be cpu, cuda, cuda:N or auto, got 'gpu'"),
         ("--batch", "x", "argument --batch: invalid int value: 'x'"),
+        # the default --strip 4 needs whole crops of 4 patches
+        ("--batch", "6", "--batch must be a multiple of --strip (4), got 6"),
     ],
 )
 def test_invalid_flag_value(capsys, tmp_path, data, flag, value, message):
