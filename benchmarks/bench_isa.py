@@ -57,7 +57,7 @@ def child(row: str, size: str, frames: int) -> None:
     # the same FLOP accounting and the same ceiling (best of 10 2048^3 matmuls)
     from bench_inference import correlation_flops, feature_flops, matmul_gflops
 
-    from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
+    from stereowide_ros import InferenceConfig, StereoMatcher
     from stereowide_ros.model.native import kernels
 
     h, w, d = SIZES[size]
@@ -68,7 +68,10 @@ def child(row: str, size: str, frames: int) -> None:
         inference=InferenceConfig(precision="fp32", native_kernel=not row.startswith("torch"))
     )
     uses = {u.stage: u.describe() for u in kernels.in_use("cpu", m.inference.native_kernel)}
-    rc = ReadoutConfig(refine="sgm")
+    from stereowide_ros.params import NodeParams
+
+    rc = NodeParams().readout_config()  # the node's defaults: SGM, sub-pixel (with alignment)
+    assert rc.refine == "sgm"
     m.compute(left, right, d, rc)  # warm-up: torch.compile, first-use builds, page mapping
     runs = []
     for _ in range(frames):

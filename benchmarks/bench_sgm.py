@@ -31,6 +31,7 @@ from stereowide_ros.matcher import to_gray
 from stereowide_ros.memory import reuse_freed_memory
 from stereowide_ros.model import sgm
 from stereowide_ros.model.sgm import SgmConfig
+from stereowide_ros.params import NodeParams
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -126,7 +127,8 @@ def main() -> None:
     # holes
     configs = {
         "raw (refine none)": ReadoutConfig(),
-        "sgm (the node's default)": ReadoutConfig(refine="sgm"),
+        "sgm (the node's default)": NodeParams().readout_config(),
+        "sgm, integer disparities": ReadoutConfig(refine="sgm"),
         "sgm, holes filled": ReadoutConfig(refine="sgm", sgm=SgmConfig(fill_holes=True)),
     }
     res = {}
