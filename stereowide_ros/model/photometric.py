@@ -52,27 +52,6 @@ def _check(left: np.ndarray, right: np.ndarray, disp: np.ndarray, valid: np.ndar
         raise ValueError(f"valid mask {valid.shape} does not match the disparity {disp.shape}")
 
 
-def gradient_x(img: np.ndarray) -> np.ndarray:
-    """The central difference (I(x+1) - I(x-1)) / 2, one-sided at the first and last column."""
-    g = np.empty_like(img, dtype=np.float64)
-    g[:, 1:-1] = 0.5 * (img[:, 2:] - img[:, :-2])
-    g[:, 0] = img[:, 1] - img[:, 0] if img.shape[1] > 1 else 0.0
-    g[:, -1] = img[:, -1] - img[:, -2] if img.shape[1] > 1 else 0.0
-    return g
-
-
-def _sample(img: np.ndarray, xr: np.ndarray) -> np.ndarray:
-    """img(y, xr(y, x)) by linear interpolation along x; xr within [0, w - 1]."""
-    h, w = img.shape
-    x0 = np.minimum(np.floor(xr).astype(np.int64), w - 2) if w > 1 else np.zeros(xr.shape, int)
-    a = xr - x0
-    flat = img.ravel()
-    i0 = x0 + (np.arange(h) * w)[:, None]
-    if w == 1:
-        return flat[i0]
-    return (1.0 - a) * flat[i0] + a * flat[i0 + 1]
-
-
 def refine(
     left: np.ndarray,
     right: np.ndarray,
@@ -92,11 +71,9 @@ def refine(
     ns = _native()
     if ns is None:
         return refine_numpy(left, right, disp, valid, window, iterations, max_correction, max_step)
-    _check(left, right, disp, valid)
-    _check_window(window)
-    d0 = np.asarray(disp, dtype=np.float32)
-    if not valid.any() or iterations < 1 or d0.shape[1] < 2:
-        return d0.copy()
+    d0 = _start(left, right, disp, valid, window, iterations)
+    if d0 is None:
+        return np.asarray(disp, dtype=np.float32).copy()
     st = ns.photo_prepare(left, right, d0, valid, window, max_correction, MIN_VALID_SHARE)
     d = st["d"]
     ns.photo_refine(st, window // 2, iterations, max_step, MIN_GRADIENT_VAR, MIN_GAIN, MAX_GAIN)
@@ -104,9 +81,14 @@ def refine(
     return d
 
 
-def _check_window(window: int) -> None:
+def _start(left, right, disp, valid, window, iterations) -> np.ndarray | None:
+    """Both fast paths' checks: the float32 starting disparities, or None when nothing can move
+    (no valid pixel, no iteration, a one-column image)."""
+    _check(left, right, disp, valid)
     if window < 1 or window % 2 == 0:
         raise ValueError(f"window must be odd and positive, got {window}")
+    d0 = np.asarray(disp, dtype=np.float32)
+    return None if not valid.any() or iterations < 1 or d0.shape[1] < 2 else d0
 
 
 def _prepare(left, right, d0, valid, window, max_correction) -> dict:
@@ -171,12 +153,10 @@ def refine_numpy(
     """``refine`` with whole-image numpy / OpenCV operations (without the C kernels)."""
     import cv2
 
-    _check(left, right, disp, valid)
-    _check_window(window)
-    d0 = np.asarray(disp, dtype=np.float32)
+    d0 = _start(left, right, disp, valid, window, iterations)
+    if d0 is None:
+        return np.asarray(disp, dtype=np.float32).copy()
     h, w = d0.shape
-    if not valid.any() or iterations < 1 or w < 2:
-        return d0.copy()
     # Every array is allocated once and written in place: a fresh image-sized array costs more
     # (its pages) than the arithmetic on it.
     st = _prepare(left, right, d0, valid, window, max_correction)
