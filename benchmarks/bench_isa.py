@@ -58,8 +58,10 @@ def child(row: str, size: str, frames: int) -> None:
     from bench_inference import correlation_flops, feature_flops, matmul_gflops
 
     from stereowide_ros import InferenceConfig, StereoMatcher
+    from stereowide_ros.memory import reuse_freed_memory
     from stereowide_ros.model.native import kernels
 
+    reuse_freed_memory()  # the node's allocator setting (memory.py): no page faults per frame
     h, w, d = SIZES[size]
     left, right = textured_pair(h, w)
     torch.manual_seed(0)
@@ -97,6 +99,7 @@ def run_row(row: str, size: str, frames: int) -> dict:
     variant = row.split("-")[-1] if row.startswith("torch") else row
     env = {**os.environ, **TORCH_CAPS[variant]}
     env[isa.ENV] = variant
+    env["MALLOC_ARENA_MAX"] = "1"  # as the node's launcher exports
     out = subprocess.run(
         [sys.executable, __file__, "--child", row, "--size", size, "--frames", str(frames)],
         env=env,
