@@ -92,28 +92,29 @@ static inline vf bcast(float s) {
     return __builtin_shufflevector(r, r, SPLAT0);
 }
 
-/* exp(x) for x <= 0 (the terms of a log-sum-exp after subtracting the maximum): Cephes' expf
- * polynomial after x = k ln2 + f, |f| <= ln2 / 2, ~1 ulp; below -87.3 it returns 0 as expf
- * underflows there. */
+/* exp(x) for x <= 0 (the terms of a log-sum-exp after subtracting the maximum), ~1 ulp, 0 below
+ * -87.3 (where expf leaves the normal floats): Cephes' expf polynomial on |f| <= ln2 / 2 after
+ * x = k ln2 + f, k rounded by adding 1.5 * 2^23 (the sum's low bits are then k itself: no
+ * conversion, no floor), 2^k put into the exponent by an integer add.  Repeated in sgm_kernel.c
+ * (each library is built from its one source file). */
+typedef unsigned vu32 __attribute__((vector_size(SW_VBYTES)));
 static inline vf vexp_nonpos(vf x) {
-    const vf lo = bcast(-87.33654f);
-    vi under = x < lo;
-    x = vmax(x, lo);
-    vf k = x * bcast(1.44269504088896341f) - bcast(0.5f);      /* floor(x / ln2 + 0.5) below */
-    vi ki = __builtin_convertvector(k, vi);                      /* truncation toward 0 */
-    ki -= (vi)(__builtin_convertvector(ki, vf) > k) & 1;          /* -> floor */
-    vf kf = __builtin_convertvector(ki, vf) + bcast(1.0f);
-    vf f = x - kf * bcast(0.693359375f) + kf * bcast(2.12194440e-4f);
+    const vf magic = bcast(12582912.0f);
+    /* no clamp: the lanes below -87.3 (-inf included) compute garbage bits, masked out at the end */
+    const vi under = x < bcast(-87.33654f);
+    const vf t = x * bcast(1.44269504088896341f) + magic;   /* k + magic, k = rint(x / ln2) */
+    const vf k = t - magic;
+    const vf f = x - k * bcast(0.693359375f) + k * bcast(2.12194440e-4f);   /* Cody-Waite */
     vf p = bcast(1.9875691500e-4f);
     p = p * f + bcast(1.3981999507e-3f);
     p = p * f + bcast(8.3334519073e-3f);
     p = p * f + bcast(4.1665795894e-2f);
     p = p * f + bcast(1.6666665459e-1f);
     p = p * f + bcast(5.0000001201e-1f);
-    p = p * f * f + f + bcast(1.0f);
-    vi e = ((ki + 1) + 127) << 23;                              /* 2^(k) as a float's exponent */
-    vf r = p * (vf)e;
-    return (vf)((vi)r & ~under);
+    p = p * (f * f) + f + bcast(1.0f);                         /* e^f in [0.7, 1.42] */
+    /* k in the exponent field, unsigned: a left shift of a negative int is undefined in C */
+    const vu32 e2k = (vu32)((vi)t - (vi)magic) << 23;
+    return (vf)(((vu32)p + e2k) & ~(vu32)under);              /* p * 2^k, normal for k >= -126 */
 }
 
 /* Masked peak of one pixel's scores s[0..m) (m = min(D, x) + 1: larger d look past the left

@@ -34,6 +34,7 @@
 #endif
 typedef float vf __attribute__((vector_size(SW_VBYTES)));
 typedef int vi __attribute__((vector_size(SW_VBYTES)));
+typedef unsigned vu32 __attribute__((vector_size(SW_VBYTES)));
 typedef uint16_t vu16 __attribute__((vector_size(SW_VBYTES / 2)));
 #define VL (SW_VBYTES / 4)
 
@@ -50,42 +51,47 @@ static inline vf vsel(vi m, vf a, vf b) {
     return (vf)(((vi)a & m) | ((vi)b & ~m));
 }
 
-/* exp(x) for x <= 0: corr_kernel.c's vexp_nonpos (Cephes' expf polynomial, ~1 ulp; 0 below
- * -87.3), repeated because each library is built from its one source file (loader.py hashes it). */
+/* exp(x) for x <= 0, ~1 ulp, 0 below -87.3: corr_kernel.c's vexp_nonpos (Cephes' expf
+ * polynomial after x = k ln2 + f, k rounded by adding 1.5 * 2^23, 2^k by an integer add; ~20
+ * vector operations), repeated because each library is built from its one source file
+ * (loader.py hashes it).  Callers compile it with FMA contraction. */
 static inline vf vexp_nonpos(vf x) {
-    const vf lo = (vf){} - 87.33654f;
-    vi under = x < lo;
-    x = vsel(under, lo, x);
-    vf k = x * 1.44269504088896341f - 0.5f;
-    vi ki = __builtin_convertvector(k, vi);
-    ki -= (vi)(__builtin_convertvector(ki, vf) > k) & 1;
-    vf kf = __builtin_convertvector(ki, vf) + 1.0f;
-    vf f = x - kf * 0.693359375f + kf * 2.12194440e-4f;
+    const vf lo = (vf){} - 87.33654f, magic = (vf){} + 12582912.0f;
+    /* no clamp: the lanes below lo (-inf included) compute garbage bits, masked out at the end */
+    const vi under = x < lo;
+    const vf t = x * 1.44269504088896341f + magic;   /* k + magic, k = rint(x / ln2) in [-126, 0] */
+    const vf k = t - magic;
+    const vf f = x - k * 0.693359375f + k * 2.12194440e-4f;   /* Cody-Waite: ln2 in two parts */
     vf p = (vf){} + 1.9875691500e-4f;
     p = p * f + 1.3981999507e-3f;
     p = p * f + 8.3334519073e-3f;
     p = p * f + 4.1665795894e-2f;
     p = p * f + 1.6666665459e-1f;
     p = p * f + 5.0000001201e-1f;
-    p = p * f * f + f + 1.0f;
-    vi e = ((ki + 1) + 127) << 23;
-    vf r = p * (vf)e;
-    return (vf)((vi)r & ~under);
+    p = p * (f * f) + f + 1.0f;                        /* e^f in [0.7, 1.42] */
+    /* k in the exponent field, unsigned: a left shift of a negative int is undefined in C */
+    const vu32 e2k = (vu32)((vi)t - (vi)magic) << 23;
+    return (vf)(((vu32)p + e2k) & ~(vu32)under);        /* p * 2^k, normal for k >= -126 */
 }
 
 /* log-sum-exp of the finite s[0..m] (their maximum is best, finite), NAN when one of them is NaN
  * or +inf.  A second walk over the pixel's scores while they are in L1; compiled with FMA
- * contraction (the costs' rounding needs none of it, this polynomial runs at half speed without). */
-static __attribute__((noinline, optimize("fp-contract=fast"))) float pixel_lse(const float *s, int m, float best) {
+ * contraction (the costs' rounding needs none of it, this polynomial runs at half speed without).
+ * ``finite``: the caller saw only finite scores in s[0..m], so no lane needs a check. */
+static __attribute__((noinline, optimize("fp-contract=fast"))) float pixel_lse(const float *s, int m, float best,
+                                                                              int finite) {
     const vf B = (vf){} + best, ninf = (vf){} - INFINITY;
     vf acc = (vf){};
     vi bad = (vi){};
     int d = 0;
-    for (; d + VL <= m + 1; d += VL) {
-        const vf v = vload(s + d);
-        bad |= (v != v) | (v == INFINITY);
-        acc += vexp_nonpos(vsel(v - v == 0.0f, v - B, ninf));
-    }
+    if (finite)
+        for (; d + VL <= m + 1; d += VL) acc += vexp_nonpos(vload(s + d) - B);
+    else
+        for (; d + VL <= m + 1; d += VL) {
+            const vf v = vload(s + d);
+            bad |= (v != v) | (v == INFINITY);
+            acc += vexp_nonpos(vsel(v - v == 0.0f, v - B, ninf));
+        }
     float sum = 0.0f;
     int isbad = 0;
     for (int i = 0; i < VL; i++) {
@@ -122,18 +128,25 @@ int sgm_costs(const float *vol, uint16_t *cost, float *pbest, float *plse, int r
         uint16_t *c = cost + p * n;
         /* best: the largest finite score over d <= m (s - s == 0 exactly when s is finite) */
         vf vb = ninf;
+        vi fin = ~(vi){};   /* lanes that saw only finite scores (lets the log-sum-exp skip its checks) */
         int d = 0;
         for (; d + VL <= m + 1; d += VL) {
             vf v = vload(s + d);
-            vi take = (v - v == 0.0f) & (v > vb);
-            vb = vsel(take, v, vb);
+            vi f = v - v == 0.0f;
+            fin &= f;
+            vb = vsel(f & (v > vb), v, vb);
         }
         float best = -INFINITY;
-        for (int i = 0; i < VL; i++)
+        int finite = 1;
+        for (int i = 0; i < VL; i++) {
             best = vb[i] > best ? vb[i] : best;
-        for (; d <= m; d++)
+            finite &= fin[i] != 0;
+        }
+        for (; d <= m; d++) {
+            finite &= s[d] - s[d] == 0.0f;
             if (s[d] - s[d] == 0.0f && s[d] > best)
                 best = s[d];
+        }
         const int any = best > -INFINITY;
         pbest[p] = any ? best : NAN;
         const vf vbest = (vf){} + best;
@@ -160,7 +173,7 @@ int sgm_costs(const float *vol, uint16_t *cost, float *pbest, float *plse, int r
             }
         }
         if (plse)
-            plse[p] = any ? pixel_lse(s, m, best) : NAN;
+            plse[p] = any ? pixel_lse(s, m, best, finite) : NAN;
     }
     return 0;
 }
