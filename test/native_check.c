@@ -22,6 +22,8 @@ typedef int (*inner_fn)(const float *, long, long, long, const float *, float *,
 typedef int (*peak_fn)(const float *, int, int, int, int, float *, long *, float *);
 typedef int (*cm_fn)(const float *, long, long, long, float *, long, long, int, int, int, int);
 typedef int (*costs_fn)(const float *, uint16_t *, float *, float *, int, int, int, int, float, float);
+typedef int (*costsdown_fn)(const float *, uint16_t *, float *, float *, uint16_t *, const uint8_t *, int, int, int,
+                            int, int, float, float, int, int, int);
 typedef int (*agg_fn)(const uint16_t *, uint16_t *, const uint8_t *, int, int, int, int, int, long, long, int, int,
                       int);
 typedef int (*vert_fn)(const uint16_t *, uint16_t *, const uint8_t *, int, int, int, int, int, int, int, int, int,
@@ -46,6 +48,7 @@ typedef struct {
     peak_fn peak;
     cm_fn cm;
     costs_fn costs;
+    costsdown_fn costsdown;
     agg_fn agg;
     vert_fn vert;
     rows_fn rows;
@@ -81,6 +84,7 @@ static kernels open_kernels(const char *corr, const char *sgm) {
     k.peak = (peak_fn)sym(hc, "peak_scores", corr);
     k.cm = (cm_fn)sym(hc, "to_channel_major", corr);
     k.costs = (costs_fn)sym(hs, "sgm_costs", sgm);
+    k.costsdown = (costsdown_fn)sym(hs, "sgm_costs_down", sgm);
     k.agg = (agg_fn)sym(hs, "sgm_aggregate", sgm);
     k.vert = (vert_fn)sym(hs, "sgm_vertical", sgm);
     k.rows = (rows_fn)sym(hs, "sgm_rows", sgm);
@@ -219,6 +223,19 @@ static void check_sgm(kernels *r, kernels *c, int H, int W, int D) {
     same_bytes(what, b1, b2, px * 4);
     snprintf(what, sizeof what, "sgm_costs log-sum-exp %dx%d D=%d", W, H, D);
     close_floats_nan(what, e1, e2, px);
+    {   /* the fused costs + first vertical pass, columns split in two as the threads do */
+        uint16_t *c3 = malloc(vn * 2), *s3 = malloc(vn * 2), *s4 = malloc(vn * 2);
+        float *b3 = malloc(px * 4), *e3 = malloc(px * 4);
+        c->costsdown(vol, c3, b3, e3, s3, gray, H, W, D, 0, W / 2, 6.0f, 16.0f, 24, 160, 8);
+        c->costsdown(vol, c3, b3, e3, s3, gray, H, W, D, W / 2, W, 6.0f, 16.0f, 24, 160, 8);
+        r->vert(c1, s4, gray, H, W, D, 1, 0, W, 24, 160, 8, 1);
+        snprintf(what, sizeof what, "sgm_costs_down = sgm_costs + sgm_vertical %dx%d D=%d", W, H, D);
+        same_bytes(what, c3, c1, vn * 2);
+        same_bytes(what, b3, b1, px * 4);
+        same_bytes(what, s3, s4, vn * 2);
+        close_floats_nan(what, e3, e1, px);
+        free(c3); free(s3); free(s4); free(b3); free(e3);
+    }
     free(e1);
     free(e2);
     static const int dirs[4][2] = {{1, 1}, {1, -1}, {-1, 1}, {-1, -1}};

@@ -25,6 +25,7 @@ CASES = [  # (H, W, D, paths, P2 gradient)
     (5, 40, 30, 4, 1.0),  # D close to W: most pixels are in the left band
     (1, 1, 3, 8, 0.0),  # a single pixel
     (9, 3, 6, 8, 0.5),  # taller than wide, D > W
+    (6, 70, 40, 4, 2.0),  # D + 1 = 41: full vectors and a tail in every variant's loops
 ]
 
 
@@ -53,6 +54,8 @@ def test_kernels_match_the_reference(h, w, D, paths, grad, sgm_variant):
         ref = sgm.regularise(vol, gray, cfg, subpixel=subpixel, lr_check=True, reference=True)
         for name in ("disparity", "valid", "filled", "kind", "index"):
             assert np.array_equal(getattr(fast, name), getattr(ref, name)), name
+        # the log-sum-exp comes from the costs pass fused into the first vertical pass
+        np.testing.assert_allclose(fast.lse, ref.lse, rtol=1e-5, atol=1e-5, equal_nan=True)
 
 
 @pytest.mark.parametrize("h,w,D,paths,grad", CASES)

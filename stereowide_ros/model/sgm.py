@@ -344,6 +344,20 @@ def aggregate_readout(cost: np.ndarray, gray: np.ndarray, config: SgmConfig):
     return ns.aggregate(cost, gray, PATHS[config.paths], *config.quantised()[1:], readout=True)
 
 
+def costs_aggregate_readout(vol: np.ndarray, gray: np.ndarray, config: SgmConfig):
+    """(best, lse, (d_L, offset, d_R)): costs(vol, with_lse=True) then aggregate_readout on its
+    costs, through the C kernels with the costs pass fused into the first aggregation pass (the
+    costs never come back from memory for it)."""
+    ns = _native()
+    if ns is None:
+        cost, best, lse = costs(vol, config.cost_cap, with_lse=True)
+        return best, lse, aggregate_readout(cost, gray, config)
+    return ns.costs_aggregate(
+        vol, gray, config.cost_cap, QUANT, PATHS[config.paths], *config.quantised()[1:],
+        readout=True,
+    )  # fmt: skip
+
+
 def readout_native(S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """readout_reference through the C kernel."""
     ns = _native()
@@ -450,10 +464,8 @@ def regularise(
         dl, off, dr = readout_reference(aggregate_reference(cost, gray, config))
         f_kind, f_fill = occlusion_kind_reference, fill_reference
     else:
-        cost, best_s, lse = costs(vol, config.cost_cap, with_lse=True)
-        dl, off, dr = aggregate_readout(cost, gray, config)
+        best_s, lse, (dl, off, dr) = costs_aggregate_readout(vol, gray, config)
         f_kind, f_fill = occlusion_kind, fill
-    del cost
     kind = f_kind(dl, dr, lr_tolerance, n - 1) if lr_check else np.zeros((h, w), dtype=np.uint8)
     if config.band_margin >= 0:
         kind[left_band_mask(dl, n - 1, config.band_margin)] = OCCLUDED

@@ -14,6 +14,7 @@ SOURCE = "sgm_kernel.c"
 _P, _I, _L, _F = ctypes.c_void_p, ctypes.c_int, ctypes.c_long, ctypes.c_float
 _SIGNATURES = {
     "sgm_costs": [_P, _P, _P, _P, _I, _I, _I, _I, _F, _F],
+    "sgm_costs_down": [_P] * 6 + [_I] * 5 + [_F, _F, _I, _I, _I],
     "sgm_aggregate": [_P, _P, _P, _I, _I, _I, _I, _I, _L, _L, _I, _I, _I],
     "sgm_readout": [_P, _I, _I, _I, _I, _P, _P, _P],
     "sgm_vertical": [_P, _P, _P, _I, _I, _I, _I, _I, _I, _I, _I, _I, _I],
@@ -91,20 +92,67 @@ def aggregate(
     in the last (horizontal) pass (sgm.aggregate_reference, sgm.readout_reference)."""
     lib = _lib()
     cost = np.ascontiguousarray(cost, dtype=np.uint16)
-    gray = np.ascontiguousarray(gray, dtype=np.uint8)
+    gray = _gray(gray, cost.shape)
     h, w, n = cost.shape
-    if gray.shape != (h, w):
-        raise ValueError(f"grey image {gray.shape} does not match the cost volume {(h, w)}")
     S = np.empty((h, w, n), dtype=np.uint16)  # the first vertical pass writes every cell
-    # vertical paths a row segment at a time (columns split across threads); the first one
-    # initialises S
-    for dy, init in ((1, 1), (-1, 0)):
-        split_rows(
-            w,
-            lambda x0, x1, dy=dy, init=init: lib.sgm_vertical(
-                _ptr(cost), _ptr(S), _ptr(gray), h, w, n - 1, dy, x0, x1, p1, p2, kq, init
-            ),
-        )
+    split_rows(
+        w,
+        lambda x0, x1: lib.sgm_vertical(
+            _ptr(cost), _ptr(S), _ptr(gray), h, w, n - 1, 1, x0, x1, p1, p2, kq, 1
+        ),
+    )
+    return _after_first_pass(lib, cost, S, gray, paths, p1, p2, kq, readout)
+
+
+def costs_aggregate(
+    vol: np.ndarray,
+    gray: np.ndarray,
+    cost_cap: float,
+    quant: float,
+    paths: tuple,
+    p1: int,
+    p2: int,
+    kq: int,
+    readout: bool,
+):
+    """costs(vol, with_lse=True) and then aggregate(...) on its costs, with the costs pass and the
+    first vertical pass fused (sgm_costs_down: columns split across threads): (best, lse, and
+    aggregate's result)."""
+    lib = _lib()
+    vol = np.ascontiguousarray(vol, dtype=np.float32)
+    h, w, n = vol.shape
+    gray = _gray(gray, (h, w, n))
+    cost = np.empty((h, w, n), dtype=np.uint16)
+    best = np.empty((h, w), dtype=np.float32)
+    lse = np.empty((h, w), dtype=np.float32)
+    S = np.empty((h, w, n), dtype=np.uint16)
+    split_rows(
+        w,
+        lambda x0, x1: lib.sgm_costs_down(
+            _ptr(vol), _ptr(cost), _ptr(best), _ptr(lse), _ptr(S), _ptr(gray),
+            h, w, n - 1, x0, x1, float(np.float32(cost_cap)), quant, p1, p2, kq,
+        ),
+    )  # fmt: skip
+    return best, lse, _after_first_pass(lib, cost, S, gray, paths, p1, p2, kq, readout)
+
+
+def _gray(gray: np.ndarray, shape: tuple) -> np.ndarray:
+    gray = np.ascontiguousarray(gray, dtype=np.uint8)
+    if gray.shape != shape[:2]:
+        raise ValueError(f"grey image {gray.shape} does not match the cost volume {shape[:2]}")
+    return gray
+
+
+def _after_first_pass(lib, cost, S, gray, paths, p1, p2, kq, readout):
+    """aggregate's passes after the first (top-to-bottom, S = L) one: the bottom-up pass, the
+    diagonals, then the horizontal passes with the readout."""
+    h, w, n = cost.shape
+    split_rows(
+        w,
+        lambda x0, x1: lib.sgm_vertical(
+            _ptr(cost), _ptr(S), _ptr(gray), h, w, n - 1, -1, x0, x1, p1, p2, kq, 0
+        ),
+    )  # vertical paths a row segment at a time (columns split across threads)
     for dy, dx in paths[4:]:  # diagonals: independent lines, split across threads
         split_rows(
             _n_lines(h, w, dy, dx),

@@ -111,9 +111,11 @@ static __attribute__((noinline, optimize("fp-contract=fast"))) float pixel_lse(c
     return isbad ? NAN : best + logf(sum);
 }
 
-int sgm_costs(const float *vol, uint16_t *cost, float *pbest, float *plse, int r0, int r1, int W, int D, float cap,
-              float q) {
-    const int n = D + 1;
+/* One pixel's costs (see sgm_costs) from its scores s[0..D] at column x: c, and its best score and
+ * log-sum-exp (plse NULL: none). */
+static inline __attribute__((always_inline)) void pixel_costs(const float *s, uint16_t *c, int x, int D, float cap,
+                                                              float q, float *pbest, float *plse) {
+    const int n = D + 1, m = x < D ? x : D;
     const float capq = nearbyintf(cap * q);
     const vf ninf = (vf){} - INFINITY, vcap = (vf){} + cap, vq = (vf){} + q, vcapq = (vf){} + capq;
     /* round to nearest even for 0 <= t < 2^22: the same result as nearbyintf */
@@ -121,60 +123,61 @@ int sgm_costs(const float *vol, uint16_t *cost, float *pbest, float *plse, int r
     vi lane;
     for (int i = 0; i < VL; i++)
         lane[i] = i;
-    for (long p = (long)r0 * W; p < (long)r1 * W; p++) {
-        const int x = (int)(p % W);
-        const int m = x < D ? x : D;
-        const float *s = vol + p * n;
-        uint16_t *c = cost + p * n;
-        /* best: the largest finite score over d <= m (s - s == 0 exactly when s is finite) */
-        vf vb = ninf;
-        vi fin = ~(vi){};   /* lanes that saw only finite scores (lets the log-sum-exp skip its checks) */
-        int d = 0;
-        for (; d + VL <= m + 1; d += VL) {
-            vf v = vload(s + d);
-            vi f = v - v == 0.0f;
-            fin &= f;
-            vb = vsel(f & (v > vb), v, vb);
-        }
-        float best = -INFINITY;
-        int finite = 1;
-        for (int i = 0; i < VL; i++) {
-            best = vb[i] > best ? vb[i] : best;
-            finite &= fin[i] != 0;
-        }
-        for (; d <= m; d++) {
-            finite &= s[d] - s[d] == 0.0f;
-            if (s[d] - s[d] == 0.0f && s[d] > best)
-                best = s[d];
-        }
-        const int any = best > -INFINITY;
-        pbest[p] = any ? best : NAN;
-        const vf vbest = (vf){} + best;
-        d = 0;
-        for (; d + VL <= n; d += VL) {
-            vf v = vload(s + d);
-            vi ok = (v - v == 0.0f) & ((lane + d) <= m);
-            vf t = vbest - v;
-            t = vsel(t < vcap, t, vcap) * vq;
-            t = (t + magic) - magic;
-            t = vsel(ok, t, vcapq);
-            /* through int32: GCC turns a float -> uint16 vector conversion into one scalar
-             * conversion per lane (5x the pass's time), float -> int32 -> uint16 into two */
-            vu16 u = __builtin_convertvector(__builtin_convertvector(t, vi), vu16);
-            memcpy(c + d, &u, sizeof u);
-        }
-        for (; d < n; d++) {
-            if (d > m || !(s[d] - s[d] == 0.0f)) {
-                c[d] = (uint16_t)capq;
-            } else {
-                float v = best - s[d];
-                v = v < cap ? v : cap;
-                c[d] = (uint16_t)nearbyintf(v * q);
-            }
-        }
-        if (plse)
-            plse[p] = any ? pixel_lse(s, m, best, finite) : NAN;
+    /* best: the largest finite score over d <= m (s - s == 0 exactly when s is finite) */
+    vf vb = ninf;
+    vi fin = ~(vi){};   /* lanes that saw only finite scores (lets the log-sum-exp skip its checks) */
+    int d = 0;
+    for (; d + VL <= m + 1; d += VL) {
+        vf v = vload(s + d);
+        vi f = v - v == 0.0f;
+        fin &= f;
+        vb = vsel(f & (v > vb), v, vb);
     }
+    float best = -INFINITY;
+    int finite = 1;
+    for (int i = 0; i < VL; i++) {
+        best = vb[i] > best ? vb[i] : best;
+        finite &= fin[i] != 0;
+    }
+    for (; d <= m; d++) {
+        finite &= s[d] - s[d] == 0.0f;
+        if (s[d] - s[d] == 0.0f && s[d] > best)
+            best = s[d];
+    }
+    const int any = best > -INFINITY;
+    *pbest = any ? best : NAN;
+    const vf vbest = (vf){} + best;
+    d = 0;
+    for (; d + VL <= n; d += VL) {
+        vf v = vload(s + d);
+        vi ok = (v - v == 0.0f) & ((lane + d) <= m);
+        vf t = vbest - v;
+        t = vsel(t < vcap, t, vcap) * vq;
+        t = (t + magic) - magic;
+        t = vsel(ok, t, vcapq);
+        /* through int32: GCC turns a float -> uint16 vector conversion into one scalar
+         * conversion per lane (5x the pass's time), float -> int32 -> uint16 into two */
+        vu16 u = __builtin_convertvector(__builtin_convertvector(t, vi), vu16);
+        memcpy(c + d, &u, sizeof u);
+    }
+    for (; d < n; d++) {
+        if (d > m || !(s[d] - s[d] == 0.0f)) {
+            c[d] = (uint16_t)capq;
+        } else {
+            float v = best - s[d];
+            v = v < cap ? v : cap;
+            c[d] = (uint16_t)nearbyintf(v * q);
+        }
+    }
+    if (plse)
+        *plse = any ? pixel_lse(s, m, best, finite) : NAN;
+}
+
+int sgm_costs(const float *vol, uint16_t *cost, float *pbest, float *plse, int r0, int r1, int W, int D, float cap,
+              float q) {
+    const int n = D + 1;
+    for (long p = (long)r0 * W; p < (long)r1 * W; p++)
+        pixel_costs(vol + p * n, cost + p * n, (int)(p % W), D, cap, q, pbest + p, plse ? plse + p : NULL);
     return 0;
 }
 
@@ -346,6 +349,42 @@ int sgm_vertical(const uint16_t *cost, uint16_t *S, const uint8_t *gray, int H, 
             int g = abs((int)gray[p] - (int)gray[p - (long)dy * W]);
             mins[i] = sgm_step(cost + p * n, prev + i * st, cur + i * st, S + p * n, n, mins[i], p2_eff(p1, p2, kq, g),
                                p1, init);
+        }
+        uint16_t *t = prev;
+        prev = cur;
+        cur = t;
+    }
+    free(buf);
+    return 0;
+}
+
+/* sgm_costs and the first vertical pass (top to bottom, S = L) in one walk over columns x0..x1:
+ * each pixel's costs are computed right before its step, so the step reads them from L1 instead of
+ * the 200 MB cost volume coming back from memory (KITTI size), and the score pass's arithmetic
+ * overlaps the step's memory traffic.  The same outputs as sgm_costs then sgm_vertical(dy = 1,
+ * init = 1). */
+int sgm_costs_down(const float *vol, uint16_t *cost, float *pbest, float *plse, uint16_t *S, const uint8_t *gray,
+                   int H, int W, int D, int x0, int x1, float cap, float q, int p1, int p2, int kq) {
+    const int n = D + 1, st = n + 2, nx = x1 - x0;
+    if (nx <= 0 || H <= 0)
+        return 0;
+    uint16_t *buf = malloc(sizeof(uint16_t) * ((size_t)2 * nx * st + nx));
+    if (!buf)
+        return 1;
+    uint16_t *prev = buf, *cur = buf + (size_t)nx * st, *mins = buf + (size_t)2 * nx * st;
+    for (int i = 0; i < nx; i++) {
+        const long p = x0 + i;
+        pixel_costs(vol + p * n, cost + p * n, x0 + i, D, cap, q, pbest + p, plse ? plse + p : NULL);
+        prev[i * st] = prev[i * st + n + 1] = cur[i * st] = cur[i * st + n + 1] = SENTINEL;
+        mins[i] = sgm_first(cost + p * n, prev + i * st, S + p * n, n, 1);
+    }
+    for (int y = 1; y < H; y++) {
+        for (int i = 0; i < nx; i++) {
+            const long p = (long)y * W + x0 + i;
+            pixel_costs(vol + p * n, cost + p * n, x0 + i, D, cap, q, pbest + p, plse ? plse + p : NULL);
+            const int g = abs((int)gray[p] - (int)gray[p - W]);
+            mins[i] = sgm_step(cost + p * n, prev + i * st, cur + i * st, S + p * n, n, mins[i], p2_eff(p1, p2, kq, g),
+                               p1, 1);
         }
         uint16_t *t = prev;
         prev = cur;
