@@ -99,7 +99,8 @@ def run_row(row: str, size: str, frames: int) -> dict:
     variant = row.split("-")[-1] if row.startswith("torch") else row
     env = {**os.environ, **TORCH_CAPS[variant]}
     env[isa.ENV] = variant
-    env["MALLOC_ARENA_MAX"] = "1"  # as the node's launcher exports
+    if os.environ.get("STEREOWIDE_MALLOC_TUNING", "1") != "0":
+        env["MALLOC_ARENA_MAX"] = "1"  # as the node's launcher exports (memory.py)
     out = subprocess.run(
         [sys.executable, __file__, "--child", row, "--size", size, "--frames", str(frames)],
         env=env,

@@ -5,11 +5,12 @@
 Prints, side by side in one process (medians of --repeats after a warm-up): the raw readout (peak
 inside the C kernels, the volume never stored) against refine "sgm" (volume stored, SGM, left-right
 check, left band, filling), with the node's defaults (precision auto), split into features /
-correlation / readout; the SGM stages one by one on the same volume (costs, aggregation with 4 and
-8 paths, readout, LR classification, filling), the numpy reference's aggregation time for the speed
-ratio, and OpenCV SGBM (tuned) on the same pair; then the peak RSS of one SGM frame in a fresh
-process.  Shipped weights on a real frame when the data folder is there, else random images (speed
-does not depend on the content)."""
+correlation / readout; the SGM stages one by one on the same volume (costs, with the confidence's
+log-sum-exp, the fused costs + 4-path aggregation + readout that the node runs, aggregation with 4
+and 8 paths, readout, LR classification, filling), the numpy reference's aggregation time for the
+speed ratio, and OpenCV SGBM (tuned) on the same pair; then the peak RSS of one SGM frame in a
+fresh process.  Shipped weights on a real frame when the data folder is there, else random images
+(speed does not depend on the content)."""
 
 from __future__ import annotations
 
@@ -163,6 +164,14 @@ def main() -> None:
         t = time.perf_counter()
         cost, _best = sgm.costs(vol, cfg4.cost_cap)
         st.setdefault("costs", []).append(time.perf_counter() - t)
+        st.setdefault("costs with log-sum-exp", []).append(
+            _timed(lambda: sgm.costs(vol, cfg4.cost_cap, with_lse=True))
+        )
+        # what regularise runs: the costs pass fused into the first vertical pass, 4 paths,
+        # the readout in the last pass
+        st.setdefault("costs + lse + 4 paths + readout", []).append(
+            _timed(lambda: sgm.costs_aggregate_readout(vol, gray, cfg4))
+        )
         st.setdefault("aggregate 4 paths", []).append(
             _timed(lambda: sgm.aggregate(cost, gray, cfg4))
         )

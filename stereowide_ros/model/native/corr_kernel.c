@@ -112,8 +112,9 @@ static inline vf vexp_nonpos(vf x) {
     p = p * f + bcast(1.6666665459e-1f);
     p = p * f + bcast(5.0000001201e-1f);
     p = p * (f * f) + f + bcast(1.0f);                         /* e^f in [0.7, 1.42] */
-    /* k in the exponent field, unsigned: a left shift of a negative int is undefined in C */
-    const vu32 e2k = (vu32)((vi)t - (vi)magic) << 23;
+    /* k in the exponent field, in unsigned arithmetic: a negative int's left shift is undefined in C,
+     * and so is the int subtraction's overflow in the masked lanes (x below about -8.7e6) */
+    const vu32 e2k = ((vu32)t - (vu32)magic) << 23;
     return (vf)(((vu32)p + e2k) & ~(vu32)under);              /* p * 2^k, normal for k >= -126 */
 }
 

@@ -52,8 +52,8 @@ static inline vf vsel(vi m, vf a, vf b) {
 }
 
 /* exp(x) for x <= 0, ~1 ulp, 0 below -87.3: corr_kernel.c's vexp_nonpos (Cephes' expf
- * polynomial after x = k ln2 + f, k rounded by adding 1.5 * 2^23, 2^k by an integer add; ~20
- * vector operations), repeated because each library is built from its one source file
+ * polynomial after x = k ln2 + f, k rounded by adding 1.5 * 2^23, 2^k by an integer add; about 26
+ * instructions a vector of scores, against 38 for the earlier floor-based form), repeated because each library is built from its one source file
  * (loader.py hashes it).  Callers compile it with FMA contraction. */
 static inline vf vexp_nonpos(vf x) {
     const vf lo = (vf){} - 87.33654f, magic = (vf){} + 12582912.0f;
@@ -69,8 +69,9 @@ static inline vf vexp_nonpos(vf x) {
     p = p * f + 1.6666665459e-1f;
     p = p * f + 5.0000001201e-1f;
     p = p * (f * f) + f + 1.0f;                        /* e^f in [0.7, 1.42] */
-    /* k in the exponent field, unsigned: a left shift of a negative int is undefined in C */
-    const vu32 e2k = (vu32)((vi)t - (vi)magic) << 23;
+    /* k in the exponent field, in unsigned arithmetic: a negative int's left shift is undefined in C,
+     * and so is the int subtraction's overflow in the masked lanes (x below about -8.7e6) */
+    const vu32 e2k = ((vu32)t - (vu32)magic) << 23;
     return (vf)(((vu32)p + e2k) & ~(vu32)under);        /* p * 2^k, normal for k >= -126 */
 }
 
