@@ -74,6 +74,7 @@ def cached_volumes(entries: list[str], data_root: Path, cache: Path):
                 path,
                 vol=v.astype(np.float16),
                 gray=to_gray(s.left),
+                gray_right=to_gray(s.right),  # for the sub-pixel step's photometric alignment
                 gt=s.disparity,
                 nonocc=s.nonocc if s.nonocc is not None else np.zeros(0),
                 D=D,
@@ -155,7 +156,17 @@ def main() -> None:
         for e, path in frames:
             z = np.load(path)
             gray = np.rint(z["gray"] * 255).astype(np.uint8)
-            r = sgm.regularise(z["vol"].astype(np.float32), gray, cfg, subpixel=sub, lr_check=lr)
+            right = None
+            if sub:  # the node's sub-pixel step aligns with the right image too (matcher.py)
+                g = (
+                    z["gray_right"]
+                    if "gray_right" in z.files
+                    else to_gray(load_entry(root, e).right)
+                )
+                right = np.rint(g * 255).astype(np.uint8)
+            r = sgm.regularise(
+                z["vol"].astype(np.float32), gray, cfg, subpixel=sub, lr_check=lr, right_gray=right
+            )
             noc = z["nonocc"] if z["nonocc"].size else None
             holes = np.where(r.valid, r.disparity, np.nan)
             filled = np.where(r.valid | r.filled, r.disparity, np.nan)

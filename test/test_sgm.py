@@ -89,6 +89,14 @@ def test_costs_pass_gives_the_softmax_normaliser(h, w, D, paths, grad, sgm_varia
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5, equal_nan=True)
 
 
+@pytest.mark.parametrize("shape", [(0, 5, 4), (3, 0, 4), (3, 5, 0), (5, 4)])
+def test_regularise_refuses_an_empty_volume(shape):
+    """A clear error, not a division by zero in the thread split (or a kernel indexing row -1)."""
+    vol = np.zeros(shape, np.float32)
+    with pytest.raises(ValueError, match="non-empty"):
+        sgm.regularise(vol, np.zeros(shape[:2], np.uint8), SgmConfig())
+
+
 def test_reference_recursion_by_hand():
     """One row, left-to-right only: L(x, d) = C(x, d) + min(L', L'(d -+ 1) + P1, min L' + P2) - min
     L'."""

@@ -457,6 +457,8 @@ def regularise(
     left image as uint8 (H, W) (for the adaptive P2).  ``reference``: the numpy path throughout.
     ``right_gray`` (the right image as ``gray``): sub-pixel disparities are also aligned
     photometrically (``refine_subpixel``)."""
+    if vol.ndim != 3 or 0 in vol.shape:
+        raise ValueError(f"regularise needs a non-empty (H, W, D+1) score volume, got {vol.shape}")
     h, w, n = vol.shape
     if reference:
         cost, best_s = costs_reference(vol, config.cost_cap)
