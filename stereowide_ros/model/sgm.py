@@ -353,9 +353,8 @@ def costs_aggregate_readout(vol: np.ndarray, gray: np.ndarray, config: SgmConfig
         cost, best, lse = costs(vol, config.cost_cap, with_lse=True)
         return best, lse, aggregate_readout(cost, gray, config)
     return ns.costs_aggregate(
-        vol, gray, config.cost_cap, QUANT, PATHS[config.paths], *config.quantised()[1:],
-        readout=True,
-    )  # fmt: skip
+        vol, gray, config.cost_cap, QUANT, PATHS[config.paths], *config.quantised()[1:]
+    )
 
 
 def readout_native(S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -113,11 +113,10 @@ def costs_aggregate(
     p1: int,
     p2: int,
     kq: int,
-    readout: bool,
 ):
-    """costs(vol, with_lse=True) and then aggregate(...) on its costs, with the costs pass and the
-    first vertical pass fused (sgm_costs_down: columns split across threads): (best, lse, and
-    aggregate's result)."""
+    """costs(vol, with_lse=True) and then aggregate(..., readout=True) on its costs, with the costs
+    pass and the first vertical pass fused (sgm_costs_down: columns split across threads): (best,
+    lse, (d_L, sub-pixel offset, d_R))."""
     lib = _lib()
     vol = np.ascontiguousarray(vol, dtype=np.float32)
     h, w, n = vol.shape
@@ -133,7 +132,7 @@ def costs_aggregate(
             h, w, n - 1, x0, x1, float(np.float32(cost_cap)), quant, p1, p2, kq,
         ),
     )  # fmt: skip
-    return best, lse, _after_first_pass(lib, cost, S, gray, paths, p1, p2, kq, readout)
+    return best, lse, _after_first_pass(lib, cost, S, gray, paths, p1, p2, kq, True)
 
 
 def _gray(gray: np.ndarray, shape: tuple) -> np.ndarray:

@@ -53,8 +53,9 @@ static inline vf vsel(vi m, vf a, vf b) {
 
 /* exp(x) for x <= 0, ~1 ulp, 0 below -87.3: corr_kernel.c's vexp_nonpos (Cephes' expf
  * polynomial after x = k ln2 + f, k rounded by adding 1.5 * 2^23, 2^k by an integer add; about 26
- * instructions a vector of scores, against 38 for the earlier floor-based form), repeated because each library is built from its one source file
- * (loader.py hashes it).  Callers compile it with FMA contraction. */
+ * instructions a vector of scores, against 38 for the earlier floor-based form), repeated because
+ * each library is built from its one source file (loader.py hashes it).  Callers compile it with
+ * FMA contraction. */
 static inline vf vexp_nonpos(vf x) {
     const vf lo = (vf){} - 87.33654f, magic = (vf){} + 12582912.0f;
     /* no clamp: the lanes below lo (-inf included) compute garbage bits, masked out at the end */
@@ -328,25 +329,34 @@ int sgm_readout(const uint16_t *S, int r0, int r1, int W, int D, int32_t *dl, fl
 
 /* Vertical paths over columns x0..x1 of every row, top to bottom (dy = 1) or bottom to top (-1),
  * a whole row segment at a time so that cost and S are read in memory order.  init: S = L
- * (the first direction; no zeroing pass over S). */
-int sgm_vertical(const uint16_t *cost, uint16_t *S, const uint8_t *gray, int H, int W, int D, int dy, int x0, int x1,
-                 int p1, int p2, int kq, int init) {
+ * (the first direction; no zeroing pass over S).  With vol, each pixel's costs (and best score,
+ * log-sum-exp) are first computed from its scores (pixel_costs), so the step reads them from L1
+ * instead of the 200 MB cost volume coming back from memory (KITTI size); always inlined, so
+ * each caller's vol test folds away. */
+static inline __attribute__((always_inline)) int vertical(const float *vol, float *pbest, float *plse, float cap,
+                                                          float q, uint16_t *cost, uint16_t *S, const uint8_t *gray,
+                                                          int H, int W, int D, int dy, int x0, int x1, int p1, int p2,
+                                                          int kq, int init) {
     const int n = D + 1, st = n + 2, nx = x1 - x0;
-    if (nx <= 0)
+    if (nx <= 0 || H <= 0)
         return 0;
     uint16_t *buf = malloc(sizeof(uint16_t) * ((size_t)2 * nx * st + nx));
     if (!buf)
         return 1;
     uint16_t *prev = buf, *cur = buf + (size_t)nx * st, *mins = buf + (size_t)2 * nx * st;
+#define COSTS(p, x) \
+    if (vol) pixel_costs(vol + (p) * n, cost + (p) * n, (x), D, cap, q, pbest + (p), plse ? plse + (p) : NULL)
     int y = dy > 0 ? 0 : H - 1;
     for (int i = 0; i < nx; i++) {
         long p = (long)y * W + x0 + i;
+        COSTS(p, x0 + i);
         prev[i * st] = prev[i * st + n + 1] = cur[i * st] = cur[i * st + n + 1] = SENTINEL;
         mins[i] = sgm_first(cost + p * n, prev + i * st, S + p * n, n, init);
     }
     for (y += dy; y >= 0 && y < H; y += dy) {
         for (int i = 0; i < nx; i++) {
             long p = (long)y * W + x0 + i;
+            COSTS(p, x0 + i);
             int g = abs((int)gray[p] - (int)gray[p - (long)dy * W]);
             mins[i] = sgm_step(cost + p * n, prev + i * st, cur + i * st, S + p * n, n, mins[i], p2_eff(p1, p2, kq, g),
                                p1, init);
@@ -355,44 +365,21 @@ int sgm_vertical(const uint16_t *cost, uint16_t *S, const uint8_t *gray, int H, 
         prev = cur;
         cur = t;
     }
+#undef COSTS
     free(buf);
     return 0;
 }
 
-/* sgm_costs and the first vertical pass (top to bottom, S = L) in one walk over columns x0..x1:
- * each pixel's costs are computed right before its step, so the step reads them from L1 instead of
- * the 200 MB cost volume coming back from memory (KITTI size), and the score pass's arithmetic
- * overlaps the step's memory traffic.  The same outputs as sgm_costs then sgm_vertical(dy = 1,
- * init = 1). */
+int sgm_vertical(const uint16_t *cost, uint16_t *S, const uint8_t *gray, int H, int W, int D, int dy, int x0, int x1,
+                 int p1, int p2, int kq, int init) {
+    /* cost is only read when vol is NULL */
+    return vertical(NULL, NULL, NULL, 0.f, 0.f, (uint16_t *)cost, S, gray, H, W, D, dy, x0, x1, p1, p2, kq, init);
+}
+
+/* sgm_costs and then sgm_vertical(dy = 1, init = 1), fused: the same outputs. */
 int sgm_costs_down(const float *vol, uint16_t *cost, float *pbest, float *plse, uint16_t *S, const uint8_t *gray,
                    int H, int W, int D, int x0, int x1, float cap, float q, int p1, int p2, int kq) {
-    const int n = D + 1, st = n + 2, nx = x1 - x0;
-    if (nx <= 0 || H <= 0)
-        return 0;
-    uint16_t *buf = malloc(sizeof(uint16_t) * ((size_t)2 * nx * st + nx));
-    if (!buf)
-        return 1;
-    uint16_t *prev = buf, *cur = buf + (size_t)nx * st, *mins = buf + (size_t)2 * nx * st;
-    for (int i = 0; i < nx; i++) {
-        const long p = x0 + i;
-        pixel_costs(vol + p * n, cost + p * n, x0 + i, D, cap, q, pbest + p, plse ? plse + p : NULL);
-        prev[i * st] = prev[i * st + n + 1] = cur[i * st] = cur[i * st + n + 1] = SENTINEL;
-        mins[i] = sgm_first(cost + p * n, prev + i * st, S + p * n, n, 1);
-    }
-    for (int y = 1; y < H; y++) {
-        for (int i = 0; i < nx; i++) {
-            const long p = (long)y * W + x0 + i;
-            pixel_costs(vol + p * n, cost + p * n, x0 + i, D, cap, q, pbest + p, plse ? plse + p : NULL);
-            const int g = abs((int)gray[p] - (int)gray[p - W]);
-            mins[i] = sgm_step(cost + p * n, prev + i * st, cur + i * st, S + p * n, n, mins[i], p2_eff(p1, p2, kq, g),
-                               p1, 1);
-        }
-        uint16_t *t = prev;
-        prev = cur;
-        cur = t;
-    }
-    free(buf);
-    return 0;
+    return vertical(vol, pbest, plse, cap, q, cost, S, gray, H, W, D, 1, x0, x1, p1, p2, kq, 1);
 }
 
 /* The horizontal paths of rows r0..r1 (left to right, then right to left, S += L), and, when dl is
