@@ -43,7 +43,7 @@ typedef const char *(*name_fn)(void);
 
 typedef struct {
     const char *corr_name, *sgm_name;
-    learned_fn learned;
+    learned_fn learned, learned16;
     inner_fn inner;
     peak_fn peak;
     cm_fn cm;
@@ -80,6 +80,7 @@ static kernels open_kernels(const char *corr, const char *sgm) {
     k.corr_name = ((name_fn)sym(hc, "kernel_variant", corr))();
     k.sgm_name = ((name_fn)sym(hs, "kernel_variant", sgm))();
     k.learned = (learned_fn)sym(hc, "learned_scores", corr);
+    k.learned16 = (learned_fn)sym(hc, "learned_scores_i16", corr);
     k.inner = (inner_fn)sym(hc, "inner_scores", corr);
     k.peak = (peak_fn)sym(hc, "peak_scores", corr);
     k.cm = (cm_fn)sym(hc, "to_channel_major", corr);
@@ -166,6 +167,18 @@ static void check_learned(kernels *r, kernels *c, int rows, int W, int Hd, int D
     close_floats(what, pl1, pl2, px);
     snprintf(what, sizeof what, "learned_scores peak W=%d Hd=%d D=%d: argmax", W, Hd, D);
     same_bytes(what, pi1, pi2, px * 8);
+    /* the int16 kernel: the same quantisation and exact integer sums in both builds, so only the
+     * float epilogue (edges, scaling) may differ */
+    r->learned16(a, a0, aD, a_cs, b1, cc, c_cs, c_rs, v, 0.25f, o1, NULL, NULL, NULL, 0, rows, W, Hd, D);
+    c->learned16(a, a0, aD, a_cs, b1, cc, c_cs, c_rs, v, 0.25f, o2, NULL, NULL, NULL, 0, rows, W, Hd, D);
+    snprintf(what, sizeof what, "learned_scores_i16 volume W=%d Hd=%d D=%d", W, Hd, D);
+    close_floats(what, o1, o2, n);
+    r->learned16(a, a0, aD, a_cs, b1, cc, c_cs, c_rs, v, 0.25f, NULL, pb1, pi1, pl1, 0, rows, W, Hd, D);
+    c->learned16(a, a0, aD, a_cs, b1, cc, c_cs, c_rs, v, 0.25f, NULL, pb2, pi2, pl2, 0, rows, W, Hd, D);
+    snprintf(what, sizeof what, "learned_scores_i16 peak W=%d Hd=%d D=%d: best", W, Hd, D);
+    close_floats(what, pb1, pb2, px);
+    /* o1 back to the fp32 volume, which the peak checks below read */
+    r->learned(a, a0, aD, a_cs, b1, cc, c_cs, c_rs, v, 0.25f, o1, NULL, NULL, NULL, 0, rows, W, Hd, D);
     /* the peak routine on the reference's volume, in both builds */
     r->peak(o1, 0, rows, W, D, pb1, pi1, pl1);
     c->peak(o1, 0, rows, W, D, pb2, pi2, pl2);
@@ -333,8 +346,9 @@ int main(int argc, char **argv) {
     }
     kernels ref = open_kernels(argv[1], argv[2]), cand = open_kernels(argv[3], argv[4]);
     printf("reference: %s / %s, candidate: %s / %s\n", ref.corr_name, ref.sgm_name, cand.corr_name, cand.sgm_name);
-    static const int learned_cases[][4] = {{2, 5, 16, 1}, {3, 37, 32, 7}, {2, 90, 128, 64}, {1, 300, 128, 228}};
-    for (int i = 0; i < 4; i++)
+    static const int learned_cases[][4] = {{2, 5, 16, 1}, {3, 37, 32, 7}, {2, 90, 128, 64}, {1, 300, 128, 228},
+                                           {2, 21, 7, 9}};
+    for (int i = 0; i < 5; i++)
         check_learned(&ref, &cand, learned_cases[i][0], learned_cases[i][1], learned_cases[i][2], learned_cases[i][3]);
     check_inner(&ref, &cand, 2, 37, 16, 7);
     check_inner(&ref, &cand, 2, 130, 64, 100);

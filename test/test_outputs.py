@@ -6,9 +6,10 @@ import time
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
-from stereowide_ros.model.network import cpu_has_bf16
+from stereowide_ros.model.network import cpu_has_bf16, int16_correlation
 from stereowide_ros.pointcloud import cloud_arrays
 
 from node_harness import (
@@ -23,6 +24,13 @@ from node_harness import (
     disparity_array,
     stamp,
 )
+
+
+def _auto_precision() -> str:
+    """What precision auto resolves to on this CPU (as the node reports it)."""
+    if cpu_has_bf16():
+        return "bf16"
+    return "int16" if int16_correlation("auto", torch.device("cpu")) else "fp32"
 
 
 def _base(weights, **kw):
@@ -215,7 +223,7 @@ def test_diagnostics_counts_and_levels(weights, pair):
             assert first.level == b"\x00" and first.message == "waiting for images"
             assert (
                 _values(first)["device"] == "cpu"
-                and _values(first)["precision"] == f"auto ({'bf16' if cpu_has_bf16() else 'fp32'})"
+                and _values(first)["precision"] == f"auto ({_auto_precision()})"
             )
             sec = 100
             for _ in range(2):  # 2 published

@@ -344,12 +344,14 @@ def learned_fast(
     memory_budget_mb: float = 512.0,
     use_compile: bool = False,
     native: bool = False,
+    int16: bool = False,
 ) -> torch.Tensor:
     """Exact learned correlation for every pixel, in row chunks: (B, D+1, H, W).
 
     Both layers act per pixel along d, so projections and scores are computed chunk by chunk; peak
     memory is the chunk's hidden tensor (eager) or just its projections (compiled, fused).
-    ``native``: the C kernel first (CPU inference), then torch.compile, then eager."""
+    ``native``: the C kernel first (CPU inference), then torch.compile, then eager.  ``int16``:
+    the C kernel's int16 arithmetic (native/corr.py; the torch paths stay fp32)."""
     global _compile_failed
     _check_pair(fl, fr, max_disp, offset)
     hidden = corr.hidden.out_channels
@@ -362,7 +364,13 @@ def learned_fast(
     nc = _native_corr(fl) if native else None
     if nc is not None:
         return nc.learned(
-            fl, fr, max_disp, _native_weights(corr, fl.shape[1]), offset, memory_budget_mb
+            fl,
+            fr,
+            max_disp,
+            _native_weights(corr, fl.shape[1]),
+            offset,
+            memory_budget_mb,
+            int16=int16,
         )
     b, _, h, w = fl.shape
     b1, v, b2 = _weights(corr)
@@ -412,10 +420,12 @@ def learned_peak(
     max_disp: int,
     corr: LearnedCorrelation,
     memory_budget_mb: float = 512.0,
+    int16: bool = False,
 ):
     """The readout's peak of learned_fast's volume for whole images (offset 0): (best, argmax,
     logsumexp) over d <= min(D, x), each (B, H, W), computed in the C kernel pixel by pixel without
-    storing the volume.  None where the C kernel cannot run (then: learned_fast + readout)."""
+    storing the volume.  None where the C kernel cannot run (then: learned_fast + readout).
+    ``int16``: as in learned_fast."""
     _check_pair(fl, fr, max_disp, 0)
     weights = _native_weights(corr, fl.shape[1])
     nb = _bf16_corr(fl, corr.hidden.out_channels)
@@ -425,7 +435,7 @@ def learned_peak(
     nc = _native_corr(fl)
     if nc is None:
         return None
-    return nc.learned(fl, fr, max_disp, weights, 0, memory_budget_mb, peak=True)
+    return nc.learned(fl, fr, max_disp, weights, 0, memory_budget_mb, peak=True, int16=int16)
 
 
 def inner_product_peak(

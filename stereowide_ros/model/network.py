@@ -64,9 +64,11 @@ class InferenceConfig:
     # CPU: the C kernels of model/native/corr_kernel.c first (built on first use)
     native_kernel: bool = True
     # the network's arithmetic: fp32, bf16 (oneDNN on AMX / AVX-512 BF16; fp16 or bf16 autocast on
-    # CUDA), or auto = bf16 where the CPU has bf16 units, half precision on CUDA, else fp32.  With
-    # bf16 the learned correlation takes bf16 inputs with fp32 accumulation where the CPU has
-    # AMX-BF16 (docs/design.md); the scores and the readout are fp32.
+    # CUDA), int16 (fp32 features, the learned correlation's C kernel in int16 with exact int32
+    # sums), or auto = bf16 where the CPU has bf16 units, half precision on CUDA, int16 where the
+    # C kernel is an x86 AVX2 / AVX-512 build (int16_correlation), else fp32.  With bf16 the
+    # learned correlation takes bf16 inputs with fp32 accumulation where the CPU has AMX-BF16
+    # (docs/design.md); the scores and the readout are fp32.
     precision: str = "auto"
 
     def __post_init__(self) -> None:
@@ -92,7 +94,7 @@ def cpu_has_bf16() -> bool:
 
 def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
     """The autocast dtype of the features for ``precision`` on ``device`` (None = fp32)."""
-    if precision == "fp32":
+    if precision in ("fp32", "int16"):
         return None
     if device.type == "cuda":
         # bf16 asked for explicitly where the GPU supports it, else fp16 (half precision)
@@ -102,6 +104,19 @@ def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
     if precision == "bf16":
         return torch.bfloat16  # also without bf16 units: correct, only slower (emulated)
     return torch.bfloat16 if cpu_has_bf16() else None
+
+
+def int16_correlation(precision: str, device: torch.device) -> bool:
+    """Whether the learned correlation's C kernel runs in int16 for ``precision`` on ``device``:
+    ``int16`` on the CPU, and ``auto`` on a CPU without bf16 units whose kernel variant has a
+    native 16-bit multiply-add (native/corr.py, INT16_VARIANTS).  The features stay fp32."""
+    if device.type != "cpu" or precision not in ("int16", "auto"):
+        return False
+    if precision == "int16":
+        return True
+    from .native import corr as native_corr
+
+    return not cpu_has_bf16() and native_corr.int16_is_fast()
 
 
 class StereoNetwork(nn.Module):
@@ -145,6 +160,7 @@ class StereoNetwork(nn.Module):
             inference.memory_budget_mb,
             inference.use_compile,
             inference.native_kernel,
+            int16_correlation(inference.precision, fl.device),
         )
 
     def cost_peak(
@@ -162,7 +178,14 @@ class StereoNetwork(nn.Module):
             return None
         if self.corr is None:
             return inner_product_peak(fl, fr, max_disp, inference.memory_budget_mb)
-        return learned_peak(fl, fr, max_disp, self.corr, inference.memory_budget_mb)
+        return learned_peak(
+            fl,
+            fr,
+            max_disp,
+            self.corr,
+            inference.memory_budget_mb,
+            int16_correlation(inference.precision, fl.device),
+        )
 
     def sparse_scores(self, fl, fr, max_disp, bi, yi, xi, offset=0) -> torch.Tensor:
         if self.corr is None:

@@ -381,13 +381,14 @@ class StereoWideNode(Node):
 
     # ------------------------------------------------------------------ diagnostics
     def _precision(self, p: NodeParams | None = None) -> str:
-        """What the features really run in: the parameter and, for auto, what it resolved to."""
-        from ..model.network import autocast_dtype
+        """What the network really runs in: the parameter and, for auto, what it resolved to
+        (int16: fp32 features, the learned correlation's kernel in int16)."""
+        from ..model.network import autocast_dtype, int16_correlation
 
         p = p or self.params
         dtype = autocast_dtype(p.precision, self.matcher.device)
         used = (
-            "fp32"
+            ("int16" if int16_correlation(p.precision, self.matcher.device) else "fp32")
             if dtype is None
             else {"torch.bfloat16": "bf16", "torch.float16": "fp16"}[str(dtype)]
         )

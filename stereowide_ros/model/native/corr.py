@@ -20,6 +20,7 @@ _CHUNK_PIXELS = 16 * 1242  # pixels per row chunk of the drivers below (see _chu
 _P, _I, _L, _F = ctypes.c_void_p, ctypes.c_int, ctypes.c_long, ctypes.c_float
 _SIGNATURES = {
     "learned_scores": [_P, _P, _P, _L, _P, _P, _L, _L, _P, _F, _P, _P, _P, _P] + [_I] * 5,
+    "learned_scores_i16": [_P, _P, _P, _L, _P, _P, _L, _L, _P, _F, _P, _P, _P, _P] + [_I] * 5,
     "inner_scores": [_P, _L, _L, _L, _P, _P, _P, _P, _P] + [_I] * 6,
     "to_channel_major": [_P, _L, _L, _L, _P, _L, _L] + [_I] * 4,
     "peak_scores": [_P] + [_I] * 4 + [_P, _P, _P],
@@ -28,6 +29,10 @@ _SIGNATURES = {
     "learned_scores_bf16": [_P, _P, _L, _P, _F, _P, _P, _P, _P] + [_I] * 6,
 }
 BF16_MAX_HIDDEN = 128  # the bf16 kernel keeps v^T in four AMX tiles: up to 128 hidden channels
+# the variants whose int16 kernel has a native 16-bit multiply-add (PMADDWD): 1.3-1.45x the fp32
+# kernel's speed measured on a Xeon Skylake (AVX-512 and AVX2 builds); NEON's widening multiplies
+# give no such gain, so precision auto keeps fp32 there
+INT16_VARIANTS = frozenset({"avx2", "avx512", "amx"})
 
 
 def library() -> ctypes.CDLL | None:
@@ -44,6 +49,12 @@ def serves(fl: torch.Tensor) -> bool:
         and not torch.is_grad_enabled()
         and library() is not None
     )
+
+
+def int16_is_fast() -> bool:
+    """Whether the correlation kernel variant chosen here runs the int16 kernel natively (what
+    precision auto takes on a CPU without bf16 units)."""
+    return isa.choose(SOURCE).name in INT16_VARIANTS
 
 
 _bf16_ok: dict[str, bool] = {}  # per loaded variant (STEREOWIDE_ISA may switch it in tests)
@@ -117,11 +128,14 @@ def learned_scores(
     out: torch.Tensor | None,
     peak: tuple | None = None,
     max_disp: int | None = None,
+    int16: bool = False,
 ) -> None:
     """Fill ``out`` (R, W, D+1) with scores, or (``out`` None) ``peak`` = (best, idx, lse) with
     each pixel's masked peak; float32 CPU tensors, layouts as in corr_kernel.c: a_all (3 Hd, R, W)
     = [a; a0; aD] (the edge terms with the dropped tap's right term already subtracted), b1 (Hd,),
-    c (Hd, R, >= W + D + PAD) in any channel and row strides with contiguous columns, v (3, Hd)."""
+    c (Hd, R, >= W + D + PAD) in any channel and row strides with contiguous columns, v (3, Hd).
+    ``int16``: the hidden units and taps in int16 with exact int32 sums, quantised per row
+    (corr_kernel.c, learned_scores_i16); the scores are float32 either way."""
     lib = library()
     if lib is None:
         raise RuntimeError("native kernel unavailable")
@@ -165,7 +179,8 @@ def learned_scores(
         float(b2),
         *targets,
     )
-    split_rows(rows, lambda r0, r1: lib.learned_scores(*args, r0, r1, w, hd, n - 1))
+    kernel = lib.learned_scores_i16 if int16 else lib.learned_scores
+    split_rows(rows, lambda r0, r1: kernel(*args, r0, r1, w, hd, n - 1))
 
 
 def inner_scores(
@@ -366,12 +381,13 @@ def learned(
     offset: int,
     memory_budget_mb: float,
     peak: bool = False,
+    int16: bool = False,
 ):
     """learned_fast (model/correlation.py) through the C kernel; the caller checks
     ``serves(fl)``.  ``weights`` = (WA, WB, b1, v, b2): the hidden layer's two (3 Hd, C)
     projections (correlation._projection_weights), its bias (Hd,), the output taps (3, Hd) and
     bias.  ``peak``: return only each pixel's masked peak (best, argmax, logsumexp), never the
-    volume.
+    volume.  ``int16``: the per-(pixel, d) pass in int16 arithmetic (learned_scores).
 
     Same factorised form as correlation.fast_parts, laid out for the kernel: the three psi_l
     terms come from one GEMM, the psi_r term c from one GEMM per tap, all written channel-major
@@ -444,6 +460,7 @@ def learned(
                 None if peak else out[bi, sl],
                 tuple(t[bi, sl] for t in peaks) if peak else None,
                 D,
+                int16=int16,
             )
     return peaks if peak else out.permute(0, 3, 1, 2)
 

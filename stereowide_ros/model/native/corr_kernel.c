@@ -228,40 +228,288 @@ static void edge_products(const float *aE, long a_cs, const float *b1, const flo
     }
 }
 
-/* Rows [r0, r1) of the chunk.  Returns 0, or -1 when scratch memory could not be allocated. */
-int learned_scores(const float *a, const float *a0, const float *aD, long a_cs, const float *b1,
-                   const float *c, long c_cs, long c_rs, const float *v, float b2, float *out, float *pbest,
-                   long *pidx, float *plse, int r0, int r1, int W, int Hd, int D) {
+/* ------------------------------------------------------------------------------------------------
+ * int16 path (precision int16 / auto on x86 without bf16 units): the same scores with the hidden
+ * units and the output taps in 16-bit integers and exact 32-bit sums (docs/design.md, "int16
+ * correlation").  PMADDWD multiplies 2 x VL int16 pairs and adds each pair into one of VL int32
+ * lanes: with the lanes holding two channels of one window position, one max + three multiply-adds
+ * cover two channels where the fp32 tile spends two max + six FMAs (measured 1.6x the elements per
+ * second on AVX-512 and on AVX2).
+ *
+ * Quantisation, per row (each row's scores are a function of that row's terms only): channel ch
+ * gets the scale s = Q / max(|c[ch]| over the row's window, |nA[ch]| over its pixels), so c and nA
+ * share it and max(q(c), q(nA)) - q(nA) is relu(q(c) - q(nA)) exactly; tap t's weights u = v / s
+ * get one scale S_t = Wm / max |u|, and g_t = (integer sum) / S_t.  Q * Wm * Hd <= 2^30 keeps every
+ * |sum_ch w * relu| below 2^31, so the int32 sums (wrapping on the way, as PMADDWD/PADDD do) end
+ * exact.  A row with a non-finite term goes through the fp32 tile instead.  The edges (d = 0, D)
+ * stay fp32 (edge_products).
+ *
+ * Layouts (int16), pairs pr < Hd2 = ceil(Hd / 2) of channels (2 pr, 2 pr + 1), k = 0, 1:
+ *     cq  [(pr * cqs + col) * 2 + k]   the row's c, window columns col < cqs
+ *     nq  [(pr * XG + p) * 2 + k]      the group's nA
+ *     vq  [((t * Hd2) + pr) * 2 + k]   the taps' weights
+ * ---------------------------------------------------------------------------------------------- */
+typedef short vs16 __attribute__((vector_size(SW_VBYTES)));
+typedef short vs16u __attribute__((vector_size(SW_VBYTES), aligned(2)));
+
+static inline vs16 vmax16(vs16 x, vs16 y) {
+#if VL == 16 && defined(__AVX512BW__)
+    return (vs16)_mm512_max_epi16((__m512i)x, (__m512i)y);
+#elif VL == 8 && defined(__AVX2__)
+    return (vs16)_mm256_max_epi16((__m256i)x, (__m256i)y);
+#elif VL == 4 && defined(__ARM_NEON)
+    return (vs16)vmaxq_s16((int16x8_t)x, (int16x8_t)y);
+#elif VL == 4 && defined(__SSE2__)
+    return (vs16)_mm_max_epi16((__m128i)x, (__m128i)y);
+#else
+    const vs16 keep = x > y;
+    return (x & keep) | (y & ~keep);
+#endif
+}
+
+/* lane k: x[2k] y[2k] + x[2k + 1] y[2k + 1] in 32 bits (PMADDWD) */
+static inline vu32 vmadd16(vs16 x, vs16 y) {
+#if VL == 16 && defined(__AVX512BW__)
+    return (vu32)_mm512_madd_epi16((__m512i)x, (__m512i)y);
+#elif VL == 8 && defined(__AVX2__)
+    return (vu32)_mm256_madd_epi16((__m256i)x, (__m256i)y);
+#elif VL == 4 && defined(__ARM_NEON)
+    const int16x8_t a = (int16x8_t)x, b = (int16x8_t)y;
+    return (vu32)vpaddq_s32(vmull_s16(vget_low_s16(a), vget_low_s16(b)), vmull_high_s16(a, b));
+#elif VL == 4 && defined(__SSE2__)
+    return (vu32)_mm_madd_epi16((__m128i)x, (__m128i)y);
+#else
+    vu32 r;
+    for (int k = 0; k < VL; k++)   /* in unsigned: the sum may wrap, as PMADDWD's */
+        r[k] = (unsigned)((int)x[2 * k] * y[2 * k]) + (unsigned)((int)x[2 * k + 1] * y[2 * k + 1]);
+    return r;
+#endif
+}
+
+/* a pair of int16 (two channels' values) in every 32-bit lane */
+static inline vs16 bcast_pair(const short *p) {
+    unsigned w;
+    memcpy(&w, p, sizeof w);
+    const vu32 r = {w};
+    return (vs16)__builtin_shufflevector(r, r, SPLAT0);
+}
+
+static inline vu32 bcast_u(unsigned s) {
+    const vu32 r = {s};
+    return __builtin_shufflevector(r, r, SPLAT0);
+}
+
+/* rint(x * s) clamped to [-q, q], q < 2^22 (the 1.5 * 2^23 rounding of vexp_nonpos) */
+static inline short quant(float x, float s, float q) {
+    float y = x * s;
+    y = y > q ? q : (y < -q ? -q : y);
+    return (short)(int)((y + 12582912.0f) - 12582912.0f);
+}
+
+/* quant for VL values at once, as int32 lanes */
+static inline vi vquant(vf x, float s, float q) {
+    vf y = vmax(x * bcast(s), bcast(-q));
+    y = -vmax(-y, bcast(-q));
+    return (vi)(y + bcast(12582912.0f)) - (vi)bcast(12582912.0f);
+}
+
+/* two channels' int16 values into the pair layout: channel 2 pr in the low half of each word */
+static inline vu32 vpair(vi lo, vi hi) { return ((vu32)lo & bcast_u(0xffffu)) | ((vu32)hi << 16); }
+
+/* n values of two channels' rows x0, x1 (x1 NULL: a zero channel) as n words of pairs into o */
+static void pack_pairs(const float *x0, const float *x1, float s0, float s1, float q, int n, short *o) {
+    int i = 0;
+    for (; i + VL <= n; i += VL) {
+        const vu32 w = vpair(vquant(*(const vfu *)(x0 + i), s0, q),
+                             x1 ? vquant(*(const vfu *)(x1 + i), s1, q) : (vi){0});
+        memcpy(o + 2 * i, &w, sizeof w);
+    }
+    for (; i < n; i++) {
+        o[2 * i] = quant(x0[i], s0, q);
+        o[2 * i + 1] = x1 ? quant(x1[i], s1, q) : 0;
+    }
+}
+
+/* The row's quantised c, tap weights and per-channel scales (see above).  Returns 0 when a term
+ * is not finite (the row then takes the fp32 tile). */
+static int quantize_row(const float *crow, long c_cs, int ncols, int cqs, const float *a, long a_cs, long rW,
+                        int W, const float *b1, const float *v, int Hd, short *cq, short *vq, float *qs,
+                        float *inv, float *qmax) {
+    const int Hd2 = (Hd + 1) / 2;
+    long budget = (1L << 30) / Hd;   /* Q * Wm: |sum| <= Hd * 2Q * Wm <= 2^31 */
+    float Q = floorf(sqrtf((float)budget));
+    if (Q > 32767.f) Q = 32767.f;
+    float Wm = floorf((float)budget / Q);
+    if (Wm > 32767.f) Wm = 32767.f;
+    for (int ch = 0; ch < Hd; ch++) {
+        const float *cp = crow + ch * c_cs;
+        const float *ap = a + ch * a_cs + rW;
+        vf m = bcast(0.f);
+        vi ok = (vi){0} == (vi){0};
+        int col = 0;
+        for (; col + VL <= ncols; col += VL) {
+            const vf x = *(const vfu *)(cp + col);
+            const vf ax = vmax(x, -x);
+            ok &= ax <= bcast(3.0e38f);   /* false for inf and NaN */
+            m = vmax(m, ax);
+        }
+        float mm = 0.f;
+        int bad = 0;
+        for (int k = 0; k < VL; k++) {
+            mm = m[k] > mm ? m[k] : mm;
+            bad |= !ok[k];
+        }
+        for (; col < ncols; col++) {
+            const float ax = fabsf(cp[col]);
+            bad |= !(ax <= 3.0e38f);
+            mm = ax > mm ? ax : mm;
+        }
+        int x = 0;
+        m = bcast(0.f);
+        for (; x + VL <= W; x += VL) {
+            const vf y = *(const vfu *)(ap + x) + bcast(b1[ch]);
+            const vf ay = vmax(y, -y);
+            ok &= ay <= bcast(3.0e38f);
+            m = vmax(m, ay);
+        }
+        for (int k = 0; k < VL; k++) {
+            mm = m[k] > mm ? m[k] : mm;
+            bad |= !ok[k];
+        }
+        for (; x < W; x++) {
+            const float ax = fabsf(ap[x] + b1[ch]);
+            bad |= !(ax <= 3.0e38f);
+            mm = ax > mm ? ax : mm;
+        }
+        if (bad) return 0;
+        qs[ch] = mm > 0.f ? Q / mm : 0.f;
+    }
+    for (int pr = 0; pr < Hd2; pr++) {
+        const int c0 = 2 * pr, c1 = 2 * pr + 1;
+        pack_pairs(crow + c0 * c_cs, c1 < Hd ? crow + c1 * c_cs : NULL, qs[c0], c1 < Hd ? qs[c1] : 0.f, Q, cqs,
+                   cq + (size_t)pr * cqs * 2);
+    }
+    for (int t = 0; t < 3; t++) {
+        float um = 0.f;
+        for (int ch = 0; ch < Hd; ch++) {
+            const float u = qs[ch] > 0.f ? fabsf(v[t * Hd + ch] / qs[ch]) : 0.f;
+            um = u > um ? u : um;
+        }
+        const float S = um > 0.f ? Wm / um : 1.f;
+        inv[t] = 1.f / S;
+        for (int ch = 0; ch < 2 * Hd2; ch++)
+            vq[(t * Hd2) * 2 + ch] = ch < Hd && qs[ch] > 0.f ? quant(v[t * Hd + ch] / qs[ch], S, Wm) : 0;
+    }
+    *qmax = Q;
+    return 1;
+}
+
+_Static_assert(XG % VL == 0, "the int16 K sums run over whole vectors of a group's pixels");
+
+/* g[t][p][1 + i] as TILE, from the int16 terms */
+#define TILE16(P)                                                                                  \
+    do {                                                                                           \
+        vu32 acc[P][3];                                                                            \
+        for (int q = 0; q < P; q++)                                                                \
+            for (int t = 0; t < 3; t++) acc[q][t] = bcast_u(0u - Kq[t * XG + p0 + q]);             \
+        const short *cp = cq + (size_t)(x0 + p0 + i0) * 2;                                         \
+        const short *np = nq + (size_t)p0 * 2;                                                     \
+        for (int pr = 0; pr < Hd2; pr++) {                                                         \
+            const vs16 V0 = bcast_pair(vq + pr * 2), V1 = bcast_pair(vq + (Hd2 + pr) * 2),         \
+                       V2 = bcast_pair(vq + (2 * Hd2 + pr) * 2);                                   \
+            for (int q = 0; q < P; q++) {                                                          \
+                const vs16 m = vmax16(*(const vs16u *)(cp + q * 2), bcast_pair(np + q * 2));       \
+                acc[q][0] += vmadd16(V0, m);                                                       \
+                acc[q][1] += vmadd16(V1, m);                                                       \
+                acc[q][2] += vmadd16(V2, m);                                                       \
+            }                                                                                      \
+            cp += (size_t)cqs * 2;                                                                 \
+            np += XG * 2;                                                                          \
+        }                                                                                          \
+        for (int q = 0; q < P; q++)                                                                \
+            for (int t = 0; t < 3; t++) {                                                          \
+                const vf gv = __builtin_convertvector((vi)acc[q][t], vf) * bcast(inv[t]);          \
+                memcpy(g + ((size_t)t * XG + p0 + q) * gs + 1 + i0, &gv, sizeof(vf));              \
+            }                                                                                      \
+    } while (0)
+
+/* Rows [r0, r1) of the chunk, in fp32 or (i16) int16 arithmetic.  Returns 0, or -1 when scratch
+ * memory could not be allocated. */
+static int learned_rows(const float *a, const float *a0, const float *aD, long a_cs, const float *b1,
+                        const float *c, long c_cs, long c_rs, const float *v, float b2, float *out, float *pbest,
+                        long *pidx, float *plse, int r0, int r1, int W, int Hd, int D, int i16) {
     const int n = D + 1;
     const int npad = (n + VL - 1) / VL * VL;
     const int gs = npad + 2;     /* g row: [0] = 0 (i = -1), [1 + i], then i = D + 1 set to 0 */
+    const int Hd2 = (Hd + 1) / 2;
+    const int cqs = W + npad - 1;   /* window columns a tile reads (x + i0 + VL - 1 < W + npad - 1) */
     /* calloc: the last group's unused pixel slots are read (and ignored) by the K sums */
     float *buf = (float *)calloc(3 * (size_t)XG * gs + (size_t)Hd * XG + 9 * XG + (size_t)npad, sizeof(float));
-    if (!buf) return -1;
+    short *qbuf = i16 ? (short *)calloc((size_t)Hd2 * 2 * (cqs + XG + 3) + 64, sizeof(short)) : NULL;
+    unsigned *Kq = i16 ? (unsigned *)calloc(3 * XG, sizeof(unsigned)) : NULL;
+    float *qs = i16 ? (float *)calloc((size_t)Hd, sizeof(float)) : NULL;
+    if (!buf || (i16 && (!qbuf || !Kq || !qs))) {
+        free(buf); free(qbuf); free(Kq); free(qs);
+        return -1;
+    }
     float *g = buf, *nA = g + 3 * (size_t)XG * gs, *K = nA + (size_t)Hd * XG;
     float *e0 = K + 3 * XG, *eD = e0 + 3 * XG;
     float *scratch = eD + 3 * XG;   /* one pixel's scores when only their peak is wanted (out == NULL) */
+    short *cq = qbuf, *nq = i16 ? cq + (size_t)Hd2 * 2 * cqs : NULL, *vq = i16 ? nq + (size_t)Hd2 * 2 * XG : NULL;
+    float inv[3] = {1.f, 1.f, 1.f}, Q = 0.f;
     for (int r = r0; r < r1; r++) {
         const float *crow = c + r * c_rs;
         const long rW = (long)r * W;
+        const int q16 = i16 && quantize_row(crow, c_cs, W + D, cqs, a, a_cs, rW, W, b1, v, Hd, cq, vq, qs, inv, &Q);
         for (int x0 = 0; x0 < W; x0 += XG) {
             const int xg = W - x0 < XG ? W - x0 : XG;
-            for (int ch = 0; ch < Hd; ch++)
-                for (int p = 0; p < xg; p++) nA[ch * XG + p] = -(a[ch * a_cs + rW + x0 + p] + b1[ch]);
-            memset(K, 0, sizeof(float) * 3 * XG);
-            for (int ch = 0; ch < Hd; ch++)
+            if (q16) {
+                /* -(a + b1) of the group's pixels (zero past the row's end) */
+                for (int ch = 0; ch < Hd; ch++) {
+                    const float *ap = a + ch * a_cs + rW + x0;
+                    int p = 0;
+                    for (; p + VL <= xg; p += VL) *(vfu *)(nA + ch * XG + p) = -(*(const vfu *)(ap + p) + bcast(b1[ch]));
+                    for (; p < xg; p++) nA[ch * XG + p] = -(ap[p] + b1[ch]);
+                    for (; p < XG; p++) nA[ch * XG + p] = 0.f;
+                }
+                for (int pr = 0; pr < Hd2; pr++) {
+                    const int c0 = 2 * pr, c1 = 2 * pr + 1;
+                    pack_pairs(nA + c0 * XG, c1 < Hd ? nA + c1 * XG : NULL, qs[c0], c1 < Hd ? qs[c1] : 0.f, Q, XG,
+                               nq + (size_t)pr * XG * 2);
+                }
+                /* K_t = sum_ch w_t q(nA): |K| <= Hd * Q * Wm <= 2^30, exact */
                 for (int t = 0; t < 3; t++)
-                    for (int p = 0; p < XG; p++) K[t * XG + p] += v[t * Hd + ch] * nA[ch * XG + p];
+                    for (int p = 0; p < XG; p += VL) {
+                        vu32 k = bcast_u(0u);
+                        for (int pr = 0; pr < Hd2; pr++)
+                            k += vmadd16(bcast_pair(vq + (t * Hd2 + pr) * 2), *(const vs16u *)(nq + ((size_t)pr * XG + p) * 2));
+                        memcpy(Kq + t * XG + p, &k, sizeof k);
+                    }
+            } else {
+                for (int ch = 0; ch < Hd; ch++)
+                    for (int p = 0; p < xg; p++) nA[ch * XG + p] = -(a[ch * a_cs + rW + x0 + p] + b1[ch]);
+                memset(K, 0, sizeof(float) * 3 * XG);
+                for (int ch = 0; ch < Hd; ch++)
+                    for (int t = 0; t < 3; t++)
+                        for (int p = 0; p < XG; p++) K[t * XG + p] += v[t * Hd + ch] * nA[ch * XG + p];
+            }
             /* Peak mode (out == NULL) reads only d <= x, i.e. g at i >= D - x - 1 (the taps reach one
              * further): a block wholly below that for a tile's last pixel is never read, skip it.
              * That is the left D columns' invisible disparities, ~9 % of the work at KITTI size. */
 #define SKIP(last) (!out && i0 + VL < D - (x0 + (last)))
             for (int i0 = 0; i0 < npad; i0 += VL) {
                 int p0 = 0;
-                for (; p0 + TILE_P <= xg; p0 += TILE_P)
-                    if (!SKIP(p0 + TILE_P - 1)) TILE(TILE_P);
-                for (; p0 < xg; p0++)
-                    if (!SKIP(p0)) TILE(1);
+                if (q16) {
+                    for (; p0 + TILE_P <= xg; p0 += TILE_P)
+                        if (!SKIP(p0 + TILE_P - 1)) TILE16(TILE_P);
+                    for (; p0 < xg; p0++)
+                        if (!SKIP(p0)) TILE16(1);
+                } else {
+                    for (; p0 + TILE_P <= xg; p0 += TILE_P)
+                        if (!SKIP(p0 + TILE_P - 1)) TILE(TILE_P);
+                    for (; p0 < xg; p0++)
+                        if (!SKIP(p0)) TILE(1);
+                }
             }
 #undef SKIP
             edge_products(a0, a_cs, b1, crow, c_cs, D, v, e0, rW, x0, xg, Hd);   /* i = D <-> d = 0 */
@@ -285,8 +533,21 @@ int learned_scores(const float *a, const float *a0, const float *aD, long a_cs, 
             }
         }
     }
-    free(buf);
+    free(buf); free(qbuf); free(Kq); free(qs);
     return 0;
+}
+
+int learned_scores(const float *a, const float *a0, const float *aD, long a_cs, const float *b1,
+                   const float *c, long c_cs, long c_rs, const float *v, float b2, float *out, float *pbest,
+                   long *pidx, float *plse, int r0, int r1, int W, int Hd, int D) {
+    return learned_rows(a, a0, aD, a_cs, b1, c, c_cs, c_rs, v, b2, out, pbest, pidx, plse, r0, r1, W, Hd, D, 0);
+}
+
+/* learned_scores in int16 arithmetic (see above); same arguments */
+int learned_scores_i16(const float *a, const float *a0, const float *aD, long a_cs, const float *b1,
+                       const float *c, long c_cs, long c_rs, const float *v, float b2, float *out, float *pbest,
+                       long *pidx, float *plse, int r0, int r1, int W, int Hd, int D) {
+    return learned_rows(a, a0, aD, a_cs, b1, c, c_cs, c_rs, v, b2, out, pbest, pidx, plse, r0, r1, W, Hd, D, 1);
 }
 
 /* Inner product s(d) = sum_ch a[ch](x) * c[ch](x + D - d): the same window walk with one FMA per
