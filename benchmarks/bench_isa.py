@@ -1,7 +1,7 @@
 """The kernel variants side by side on this CPU: every instruction-set build it can run, and
 torch's own kernels (``native_kernel: false``), for S7 + learned + SGM at KITTI size.
 
-    python benchmarks/bench_isa.py [--repeats 2] [--size KITTI|VGA] [--rows avx2,torch-avx2]
+    python benchmarks/bench_isa.py [--repeats 2] [--size KITTI|VGA] [--rows avx2,avx2-int16,torch-avx2]
 
 Each row runs in a child process with its instruction set capped for *everything* in it: our C
 kernels through STEREOWIDE_ISA, and torch's through MKL_ENABLE_INSTRUCTIONS, ONEDNN_MAX_CPU_ISA and
@@ -12,8 +12,9 @@ fp32 2048^3 matmul rate under the same cap (the ceiling of that instruction set)
 times of ``StereoMatcher.compute`` (features, correlation, SGM readout), the correlation's GFLOP/s
 as a share of that ceiling, and the frame as a multiple of its fp32 FLOP floor (network FLOPs /
 ceiling).  Rows are run twice, in one order and then in the reverse, so that a slow minute of a
-shared machine hits all of them alike.  The shipped S7 + learned weights, fp32, on a synthetic
-textured pair shifted 20 px.
+shared machine hits all of them alike.  The shipped S7 + learned weights on a synthetic textured
+pair shifted 20 px; fp32, or with a ``-int16`` row the learned correlation's int16 kernel (what
+``precision: auto`` runs on such a CPU without bf16 units); the FLOP floor is fp32's in both.
 """
 
 from __future__ import annotations
@@ -67,7 +68,10 @@ def child(row: str, size: str, frames: int) -> None:
     torch.manual_seed(0)
     gemm = matmul_gflops()
     m = StereoMatcher.from_checkpoint(
-        inference=InferenceConfig(precision="fp32", native_kernel=not row.startswith("torch"))
+        inference=InferenceConfig(
+            precision="int16" if row.endswith("-int16") else "fp32",
+            native_kernel=not row.startswith("torch"),
+        )
     )
     uses = {u.stage: u.describe() for u in kernels.in_use("cpu", m.inference.native_kernel)}
     from stereowide_ros.params import NodeParams
@@ -96,7 +100,7 @@ def child(row: str, size: str, frames: int) -> None:
 
 
 def run_row(row: str, size: str, frames: int) -> dict:
-    variant = row.split("-")[-1] if row.startswith("torch") else row
+    variant = row.split("-")[-1] if row.startswith("torch") else row.removesuffix("-int16")
     env = {**os.environ, **TORCH_CAPS[variant]}
     env[isa.ENV] = variant
     if os.environ.get("STEREOWIDE_MALLOC_TUNING", "1") != "0":
@@ -128,9 +132,10 @@ def main() -> None:
     ap.add_argument(
         "--rows",
         default="",
-        help="comma-separated rows: a variant (generic, avx2, avx512, amx, neon) or torch-VARIANT "
-        "(torch's correlation under that variant's caps); default: every variant this CPU runs, "
-        "and torch under the best and under avx2",
+        help="comma-separated rows: a variant (generic, avx2, avx512, amx, neon), VARIANT-int16 "
+        "(its int16 correlation kernel) or torch-VARIANT (torch's correlation under that "
+        "variant's caps); default: every variant this CPU runs, the int16 kernel of those that "
+        "have a native one, and torch under the best and under avx2",
     )
     ap.add_argument("--child", default="", help=argparse.SUPPRESS)
     ap.add_argument("--frames", type=int, default=1, help=argparse.SUPPRESS)
@@ -139,8 +144,13 @@ def main() -> None:
         child(args.child, args.size, args.frames)
         return
     runnable = [n for n in isa.SOURCES["corr_kernel.c"] if isa.runnable(isa.VARIANTS[n])]
+    from stereowide_ros.model.native.corr import INT16_VARIANTS
+
     rows = [r for r in args.rows.split(",") if r] or (
-        runnable + [f"torch-{runnable[-1]}"] + (["torch-avx2"] if "avx2" in runnable[:-1] else [])
+        runnable
+        + [f"{v}-int16" for v in runnable if v in INT16_VARIANTS]
+        + [f"torch-{runnable[-1]}"]
+        + (["torch-avx2"] if "avx2" in runnable[:-1] else [])
     )
     flags = isa.cpu_flags()
     wide = sorted(f for f in flags if f in {"avx2", "fma", "avx512f", "amx_bf16", "asimd"})
