@@ -1,7 +1,7 @@
 """The kernel variants side by side on this CPU: every instruction-set build it can run, and
 torch's own kernels (``native_kernel: false``), for S7 + learned + SGM at KITTI size.
 
-    python benchmarks/bench_isa.py [--repeats 2] [--size KITTI|VGA] [--rows avx2,avx2-int16,torch-avx2]
+    python benchmarks/bench_isa.py [--repeats 2] [--size KITTI|VGA] [--rows avx2,avx2-int16]
 
 Each row runs in a child process with its instruction set capped for *everything* in it: our C
 kernels through STEREOWIDE_ISA, and torch's through MKL_ENABLE_INSTRUCTIONS, ONEDNN_MAX_CPU_ISA and

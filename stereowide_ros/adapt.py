@@ -53,6 +53,7 @@ from .model.checkpoint import (
     save_checkpoint,
 )
 from .model.network import InferenceConfig, cpu_has_bf16
+from .model.sgm import PRECISIONS
 from .pseudo_labels import LabelCache, NodeOutput, cached_node_output, labels_from, node_output
 from .self_score import frame_score, mean_score
 from .train import _Forward, masked_loss, params_digest
@@ -438,7 +439,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument(
         "--precision",
-        choices=("auto", "fp32", "bf16"),
+        choices=PRECISIONS,
         default=d.precision,
         help="arithmetic of the node computation that makes labels and scores",
     )

@@ -126,8 +126,16 @@ def cached_node_output(
     max_disp: int,
     sgm: SgmConfig = SgmConfig(),
 ) -> NodeOutput:
-    """node_output through ``cache`` (``weights``: a digest of the matcher's weights)."""
-    key = cache.key(left, right, max_disp, weights, sgm, matcher.inference.precision)
+    """node_output through ``cache`` (``weights``: a digest of the matcher's weights; keyed on the
+    arithmetic that really runs, so that ``auto`` on another CPU, or after auto's meaning changed,
+    never serves another arithmetic's labels)."""
+    from .model.network import arithmetic
+
+    inf = matcher.inference
+    used = arithmetic(
+        inf.precision, matcher.device, inf.native_kernel, matcher.model.corr is not None
+    )
+    key = cache.key(left, right, max_disp, weights, sgm, used)
     out = cache.get(key)
     if out is None:
         out = node_output(matcher, left, right, max_disp, sgm)

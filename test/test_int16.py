@@ -15,7 +15,8 @@ from stereowide_ros.metrics import evaluate_frame, interpolate_background
 from stereowide_ros.model import native
 from stereowide_ros.model.correlation import LearnedCorrelation, learned_fast, learned_reference
 from stereowide_ros.model.native import corr as native_corr
-from stereowide_ros.model.network import cpu_has_bf16, int16_correlation
+from stereowide_ros.model.network import arithmetic, cpu_has_bf16, int16_correlation
+from stereowide_ros.pseudo_labels import LabelCache, cached_node_output
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 MAGIC = np.float32(12582912.0)
@@ -42,9 +43,11 @@ def _int16_model(a_all, b1, c, v, b2, D):
     hd = hd3 // 3
     a, a0, aD = (a_all[k * hd : (k + 1) * hd].numpy() for k in range(3))
     c, v, b1 = c.numpy(), v.numpy(), b1.numpy()
-    budget = (1 << 30) // hd
-    Q = np.float32(min(32767, np.floor(np.sqrt(np.float32(budget)))))
-    Wm = np.float32(min(32767, np.floor(np.float32(budget) / Q)))
+    budget = (2**31 - 1) // (2 * hd)  # 2 Q Wm Hd < 2^31
+    iq = min(32767, int(np.floor(np.sqrt(budget))))
+    while iq * iq > budget:
+        iq -= 1
+    Q, Wm = np.float32(iq), np.float32(min(32767, budget // iq))
     out = np.zeros((rows, w, D + 1), np.float32)
     for r in range(rows):
         cr = c[:, r, : w + D]
@@ -73,7 +76,9 @@ def _int16_model(a_all, b1, c, v, b2, D):
     return out
 
 
-@pytest.mark.parametrize("max_disp,width,hd", [(1, 5, 16), (7, 37, 32), (40, 70, 128), (9, 21, 7)])
+@pytest.mark.parametrize(
+    "max_disp,width,hd", [(1, 5, 16), (7, 37, 32), (40, 70, 128), (9, 21, 7), (12, 40, 64)]
+)
 def test_int16_kernel_matches_its_integer_model(max_disp, width, hd, corr_variant):
     """The kernel's quantisation, pairing of channels (odd Hd: a zero channel), vector tails, tiles
     and edges against the numpy model: the integer sums are exact in both, so only float rounding
@@ -121,6 +126,22 @@ def test_int16_path_matches_the_reference_within_quantisation(
     assert err.pow(2).mean().sqrt().item() <= 1e-3 * ref.std().item()
 
 
+@pytest.mark.parametrize("hd", [4, 16, 64, 128])
+def test_int16_sums_at_their_bound_do_not_wrap(hd, corr_variant):
+    """Every term and tap equal: each channel's hidden unit and weight sit at the largest
+    quantised values, so the integer sums reach their bound (2 Q Wm Hd < 2^31).  A budget of
+    2^30 / Hd wrapped to -2^31 for Hd a power of 4 and gave a score of 0 where fp32 gives 16."""
+    rows, w, D = 2, 12, 5
+    a_all = torch.ones(3 * hd, rows, w)
+    b1 = torch.zeros(hd)
+    c = torch.ones(hd, rows, w + D + native.PAD)
+    v = torch.ones(3, hd)
+    i16, f32 = torch.empty(rows, w, D + 1), torch.empty(rows, w, D + 1)
+    native_corr.learned_scores(a_all, b1, c, v, 0.0, i16, int16=True)
+    native_corr.learned_scores(a_all, b1, c, v, 0.0, f32)
+    assert (i16 - f32).abs().max().item() <= 1e-3 * f32.abs().max().item()
+
+
 def test_rows_with_a_non_finite_term_take_the_fp32_tile(corr_variant):
     """No scale fits an inf: such a row is computed exactly as the fp32 kernel does, the others
     stay int16."""
@@ -137,6 +158,82 @@ def test_rows_with_a_non_finite_term_take_the_fp32_tile(corr_variant):
     assert torch.equal(i16[1].nan_to_num(), f32[1].nan_to_num())
     assert not i16[1].isfinite().all()  # the inf did reach the scores
     assert not torch.equal(i16[0], f32[0]) and not torch.equal(i16[2], f32[2])
+
+
+def _terms(seed=5, hd=32, rows=3, w=40, D=12):
+    torch.manual_seed(seed)
+    return (
+        torch.randn(3 * hd, rows, w),
+        torch.randn(hd) * 0.5,
+        torch.randn(hd, rows, w + D + native.PAD),
+        torch.randn(3, hd) * 0.3,
+        D,
+    )
+
+
+def _both(a_all, b1, c, v, D):
+    rows, w = a_all.shape[1:]
+    i16, f32 = torch.empty(rows, w, D + 1), torch.empty(rows, w, D + 1)
+    native_corr.learned_scores(a_all, b1, c, v, 0.25, i16, int16=True)
+    native_corr.learned_scores(a_all, b1, c, v, 0.25, f32)
+    return i16, f32
+
+
+def test_non_finite_left_terms_biases_and_taps_fall_back_to_fp32(corr_variant):
+    """A NaN in a row's left term: that row as fp32; in the hidden bias or a tap (every row sees
+    them): the whole result as fp32, so the NaN shows in the scores as it does in fp32."""
+    a_all, b1, c, v, D = _terms()
+    a_all[3, 2, 7] = float("nan")
+    i16, f32 = _both(a_all, b1, c, v, D)
+    assert torch.equal(i16[2].nan_to_num(), f32[2].nan_to_num()) and i16[2].isnan().any()
+    assert not torch.equal(i16[0], f32[0])
+    for name in ("b1", "v"):
+        a_all, b1, c, v, D = _terms()
+        (b1 if name == "b1" else v).view(-1)[4] = float("nan")
+        i16, f32 = _both(a_all, b1, c, v, D)
+        assert torch.equal(i16.nan_to_num(), f32.nan_to_num()) and i16.isnan().any(), name
+
+
+def test_nan_past_the_window_changes_nothing(corr_variant):
+    """Columns at and past W + D are read by the last vectors but feed only window positions past
+    D: a NaN there must not reach any score (nor make the row fall back)."""
+    a_all, b1, c, v, D = _terms()
+    w = a_all.shape[2]
+    clean, _ = _both(a_all, b1, c, v, D)
+    c[:, :, w + D :] = float("nan")
+    dirty, _ = _both(a_all, b1, c, v, D)
+    assert torch.equal(clean, dirty)
+
+
+def test_arithmetic_names_what_runs():
+    cpu = torch.device("cpu")
+    assert arithmetic("fp32", cpu) == "fp32" and arithmetic("bf16", cpu) == "bf16"
+    assert arithmetic("int16", cpu) == "int16"
+    # the int16 kernel only exists for the learned correlation's C path
+    assert arithmetic("int16", cpu, native_kernel=False) == "fp32"
+    assert arithmetic("int16", cpu, learned=False) == "fp32"
+    want = "bf16" if cpu_has_bf16() else ("int16" if int16_correlation("auto", cpu) else "fp32")
+    assert arithmetic("auto", cpu) == want
+
+
+def test_label_cache_is_keyed_on_the_arithmetic_that_ran(tmp_path):
+    """auto shares its labels with the precision it resolves to, never with another one."""
+    rng = np.random.default_rng(1)
+    left = rng.random((24, 64)).astype(np.float32)
+    right = np.roll(left, -3, axis=1)
+    cache = LabelCache(tmp_path)
+    fp32 = StereoMatcher.from_checkpoint(inference=InferenceConfig(precision="fp32"))
+
+    def run(precision):
+        m = StereoMatcher(fp32.model, inference=InferenceConfig(precision=precision))
+        cached_node_output(m, cache, "w", left, right, 16)
+        return len(list(tmp_path.glob("*.npz")))
+
+    assert run("auto") == 1
+    resolved = arithmetic("auto", torch.device("cpu"))
+    other = "fp32" if resolved != "fp32" else "int16"
+    assert run(resolved if resolved in ("fp32", "int16") else "bf16") == 1  # a cache hit
+    assert run(other) == 2
 
 
 def test_precision_int16_and_auto_choose_the_int16_kernel(monkeypatch):
@@ -161,8 +258,10 @@ def test_precision_int16_and_auto_choose_the_int16_kernel(monkeypatch):
         assert calls and all(k == want for k in calls), (precision, calls)
     cpu = torch.device("cpu")
     assert int16_correlation("int16", cpu) and not int16_correlation("fp32", cpu)
+    variant = native_corr.isa.choose("corr_kernel.c").name
+    x86 = native_corr.isa.machine() in ("x86_64", "amd64")
     assert int16_correlation("auto", cpu) == (
-        not cpu_has_bf16() and native_corr.isa.choose("corr_kernel.c").name in {"avx2", "avx512"}
+        not cpu_has_bf16() and (variant in {"avx2", "avx512"} or (variant == "generic" and x86))
     )
     assert not int16_correlation("int16", torch.device("meta"))  # only the CPU kernel has it
 

@@ -119,6 +119,23 @@ def int16_correlation(precision: str, device: torch.device) -> bool:
     return not cpu_has_bf16() and native_corr.int16_is_fast()
 
 
+def arithmetic(
+    precision: str, device: torch.device, native_kernel: bool = True, learned: bool = True
+) -> str:
+    """What a matcher with ``precision`` really computes in on ``device``: ``bf16`` / ``fp16``
+    (features), ``int16`` (fp32 features, the learned correlation's C kernel in int16: only with a
+    learned correlation, ``native_kernel`` on and the kernel library built) or ``fp32``."""
+    dtype = autocast_dtype(precision, device)
+    if dtype is not None:
+        return {torch.bfloat16: "bf16", torch.float16: "fp16"}[dtype]
+    if learned and native_kernel and int16_correlation(precision, device):
+        from .native import corr as native_corr
+
+        if native_corr.library() is not None:
+            return "int16"
+    return "fp32"
+
+
 class StereoNetwork(nn.Module):
     def __init__(self, config: NetworkConfig) -> None:
         super().__init__()

@@ -383,14 +383,12 @@ class StereoWideNode(Node):
     def _precision(self, p: NodeParams | None = None) -> str:
         """What the network really runs in: the parameter and, for auto, what it resolved to
         (int16: fp32 features, the learned correlation's kernel in int16)."""
-        from ..model.network import autocast_dtype, int16_correlation
+        from ..model.network import arithmetic
 
         p = p or self.params
-        dtype = autocast_dtype(p.precision, self.matcher.device)
-        used = (
-            ("int16" if int16_correlation(p.precision, self.matcher.device) else "fp32")
-            if dtype is None
-            else {"torch.bfloat16": "bf16", "torch.float16": "fp16"}[str(dtype)]
+        m = self.matcher
+        used = arithmetic(
+            p.precision, m.device, m.inference.native_kernel, m.model.corr is not None
         )
         return used if p.precision == used else f"{p.precision} ({used})"
 

@@ -29,9 +29,11 @@ _SIGNATURES = {
     "learned_scores_bf16": [_P, _P, _L, _P, _F, _P, _P, _P, _P] + [_I] * 6,
 }
 BF16_MAX_HIDDEN = 128  # the bf16 kernel keeps v^T in four AMX tiles: up to 128 hidden channels
-# the variants whose int16 kernel has a native 16-bit multiply-add (PMADDWD): 1.3-1.45x the fp32
-# kernel's speed measured on a Xeon Skylake (AVX-512 and AVX2 builds); NEON's widening multiplies
-# give no such gain, so precision auto keeps fp32 there
+# the variants whose int16 kernel has a native 16-bit multiply-add (PMADDWD; the generic build
+# too where it runs on x86, whose SSE2 has it): the whole kernel 1.3-1.45x the fp32 kernel's speed
+# on a Xeon Skylake (AVX-512 and AVX2 builds; generic 2.2x).  On NEON the pairwise sum takes
+# widening multiplies and an add for what one FMA does in fp32, so no gain is expected there
+# (assumed: no ARM machine to time it), and precision auto keeps fp32
 INT16_VARIANTS = frozenset({"avx2", "avx512", "amx"})
 
 
@@ -54,7 +56,10 @@ def serves(fl: torch.Tensor) -> bool:
 def int16_is_fast() -> bool:
     """Whether the correlation kernel variant chosen here runs the int16 kernel natively (what
     precision auto takes on a CPU without bf16 units)."""
-    return isa.choose(SOURCE).name in INT16_VARIANTS
+    name = isa.choose(SOURCE).name
+    return name in INT16_VARIANTS or (
+        name == "generic" and isa.machine() in isa.VARIANTS["avx2"].machines
+    )
 
 
 _bf16_ok: dict[str, bool] = {}  # per loaded variant (STEREOWIDE_ISA may switch it in tests)

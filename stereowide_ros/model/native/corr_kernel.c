@@ -233,16 +233,17 @@ static void edge_products(const float *aE, long a_cs, const float *b1, const flo
  * units and the output taps in 16-bit integers and exact 32-bit sums (docs/design.md, "int16
  * correlation").  PMADDWD multiplies 2 x VL int16 pairs and adds each pair into one of VL int32
  * lanes: with the lanes holding two channels of one window position, one max + three multiply-adds
- * cover two channels where the fp32 tile spends two max + six FMAs (measured 1.6x the elements per
- * second on AVX-512 and on AVX2).
+ * cover two channels where the fp32 tile spends two max + six FMAs (the register tile alone, in a
+ * microbenchmark on a Xeon Skylake: 1.6x the elements per second on AVX-512 and on AVX2; the whole
+ * kernel, whose fp32 edges and epilogue stay, 1.3-1.45x).
  *
  * Quantisation, per row (each row's scores are a function of that row's terms only): channel ch
  * gets the scale s = Q / max(|c[ch]| over the row's window, |nA[ch]| over its pixels), so c and nA
  * share it and max(q(c), q(nA)) - q(nA) is relu(q(c) - q(nA)) exactly; tap t's weights u = v / s
- * get one scale S_t = Wm / max |u|, and g_t = (integer sum) / S_t.  Q * Wm * Hd <= 2^30 keeps every
+ * get one scale S_t = Wm / max |u|, and g_t = (integer sum) / S_t.  2 Q Wm Hd < 2^31 keeps every
  * |sum_ch w * relu| below 2^31, so the int32 sums (wrapping on the way, as PMADDWD/PADDD do) end
- * exact.  A row with a non-finite term goes through the fp32 tile instead.  The edges (d = 0, D)
- * stay fp32 (edge_products).
+ * exact.  A row with a non-finite term (or non-finite taps) goes through the fp32 tile instead.
+ * The edges (d = 0, D) stay fp32 (edge_products).
  *
  * Layouts (int16), pairs pr < Hd2 = ceil(Hd / 2) of channels (2 pr, 2 pr + 1), k = 0, 1:
  *     cq  [(pr * cqs + col) * 2 + k]   the row's c, window columns col < cqs
@@ -299,14 +300,17 @@ static inline vu32 bcast_u(unsigned s) {
     return __builtin_shufflevector(r, r, SPLAT0);
 }
 
-/* rint(x * s) clamped to [-q, q], q < 2^22 (the 1.5 * 2^23 rounding of vexp_nonpos) */
+/* rint(x * s) clamped to [-q, q], q < 2^22 (the 1.5 * 2^23 rounding of vexp_nonpos); fmaxf /
+ * fminf return the number for a NaN (padding columns past the scanned window may hold one), so the
+ * conversion never sees a NaN */
 static inline short quant(float x, float s, float q) {
-    float y = x * s;
-    y = y > q ? q : (y < -q ? -q : y);
+    const float y = fminf(fmaxf(x * s, -q), q);
     return (short)(int)((y + 12582912.0f) - 12582912.0f);
 }
 
-/* quant for VL values at once, as int32 lanes */
+/* quant for VL values at once, as int32 lanes (a NaN, possible only in the padding columns that
+ * the finiteness scan skips, gives a meaningless value there, never undefined behaviour: those
+ * lanes feed only window positions past D, which are never read) */
 static inline vi vquant(vf x, float s, float q) {
     vf y = vmax(x * bcast(s), bcast(-q));
     y = -vmax(-y, bcast(-q));
@@ -336,11 +340,17 @@ static int quantize_row(const float *crow, long c_cs, int ncols, int cqs, const 
                         int W, const float *b1, const float *v, int Hd, short *cq, short *vq, float *qs,
                         float *inv, float *qmax) {
     const int Hd2 = (Hd + 1) / 2;
-    long budget = (1L << 30) / Hd;   /* Q * Wm: |sum| <= Hd * 2Q * Wm <= 2^31 */
-    float Q = floorf(sqrtf((float)budget));
-    if (Q > 32767.f) Q = 32767.f;
-    float Wm = floorf((float)budget / Q);
-    if (Wm > 32767.f) Wm = 32767.f;
+    /* |sum| <= Hd * 2Q * Wm must stay below 2^31: Q * Wm <= (2^31 - 1) / (2 Hd), in integers */
+    const long budget = ((1L << 31) - 1) / (2L * Hd);
+    long iq = (long)sqrt((double)budget);
+    while (iq * iq > budget) iq--;
+    while ((iq + 1) * (iq + 1) <= budget) iq++;
+    if (iq > 32767) iq = 32767;
+    long iw = budget / iq;
+    if (iw > 32767) iw = 32767;
+    const float Q = (float)iq, Wm = (float)iw;
+    for (int k = 0; k < 3 * Hd; k++)
+        if (!(fabsf(v[k]) <= 3.0e38f)) return 0;   /* a non-finite tap: fp32, which shows it */
     for (int ch = 0; ch < Hd; ch++) {
         const float *cp = crow + ch * c_cs;
         const float *ap = a + ch * a_cs + rW;
@@ -382,7 +392,9 @@ static int quantize_row(const float *crow, long c_cs, int ncols, int cqs, const 
             mm = ax > mm ? ax : mm;
         }
         if (bad) return 0;
-        qs[ch] = mm > 0.f ? Q / mm : 0.f;
+        /* a channel whose terms are all below 1e-30 (denormals included) contributes nothing that
+         * fp32 would not round away: treated as zero, so that Q / mm stays finite */
+        qs[ch] = mm >= 1e-30f ? Q / mm : 0.f;
     }
     for (int pr = 0; pr < Hd2; pr++) {
         const int c0 = 2 * pr, c1 = 2 * pr + 1;
