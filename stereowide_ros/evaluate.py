@@ -30,6 +30,7 @@ from .model.native.isa import IsaError
 from .colorize import colorize_disparity, error_image, save_png, side_by_side
 from .data.datasets import DatasetError, StereoSample, load_split
 from .matcher import StereoMatcher
+from .model.network import arithmetic
 from .memory import reuse_freed_memory
 from .metrics import evaluate_frame, interpolate_background
 from .model.checkpoint import CheckpointError, default_weights_path
@@ -195,6 +196,13 @@ def load_methods(args: argparse.Namespace) -> list[Method]:
                 "train_max_disp": matcher.meta.get("train_max_disp"),
                 "readout": _jsonable(asdict(readout_config)),
                 "device": str(matcher.device),
+                # what --precision resolved to for this network (auto: bf16 / int16 / fp32)
+                "arithmetic": arithmetic(
+                    inference.precision,
+                    matcher.device,
+                    inference.native_kernel,
+                    matcher.model.corr is not None,
+                ),
             }
             info["downscale"] = args.downscale
             methods.append(network_method(matcher, name, readout_config, info, args.downscale))
@@ -522,7 +530,12 @@ def run(args: argparse.Namespace) -> tuple[dict, list[dict], str]:
         + ".",
         "Search range D per frame: " + ", ".join(f"{k} {v}" for k, v in ranges.items()) + ".",
         "Methods: "
-        + "; ".join(f"{m.label} ({m.info.get('checkpoint', m.kind)})" for m in methods)
+        + "; ".join(
+            f"{m.label} ({m.info.get('checkpoint', m.kind)}"
+            + (f", {m.info['arithmetic']}" if "arithmetic" in m.info else "")
+            + ")"
+            for m in methods
+        )
         + ".",
     ]
     report = format_report(agg, per_frame, header)

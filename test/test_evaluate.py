@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from stereowide_ros import evaluate
 from stereowide_ros.colorize import (
@@ -24,7 +25,7 @@ from stereowide_ros.colorize import (
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
 from stereowide_ros.metrics import bad_pixel_rate, interpolate_background
 from stereowide_ros.model.checkpoint import save_checkpoint
-from stereowide_ros.model.network import NetworkConfig, StereoNetwork
+from stereowide_ros.model.network import NetworkConfig, StereoNetwork, arithmetic
 from stereowide_ros.model.siamese import SiameseConfig
 from stereowide_ros.sgbm import (
     SGBMConfig,
@@ -339,7 +340,11 @@ def test_end_to_end(tiny_split, tmp_path, capsys):
             sum(ln.startswith(f"| {label} |") for ln in rows) == 2
         )  # raw and interpolated tables
     assert "1 of 2 frames" in md and "middlebury/venus" in md
+    # what the default precision (auto) resolved to, named beside each network
+    used = arithmetic("auto", torch.device("cpu"))
+    assert f"S4-learned ({ckpt}, {used})" in md
     res = json.loads((out / "results.json").read_text())
+    assert res["methods"]["S4-learned"]["arithmetic"] == used
     assert list(res["aggregate"]) == labels
     assert len(res["per_frame"]) == 2 * len(labels)
     assert res["max_disparity"] == {"middlebury/tsukuba": 16, "middlebury/venus": 32}
