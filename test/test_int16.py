@@ -252,6 +252,10 @@ def test_precision_int16_and_auto_choose_the_int16_kernel(monkeypatch):
         calls.clear()
         m.inference = InferenceConfig(precision=precision)
         m.compute(left, right, 16)
+        if precision == "auto" and cpu_has_bf16():
+            # bf16 features: the bf16 kernel (AMX), or the fp32 kernel on their exact upcast
+            assert not any(calls), calls
+            continue
         want = precision == "int16" or (
             precision == "auto" and int16_correlation("auto", m.device)
         )
