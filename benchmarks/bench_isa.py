@@ -14,7 +14,8 @@ as a share of that ceiling, and the frame as a multiple of its fp32 FLOP floor (
 ceiling).  Rows are run twice, in one order and then in the reverse, so that a slow minute of a
 shared machine hits all of them alike.  The shipped S7 + learned weights on a synthetic textured
 pair shifted 20 px; fp32, or with a ``-int16`` row the learned correlation's int16 kernel (what
-``precision: auto`` runs on such a CPU without bf16 units); the FLOP floor is fp32's in both.
+``precision: auto`` runs on such a CPU without bf16 units), or with a ``-bf16`` row bf16 features
+(what ``auto`` runs where the CPU has AVX-512 BF16 or AMX); the FLOP floor is fp32's in all.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ TORCH_CAPS = {
     "avx2": {"MKL_ENABLE_INSTRUCTIONS": "AVX2", "ONEDNN_MAX_CPU_ISA": "AVX2",
              "ATEN_CPU_CAPABILITY": "avx2"},
     "avx512": {},
+    "avx512vnni": {},
     "amx": {},
     "neon": {},
 }  # fmt: skip
@@ -69,7 +71,7 @@ def child(row: str, size: str, frames: int) -> None:
     gemm = matmul_gflops()
     m = StereoMatcher.from_checkpoint(
         inference=InferenceConfig(
-            precision="int16" if row.endswith("-int16") else "fp32",
+            precision=row.rsplit("-", 1)[1] if row.endswith(("-int16", "-bf16")) else "fp32",
             native_kernel=not row.startswith("torch"),
         )
     )
@@ -100,7 +102,11 @@ def child(row: str, size: str, frames: int) -> None:
 
 
 def run_row(row: str, size: str, frames: int) -> dict:
-    variant = row.split("-")[-1] if row.startswith("torch") else row.removesuffix("-int16")
+    variant = (
+        row.split("-")[-1]
+        if row.startswith("torch")
+        else row.removesuffix("-int16").removesuffix("-bf16")
+    )
     env = {**os.environ, **TORCH_CAPS[variant]}
     env[isa.ENV] = variant
     if os.environ.get("STEREOWIDE_MALLOC_TUNING", "1") != "0":
@@ -132,10 +138,11 @@ def main() -> None:
     ap.add_argument(
         "--rows",
         default="",
-        help="comma-separated rows: a variant (generic, avx2, avx512, amx, neon), VARIANT-int16 "
-        "(its int16 correlation kernel) or torch-VARIANT (torch's correlation under that "
-        "variant's caps); default: every variant this CPU runs, the int16 kernel of those that "
-        "have a native one, and torch under the best and under avx2",
+        help="comma-separated rows: a variant (generic, avx2, avx512, avx512vnni, amx, neon), "
+        "VARIANT-int16 (its int16 correlation kernel), VARIANT-bf16 (bf16 features) or "
+        "torch-VARIANT (torch's correlation under that variant's caps); default: every variant "
+        "this CPU runs, the int16 kernel of those that have a native one, bf16 under the best "
+        "where the CPU has bf16 units, and torch under the best and under avx2",
     )
     ap.add_argument("--child", default="", help=argparse.SUPPRESS)
     ap.add_argument("--frames", type=int, default=1, help=argparse.SUPPRESS)
@@ -145,10 +152,12 @@ def main() -> None:
         return
     runnable = [n for n in isa.SOURCES["corr_kernel.c"] if isa.runnable(isa.VARIANTS[n])]
     from stereowide_ros.model.native.corr import INT16_VARIANTS
+    from stereowide_ros.model.network import arithmetic, cpu_has_bf16
 
     rows = [r for r in args.rows.split(",") if r] or (
         runnable
         + [f"{v}-int16" for v in runnable if v in INT16_VARIANTS]
+        + ([f"{runnable[-1]}-bf16"] if cpu_has_bf16() else [])
         + [f"torch-{runnable[-1]}"]
         + (["torch-avx2"] if "avx2" in runnable[:-1] else [])
     )
@@ -157,6 +166,8 @@ def main() -> None:
     print(
         f"CPU: {cpu_name()} ({' '.join(wide)}), {os.cpu_count()} CPUs, torch {torch.__version__}"
     )
+    auto = arithmetic("auto", torch.device("cpu"))
+    print(f"precision auto here: {auto} (the node's default)")
     print(f"load average at the start: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
     h, w, d = SIZES[args.size]
     results: dict[str, list[dict]] = {r: [] for r in rows}

@@ -21,6 +21,7 @@ EPYC_AVX2 = frozenset(
 )
 SKYLAKE_AVX512 = EPYC_AVX2 | {"avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"}
 SAPPHIRE_RAPIDS = SKYLAKE_AVX512 | {"amx_tile", "amx_bf16", "avx512_bf16", "avx512_vnni"}
+ZEN4 = SKYLAKE_AVX512 | {"avx512_bf16", "avx512_vnni"}  # AMD EPYC 9004: VNNI, no AMX
 OLD_X86 = frozenset("fpu sse sse2 ssse3 sse4_1 sse4_2 avx".split())  # Sandy Bridge: no AVX2
 GRAVITON = frozenset("fp asimd evtstrm aes pmull sha1 sha2 crc32 atomics".split())
 
@@ -34,6 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
         (EPYC_AVX2, "x86_64", "avx2", "avx2"),
         (SKYLAKE_AVX512, "x86_64", "avx512", "avx512"),
         (SAPPHIRE_RAPIDS, "x86_64", "amx", "avx512"),  # AMX only helps the correlation
+        (ZEN4, "x86_64", "avx512vnni", "avx512"),  # so does VNNI
         (OLD_X86, "x86_64", "generic", "generic"),
         (GRAVITON, "aarch64", "neon", "neon"),
         (SAPPHIRE_RAPIDS, "aarch64", "generic", "generic"),  # x86 flags never pick x86 code on ARM
@@ -67,7 +69,9 @@ def test_forcing_a_variant_the_cpu_lacks_is_refused(epyc, monkeypatch):
     with pytest.raises(isa.IsaError, match="it is for aarch64/arm64, this machine is x86_64"):
         isa.choose("sgm_kernel.c")
     monkeypatch.setenv(isa.ENV, "sse9")
-    with pytest.raises(isa.IsaError, match="choose one of generic, avx2, avx512, amx, neon"):
+    with pytest.raises(
+        isa.IsaError, match="choose one of generic, avx2, avx512, avx512vnni, amx, neon"
+    ):
         isa.choose("corr_kernel.c")
     # and the loader refuses too, instead of quietly taking another variant
     with pytest.raises(isa.IsaError):
@@ -174,7 +178,7 @@ def test_every_variant_has_its_own_vector_width_and_tile():
         assert f"SW_VBYTES={v.vector_bytes}" in flags and f"SW_TILE_P={v.tile_pixels}" in flags
         assert 48 % v.tile_pixels == 0  # the kernel's pixel group XG is a multiple of the tile
     # 3 accumulators per pixel + 3 taps + the hidden unit fit the register file
-    regs = {"generic": 16, "avx2": 16, "avx512": 32, "amx": 32, "neon": 32}
+    regs = {"generic": 16, "avx2": 16, "avx512": 32, "avx512vnni": 32, "amx": 32, "neon": 32}
     for name, n in regs.items():
         assert 3 * isa.VARIANTS[name].tile_pixels + 4 <= n
 

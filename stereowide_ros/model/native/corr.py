@@ -34,7 +34,7 @@ BF16_MAX_HIDDEN = 128  # the bf16 kernel keeps v^T in four AMX tiles: up to 128 
 # on a Xeon Skylake (AVX-512 and AVX2 builds; generic 2.2x).  On NEON the pairwise sum takes
 # widening multiplies and an add for what one FMA does in fp32, so no gain is expected there
 # (assumed: no ARM machine to time it), and precision auto keeps fp32
-INT16_VARIANTS = frozenset({"avx2", "avx512", "amx"})
+INT16_VARIANTS = frozenset({"avx2", "avx512", "avx512vnni", "amx"})
 
 
 def library() -> ctypes.CDLL | None:

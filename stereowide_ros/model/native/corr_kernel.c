@@ -287,6 +287,16 @@ static inline vu32 vmadd16(vs16 x, vs16 y) {
 #endif
 }
 
+/* acc + vmadd16(x, y): one VPDPWSSD where the CPU has AVX-512 VNNI (the avx512vnni variant),
+ * against PMADDWD + PADDD; both wrap modulo 2^32, so the sums are the same integers */
+static inline vu32 vdot16(vu32 acc, vs16 x, vs16 y) {
+#if VL == 16 && defined(__AVX512VNNI__)
+    return (vu32)_mm512_dpwssd_epi32((__m512i)acc, (__m512i)x, (__m512i)y);
+#else
+    return acc + vmadd16(x, y);
+#endif
+}
+
 /* a pair of int16 (two channels' values) in every 32-bit lane */
 static inline vs16 bcast_pair(const short *p) {
     unsigned w;
@@ -431,9 +441,9 @@ _Static_assert(XG % VL == 0, "the int16 K sums run over whole vectors of a group
                        V2 = bcast_pair(vq + (2 * Hd2 + pr) * 2);                                   \
             for (int q = 0; q < P; q++) {                                                          \
                 const vs16 m = vmax16(*(const vs16u *)(cp + q * 2), bcast_pair(np + q * 2));       \
-                acc[q][0] += vmadd16(V0, m);                                                       \
-                acc[q][1] += vmadd16(V1, m);                                                       \
-                acc[q][2] += vmadd16(V2, m);                                                       \
+                acc[q][0] = vdot16(acc[q][0], V0, m);                                              \
+                acc[q][1] = vdot16(acc[q][1], V1, m);                                              \
+                acc[q][2] = vdot16(acc[q][2], V2, m);                                              \
             }                                                                                      \
             cp += (size_t)cqs * 2;                                                                 \
             np += XG * 2;                                                                          \
@@ -494,7 +504,7 @@ static int learned_rows(const float *a, const float *a0, const float *aD, long a
                     for (int p = 0; p < XG; p += VL) {
                         vu32 k = bcast_u(0u);
                         for (int pr = 0; pr < Hd2; pr++)
-                            k += vmadd16(bcast_pair(vq + (t * Hd2 + pr) * 2), *(const vs16u *)(nq + ((size_t)pr * XG + p) * 2));
+                            k = vdot16(k, bcast_pair(vq + (t * Hd2 + pr) * 2), *(const vs16u *)(nq + ((size_t)pr * XG + p) * 2));
                         memcpy(Kq + t * XG + p, &k, sizeof k);
                     }
             } else {

@@ -57,22 +57,33 @@ VARIANTS: dict[str, Variant] = {
         Variant("generic", (), frozenset(), (), 16, 4, 0),
         Variant("avx2", _X86, _V3, ("-march=x86-64-v3",), 32, 3, 1),
         Variant("avx512", _X86, _V4, ("-march=x86-64-v4",), 64, 8, 2),
+        # the int16 correlation's multiply-adds fused (VPDPWSSD): Cascade/Ice Lake, Zen 4 and later
         Variant(
-            "amx",
+            "avx512vnni",
             _X86,
-            _V4 | {"amx_tile", "amx_bf16", "avx512_bf16"},
-            ("-march=x86-64-v4", "-mamx-tile", "-mamx-bf16", "-mavx512bf16"),
+            _V4 | {"avx512_vnni"},
+            ("-march=x86-64-v4", "-mavx512vnni"),
             64,
             8,
             3,
+        ),
+        Variant(
+            "amx",
+            _X86,
+            _V4 | {"amx_tile", "amx_bf16", "avx512_bf16", "avx512_vnni"},
+            ("-march=x86-64-v4", "-mamx-tile", "-mamx-bf16", "-mavx512bf16", "-mavx512vnni"),
+            64,
+            8,
+            4,
         ),
         Variant("neon", _ARM, frozenset({"asimd"}), ("-march=armv8-a",), 16, 6, 1),
     )
 }
 
-# Which variants each source has: the SGM kernels gain nothing from AMX
+# Which variants each source has: the SGM kernels gain nothing from VNNI or AMX (no 16-bit
+# multiply-adds)
 SOURCES: dict[str, tuple[str, ...]] = {
-    "corr_kernel.c": ("generic", "avx2", "avx512", "amx", "neon"),
+    "corr_kernel.c": ("generic", "avx2", "avx512", "avx512vnni", "amx", "neon"),
     "sgm_kernel.c": ("generic", "avx2", "avx512", "neon"),
 }
 

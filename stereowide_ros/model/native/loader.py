@@ -1,8 +1,8 @@
 """Build, cache and load the package's C kernels (corr_kernel.c, sgm_kernel.c beside this file).
 
-Each C file has one build per instruction-set variant (isa.py: generic, avx2, avx512, amx, neon),
-each with fixed target flags; the process loads the best variant the running CPU has (or the one
-STEREOWIDE_ISA forces).  Where a library comes from, in order:
+Each C file has one build per instruction-set variant (isa.py: generic, avx2, avx512, avx512vnni,
+amx, neon), each with fixed target flags; the process loads the best variant the running CPU has
+(or the one STEREOWIDE_ISA forces).  Where a library comes from, in order:
 
 1. installed: ``pip install`` / ``colcon build`` compile every variant of this architecture into
    ``native/lib/`` (setup.py), so a robot needs no compiler and no cache;
