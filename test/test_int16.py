@@ -212,7 +212,12 @@ def test_arithmetic_names_what_runs():
     # the int16 kernel only exists for the learned correlation's C path
     assert arithmetic("int16", cpu, native_kernel=False) == "fp32"
     assert arithmetic("int16", cpu, learned=False) == "fp32"
-    want = "bf16" if cpu_has_bf16() else ("int16" if int16_correlation("auto", cpu) else "fp32")
+    assert arithmetic("bf16", cpu) == "bf16"  # explicit bf16 keeps the fp32 correlation
+    features = "bf16" if cpu_has_bf16() else "fp32"
+    if int16_correlation("auto", cpu):
+        want = "int16" if features == "fp32" else "bf16+int16"
+    else:
+        want = features
     assert arithmetic("auto", cpu) == want
 
 
@@ -252,9 +257,13 @@ def test_precision_int16_and_auto_choose_the_int16_kernel(monkeypatch):
         calls.clear()
         m.inference = InferenceConfig(precision=precision)
         m.compute(left, right, 16)
-        if precision == "auto" and cpu_has_bf16():
-            # bf16 features: the bf16 kernel (AMX), or the fp32 kernel on their exact upcast
-            assert not any(calls), calls
+        with torch.no_grad():
+            amx = native_corr.serves_bf16(
+                torch.zeros(1, dtype=torch.bfloat16), m.model.corr.hidden.out_channels
+            )
+        if precision == "auto" and amx:
+            # bf16 features on AMX: the bf16 kernel, neither the fp32 nor the int16 one
+            assert not calls, calls
             continue
         want = precision == "int16" or (
             precision == "auto" and int16_correlation("auto", m.device)
@@ -264,8 +273,10 @@ def test_precision_int16_and_auto_choose_the_int16_kernel(monkeypatch):
     assert int16_correlation("int16", cpu) and not int16_correlation("fp32", cpu)
     variant = native_corr.isa.choose("corr_kernel.c").name
     x86 = native_corr.isa.machine() in ("x86_64", "amd64")
+    # auto: wherever the variant has a native 16-bit multiply-add, except the AMX build (its
+    # bf16 kernel takes auto's bf16 features); with or without bf16 features (Zen 4: bf16 + int16)
     assert int16_correlation("auto", cpu) == (
-        not cpu_has_bf16() and (variant in {"avx2", "avx512"} or (variant == "generic" and x86))
+        variant in {"avx2", "avx512", "avx512vnni"} or (variant == "generic" and x86)
     )
     assert not int16_correlation("int16", torch.device("meta"))  # only the CPU kernel has it
 

@@ -28,9 +28,10 @@ from node_harness import (
 
 def _auto_precision() -> str:
     """What precision auto resolves to on this CPU (as the node reports it)."""
-    if cpu_has_bf16():
-        return "bf16"
-    return "int16" if int16_correlation("auto", torch.device("cpu")) else "fp32"
+    features = "bf16" if cpu_has_bf16() else "fp32"
+    if not int16_correlation("auto", torch.device("cpu")):
+        return features
+    return "int16" if features == "fp32" else "bf16+int16"
 
 
 def _base(weights, **kw):

@@ -65,10 +65,11 @@ class InferenceConfig:
     native_kernel: bool = True
     # the network's arithmetic: fp32, bf16 (oneDNN on AMX / AVX-512 BF16; fp16 or bf16 autocast on
     # CUDA), int16 (fp32 features, the learned correlation's C kernel in int16 with exact int32
-    # sums), or auto = bf16 where the CPU has bf16 units, half precision on CUDA, int16 where the
-    # C kernel is an x86 AVX2 / AVX-512 build (int16_correlation), else fp32.  With bf16 the
-    # learned correlation takes bf16 inputs with fp32 accumulation where the CPU has AMX-BF16
-    # (docs/design.md); the scores and the readout are fp32.
+    # sums), or auto = bf16 features where the CPU has bf16 units, half precision on CUDA, and
+    # the int16 correlation where the C kernel is an x86 AVX2 / AVX-512 build other than the AMX
+    # one (int16_correlation), else fp32.  With bf16 the learned correlation takes bf16 inputs
+    # with fp32 accumulation where the CPU has AMX-BF16 (docs/design.md); the scores and the
+    # readout are fp32.
     precision: str = "auto"
 
     def __post_init__(self) -> None:
@@ -108,32 +109,34 @@ def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
 
 def int16_correlation(precision: str, device: torch.device) -> bool:
     """Whether the learned correlation's C kernel runs in int16 for ``precision`` on ``device``:
-    ``int16`` on the CPU, and ``auto`` on a CPU without bf16 units whose kernel variant has a
-    native 16-bit multiply-add (native/corr.py, INT16_VARIANTS).  The features stay fp32."""
+    ``int16`` on the CPU, and ``auto`` where the kernel variant has a native 16-bit multiply-add
+    (native/corr.py, INT16_VARIANTS) and is not the AMX build, whose bf16 kernel takes auto's bf16
+    features.  So auto on a CPU with AVX-512 BF16 but no AMX (AMD Zen 4) pairs bf16 features with
+    the int16 correlation on their exact fp32 upcast; elsewhere the features stay fp32."""
     if device.type != "cpu" or precision not in ("int16", "auto"):
         return False
     if precision == "int16":
         return True
     from .native import corr as native_corr
 
-    return not cpu_has_bf16() and native_corr.int16_is_fast()
+    return native_corr.int16_is_fast() and native_corr.isa.choose(native_corr.SOURCE).name != "amx"
 
 
 def arithmetic(
     precision: str, device: torch.device, native_kernel: bool = True, learned: bool = True
 ) -> str:
-    """What a matcher with ``precision`` really computes in on ``device``: ``bf16`` / ``fp16``
-    (features), ``int16`` (fp32 features, the learned correlation's C kernel in int16: only with a
-    learned correlation, ``native_kernel`` on and the kernel library built) or ``fp32``."""
+    """What a matcher with ``precision`` really computes in on ``device``: the features' ``bf16``
+    / ``fp16`` or ``fp32``, then ``+int16`` where the learned correlation's C kernel runs in int16
+    (only with a learned correlation, ``native_kernel`` on and the kernel library built): ``fp32``,
+    ``int16`` (fp32 features, int16 correlation), ``bf16``, ``bf16+int16``, ``fp16``."""
     dtype = autocast_dtype(precision, device)
-    if dtype is not None:
-        return {torch.bfloat16: "bf16", torch.float16: "fp16"}[dtype]
+    features = {None: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}[dtype]
     if learned and native_kernel and int16_correlation(precision, device):
         from .native import corr as native_corr
 
         if native_corr.library() is not None:
-            return "int16"
-    return "fp32"
+            return "int16" if features == "fp32" else f"{features}+int16"
+    return features
 
 
 class StereoNetwork(nn.Module):

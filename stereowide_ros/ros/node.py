@@ -382,7 +382,8 @@ class StereoWideNode(Node):
     # ------------------------------------------------------------------ diagnostics
     def _precision(self, p: NodeParams | None = None) -> str:
         """What the network really runs in: the parameter and, for auto, what it resolved to
-        (int16: fp32 features, the learned correlation's kernel in int16)."""
+        (int16: fp32 features, the learned correlation's kernel in int16; bf16+int16: bf16
+        features, the int16 correlation on their fp32 upcast)."""
         from ..model.network import arithmetic
 
         p = p or self.params
