@@ -14,8 +14,9 @@ as a share of that ceiling, and the frame as a multiple of its fp32 FLOP floor (
 ceiling).  Rows are run twice, in one order and then in the reverse, so that a slow minute of a
 shared machine hits all of them alike.  The shipped S7 + learned weights on a synthetic textured
 pair shifted 20 px; fp32, or with a ``-int16`` row the learned correlation's int16 kernel (what
-``precision: auto`` runs on such a CPU without bf16 units), or with a ``-bf16`` row bf16 features
-(what ``auto`` runs where the CPU has AVX-512 BF16 or AMX); the FLOP floor is fp32's in all.
+``precision: auto`` runs on such a CPU without bf16 units), with a ``-bf16`` row bf16 features
+and the fp32 correlation, with ``-auto`` what ``precision: auto`` runs (on AMD Zen 4: bf16
+features and the int16 correlation); the FLOP floor is fp32's in all.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import torch
 
 from stereowide_ros.model.native import isa
 
+SUFFIXES = ("-int16", "-bf16", "-auto")  # a row's precision; none = fp32
 SIZES = {"KITTI": (375, 1242, 228), "VGA": (480, 640, 128)}
 # torch's own instruction-set caps for a row whose kernels are capped at ``variant``
 TORCH_CAPS = {
@@ -71,7 +73,7 @@ def child(row: str, size: str, frames: int) -> None:
     gemm = matmul_gflops()
     m = StereoMatcher.from_checkpoint(
         inference=InferenceConfig(
-            precision=row.rsplit("-", 1)[1] if row.endswith(("-int16", "-bf16")) else "fp32",
+            precision=row.rsplit("-", 1)[1] if row.endswith(SUFFIXES) else "fp32",
             native_kernel=not row.startswith("torch"),
         )
     )
@@ -102,11 +104,7 @@ def child(row: str, size: str, frames: int) -> None:
 
 
 def run_row(row: str, size: str, frames: int) -> dict:
-    variant = (
-        row.split("-")[-1]
-        if row.startswith("torch")
-        else row.removesuffix("-int16").removesuffix("-bf16")
-    )
+    variant = row.split("-")[-1] if row.startswith("torch") else row.split("-")[0]
     env = {**os.environ, **TORCH_CAPS[variant]}
     env[isa.ENV] = variant
     if os.environ.get("STEREOWIDE_MALLOC_TUNING", "1") != "0":
@@ -139,10 +137,11 @@ def main() -> None:
         "--rows",
         default="",
         help="comma-separated rows: a variant (generic, avx2, avx512, avx512vnni, amx, neon), "
-        "VARIANT-int16 (its int16 correlation kernel), VARIANT-bf16 (bf16 features) or "
-        "torch-VARIANT (torch's correlation under that variant's caps); default: every variant "
-        "this CPU runs, the int16 kernel of those that have a native one, bf16 under the best "
-        "where the CPU has bf16 units, and torch under the best and under avx2",
+        "VARIANT-int16 (its int16 correlation kernel), VARIANT-bf16 (bf16 features), "
+        "VARIANT-auto (precision auto) or torch-VARIANT (torch's correlation under that "
+        "variant's caps); default: every variant this CPU runs, the int16 kernel of those that "
+        "have a native one, bf16 under the best where the CPU has bf16 units (and auto where it "
+        "is neither of those: bf16+int16), and torch under the best and under avx2",
     )
     ap.add_argument("--child", default="", help=argparse.SUPPRESS)
     ap.add_argument("--frames", type=int, default=1, help=argparse.SUPPRESS)
@@ -154,10 +153,12 @@ def main() -> None:
     from stereowide_ros.model.native.corr import INT16_VARIANTS
     from stereowide_ros.model.network import arithmetic, cpu_has_bf16
 
+    auto = arithmetic("auto", torch.device("cpu"))
     rows = [r for r in args.rows.split(",") if r] or (
         runnable
         + [f"{v}-int16" for v in runnable if v in INT16_VARIANTS]
         + ([f"{runnable[-1]}-bf16"] if cpu_has_bf16() else [])
+        + ([f"{runnable[-1]}-auto"] if auto == "bf16+int16" else [])
         + [f"torch-{runnable[-1]}"]
         + (["torch-avx2"] if "avx2" in runnable[:-1] else [])
     )
@@ -166,7 +167,6 @@ def main() -> None:
     print(
         f"CPU: {cpu_name()} ({' '.join(wide)}), {os.cpu_count()} CPUs, torch {torch.__version__}"
     )
-    auto = arithmetic("auto", torch.device("cpu"))
     print(f"precision auto here: {auto} (the node's default)")
     print(f"load average at the start: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
     h, w, d = SIZES[args.size]
@@ -183,7 +183,7 @@ def main() -> None:
         "its own GEMM rate; times are medians over both passes"
     )
     print(
-        f"{'row':<12} {'correlation':<28} {'SGM':<10} {'GEMM GF/s':>9} {'features':>9} "
+        f"{'row':<16} {'correlation':<28} {'SGM':<10} {'GEMM GF/s':>9} {'features':>9} "
         f"{'corr':>8} {'SGM':>7} {'total':>8} {'corr%GEMM':>9} {'x floor':>8}"
     )
     for row in rows:
@@ -194,7 +194,7 @@ def main() -> None:
         corr_rate = fc / med["correlation_s"] / 1e9
         k = rs[-1]["kernels"]
         print(
-            f"{row:<12} {k['correlation'][:28]:<28} {k['SGM'][:10]:<10} {gemm:>9.1f} "
+            f"{row:<16} {k['correlation'][:28]:<28} {k['SGM'][:10]:<10} {gemm:>9.1f} "
             f"{med['features_s']:>8.2f}s {med['correlation_s']:>7.2f}s {med['readout_s']:>6.2f}s "
             f"{med['total_s']:>7.2f}s {100 * corr_rate / gemm:>8.1f}% "
             f"{med['total_s'] / floor_s:>7.2f}x"
