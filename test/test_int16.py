@@ -236,9 +236,13 @@ def test_label_cache_is_keyed_on_the_arithmetic_that_ran(tmp_path):
 
     assert run("auto") == 1
     resolved = arithmetic("auto", torch.device("cpu"))
-    other = "fp32" if resolved != "fp32" else "int16"
-    assert run(resolved if resolved in ("fp32", "int16") else "bf16") == 1  # a cache hit
-    assert run(other) == 2
+    if resolved in ("fp32", "int16", "bf16"):
+        assert run(resolved) == 1  # a cache hit (bf16+int16 has no explicit precision)
+    n = 1
+    for other in ("fp32", "int16", "bf16"):
+        if other != resolved:  # another arithmetic's labels are computed anew
+            n += 1
+            assert run(other) == n, other
 
 
 def test_precision_int16_and_auto_choose_the_int16_kernel(monkeypatch):
