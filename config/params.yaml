@@ -46,10 +46,11 @@
     # points2: points deeper than this (Z, metres) are NaN; 0 = no limit [0..100000]
     max_range: 0.0
     # arithmetic of the network: fp32, bf16, int16 (fp32 features, the learned correlation's
-    # CPU kernel in int16 with exact int32 sums), or auto = bf16 where the CPU has AMX or
-    # AVX-512 BF16 (half precision on CUDA), int16 on other x86 CPUs, else fp32; errors change
-    # by at most 0.16 points (bf16) / 0.04 points (int16) (docs/accuracy.md, Precision) [one of
-    # fp32, bf16, int16, auto]
+    # CPU kernel in int16 with exact int32 sums), or auto = bf16 features where the CPU has AMX
+    # or AVX-512 BF16 (half precision on CUDA) and the int16 correlation on x86 CPUs without
+    # AMX (so bf16+int16 on AMD Zen 4), else fp32; errors change by at most 0.19 points (bf16,
+    # bf16+int16) / 0.04 points (int16) (docs/accuracy.md, Precision) [one of fp32, bf16,
+    # int16, auto]
     precision: "auto"
     # match at 1/downscale resolution for CPU-bound robots; disparity scaled back to full size,
     # delta_d x downscale [1..8]

@@ -170,10 +170,11 @@ class NodeParams:
     precision: str = param(
         "auto",
         "arithmetic of the network: `fp32`, `bf16`, `int16` (fp32 features, the learned "
-        "correlation's CPU kernel in int16 with exact int32 sums), or `auto` = bf16 where the CPU "
-        "has AMX or AVX-512 BF16 (half precision on CUDA), int16 on other x86 CPUs, else fp32; "
-        "errors change by at most 0.16 points (bf16) / 0.04 points (int16) (docs/accuracy.md, "
-        "Precision)",
+        "correlation's CPU kernel in int16 with exact int32 sums), or `auto` = bf16 features "
+        "where the CPU has AMX or AVX-512 BF16 (half precision on CUDA) and the int16 "
+        "correlation on x86 CPUs without AMX (so bf16+int16 on AMD Zen 4), else fp32; errors "
+        "change by at most 0.19 points (bf16, bf16+int16) / 0.04 points (int16) "
+        "(docs/accuracy.md, Precision)",
         choices=PRECISIONS,
     )
     downscale: int = param(
