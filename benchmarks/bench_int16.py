@@ -35,8 +35,8 @@ def main() -> None:
     ap.add_argument(
         "--isa",
         default="",
-        help="cap the kernels of this process at a variant (generic, avx2, avx512); default: "
-        "the best this CPU runs",
+        help="cap the kernels of this process at a variant (generic, avx2, avx512, avx512vnni); "
+        "default: the best this CPU runs",
     )
     args = ap.parse_args()
     if args.isa and os.environ.get("STEREOWIDE_ISA") != args.isa:

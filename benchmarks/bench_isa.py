@@ -15,8 +15,9 @@ ceiling).  Rows are run twice, in one order and then in the reverse, so that a s
 shared machine hits all of them alike.  The shipped S7 + learned weights on a synthetic textured
 pair shifted 20 px; fp32, or with a ``-int16`` row the learned correlation's int16 kernel (what
 ``precision: auto`` runs on such a CPU without bf16 units), with a ``-bf16`` row bf16 features
-and the fp32 correlation, with ``-auto`` what ``precision: auto`` runs (on AMD Zen 4: bf16
-features and the int16 correlation); the FLOP floor is fp32's in all.
+(and the fp32 correlation; the bf16 AMX kernel on an ``amx`` row), with ``-auto`` what
+``precision: auto`` runs (on AMD Zen 4: bf16 features and the int16 correlation); the FLOP floor
+is fp32's in all.
 """
 
 from __future__ import annotations

@@ -196,7 +196,7 @@ def load_methods(args: argparse.Namespace) -> list[Method]:
                 "train_max_disp": matcher.meta.get("train_max_disp"),
                 "readout": _jsonable(asdict(readout_config)),
                 "device": str(matcher.device),
-                # what --precision resolved to for this network (auto: bf16 / int16 / fp32)
+                # what --precision resolved to for this network (auto: bf16[+int16], int16, fp32)
                 "arithmetic": arithmetic(
                     inference.precision,
                     matcher.device,

@@ -1,7 +1,8 @@
 """The int16 learned-correlation kernel (corr_kernel.c, learned_scores_i16; precision int16, and
-auto on x86 CPUs without bf16 units): against a numpy model of its quantisation with exact integer
-sums, against the fp32 reference within the quantisation's error, its fp32 fallback for rows with
-a non-finite term, the precision plumbing, and the errors on a real frame."""
+auto on x86 CPUs where the bf16 AMX kernel does not run): against a numpy model of its
+quantisation with exact integer sums, against the fp32 reference within the quantisation's error,
+its fp32 fallback for rows with a non-finite term, the precision plumbing, and the errors on a real
+frame."""
 
 from pathlib import Path
 
@@ -277,11 +278,16 @@ def test_precision_int16_and_auto_choose_the_int16_kernel(monkeypatch):
     assert int16_correlation("int16", cpu) and not int16_correlation("fp32", cpu)
     variant = native_corr.isa.choose("corr_kernel.c").name
     x86 = native_corr.isa.machine() in ("x86_64", "amd64")
-    # auto: wherever the variant has a native 16-bit multiply-add, except the AMX build (its
-    # bf16 kernel takes auto's bf16 features); with or without bf16 features (Zen 4: bf16 + int16)
-    assert int16_correlation("auto", cpu) == (
-        variant in {"avx2", "avx512", "avx512vnni"} or (variant == "generic" and x86)
-    )
+    # auto: wherever the variant has a native 16-bit multiply-add and the bf16 AMX kernel does not
+    # take auto's bf16 features; with or without bf16 features (Zen 4: bf16 + int16)
+    fast = variant in {"avx2", "avx512", "avx512vnni", "amx"} or (variant == "generic" and x86)
+    native_corr.use_bf16_kernel(False)  # as STEREOWIDE_BF16_KERNEL=0, or AMX without tile state
+    try:
+        assert int16_correlation("auto", cpu) == fast
+    finally:
+        native_corr.use_bf16_kernel(True)
+    amx_kernel = variant == "amx" and native_corr.bf16_kernel_usable()
+    assert int16_correlation("auto", cpu) == (fast and not amx_kernel)
     assert not int16_correlation("int16", torch.device("meta"))  # only the CPU kernel has it
 
 

@@ -86,8 +86,18 @@ def test_forcing_caps_the_choice(monkeypatch):
     assert isa.choose("sgm_kernel.c").name == "avx512"  # the SGM's best below amx
     monkeypatch.setenv(isa.ENV, "avx2")
     assert isa.choose("corr_kernel.c").name == isa.choose("sgm_kernel.c").name == "avx2"
+    monkeypatch.setenv(isa.ENV, "avx512vnni")
+    assert isa.choose("corr_kernel.c").name == "avx512vnni"
+    assert isa.choose("sgm_kernel.c").name == "avx512"
     monkeypatch.setenv(isa.ENV, "generic")
     assert isa.choose("corr_kernel.c").name == "generic"
+    # a VNNI CPU forced to avx512 gets the PMADDWD build, not the VNNI one
+    monkeypatch.setattr(isa, "_flags_cache", ZEN4)
+    monkeypatch.setenv(isa.ENV, "avx512")
+    assert isa.choose("corr_kernel.c").name == isa.choose("sgm_kernel.c").name == "avx512"
+    monkeypatch.setenv(isa.ENV, "amx")
+    with pytest.raises(isa.IsaError, match="lacks amx_bf16, amx_tile"):
+        isa.choose("corr_kernel.c")
 
 
 def test_a_cpu_without_avx512_never_loads_an_avx512_library(epyc, tmp_path, monkeypatch):
@@ -145,7 +155,7 @@ def _check_driver(cc: str, tmp_path: Path, candidate: str, runner: list[str]) ->
     return run.stdout
 
 
-@pytest.mark.parametrize("candidate", ["avx2", "avx512", "amx"])
+@pytest.mark.parametrize("candidate", ["avx2", "avx512", "avx512vnni", "amx"])
 def test_x86_variants_match_the_generic_c(candidate, tmp_path):
     """The same fixed inputs through the generic build and each x86 build this CPU runs:
     correlation within 1e-4, argmax and every SGM output identical (test/native_check.c)."""

@@ -12,7 +12,7 @@ from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
 from stereowide_ros.data.datasets import load_entry
 from stereowide_ros.metrics import evaluate_frame, interpolate_background
 from stereowide_ros.model.native import corr as native_corr
-from stereowide_ros.model.network import autocast_dtype, cpu_has_bf16
+from stereowide_ros.model.network import arithmetic, autocast_dtype, cpu_has_bf16
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -34,24 +34,40 @@ def tsukuba():
     return load_entry(DATA, "middlebury/tsukuba")
 
 
+@pytest.mark.parametrize("precision", ["bf16", "auto"])
 @pytest.mark.parametrize("refine", ["none", "sgm"])
-def test_bf16_keeps_the_errors_on_a_real_frame(tsukuba, refine, monkeypatch):
+def test_bf16_keeps_the_errors_on_a_real_frame(tsukuba, refine, precision, monkeypatch):
+    """bf16 features (with the bf16 AMX kernel where it runs), and auto where it pairs them with
+    the int16 correlation (bf16+int16: AVX-512 BF16 without AMX), against fp32."""
+    used = arithmetic(precision, torch.device("cpu"))
+    if precision == "auto" and used != "bf16+int16":
+        pytest.skip(f"auto is {used} here: the bf16 case above or test_int16.py covers it")
     fp32 = StereoMatcher.from_checkpoint(
         inference=InferenceConfig(use_compile=False, precision="fp32")
     )
     bf16 = StereoMatcher(
-        fp32.model, inference=InferenceConfig(use_compile=False, precision="bf16")
+        fp32.model, inference=InferenceConfig(use_compile=False, precision=precision)
     )
     rc = ReadoutConfig(refine=refine)
-    calls = []
+    calls, int16 = [], []
     real = native_corr.learned_scores_bf16
     monkeypatch.setattr(
         native_corr, "learned_scores_bf16", lambda *a, **k: (calls.append(1), real(*a, **k))[1]
     )
-    rows, results = [], [m.compute(tsukuba.left, tsukuba.right, 16, rc) for m in (fp32, bf16)]
+    real_fp = native_corr.learned_scores
+    monkeypatch.setattr(
+        native_corr,
+        "learned_scores",
+        lambda *a, **k: (int16.append(k.get("int16", False)), real_fp(*a, **k))[1],
+    )
+    fp32_run = fp32.compute(tsukuba.left, tsukuba.right, 16, rc)
+    int16.clear()
+    rows, results = [], [fp32_run, bf16.compute(tsukuba.left, tsukuba.right, 16, rc)]
     with torch.no_grad():
         kernel = native_corr.serves_bf16(torch.zeros(1, 1, 1, 1, dtype=torch.bfloat16), 128)
     assert bool(calls) == kernel  # where the bf16 kernel can run, this measured it
+    # bf16+int16 really ran the int16 kernel on the bf16 features; explicit bf16 never does
+    assert (bool(int16) and all(int16)) if used == "bf16+int16" else not any(int16), int16
     for r in results:
         pred = np.where(r.valid, r.disparity, np.nan)
         rows.append(

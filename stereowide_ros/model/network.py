@@ -110,16 +110,19 @@ def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
 def int16_correlation(precision: str, device: torch.device) -> bool:
     """Whether the learned correlation's C kernel runs in int16 for ``precision`` on ``device``:
     ``int16`` on the CPU, and ``auto`` where the kernel variant has a native 16-bit multiply-add
-    (native/corr.py, INT16_VARIANTS) and is not the AMX build, whose bf16 kernel takes auto's bf16
-    features.  So auto on a CPU with AVX-512 BF16 but no AMX (AMD Zen 4) pairs bf16 features with
-    the int16 correlation on their exact fp32 upcast; elsewhere the features stay fp32."""
+    (native/corr.py, INT16_VARIANTS) and the bf16 AMX kernel cannot run (not an AMX build, no tile
+    state, STEREOWIDE_BF16_KERNEL=0), so that auto's bf16 features never take the slower fp32
+    kernel: on a CPU with AVX-512 BF16 but no AMX (AMD Zen 4) auto pairs bf16 features with the
+    int16 correlation on their exact fp32 upcast; without bf16 units the features stay fp32.  (A
+    network with more than 128 hidden channels on AMX still takes the fp32 kernel: the bf16 one
+    cannot hold it, and this rule does not know the network.)"""
     if device.type != "cpu" or precision not in ("int16", "auto"):
         return False
     if precision == "int16":
         return True
     from .native import corr as native_corr
 
-    return native_corr.int16_is_fast() and native_corr.isa.choose(native_corr.SOURCE).name != "amx"
+    return native_corr.int16_is_fast() and not native_corr.bf16_kernel_usable()
 
 
 def arithmetic(

@@ -55,7 +55,7 @@ def serves(fl: torch.Tensor) -> bool:
 
 def int16_is_fast() -> bool:
     """Whether the correlation kernel variant chosen here runs the int16 kernel natively (what
-    precision auto takes on a CPU without bf16 units)."""
+    precision auto takes wherever the bf16 AMX kernel does not run)."""
     name = isa.choose(SOURCE).name
     return name in INT16_VARIANTS or (
         name == "generic" and isa.machine() in isa.VARIANTS["avx2"].machines
@@ -80,12 +80,19 @@ def serves_bf16(fl: torch.Tensor, hidden: int) -> bool:
     channels: CPU inference, a built library compiled with AMX-BF16 for a CPU that has it, and the
     kernel granted the AMX tile state (checked at run time, once)."""
     if (
-        not _bf16_enabled
-        or fl.device.type != "cpu"
+        fl.device.type != "cpu"
         or fl.dtype != torch.bfloat16
         or torch.is_grad_enabled()
         or hidden > BF16_MAX_HIDDEN
     ):
+        return False
+    return bf16_kernel_usable()
+
+
+def bf16_kernel_usable() -> bool:
+    """Whether this process can run the bf16 kernel at all: switched on, the loaded variant built
+    with AMX-BF16 and the tile state granted (serves_bf16 adds the per-call conditions)."""
+    if not _bf16_enabled:
         return False
     variant = isa.choose(SOURCE).name
     if variant not in _bf16_ok:

@@ -229,7 +229,7 @@ static void edge_products(const float *aE, long a_cs, const float *b1, const flo
 }
 
 /* ------------------------------------------------------------------------------------------------
- * int16 path (precision int16 / auto on x86 without bf16 units): the same scores with the hidden
+ * int16 path (precision int16 / auto on x86 without the AMX kernel): the same scores with the hidden
  * units and the output taps in 16-bit integers and exact 32-bit sums (docs/design.md, "int16
  * correlation").  PMADDWD multiplies 2 x VL int16 pairs and adds each pair into one of VL int32
  * lanes: with the lanes holding two channels of one window position, one max + three multiply-adds
