@@ -246,6 +246,24 @@ def test_label_cache_is_keyed_on_the_arithmetic_that_ran(tmp_path):
             assert run(other) == n, other
 
 
+def test_auto_with_native_kernel_off_never_loads_the_kernels(monkeypatch):
+    """native_kernel: false is the torch path: deciding auto's int16 must not build or load the
+    C library (a compile, and a missing-kernel warning, on a robot that switched it off)."""
+    loads = []
+    monkeypatch.setattr(native_corr, "library", lambda: loads.append(1))
+    monkeypatch.setattr(native_corr, "_bf16_ok", {})
+    rng = np.random.default_rng(0)
+    left = rng.random((24, 64)).astype(np.float32)
+    m = StereoMatcher.from_checkpoint(
+        inference=InferenceConfig(precision="auto", native_kernel=False, use_compile=False)
+    )
+    m.cost_volume(left, np.roll(left, -3, axis=1), 16)
+    assert not loads
+    # and where the chosen build has no bf16 kernel, asking whether it runs loads nothing either
+    if "amx_bf16" not in native_corr.isa.choose(native_corr.SOURCE).needs:
+        assert not native_corr.bf16_kernel_usable() and not loads
+
+
 def test_precision_int16_and_auto_choose_the_int16_kernel(monkeypatch):
     calls = []
     real = native_corr.learned_scores

@@ -80,17 +80,11 @@ class InferenceConfig:
 
 
 def cpu_has_bf16() -> bool:
-    """AMX-BF16 or AVX-512 BF16 on this CPU (Linux /proc/cpuinfo; False where it cannot be
-    read)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    flags = set(line.split(":", 1)[1].split())
-                    return bool(flags & {"amx_bf16", "avx512_bf16"})
-    except OSError:
-        pass
-    return False
+    """AMX-BF16 or AVX-512 BF16 on this CPU (the flags the kernels' choice reads, read once;
+    False where /proc/cpuinfo cannot be read)."""
+    from .native import isa
+
+    return bool(isa.cpu_flags() & {"amx_bf16", "avx512_bf16"})
 
 
 def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
@@ -183,7 +177,7 @@ class StereoNetwork(nn.Module):
             inference.memory_budget_mb,
             inference.use_compile,
             inference.native_kernel,
-            int16_correlation(inference.precision, fl.device),
+            inference.native_kernel and int16_correlation(inference.precision, fl.device),
         )
 
     def cost_peak(

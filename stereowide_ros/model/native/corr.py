@@ -92,9 +92,9 @@ def serves_bf16(fl: torch.Tensor, hidden: int) -> bool:
 def bf16_kernel_usable() -> bool:
     """Whether this process can run the bf16 kernel at all: switched on, the loaded variant built
     with AMX-BF16 and the tile state granted (serves_bf16 adds the per-call conditions)."""
-    if not _bf16_enabled:
-        return False
     variant = isa.choose(SOURCE).name
+    if not _bf16_enabled or "amx_bf16" not in isa.VARIANTS[variant].needs:
+        return False  # no other build has the kernel: nothing to load to find that out
     if variant not in _bf16_ok:
         lib = library()
         _bf16_ok[variant] = lib is not None and bool(lib.bf16_kernel_available())
