@@ -3,8 +3,10 @@ STEREOWIDE_ISA override and its refusals, every variant against the generic C (n
 aarch64 ones under qemu-user), the libraries an install builds, and what the node says about the
 kernels it runs (its log and /diagnostics, over real DDS)."""
 
+import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import textwrap
@@ -123,9 +125,9 @@ def _compile(cc: str, source: Path, variant: isa.Variant, out: Path) -> Path:
     return out
 
 
-def _check_driver(cc: str, tmp_path: Path, candidate: str, runner: list[str]) -> str:
+def _run_driver(cc: str, tmp_path: Path, candidate: str, runner: list[str]):
     """Builds the generic and ``candidate`` kernels with ``cc`` and the comparison driver, runs
-    it (through ``runner``), returns its output; fails on any difference."""
+    it (through ``runner``) and returns the finished process."""
     libs = []
     for name in ("generic", candidate):
         v = isa.VARIANTS[name]
@@ -146,9 +148,14 @@ def _check_driver(cc: str, tmp_path: Path, candidate: str, runner: list[str]) ->
         text=True,
     )
     assert res.returncode == 0, res.stderr
-    run = subprocess.run(
+    return subprocess.run(
         [*runner, str(exe), *map(str, libs)], capture_output=True, text=True, timeout=600
     )
+
+
+def _check_driver(cc: str, tmp_path: Path, candidate: str, runner: list[str]) -> str:
+    """_run_driver, failing on any difference; returns the driver's output."""
+    run = _run_driver(cc, tmp_path, candidate, runner)
     assert run.returncode == 0, run.stdout + run.stderr
     assert f"candidate: {candidate} / {candidate}" in run.stdout
     assert " 0 failed" in run.stdout and "FAIL" not in run.stdout
@@ -180,6 +187,102 @@ def test_aarch64_neon_kernels_match_the_generic_c_under_qemu(tmp_path):
         pytest.skip("apt-get install gcc-aarch64-linux-gnu qemu-user to check the ARM kernels")
     out = _check_driver(cc, tmp_path, "neon", [qemu, "-L", str(sysroot)])
     assert "learned_scores volume W=300 Hd=128 D=228" in out  # the KITTI-sized case ran
+
+
+# ------------------------------------------------------ older x86 CPUs, emulated by qemu-user
+# (CPU model, the variant it must run, the next variant up, which must die there): the AMD EPYC
+# before Zen 4 (AVX2, no AVX-512) and the x86-64 baseline (SSE2).  qemu's TCG executes AVX2 but no
+# AVX-512, so a stray instruction beyond the variant's features is an illegal instruction there.
+EMULATED_X86 = [("EPYC-Rome", "avx2", "avx512"), ("qemu64", "generic", "avx2")]
+
+
+def _qemu_x86() -> str:
+    qemu = shutil.which("qemu-x86_64")
+    if shutil.which("gcc") is None or isa.machine() not in ("x86_64", "amd64"):
+        pytest.skip("needs gcc on x86-64")
+    if qemu is None:
+        if os.environ.get("CI"):
+            pytest.fail("CI must check the older x86 CPUs: .ci/run installs qemu-user")
+        pytest.skip("apt-get install qemu-user to check the kernels on emulated older CPUs")
+    return qemu
+
+
+@pytest.mark.parametrize("cpu,candidate,too_new", EMULATED_X86)
+def test_x86_builds_run_on_an_older_cpu_under_qemu(cpu, candidate, too_new, tmp_path):
+    """Each x86 build uses nothing beyond its variant's features: on an emulated CPU that has
+    exactly those it matches the generic C (test/native_check.c); the next variant's build dies
+    there with an illegal instruction, which shows the emulated CPU really lacks it."""
+    qemu = _qemu_x86()
+    runner = [qemu, "-cpu", cpu]
+    for sub in ("ok", "new"):
+        (tmp_path / sub).mkdir()
+    _check_driver("gcc", tmp_path / "ok", candidate, runner)
+    run = _run_driver("gcc", tmp_path / "new", too_new, runner)
+    assert run.returncode == -signal.SIGILL, (
+        f"the {too_new} build ran on an emulated {cpu} (rc {run.returncode}): the check proves "
+        f"nothing\n{run.stdout[-2000:]}"
+    )
+
+
+# runs inside the emulated CPU: the installed package end to end (torch's features, the C
+# correlation and SGM loaded as a user's process loads them)
+_PIPELINE = textwrap.dedent(
+    """
+    import json
+    import numpy as np
+    from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
+    from stereowide_ros.model.native import kernels
+
+    img = (np.random.default_rng(0).random((32, 72)) * 255).astype(np.uint8)
+    m = StereoMatcher.from_checkpoint(
+        None, inference=InferenceConfig(precision="int16", use_compile=False)
+    )
+    r = m.compute(img[:, :64], img[:, 8:], 16, ReadoutConfig(refine="sgm"))
+    print(json.dumps({"kernels": kernels.header(), "disparity": r.disparity.tolist()}))
+    """
+)
+
+
+def test_the_installed_package_runs_on_an_avx2_only_epyc_under_qemu(tmp_path):
+    """The shipped weights through the installed package's avx2 kernels (int16 correlation, as
+    auto runs there, and SGM) on an emulated AMD EPYC without AVX-512: the same disparities as the
+    same build run natively.  qemu-user shows the host's /proc/cpuinfo, so STEREOWIDE_ISA=avx2
+    makes the choice a real EPYC's flags would make; torch reads CPUID and runs its AVX2 code."""
+    import sysconfig
+
+    import numpy as np
+
+    qemu = _qemu_x86()
+    script = tmp_path / "pipeline.py"
+    script.write_text(_PIPELINE)
+    # the venv's interpreter itself, with its packages on PYTHONPATH: the venv's .pth files
+    # (ros_wheels_bootstrapper) re-exec python, and an exec'ed process leaves the emulator
+    python = os.path.realpath(sys.executable)
+    env = {
+        **os.environ,
+        isa.ENV: "avx2",
+        "PYTHONPATH": sysconfig.get_paths()["purelib"],
+        "PYTHONNOUSERSITE": "1",
+    }
+    out = {}
+    for name, runner in (("native", []), ("emulated", [qemu, "-cpu", "EPYC-Rome"])):
+        run = subprocess.run(
+            [*runner, python, str(script)],
+            cwd=tmp_path,  # the installed package, not the source tree
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        assert run.returncode == 0, f"{name}: rc {run.returncode}\n{run.stderr[-3000:]}"
+        out[name] = json.loads(run.stdout.strip().splitlines()[-1])
+    emu = out["emulated"]
+    assert emu["kernels"] == "kernels: correlation avx2 (C), SGM avx2 (C)", emu["kernels"]
+    a, b = np.array(out["native"]["disparity"]), np.array(emu["disparity"])
+    assert a.shape == b.shape == (32, 64)
+    # torch's AVX2 and AVX-512 convolutions round differently: a pixel may flip, not the map
+    assert np.mean(a == b) >= 0.99, f"{np.mean(a != b):.1%} of the pixels differ"
+    assert np.median(b[:, 16:]) == 8  # the pair's shift: the network ran, not a constant
 
 
 def test_every_variant_has_its_own_vector_width_and_tile():
