@@ -4,20 +4,21 @@ torch's own kernels (``native_kernel: false``), for S7 + learned + SGM at KITTI 
     python benchmarks/bench_isa.py [--repeats 2] [--size KITTI|VGA] [--rows avx2,avx2-int16]
 
 Each row runs in a child process with its instruction set capped for *everything* in it: our C
-kernels through STEREOWIDE_ISA, and torch's through MKL_ENABLE_INSTRUCTIONS, ONEDNN_MAX_CPU_ISA and
-ATEN_CPU_CAPABILITY.  So on an AVX-512 machine the ``avx2`` rows emulate an AVX2-only CPU of the
-same clock: features, GEMM ceiling and kernels all limited to AVX2 (a real AVX2 CPU has its own
-caches and ports: the emulation is an estimate, the CPU it ran on is printed).  Per row: torch's
-fp32 2048^3 matmul rate under the same cap (the ceiling of that instruction set), the median stage
-times of ``StereoMatcher.compute`` (features, correlation, SGM readout), the correlation's GFLOP/s
-as a share of that ceiling, and the frame as a multiple of its fp32 FLOP floor (network FLOPs /
-ceiling).  Rows are run twice, in one order and then in the reverse, so that a slow minute of a
-shared machine hits all of them alike.  The shipped S7 + learned weights on a synthetic textured
-pair shifted 20 px; fp32, or with a ``-int16`` row the learned correlation's int16 kernel (what
-``precision: auto`` runs on such a CPU without bf16 units), with a ``-bf16`` row bf16 features
-(and the fp32 correlation; the bf16 AMX kernel on an ``amx`` row), with ``-auto`` what
-``precision: auto`` runs (on AMD Zen 4: bf16 features and the int16 correlation); the FLOP floor
-is fp32's in all.
+kernels through STEREOWIDE_ISA (which also hides bf16 units from ``precision: auto``; the rows of
+the CPU's best variant run unforced, as the CPU is), and torch's through MKL_ENABLE_INSTRUCTIONS,
+ONEDNN_MAX_CPU_ISA and ATEN_CPU_CAPABILITY. So on an AVX-512 machine the ``avx2`` rows emulate an
+AVX2-only CPU of the same clock: features, GEMM ceiling and kernels all limited to AVX2 (a real
+AVX2 CPU has its own caches and ports: the emulation is an estimate, the CPU it ran on is printed).
+Per row: torch's fp32 2048^3 matmul rate under the same cap (the ceiling of that instruction set),
+the median stage times of ``StereoMatcher.compute`` (features, correlation, SGM readout), the
+correlation's GFLOP/s as a share of that ceiling, and the frame as a multiple of its fp32 FLOP
+floor (network FLOPs / ceiling). Rows are run twice, in one order and then in the reverse, so that
+a slow minute of a shared machine hits all of them alike. The shipped S7 + learned weights on a
+synthetic textured pair shifted 20 px; fp32, or with a ``-int16`` row the learned correlation's
+int16 kernel (what ``precision: auto`` runs on such a CPU without bf16 units), with a ``-bf16`` row
+bf16 features (and the fp32 correlation; the bf16 AMX kernel on an ``amx`` row), with ``-auto``
+what ``precision: auto`` runs (on AMD Zen 4: bf16 features and the int16 correlation); the FLOP
+floor is fp32's in all.
 """
 
 from __future__ import annotations
@@ -107,7 +108,10 @@ def child(row: str, size: str, frames: int) -> None:
 def run_row(row: str, size: str, frames: int) -> dict:
     variant = row.split("-")[-1] if row.startswith("torch") else row.split("-")[0]
     env = {**os.environ, **TORCH_CAPS[variant]}
-    env[isa.ENV] = variant
+    if variant != isa.choose("corr_kernel.c").name:
+        # below the CPU's best: forced, which also hides the features the variant lacks (bf16);
+        # the best variant's rows run as the CPU is (Zen 4's auto keeps its bf16 features)
+        env[isa.ENV] = variant
     if os.environ.get("STEREOWIDE_MALLOC_TUNING", "1") != "0":
         env["MALLOC_ARENA_MAX"] = "1"  # as the node's launcher exports (memory.py)
     out = subprocess.run(

@@ -13,6 +13,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+import torch
 
 from stereowide_ros.model.native import corr, isa, kernels, loader
 from stereowide_ros.model.native import sgm as native_sgm
@@ -100,6 +101,29 @@ def test_forcing_caps_the_choice(monkeypatch):
     monkeypatch.setenv(isa.ENV, "amx")
     with pytest.raises(isa.IsaError, match="lacks amx_bf16, amx_tile"):
         isa.choose("corr_kernel.c")
+
+
+def test_forcing_a_variant_hides_the_features_it_lacks(monkeypatch):
+    """STEREOWIDE_ISA=avx2 on a Zen 4 runs what an AVX2-only EPYC runs: precision auto's bf16
+    features go with the forced variant's missing flags, and come back with a variant that has
+    them (amx) or without the override."""
+    from stereowide_ros.model.network import autocast_dtype, cpu_has_bf16
+
+    cpu = torch.device("cpu")
+    monkeypatch.setattr(isa, "machine", lambda: "x86_64")
+    monkeypatch.setattr(isa, "_flags_cache", ZEN4)
+    monkeypatch.delenv(isa.ENV, raising=False)
+    assert cpu_has_bf16() and autocast_dtype("auto", cpu) is torch.bfloat16
+    for name in ("avx2", "avx512", "avx512vnni", "generic"):
+        monkeypatch.setenv(isa.ENV, name)
+        assert not cpu_has_bf16() and autocast_dtype("auto", cpu) is None, name
+        assert isa.usable_flags() <= isa.VARIANTS[name].needs
+    assert autocast_dtype("bf16", cpu) is torch.bfloat16  # asked for explicitly: still bf16
+    monkeypatch.setattr(isa, "_flags_cache", SAPPHIRE_RAPIDS)
+    monkeypatch.setenv(isa.ENV, "amx")
+    assert cpu_has_bf16()
+    monkeypatch.setenv(isa.ENV, "avx512")
+    assert not cpu_has_bf16()
 
 
 def test_a_cpu_without_avx512_never_loads_an_avx512_library(epyc, tmp_path, monkeypatch):

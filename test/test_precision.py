@@ -2,6 +2,7 @@
 correlation in the bf16 kernel) changes the errors on a real frame by no more than the stated 0.15
 percentage points, raw and regularised; auto resolves as documented."""
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +26,8 @@ def test_precision_values_and_auto():
     assert autocast_dtype("bf16", cpu) is torch.bfloat16
     assert autocast_dtype("auto", cpu) is (torch.bfloat16 if cpu_has_bf16() else None)
     flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
-    assert cpu_has_bf16() == ("amx_bf16" in flags or "avx512_bf16" in flags)
+    if not os.environ.get("STEREOWIDE_ISA"):  # a forced variant hides them (test_isa.py)
+        assert cpu_has_bf16() == ("amx_bf16" in flags or "avx512_bf16" in flags)
 
 
 @pytest.fixture(scope="module")

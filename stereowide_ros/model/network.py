@@ -81,10 +81,11 @@ class InferenceConfig:
 
 def cpu_has_bf16() -> bool:
     """AMX-BF16 or AVX-512 BF16 on this CPU (the flags the kernels' choice reads, read once;
-    False where /proc/cpuinfo cannot be read)."""
+    False where /proc/cpuinfo cannot be read, and under a STEREOWIDE_ISA variant that needs
+    neither: isa.usable_flags)."""
     from .native import isa
 
-    return bool(isa.cpu_flags() & {"amx_bf16", "avx512_bf16"})
+    return bool(isa.usable_flags() & {"amx_bf16", "avx512_bf16"})
 
 
 def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:

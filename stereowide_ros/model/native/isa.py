@@ -165,6 +165,15 @@ def forced() -> str | None:
     return name
 
 
+def usable_flags() -> frozenset[str]:
+    """The CPU features this process's choices may use: the CPU's, or with STEREOWIDE_ISA only
+    those the forced variant needs, so that a forced variant runs what a CPU with just that
+    variant's features would (forcing avx2 on an AVX-512 BF16 machine also turns precision auto's
+    bf16 features off, as on an AVX2-only CPU)."""
+    name = forced()
+    return cpu_flags() if name is None else cpu_flags() & VARIANTS[name].needs
+
+
 def choose(source: str, flags: frozenset[str] | None = None, mach: str | None = None) -> Variant:
     """The variant of ``source`` to use: the best one this CPU runs, or with STEREOWIDE_ISA the
     best one that needs no more than the forced variant does (amx -> avx512 for the SGM)."""
