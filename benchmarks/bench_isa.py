@@ -29,6 +29,7 @@ import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -105,9 +106,20 @@ def child(row: str, size: str, frames: int) -> None:
     )
 
 
+# torch.compile's kernel cache is not keyed on ATEN_CPU_CAPABILITY: a kernel cached by an uncapped
+# process and loaded under the AVX2 caps computed garbage, and the reverse aborted (torch 2.13, the
+# Zen 4 EPYC); each set of caps gets its own cache for the benchmark's run
+_inductor_cache: tempfile.TemporaryDirectory | None = None
+
+
 def run_row(row: str, size: str, frames: int) -> dict:
     variant = row.split("-")[-1] if row.startswith("torch") else row.split("-")[0]
     env = {**os.environ, **TORCH_CAPS[variant]}
+    caps = "-".join(f"{k}={v}" for k, v in sorted(TORCH_CAPS[variant].items())) or "uncapped"
+    global _inductor_cache
+    if _inductor_cache is None:
+        _inductor_cache = tempfile.TemporaryDirectory(prefix="bench_isa-inductor-")
+    env["TORCHINDUCTOR_CACHE_DIR"] = os.path.join(_inductor_cache.name, caps)
     if variant != isa.choose("corr_kernel.c").name:
         # below the CPU's best: forced, which also hides the features the variant lacks (bf16);
         # the best variant's rows run as the CPU is (Zen 4's auto keeps its bf16 features)

@@ -12,7 +12,8 @@ from . import sgm as native_sgm
 # What running the fallback costs, measured (docs/performance.md, "Kernel variants"): said with
 # the warning so that a user can tell a slow robot from a broken one
 FALLBACK_COST = {
-    "correlation": "the torch correlation instead of the C kernel: 2-6x slower at KITTI size",
+    "correlation": "the torch correlation instead of the C kernel: 1.4-6x slower at KITTI size "
+    "(by CPU)",
     "SGM": "the numpy SGM reference instead of the C kernel: ~50x slower (17 s vs 0.35 s per "
     "KITTI frame)",
 }
