@@ -88,8 +88,9 @@
     # torch.compile the torch correlation kernels (the first frame of a new size is slow)
     # (read-only: set at start)
     use_compile: true
-    # CPU: the C kernels, built with the system compiler on first use (torch fallback with a
-    # warning) (read-only: set at start)
+    # CPU: the C kernels for this CPU's instruction set (built at install, else with the system
+    # compiler on first use; the torch correlation and numpy SGM with a warning where none
+    # builds); false: torch's correlation, the C SGM still (read-only: set at start)
     native_kernel: true
     # row-chunk memory budget of the correlation (MB) [16..65536]
     memory_budget_mb: 512.0

@@ -252,8 +252,9 @@ class NodeParams:
     )
     native_kernel: bool = param(
         True,
-        "CPU: the C kernels, built with the system compiler on first use (torch fallback with a "
-        "warning)",
+        "CPU: the C kernels for this CPU's instruction set (built at install, else with the "
+        "system compiler on first use; the torch correlation and numpy SGM with a warning "
+        "where none builds); false: torch's correlation, the C SGM still",
         runtime=False,
     )
     memory_budget_mb: float = param(
