@@ -228,6 +228,10 @@ def _qemu_x86() -> str:
         if os.environ.get("CI"):
             pytest.fail("CI must check the older x86 CPUs: .ci/run installs qemu-user")
         pytest.skip("apt-get install qemu-user to check the kernels on emulated older CPUs")
+    version = subprocess.run([qemu, "--version"], capture_output=True, text=True).stdout.split()
+    major, minor = (int(x) for x in version[2].split(".")[:2])
+    if (major, minor) < (7, 2):  # TCG executes AVX2 from 7.2 on (Debian 12 ships 7.2)
+        pytest.skip(f"qemu-user {version[2]} cannot execute AVX2; 7.2 or later can")
     return qemu
 
 
@@ -254,6 +258,7 @@ _PIPELINE = textwrap.dedent(
     """
     import json
     import numpy as np
+    import torch
     from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
     from stereowide_ros.model.native import kernels
 
@@ -262,7 +267,10 @@ _PIPELINE = textwrap.dedent(
         None, inference=InferenceConfig(precision="int16", use_compile=False)
     )
     r = m.compute(img[:, :64], img[:, 8:], 16, ReadoutConfig(refine="sgm"))
-    print(json.dumps({"kernels": kernels.header(), "disparity": r.disparity.tolist()}))
+    out = {"kernels": kernels.header(), "disparity": r.disparity.tolist()}
+    # torch reads CPUID: AVX2 here says the process really ran on the emulated CPU
+    out["torch_isa"] = torch.backends.cpu.get_cpu_capability()
+    print(json.dumps(out))
     """
 )
 
@@ -301,6 +309,7 @@ def test_the_installed_package_runs_on_an_avx2_only_epyc_under_qemu(tmp_path):
         assert run.returncode == 0, f"{name}: rc {run.returncode}\n{run.stderr[-3000:]}"
         out[name] = json.loads(run.stdout.strip().splitlines()[-1])
     emu = out["emulated"]
+    assert emu["torch_isa"] == "AVX2", f"not on the emulated EPYC: torch saw {emu['torch_isa']}"
     assert emu["kernels"] == "kernels: correlation avx2 (C), SGM avx2 (C)", emu["kernels"]
     a, b = np.array(out["native"]["disparity"]), np.array(emu["disparity"])
     assert a.shape == b.shape == (32, 64)
