@@ -285,6 +285,9 @@ def test_the_installed_package_runs_on_an_avx2_only_epyc_under_qemu(tmp_path):
     import numpy as np
 
     qemu = _qemu_x86()
+    why = isa.missing(isa.VARIANTS["avx2"])
+    if why:
+        pytest.skip(f"the native run of the comparison needs the avx2 kernels: {why}")
     script = tmp_path / "pipeline.py"
     script.write_text(_PIPELINE)
     # the venv's interpreter itself, with its packages on PYTHONPATH: the venv's .pth files
