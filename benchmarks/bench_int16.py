@@ -41,9 +41,9 @@ def main() -> None:
     args = ap.parse_args()
     if args.isa and os.environ.get("STEREOWIDE_ISA") != args.isa:
         # the caps must be in the environment before torch loads: re-run with them
-        from bench_isa import TORCH_CAPS
+        from bench_isa import capped_env
 
-        env = {**os.environ, **TORCH_CAPS[args.isa], "STEREOWIDE_ISA": args.isa}
+        env = {**capped_env(args.isa), "STEREOWIDE_ISA": args.isa}
         os.execve(sys.executable, [sys.executable, *sys.argv], env)
 
     import torch

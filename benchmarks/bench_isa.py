@@ -4,8 +4,8 @@ torch's own kernels (``native_kernel: false``), for S7 + learned + SGM at KITTI 
     python benchmarks/bench_isa.py [--repeats 2] [--size KITTI|VGA] [--rows avx2,avx2-int16]
 
 Each row runs in a child process with its instruction set capped for *everything* in it: our C
-kernels through STEREOWIDE_ISA (which also hides bf16 units from ``precision: auto``; the rows of
-the CPU's best variant run unforced, as the CPU is), and torch's through MKL_ENABLE_INSTRUCTIONS,
+kernels through STEREOWIDE_ISA (which below the CPU's own choice also hides bf16 units from
+``precision: auto``), and torch's through MKL_ENABLE_INSTRUCTIONS,
 ONEDNN_MAX_CPU_ISA and ATEN_CPU_CAPABILITY. So on an AVX-512 machine the ``avx2`` rows emulate an
 AVX2-only CPU of the same clock: features, GEMM ceiling and kernels all limited to AVX2 (a real
 AVX2 CPU has its own caches and ports: the emulation is an estimate, the CPU it ran on is printed).
@@ -106,24 +106,22 @@ def child(row: str, size: str, frames: int) -> None:
     )
 
 
-# torch.compile's kernel cache is not keyed on ATEN_CPU_CAPABILITY: a kernel cached by an uncapped
-# process and loaded under the AVX2 caps computed garbage, and the reverse aborted (torch 2.13, the
-# Zen 4 EPYC); each set of caps gets its own cache for the benchmark's run
-_inductor_cache: tempfile.TemporaryDirectory | None = None
+def capped_env(variant: str) -> dict[str, str]:
+    """os.environ with torch's instruction set capped as for ``variant`` (TORCH_CAPS) and a
+    torch.compile cache of its own per set of caps: that cache is not keyed on
+    ATEN_CPU_CAPABILITY, and a kernel cached by an uncapped process and loaded under the AVX2
+    caps computed garbage, the reverse aborted (torch 2.13, the Zen 4 EPYC)."""
+    caps = TORCH_CAPS[variant]
+    name = "-".join(f"{k}={v}" for k, v in sorted(caps.items())) or "uncapped"
+    cache = os.path.join(tempfile.gettempdir(), f"stereowide-inductor-{os.getuid()}", name)
+    return {**os.environ, **caps, "TORCHINDUCTOR_CACHE_DIR": cache}
 
 
 def run_row(row: str, size: str, frames: int) -> dict:
     variant = row.split("-")[-1] if row.startswith("torch") else row.split("-")[0]
-    env = {**os.environ, **TORCH_CAPS[variant]}
-    caps = "-".join(f"{k}={v}" for k, v in sorted(TORCH_CAPS[variant].items())) or "uncapped"
-    global _inductor_cache
-    if _inductor_cache is None:
-        _inductor_cache = tempfile.TemporaryDirectory(prefix="bench_isa-inductor-")
-    env["TORCHINDUCTOR_CACHE_DIR"] = os.path.join(_inductor_cache.name, caps)
-    if variant != isa.choose("corr_kernel.c").name:
-        # below the CPU's best: forced, which also hides the features the variant lacks (bf16);
-        # the best variant's rows run as the CPU is (Zen 4's auto keeps its bf16 features)
-        env[isa.ENV] = variant
+    env = capped_env(variant)
+    # below the CPU's own choice this also hides the features the variant lacks (bf16 units)
+    env[isa.ENV] = variant
     if os.environ.get("STEREOWIDE_MALLOC_TUNING", "1") != "0":
         env["MALLOC_ARENA_MAX"] = "1"  # as the node's launcher exports (memory.py)
     out = subprocess.run(

@@ -41,7 +41,7 @@ from .data.synthetic import SyntheticConfig, make_dataset
 from .matcher import resolve_device
 from .model.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
 from .model.correlation import _combine, _projection_weights, _weights
-from .model.network import NetworkConfig, StereoNetwork
+from .model.network import NetworkConfig, StereoNetwork, cpu_has_bf16
 from .model.siamese import SiameseConfig
 
 log = logging.getLogger("stereowide.train")
@@ -579,12 +579,9 @@ def _use_bf16(cfg: TrainConfig, device: torch.device) -> bool:
         return cfg.bf16 == "on"
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
-    # on CPUs bf16 only pays off with native bf16 matrix units (AMX / AVX512-BF16)
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
+    # on CPUs bf16 only pays off with native bf16 matrix units (AMX / AVX512-BF16); the flags as
+    # inference reads them (a forced STEREOWIDE_ISA variant below the CPU's hides them too)
+    return cpu_has_bf16()
 
 
 def params_digest(model: torch.nn.Module) -> str:

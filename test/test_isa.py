@@ -1,10 +1,12 @@
 """The kernels' instruction-set variants (model/native/isa.py): the choice per CPU, the
-STEREOWIDE_ISA override and its refusals, every variant against the generic C (natively, and the
-aarch64 ones under qemu-user), the libraries an install builds, and what the node says about the
-kernels it runs (its log and /diagnostics, over real DDS)."""
+STEREOWIDE_ISA override and its refusals, every variant against the generic C (natively, the
+aarch64 ones under qemu-user, the x86 ones also on older x86 CPUs qemu-user emulates), the
+libraries an install builds, and what the node says about the kernels it runs (its log and
+/diagnostics, over real DDS)."""
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -105,25 +107,33 @@ def test_forcing_caps_the_choice(monkeypatch):
 
 def test_forcing_a_variant_hides_the_features_it_lacks(monkeypatch):
     """STEREOWIDE_ISA=avx2 on a Zen 4 runs what an AVX2-only EPYC runs: precision auto's bf16
-    features go with the forced variant's missing flags, and come back with a variant that has
-    them (amx) or without the override."""
+    features go with the forced variant's missing flags; forcing the variant the CPU chooses
+    anyway, or no override, keeps them."""
     from stereowide_ros.model.network import autocast_dtype, cpu_has_bf16
+    from stereowide_ros.train import TrainConfig, _use_bf16
 
     cpu = torch.device("cpu")
     monkeypatch.setattr(isa, "machine", lambda: "x86_64")
     monkeypatch.setattr(isa, "_flags_cache", ZEN4)
-    monkeypatch.delenv(isa.ENV, raising=False)
-    assert cpu_has_bf16() and autocast_dtype("auto", cpu) is torch.bfloat16
-    for name in ("avx2", "avx512", "avx512vnni", "generic"):
+    for name in (None, "avx512vnni"):  # the Zen 4's own choice
+        if name is None:
+            monkeypatch.delenv(isa.ENV, raising=False)
+        else:
+            monkeypatch.setenv(isa.ENV, name)
+        assert isa.usable_flags() == ZEN4
+        assert cpu_has_bf16() and autocast_dtype("auto", cpu) is torch.bfloat16, name
+    for name in ("avx2", "avx512", "generic"):
         monkeypatch.setenv(isa.ENV, name)
         assert not cpu_has_bf16() and autocast_dtype("auto", cpu) is None, name
         assert isa.usable_flags() <= isa.VARIANTS[name].needs
+        assert not _use_bf16(TrainConfig(synthetic=1), cpu)  # training follows the same flags
     assert autocast_dtype("bf16", cpu) is torch.bfloat16  # asked for explicitly: still bf16
     monkeypatch.setattr(isa, "_flags_cache", SAPPHIRE_RAPIDS)
     monkeypatch.setenv(isa.ENV, "amx")
     assert cpu_has_bf16()
-    monkeypatch.setenv(isa.ENV, "avx512")
-    assert not cpu_has_bf16()
+    for name in ("avx512vnni", "avx512"):
+        monkeypatch.setenv(isa.ENV, name)
+        assert not cpu_has_bf16(), name
 
 
 def test_a_cpu_without_avx512_never_loads_an_avx512_library(epyc, tmp_path, monkeypatch):
@@ -220,26 +230,29 @@ def test_aarch64_neon_kernels_match_the_generic_c_under_qemu(tmp_path):
 EMULATED_X86 = [("EPYC-Rome", "avx2", "avx512"), ("qemu64", "generic", "avx2")]
 
 
-def _qemu_x86() -> str:
+def _qemu_x86(gcc: bool = True) -> str:
     qemu = shutil.which("qemu-x86_64")
-    if shutil.which("gcc") is None or isa.machine() not in ("x86_64", "amd64"):
-        pytest.skip("needs gcc on x86-64")
+    if isa.machine() not in ("x86_64", "amd64") or (gcc and shutil.which("gcc") is None):
+        pytest.skip("needs gcc on x86-64" if gcc else "needs x86-64")
     if qemu is None:
         if os.environ.get("CI"):
             pytest.fail("CI must check the older x86 CPUs: .ci/run installs qemu-user")
         pytest.skip("apt-get install qemu-user to check the kernels on emulated older CPUs")
-    version = subprocess.run([qemu, "--version"], capture_output=True, text=True).stdout.split()
-    major, minor = (int(x) for x in version[2].split(".")[:2])
-    if (major, minor) < (7, 2):  # TCG executes AVX2 from 7.2 on (Debian 12 ships 7.2)
-        pytest.skip(f"qemu-user {version[2]} cannot execute AVX2; 7.2 or later can")
+    out = subprocess.run([qemu, "--version"], capture_output=True, text=True).stdout
+    version = re.search(r"version (\d+)\.(\d+)", out)
+    if version and (int(version[1]), int(version[2])) < (7, 2):
+        # TCG executes AVX2 from 7.2 on (Debian 12 ships 7.2)
+        pytest.skip(f"qemu-user {version[1]}.{version[2]} cannot execute AVX2; 7.2 or later can")
     return qemu
 
 
 @pytest.mark.parametrize("cpu,candidate,too_new", EMULATED_X86)
 def test_x86_builds_run_on_an_older_cpu_under_qemu(cpu, candidate, too_new, tmp_path):
     """Each x86 build uses nothing beyond its variant's features: on an emulated CPU that has
-    exactly those it matches the generic C (test/native_check.c); the next variant's build dies
-    there with an illegal instruction, which shows the emulated CPU really lacks it."""
+    them but not the next variant's, it runs test/native_check.c (the avx2 build against the
+    generic C; the generic build against itself, i.e. without an illegal instruction); the next
+    variant's build dies there with an illegal instruction, which shows the emulated CPU really
+    lacks it."""
     qemu = _qemu_x86()
     runner = [qemu, "-cpu", cpu]
     for sub in ("ok", "new"):
@@ -284,26 +297,33 @@ def test_the_installed_package_runs_on_an_avx2_only_epyc_under_qemu(tmp_path):
 
     import numpy as np
 
-    qemu = _qemu_x86()
+    qemu = _qemu_x86(gcc=False)
     why = isa.missing(isa.VARIANTS["avx2"])
     if why:
         pytest.skip(f"the native run of the comparison needs the avx2 kernels: {why}")
+    # python -S: no site module, so no .pth file runs; the venv's ros_wheels_bootstrapper.pth
+    # re-execs python, and an exec'ed process leaves the emulator.  The install's folders come
+    # through PYTHONPATH instead.
+    paths = sysconfig.get_paths()
+    dirs = [paths["purelib"], paths["platlib"], *os.environ.get("PYTHONPATH", "").split(":")]
+    env = {**os.environ, isa.ENV: "avx2", "PYTHONPATH": os.pathsep.join(d for d in dirs if d)}
+    probe = subprocess.run(
+        [sys.executable, "-S", "-c", "import stereowide_ros; print(stereowide_ros.__file__)"],
+        cwd=tmp_path,  # the installed package, not the source tree
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    if probe.returncode != 0 or Path(probe.stdout.strip()).parent == REPO / "stereowide_ros":
+        pytest.skip("stereowide_ros is not installed as a plain package here (make install does)")
     script = tmp_path / "pipeline.py"
     script.write_text(_PIPELINE)
-    # the venv's interpreter itself, with its packages on PYTHONPATH: the venv's .pth files
-    # (ros_wheels_bootstrapper) re-exec python, and an exec'ed process leaves the emulator
-    python = os.path.realpath(sys.executable)
-    env = {
-        **os.environ,
-        isa.ENV: "avx2",
-        "PYTHONPATH": sysconfig.get_paths()["purelib"],
-        "PYTHONNOUSERSITE": "1",
-    }
     out = {}
     for name, runner in (("native", []), ("emulated", [qemu, "-cpu", "EPYC-Rome"])):
         run = subprocess.run(
-            [*runner, python, str(script)],
-            cwd=tmp_path,  # the installed package, not the source tree
+            [*runner, sys.executable, "-S", str(script)],
+            cwd=tmp_path,
             env=env,
             capture_output=True,
             text=True,
@@ -312,7 +332,8 @@ def test_the_installed_package_runs_on_an_avx2_only_epyc_under_qemu(tmp_path):
         assert run.returncode == 0, f"{name}: rc {run.returncode}\n{run.stderr[-3000:]}"
         out[name] = json.loads(run.stdout.strip().splitlines()[-1])
     emu = out["emulated"]
-    assert emu["torch_isa"] == "AVX2", f"not on the emulated EPYC: torch saw {emu['torch_isa']}"
+    if out["native"]["torch_isa"] != "AVX2":  # an AVX-512 host: AVX2 only under the emulator
+        assert emu["torch_isa"] == "AVX2", f"not emulated: torch saw {emu['torch_isa']}"
     assert emu["kernels"] == "kernels: correlation avx2 (C), SGM avx2 (C)", emu["kernels"]
     a, b = np.array(out["native"]["disparity"]), np.array(emu["disparity"])
     assert a.shape == b.shape == (32, 64)

@@ -166,12 +166,16 @@ def forced() -> str | None:
 
 
 def usable_flags() -> frozenset[str]:
-    """The CPU features this process's choices may use: the CPU's, or with STEREOWIDE_ISA only
-    those the forced variant needs, so that a forced variant runs what a CPU with just that
-    variant's features would (forcing avx2 on an AVX-512 BF16 machine also turns precision auto's
-    bf16 features off, as on an AVX2-only CPU)."""
+    """The CPU features this process's choices may use: the CPU's, or with STEREOWIDE_ISA forcing
+    a variant below the CPU's own choice only those that variant needs, so that it runs what a
+    CPU with just those features would (forcing avx2 on an AVX-512 BF16 machine also turns
+    precision auto's bf16 features off, as on an AVX2-only CPU); forcing the variant the CPU
+    would choose anyway changes nothing."""
     name = forced()
-    return cpu_flags() if name is None else cpu_flags() & VARIANTS[name].needs
+    flags = cpu_flags()
+    if name is None or name == choose("corr_kernel.c", flags, machine()).name:
+        return flags
+    return flags & VARIANTS[name].needs
 
 
 def choose(source: str, flags: frozenset[str] | None = None, mach: str | None = None) -> Variant:
