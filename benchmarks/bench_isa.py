@@ -155,8 +155,9 @@ def main() -> None:
         "VARIANT-int16 (its int16 correlation kernel), VARIANT-bf16 (bf16 features), "
         "VARIANT-auto (precision auto) or torch-VARIANT (torch's correlation under that "
         "variant's caps); default: every variant this CPU runs, the int16 kernel of those that "
-        "have a native one, bf16 under the best where the CPU has bf16 units (and auto where it "
-        "is neither of those: bf16+int16), and torch under the best and under avx2",
+        "have a native one (generic too on x86), bf16 under the best where the CPU has bf16 "
+        "units (and auto where it is neither of those: bf16+int16), and torch under the best "
+        "and under avx2",
     )
     ap.add_argument("--child", default="", help=argparse.SUPPRESS)
     ap.add_argument("--frames", type=int, default=1, help=argparse.SUPPRESS)
@@ -169,9 +170,13 @@ def main() -> None:
     from stereowide_ros.model.network import arithmetic, cpu_has_bf16
 
     auto = arithmetic("auto", torch.device("cpu"))
+    # the int16 kernel where it is native: what auto runs per variant (on x86 the generic build's
+    # SSE2 PMADDWD too, auto on a CPU without AVX2)
+    x86 = isa.machine() in ("x86_64", "amd64")
+    int16 = [f"{v}-int16" for v in runnable if v in INT16_VARIANTS or (v == "generic" and x86)]
     rows = [r for r in args.rows.split(",") if r] or (
         runnable
-        + [f"{v}-int16" for v in runnable if v in INT16_VARIANTS]
+        + int16
         + ([f"{runnable[-1]}-bf16"] if cpu_has_bf16() else [])
         + ([f"{runnable[-1]}-auto"] if auto == "bf16+int16" else [])
         + [f"torch-{runnable[-1]}"]
