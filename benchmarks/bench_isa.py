@@ -166,17 +166,14 @@ def main() -> None:
         child(args.child, args.size, args.frames)
         return
     runnable = [n for n in isa.SOURCES["corr_kernel.c"] if isa.runnable(isa.VARIANTS[n])]
-    from stereowide_ros.model.native.corr import INT16_VARIANTS
+    from stereowide_ros.model.native.corr import int16_native
     from stereowide_ros.model.network import arithmetic, cpu_has_bf16
 
     auto = arithmetic("auto", torch.device("cpu"))
-    # the int16 kernel where it is native: what auto runs per variant (on x86 the generic build's
-    # SSE2 PMADDWD too, auto on a CPU without AVX2)
-    x86 = isa.machine() in ("x86_64", "amd64")
-    int16 = [f"{v}-int16" for v in runnable if v in INT16_VARIANTS or (v == "generic" and x86)]
+    # default rows: each variant, its int16 kernel where native (what auto runs on such a CPU), ...
     rows = [r for r in args.rows.split(",") if r] or (
         runnable
-        + int16
+        + [f"{v}-int16" for v in runnable if int16_native(v)]
         + ([f"{runnable[-1]}-bf16"] if cpu_has_bf16() else [])
         + ([f"{runnable[-1]}-auto"] if auto == "bf16+int16" else [])
         + [f"torch-{runnable[-1]}"]

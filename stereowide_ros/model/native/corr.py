@@ -53,13 +53,18 @@ def serves(fl: torch.Tensor) -> bool:
     )
 
 
-def int16_is_fast() -> bool:
-    """Whether the correlation kernel variant chosen here runs the int16 kernel natively (what
-    precision auto takes wherever the bf16 AMX kernel does not run)."""
-    name = isa.choose(SOURCE).name
+def int16_native(name: str) -> bool:
+    """Whether kernel variant ``name`` runs the int16 kernel natively: a 16-bit multiply-add
+    (INT16_VARIANTS), or on x86 the generic build's SSE2 PMADDWD."""
     return name in INT16_VARIANTS or (
         name == "generic" and isa.machine() in isa.VARIANTS["avx2"].machines
     )
+
+
+def int16_is_fast() -> bool:
+    """Whether the correlation kernel variant chosen here runs the int16 kernel natively (what
+    precision auto takes wherever the bf16 AMX kernel does not run)."""
+    return int16_native(isa.choose(SOURCE).name)
 
 
 _bf16_ok: dict[str, bool] = {}  # per loaded variant (STEREOWIDE_ISA may switch it in tests)
