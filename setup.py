@@ -59,7 +59,7 @@ class BuildWithKernels(build_py):
             os.chmod(so, 0o755)
             return f"built {so.name} in {took:.1f} s"
 
-        # one compiler per core: seven builds of 2-5 s each on x86
+        # one compiler per core: eight builds of 2-5 s each on x86
         with ThreadPoolExecutor(os.cpu_count() or 1) as pool:
             for line in pool.map(compile_one, jobs):
                 print(f"stereowide_ros: {line}")

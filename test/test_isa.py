@@ -151,26 +151,35 @@ def test_a_cpu_without_avx512_never_loads_an_avx512_library(epyc, tmp_path, monk
     assert loader.status(corr.SOURCE) == "avx2"
 
 
-def _compile(cc: str, source: Path, variant: isa.Variant, out: Path) -> Path:
+def _compile(cc: str, source: Path, variant: isa.Variant, out: Path, mach: str | None) -> Path:
     res = subprocess.run(
-        isa.compile_command(cc, source, variant, out), capture_output=True, text=True
+        isa.compile_command(cc, source, variant, out, mach), capture_output=True, text=True
     )
     assert res.returncode == 0, f"{variant.name} of {source.name} does not build:\n{res.stderr}"
     return out
 
 
-def _run_driver(cc: str, tmp_path: Path, candidate: str, runner: list[str]):
-    """Builds the generic and ``candidate`` kernels with ``cc`` and the comparison driver, runs
-    it (through ``runner``) and returns the finished process."""
+def _run_driver(
+    cc: str,
+    tmp_path: Path,
+    candidate: str,
+    runner: list[str],
+    mach: str | None = None,
+    driver_cc: str | None = None,
+):
+    """Builds the generic and ``candidate`` kernels with ``cc`` for ``mach`` (default: this
+    machine) and the comparison driver with ``driver_cc`` (default ``cc``), runs it (through
+    ``runner``) and returns the finished process."""
     libs = []
     for name in ("generic", candidate):
         v = isa.VARIANTS[name]
         for source in ("corr_kernel.c", "sgm_kernel.c"):
-            libs.append(_compile(cc, NATIVE / source, v, tmp_path / f"{source[:4]}_{name}.so"))
+            so = tmp_path / f"{source[:4]}_{name}.so"
+            libs.append(_compile(cc, NATIVE / source, v, so, mach))
     exe = tmp_path / "native_check"
     res = subprocess.run(
         [
-            cc,
+            driver_cc or cc,
             "-O2",
             "-o",
             str(exe),
@@ -187,9 +196,9 @@ def _run_driver(cc: str, tmp_path: Path, candidate: str, runner: list[str]):
     )
 
 
-def _check_driver(cc: str, tmp_path: Path, candidate: str, runner: list[str]) -> str:
+def _check_driver(cc: str, tmp_path: Path, candidate: str, runner: list[str], **kw) -> str:
     """_run_driver, failing on any difference; returns the driver's output."""
-    run = _run_driver(cc, tmp_path, candidate, runner)
+    run = _run_driver(cc, tmp_path, candidate, runner, **kw)
     assert run.returncode == 0, run.stdout + run.stderr
     assert f"candidate: {candidate} / {candidate}" in run.stdout
     assert " 0 failed" in run.stdout and "FAIL" not in run.stdout
@@ -219,7 +228,7 @@ def test_aarch64_neon_kernels_match_the_generic_c_under_qemu(tmp_path):
         if os.environ.get("CI"):
             pytest.fail("CI must check the ARM kernels: .ci/run installs gcc-aarch64-linux-gnu")
         pytest.skip("apt-get install gcc-aarch64-linux-gnu qemu-user to check the ARM kernels")
-    out = _check_driver(cc, tmp_path, "neon", [qemu, "-L", str(sysroot)])
+    out = _check_driver(cc, tmp_path, "neon", [qemu, "-L", str(sysroot)], mach="aarch64")
     assert "learned_scores volume W=300 Hd=128 D=228" in out  # the KITTI-sized case ran
 
 
@@ -263,6 +272,18 @@ def test_x86_builds_run_on_an_older_cpu_under_qemu(cpu, candidate, too_new, tmp_
         f"the {too_new} build ran on an emulated {cpu} (rc {run.returncode}): the check proves "
         f"nothing\n{run.stdout[-2000:]}"
     )
+
+
+def test_the_generic_build_is_the_baseline_whatever_the_compilers_default(tmp_path):
+    """A compiler whose default target is x86-64-v3 (as some distributions' gcc is) still builds
+    a generic library that runs on the x86-64 baseline: the generic variant names its target
+    instead of taking the compiler's.  Shown on an emulated baseline CPU, where a library built
+    for the compiler's default dies with an illegal instruction."""
+    qemu = _qemu_x86()
+    cc = tmp_path / "gcc-v3"  # gcc with another default target; the driver is built by gcc
+    cc.write_text('#!/bin/sh\nexec gcc -march=x86-64-v3 "$@"\n')
+    cc.chmod(0o755)
+    _check_driver(str(cc), tmp_path, "generic", [qemu, "-cpu", "qemu64"], driver_cc="gcc")
 
 
 # runs inside the emulated CPU: the installed package end to end (torch's features, the C

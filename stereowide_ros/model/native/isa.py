@@ -94,6 +94,13 @@ SOURCE_CFLAGS: dict[str, tuple[str, ...]] = {
     "sgm_kernel.c": ("-ffp-contract=off",),
 }
 COMMON_CFLAGS = ("-O3", "-fPIC", "-shared", "-std=gnu11")
+# The generic build names its target too: a distribution's gcc may default to x86-64-v2 or -v3,
+# and a generic library built for that would die on the baseline CPUs it exists for
+BASELINE_CFLAGS: dict[str, tuple[str, ...]] = {
+    "x86_64": ("-march=x86-64",),
+    "amd64": ("-march=x86-64",),
+    "aarch64": ("-march=armv8-a",),
+}
 LIBS = ("-lm",)
 
 
@@ -205,12 +212,17 @@ def buildable(source: str, mach: str | None = None) -> list[Variant]:
     ]
 
 
-def compile_command(cc: str, source: Path, variant: Variant, out: Path) -> list[str]:
+def compile_command(
+    cc: str, source: Path, variant: Variant, out: Path, mach: str | None = None
+) -> list[str]:
+    """``cc``'s command line for ``variant`` of ``source``; ``mach`` is the target machine
+    (default: this one; a cross-compiler's target otherwise)."""
+    mach = machine() if mach is None else mach
     return [
         cc,
         *COMMON_CFLAGS,
         *SOURCE_CFLAGS.get(source.name, ()),
-        *variant.cflags,
+        *(variant.cflags or BASELINE_CFLAGS.get(mach, ())),
         *variant.defines(),
         "-o",
         str(out),
