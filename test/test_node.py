@@ -151,6 +151,8 @@ def test_best_effort_driver_and_reliable_player_are_received(weights, pair, reli
 
 
 def test_unsupported_encoding_is_logged_and_skipped(weights, pair):
+    """...and a stamp before 1970 (builtin_interfaces/Time's seconds are signed; rclpy's Time
+    refuses them) is a pair like any other, not the end of the node."""
     drv = Driver(ns="/t5")
     try:
         with NodeProcess(_base(weights), ns="/t5") as node:
@@ -158,12 +160,17 @@ def test_unsupported_encoding_is_logged_and_skipped(weights, pair):
             f32 = pair.left.astype(np.float32)
             drv.publish_pair(f32, f32, stamp(30), encoding="32FC1")
             assert node.wait_for_output("unsupported encoding '32FC1'", 20), node.output
-            drv.publish_pair(pair.left, pair.right, stamp(31))
+            drv.publish_pair(pair.left, pair.right, stamp(-5, 250))
             assert drv.wait_for(1, 20), node.output
+            drv.publish_pair(pair.left, pair.right, stamp(31))
+            assert drv.wait_for(2, 20), node.output
             assert node.proc.poll() is None
     finally:
         drv.close()
-    assert [m.header.stamp.sec for m in drv.received] == [31]
+    assert [(m.header.stamp.sec, m.header.stamp.nanosec) for m in drv.received] == [
+        (-5, 250),
+        (31, 0),
+    ]
 
 
 def test_confidence_and_no_camera_info(weights, pair):
@@ -251,9 +258,16 @@ def test_params_file_and_invalid_start_values(weights, pair, tmp_path):
     finally:
         drv.close()
     assert drv.received[0].max_disparity == 20
-    with NodeProcess({"weights": weights, "max_disparity": 0}) as node:
-        node.proc.wait(60)
-        assert node.proc.returncode != 0 and "max_disparity" in node.output, node.output
+    # outside the declared range, and an integer for a double: rclpy refuses both on declaring
+    for bad, says in (
+        ({"max_disparity": 0}, "max_disparity"),
+        ({"sgm_p1": 8}, "'sgm_p1' to '8' of type 'INTEGER'"),
+    ):
+        with NodeProcess({"weights": weights, **bad}) as node:
+            node.proc.wait(60)
+            out = node.output
+            assert node.proc.returncode == 2 and "cannot start" in out and says in out, out
+            assert "Traceback" not in out, out
     with NodeProcess({"weights": weights, "device": "tpu"}) as node:
         node.proc.wait(60)
         assert node.proc.returncode == 2 and "device 'tpu'" in node.output, node.output

@@ -26,11 +26,11 @@ from rcl_interfaces.msg import (
     ParameterDescriptor,
     SetParametersResult,
 )
+from rclpy.exceptions import InvalidParameterTypeException, ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from rclpy.qos_overriding_options import QoSOverridingOptions
-from rclpy.time import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
@@ -38,7 +38,7 @@ from stereo_msgs.msg import DisparityImage
 from .. import calib_health
 from .diagnostics import HealthMonitor, Report, diagnostic_array, diagnostic_status
 from ..compressed import decode_compressed
-from ..image_msgs import ImageConversionError, image_to_numpy
+from ..image_msgs import ImageConversionError, image_to_numpy, stamp_ns
 from ..memory import give_back_freed_memory, reuse_freed_memory, single_arena, trim_due
 from ..model.native import kernels as native_kernels
 from ..pipeline import (
@@ -224,7 +224,7 @@ class StereoWideNode(Node):
                 "values",
             )
             return
-        self.info[side].add(Time.from_msg(msg.header.stamp).nanoseconds, msg)
+        self.info[side].add(stamp_ns(msg.header), msg)
 
     def _on_image(self, side: str, msg: Image | CompressedImage) -> None:
         self.frames_in += 1
@@ -238,7 +238,8 @@ class StereoWideNode(Node):
                 self.health.reject_image(exc.reason)
                 self._reject("compressed", f"{side} compressed image dropped: {exc}")
                 return
-        stamp = Time.from_msg(msg.header.stamp).nanoseconds
+        # not rclpy's Time, which refuses the negative seconds a message may carry
+        stamp = stamp_ns(msg.header)
         for pair in self.sync.add(side, stamp, (msg, time.monotonic())):
             self.health.pair()
             with self._cv:
@@ -499,8 +500,14 @@ def main(args=None) -> int:
             signal.signal(sig, lambda *_: stop.set())
         try:
             node = StereoWideNode()
-        except (WeightsError, ValueError) as exc:
-            print(f"[stereowide] cannot start: {exc}", file=sys.stderr, flush=True)
+        except (WeightsError, ValueError, ParameterException) as exc:
+            # rclpy's ParameterException: a -p value of the wrong type or outside its range
+            hint = (
+                " (a double parameter wants a decimal point: 8.0, not 8)"
+                if isinstance(exc, InvalidParameterTypeException)
+                else ""
+            )
+            print(f"[stereowide] cannot start: {exc}{hint}", file=sys.stderr, flush=True)
             return 2
         node.get_logger().info(note)
         if tuned and not single_arena():
