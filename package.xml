@@ -8,8 +8,11 @@
   <license>Apache-2.0</license>
 
   <exec_depend>rclpy</exec_depend>
-  <!-- sensor_msgs, stereo_msgs, diagnostic_msgs -->
-  <exec_depend>common_interfaces</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>stereo_msgs</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
@@ -18,7 +21,11 @@
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
 
+  <!-- the bag tools' rosbags has no rosdep key: pip installs it (setup.py install_requires) -->
+
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-hypothesis</test_depend>
+  <test_depend>python3-psutil</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -87,6 +87,11 @@ setup(
         "opencv-python-headless",
         "tqdm",
         "matplotlib",
+        # stereowide-bag and the bag sources of stereowide-adapt (pure Python, no ROS needed)
+        "rosbags",
+        # the salvage reader's chunk decompression, as rosbags' own
+        "lz4",
+        "backports.zstd; python_version < '3.14'",
     ],
     extras_require={
         "ros": [
@@ -99,7 +104,6 @@ setup(
             "pytest",
             "hypothesis",
             "psutil",
-            "rosbags",
             "colcon-common-extensions",
             # the lint gate (test/test_lint.py, ruff.toml)
             "ruff==0.17.7",  # pinned: the formatter's output changes between releases

@@ -7,6 +7,7 @@ import random
 import resource
 import shutil
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -241,3 +242,56 @@ def test_full_disk_keeps_pairs_and_resumes(tmp_path, weights):
     done = _run(_cmd(bag.path, out, weights, "--resume"))
     assert done.returncode == 0, done.stderr
     assert _payloads(out) == _payloads(ref)
+
+
+def _recompressed_mcap(raw: bytes, compression: str, compress) -> bytes:
+    """``raw`` (an MCAP file) with every chunk's records compressed as ``compression``, cut short
+    right after the last chunk: no index or summary, so only the salvage reader reads it."""
+    from stereowide_ros.bag import salvage
+
+    out, pos, last_chunk_end = bytearray(raw[:8]), 8, None
+    while pos < len(raw) - 8:
+        op, body, end = salvage._record(raw, pos)
+        if op == salvage._CHUNK:
+            head = body[:28]  # start / end time, uncompressed size, crc (0: not checked)
+            (clen,) = struct.unpack_from("<I", body, 28)
+            (n,) = struct.unpack_from("<Q", body, 32 + clen)
+            data = compress(body[40 + clen : 40 + clen + n])
+            name = compression.encode()
+            body = head + struct.pack("<I", len(name)) + name + struct.pack("<Q", len(data)) + data
+            out += bytes([op]) + struct.pack("<Q", len(body)) + body
+            last_chunk_end = len(out)
+        else:
+            out += raw[pos:end]
+        pos = end
+    assert last_chunk_end is not None, "the writer wrote no chunk"
+    return bytes(out[:last_chunk_end])
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "brotli"])
+def test_salvage_reads_compressed_mcap_chunks(tmp_path, compression):
+    """rosbag2's mcap plugin compresses its chunks (zstd by default): a damaged recording's
+    complete chunks are read whatever they are compressed with; an unknown compression is named
+    as the damage, not a crash."""
+    import lz4.frame
+
+    if sys.version_info >= (3, 14):
+        from compression import zstd
+    else:
+        from backports import zstd
+
+    bag = write_synthetic_bag(tmp_path / "in", 3, storage="mcap", height=24, width=32)
+    f = next(p for p in bag.path.iterdir() if p.suffix == ".mcap")
+    with SalvageReader(f) as plain:
+        want = [(c.topic, ts, raw) for c, ts, raw in plain.messages()]
+    assert len(want) == 12  # 3 pairs: 2 images + 2 camera_info each
+    compress = {"zstd": zstd.compress, "lz4": lz4.frame.compress, "brotli": lambda b: b[::-1]}
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(_recompressed_mcap(f.read_bytes(), compression, compress[compression]))
+    if compression == "brotli":  # the one chunk holds the channels too: nothing to read
+        with pytest.raises(OSError, match="chunk compression 'brotli' is not supported"):
+            SalvageReader(cut).open()
+        return
+    with SalvageReader(cut) as r:
+        got = [(c.topic, ts, raw) for c, ts, raw in r.messages()]
+        assert got == want and r.damage is None, r.damage

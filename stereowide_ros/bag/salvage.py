@@ -12,11 +12,19 @@ from __future__ import annotations
 import shutil
 import sqlite3
 import struct
+import sys
 import tempfile
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
+
+from lz4.frame import decompress as lz4_decompress
+
+if sys.version_info >= (3, 14):
+    from compression import zstd
+else:
+    from backports import zstd  # what rosbags reads zstd with: its dependency, so ours too
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK = 0x03, 0x04, 0x05, 0x06
@@ -218,14 +226,10 @@ def _chunk_records(body: bytes, partial: bool = False) -> tuple[list[tuple[int, 
     records = body[pos + 8 : pos + 8 + n]
     if len(records) != n and not partial:
         raise _Truncated
-    if compression == "zstd" and not partial:
-        import zstandard
-
-        records = zstandard.ZstdDecompressor().decompress(records)
-    elif compression:
-        if partial:
-            return [], 0
-        raise ValueError(f"chunk compression {compression!r} is not supported")
+    if compression and partial:
+        return [], 0  # a compressed chunk cut short decompresses to nothing usable
+    if compression:
+        records = _decompress(compression, records)
     out, p = [], 0
     while p < len(records):
         try:
@@ -236,6 +240,17 @@ def _chunk_records(body: bytes, partial: bool = False) -> tuple[list[tuple[int, 
             raise
         out.append((op, rbody))
     return out, len(out)
+
+
+def _decompress(compression: str, records: bytes) -> bytes:
+    """A chunk's records, decompressed as the MCAP writers compress them (rosbag2's mcap plugin:
+    zstd by default, or lz4); damaged data is a ValueError naming the compression."""
+    if compression not in ("zstd", "lz4"):
+        raise ValueError(f"chunk compression {compression!r} is not supported")
+    try:
+        return zstd.decompress(records) if compression == "zstd" else lz4_decompress(records)
+    except (zstd.ZstdError, RuntimeError) as exc:  # lz4.frame raises RuntimeError
+        raise ValueError(f"{compression} chunk does not decompress: {exc}") from exc
 
 
 def _one(op: int, body: bytes, schemas: dict[int, str], conns: dict):
