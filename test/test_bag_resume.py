@@ -222,6 +222,30 @@ def test_damaged_input_is_named_and_frames_before_kept(tmp_path, weights, capsys
         assert len(got) == 7  # the bad frame refused, the others computed
 
 
+def test_an_unreadable_first_image_is_skipped_like_any_other(tmp_path, weights, capsys):
+    """The first image decides the bag's encoding: an unreadable one there is skipped (and
+    named) as it would be later, the encoding is read from the next; a topic with no readable
+    image at all is refused by name."""
+    bag = write_synthetic_bag(tmp_path / "in", 4, height=120, width=160)
+    src, out = tmp_path / "bad", tmp_path / "out"
+    _rewrite(bag.path, src, "sqlite3", _left_at(0, _garbage))
+    code = main(_cmd(src, out, weights)[3:])
+    text = capsys.readouterr().err
+    assert code == 2 and "not a readable" in text and "Traceback" not in text, text
+    got = [deserialize_message(raw, DisparityImage) for _, raw in _disparities(out)]
+    assert [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in got] == bag.stamps_ns[1:]
+    every = tmp_path / "all_bad"
+    _rewrite(
+        bag.path,
+        every,
+        "sqlite3",
+        lambda topic, i, raw: _garbage(deserialize_message(raw, Image)) if topic == LEFT else None,
+    )
+    code = main(_cmd(every, tmp_path / "out2", weights)[3:])
+    text = capsys.readouterr().err
+    assert code == 2 and f"topic {LEFT} has no readable message" in text, text
+
+
 def test_full_disk_keeps_pairs_and_resumes(tmp_path, weights):
     """A write that fails (a file size limit: no tmpfs mount needed) -> exit 2 naming the pair,
     the pairs before it kept; --resume after the space is back finishes the bag."""
@@ -242,6 +266,48 @@ def test_full_disk_keeps_pairs_and_resumes(tmp_path, weights):
     done = _run(_cmd(bag.path, out, weights, "--resume"))
     assert done.returncode == 0, done.stderr
     assert _payloads(out) == _payloads(ref)
+
+
+def test_a_png_folder_that_cannot_be_made_stops_before_any_pair(tmp_path, weights, capsys):
+    bag = write_synthetic_bag(tmp_path / "in", 2, height=48, width=64)
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    out = tmp_path / "out"
+    code = main(_cmd(bag.path, out, weights, "--png-dir", str(blocker / "png"))[3:])
+    text = capsys.readouterr().err
+    assert code == 2 and "cannot create the PNG folder" in text and text.count("\n") == 1, text
+    assert not out.exists()
+
+
+def test_a_failed_png_keeps_the_pairs_and_resume_writes_it(tmp_path, weights, capsys, monkeypatch):
+    """A PNG that cannot be written (a full disk) is a write failure like the bag's own: the
+    pairs before it stay, and --resume writes the bag and the pictures that are missing."""
+    from stereowide_ros.bag import process
+
+    bag = write_synthetic_bag(tmp_path / "in", 5, height=48, width=64)
+    ref, out = tmp_path / "ref", tmp_path / "out"
+    assert main(_cmd(bag.path, ref, weights, "--png-dir", str(tmp_path / "ref_png"))[3:]) == 0
+    real, calls = process.save_png, []
+
+    def third_fails(path, rgb):
+        calls.append(path)
+        if len(calls) == 3:
+            raise OSError(28, "No space left on device")
+        real(path, rgb)
+
+    monkeypatch.setattr(process, "save_png", third_fails)
+    png = tmp_path / "png"
+    capsys.readouterr()
+    assert main(_cmd(bag.path, out, weights, "--png-dir", str(png))[3:]) == 2
+    text = capsys.readouterr().err
+    assert "cannot write" in text and "No space left" in text and "--resume" in text, text
+    assert _written(out) == 2 and len(list(png.glob("*.png"))) == 2
+    monkeypatch.setattr(process, "save_png", real)
+    assert main(_cmd(bag.path, out, weights, "--png-dir", str(png), "--resume")[3:]) == 0
+    assert _payloads(out) == _payloads(ref)
+    names = sorted(p.name for p in png.glob("*.png"))
+    assert len(names) == 5
+    assert names == sorted(p.name for p in (tmp_path / "ref_png").glob("*.png"))
 
 
 def _recompressed_mcap(raw: bytes, compression: str, compress) -> bytes:

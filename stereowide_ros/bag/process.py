@@ -295,13 +295,20 @@ def _topic_connection(
 
 
 def _first_image(reader: Reader, conn: Connection):
-    """The topic's first message as stored (Image or CompressedImage)."""
+    """The topic's first readable message as stored (Image or CompressedImage); unreadable ones
+    before it are skipped here as they are later, pair by pair."""
     gen = reader.messages([conn])
+    first_error = None
     try:
         for _, _, raw in gen:
-            return _deserialize_image(conn, raw)
+            try:
+                return _deserialize_image(conn, raw)
+            except _Unreadable as exc:
+                first_error = first_error or exc
     finally:
         gen.close()
+    if first_error is not None:
+        raise BagError(f"topic {conn.topic} has no readable message: {first_error}")
     raise BagError(f"topic {conn.topic} has no messages")
 
 
@@ -551,11 +558,13 @@ def _write_disparities(
                 report.errors.append(f"pair {report.written + 1} (stamp {stamp} ns): {exc}")
                 continue
             try:
+                # the picture first: a pair in the bag is skipped by --resume, so its PNG must
+                # already exist
+                if cfg.png_dir is not None:
+                    _write_png(cfg.png_dir, report.written, stamp, dmsg)
                 _write_pair(w, cfg, report, bag_ts, lmsg, dmsg, conf, calib, conns)
             except (OSError, sqlite3.Error, WriterError) as exc:
                 raise _WriteFailed(f"pair {report.written + 1} (stamp {stamp} ns): {exc}") from exc
-            if cfg.png_dir is not None:
-                _write_png(cfg.png_dir, report.written, stamp, dmsg)
             if cfg.calibration_report and period and report.written % period == 0:
                 # the node's schedule: the first pair, then every period-th
                 report.calib_dy.append(
@@ -621,6 +630,11 @@ def process_bag(cfg: ProcessConfig, matcher=None) -> ProcessReport:
     if problem:
         raise BagError(f"invalid parameters: {problem}")
     resuming = _check_paths(cfg.input, cfg.output, cfg.resume)
+    if cfg.png_dir is not None:
+        try:  # before any pair is computed
+            cfg.png_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise BagError(f"cannot create the PNG folder {cfg.png_dir}: {exc}") from exc
     storage = cfg.storage or bag_storage(cfg.input)
     if storage not in STORAGES:
         raise BagError(f"storage must be one of {sorted(STORAGES)}, got {storage!r}")
