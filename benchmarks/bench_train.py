@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import sys
 import time
 from pathlib import Path
 
@@ -36,7 +35,9 @@ def main(argv=None) -> int:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument(
-        "--split", default=str(ROOT.parent / "shared" / "data" / "splits" / "train.txt")
+        "--split",
+        default=str(ROOT.parent / "shared" / "data" / "splits" / "train.txt"),
+        help="training split file whose frames the patches come from",
     )
     ap.add_argument(
         "--checkpoint",
@@ -44,8 +45,10 @@ def main(argv=None) -> int:
         help="weights to start from (realistic ReLU sparsity); 'none': random S7 + learned",
     )
     ap.add_argument("--batch", type=int, default=16, help="patches per step (both steps)")
-    ap.add_argument("--max-disp", type=int, default=128)
-    ap.add_argument("--context", type=int, default=12)
+    ap.add_argument("--max-disp", type=int, default=128, help="max disparity D of the patches")
+    ap.add_argument(
+        "--context", type=int, default=12, help="context pixels around each patch's GT pixels"
+    )
     ap.add_argument(
         "--new-pixels", type=int, default=64, help="GT pixels per patch of the new step"
     )
@@ -62,11 +65,12 @@ def main(argv=None) -> int:
         help="new step: the head's projection GEMMs in bf16 (the hidden layer stays fp32)",
     )
     ap.add_argument("--steps", type=int, default=3, help="timed steps per round")
-    ap.add_argument("--rounds", type=int, default=4)
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument(
+        "--rounds", type=int, default=4, help="old / new rounds, interleaved (ratios per round)"
+    )
+    ap.add_argument("--threads", type=int, default=1, help="torch threads")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    sys.path.insert(0, str(ROOT))
     from stereowide_ros.data.datasets import load_split
     from stereowide_ros.data.patches import DEFAULT_PATCH, PatchConfig, PatchSampler
     from stereowide_ros.model.checkpoint import load_checkpoint

@@ -34,3 +34,42 @@ def test_ruff_format_is_applied():
         text=True,
     )
     assert r.returncode == 0, "run `ruff format .`:\n" + r.stdout + r.stderr
+
+
+def _calls(attr: str):
+    """(file, line, call) of every call of ``<something>.attr(...)`` in the Python targets."""
+    import ast
+
+    for target in TARGETS:
+        path = ROOT / target
+        for f in [path] if path.is_file() else sorted(path.rglob("*.py")):
+            for node in ast.walk(ast.parse(f.read_text(), str(f))):
+                if (
+                    isinstance(node, ast.Call)
+                    and isinstance(node.func, ast.Attribute)
+                    and node.func.attr == attr
+                ):
+                    yield f.relative_to(ROOT), node.lineno, node
+
+
+def test_every_command_line_flag_has_a_help_string():
+    # a **mapping (cli_args.py builds the node's parameter flags so) is trusted to carry it
+    bare = [
+        f"{f}:{line}"
+        for f, line, call in _calls("add_argument")
+        if not any(k.arg in ("help", None) for k in call.keywords)
+    ]
+    assert not bare, "add_argument without help=: " + ", ".join(bare)
+
+
+def test_no_sys_path_edits():
+    """The package is installed (make install); a script that edits sys.path runs another copy."""
+    import ast
+
+    edits = [
+        f"{f}:{line}"
+        for attr in ("insert", "append", "extend")
+        for f, line, call in _calls(attr)
+        if ast.unparse(call.func.value) == "sys.path"
+    ]
+    assert not edits, "sys.path edited at " + ", ".join(edits)

@@ -163,3 +163,28 @@ def test_fused_readout_matches_eager():
     assert torch.equal(a.disparity, b.disparity) and torch.allclose(
         a.confidence, b.confidence, atol=1e-6
     )
+
+
+def test_a_failing_compiled_readout_falls_back_with_a_warning(monkeypatch, caplog):
+    """No compiler (or any failure of the compiled pass): the eager result, said once in the log,
+    and the compiled pass not tried again."""
+    from stereowide_ros.model import readout as ro
+
+    calls = []
+
+    def broken(cost):
+        calls.append(1)
+        raise RuntimeError("no C++ compiler")
+
+    monkeypatch.setattr(ro, "_compiled_peak", broken)
+    monkeypatch.setattr(ro, "_peak_compile_failed", False)
+    cost = torch.randn(1, 9, 5, 14, generator=torch.Generator().manual_seed(1))
+    with caplog.at_level("WARNING", logger=ro.__name__):
+        got = readout(cost, fused=True)
+        again = readout(cost, fused=True)
+    want = readout(cost)
+    assert torch.equal(got.disparity, want.disparity) and torch.equal(
+        again.disparity, want.disparity
+    )
+    assert calls == [1] and ro._peak_compile_failed
+    assert [r.message for r in caplog.records if "no C++ compiler" in r.message], caplog.text

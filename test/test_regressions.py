@@ -20,11 +20,12 @@ from stereowide_ros.ros.node import StereoWideNode
 from test_bag import TS, _messages
 
 
-def test_runtime_memory_budget_and_precision_reach_the_matcher(weights):
+def test_runtime_memory_budget_and_precision_reach_the_matcher(weights, monkeypatch):
     """A runtime set of memory_budget_mb (or precision) must change the InferenceConfig the next
-    frame is computed with, not only the parameter (it used to be built once at start).  The
-    worker applies the parameters a pair was formed under when it computes that pair."""
+    frame is computed with, not only the parameter.  The worker applies the parameters a pair
+    was formed under when it computes that pair."""
     from stereowide_ros.image_msgs import numpy_to_image
+    from stereowide_ros.model.native import corr as nc
 
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
@@ -51,15 +52,21 @@ def test_runtime_memory_budget_and_precision_reach_the_matcher(weights):
             node._process((lm, 0.0), (rm, 0.0), 0, node.params, [False])
             assert node.matcher.inference.memory_budget_mb == 64.0
             assert node.matcher.inference.precision == "fp32"
-            # and a frame computed after the change runs with it: a tiny budget forces one-row
-            # chunks
+            # and the kernels of a frame computed after the change get the new budget
+            seen = []
+            real = nc._chunk_rows
+
+            def spy(h, w, bytes_per_row, memory_budget_mb):
+                seen.append(memory_budget_mb)
+                return real(h, w, bytes_per_row, memory_budget_mb)
+
+            monkeypatch.setattr(nc, "_chunk_rows", spy)
             s = make_pair(SyntheticConfig(height=24, width=40, max_disp=6), seed=1)
-            node.set_parameters([Parameter("memory_budget_mb", value=16.0)])
-            r = node.matcher.compute(s.left, s.right, 8)
-            ref = StereoMatcher(
-                node.matcher.model, inference=InferenceConfig(use_compile=False, precision="fp32")
-            )
-            assert np.array_equal(r.disparity, ref.compute(s.left, s.right, 8).disparity)
+            lm, rm = numpy_to_image(s.left, "mono8"), numpy_to_image(s.right, "mono8")
+            assert node.set_parameters([Parameter("memory_budget_mb", value=16.0)])[0].successful
+            published = [False]
+            node._process((lm, 0.0), (rm, 0.0), 1, node.params, published)
+            assert published[0] and seen and set(seen) == {16.0}, seen
         finally:
             node.shutdown()
             node.destroy_node()

@@ -5,11 +5,14 @@ first (model/sgm.py, run by the matcher)."""
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import torch
 
 from .sgm import REFINES, SgmConfig
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -104,12 +107,19 @@ def readout(
     peak = native_peak(cost) if native else None
     if peak is not None:
         best, idx, lse = peak
+    elif (fn := _peak_fn(fused)) is _peak:
+        best, idx, lse = _peak(cost)
     else:
         try:
-            best, idx, lse = _peak_fn(fused)(cost)
+            best, idx, lse = fn(cost)
         # broad on purpose: a compiler failure falls back to the eager pass, same result
-        except Exception:
+        except Exception as exc:
             _peak_compile_failed = True
+            log.warning(
+                "torch.compile unavailable for the readout (%s: %s); using the eager pass",
+                type(exc).__name__,
+                exc,
+            )
             best, idx, lse = _peak(cost)
     return readout_from_peak(best, idx, lse, config, cost)
 
