@@ -37,7 +37,7 @@ from .model.checkpoint import CheckpointError, default_weights_path
 from .cli_args import add_precision_argument, add_sgm_arguments, sgm_config
 from .model.network import InferenceConfig
 from .model.readout import ReadoutConfig
-from .model.sgm import REFINES
+from .model.sgm import REFINES, SgmConfig
 from .params import NodeParams
 from .sgbm import run_sgbm, stereo_image_proc_defaults, tuned
 
@@ -48,6 +48,54 @@ _NODE = NodeParams()  # the node's parameter defaults (params.py imports neither
 
 class EvalError(ValueError):
     """A usage problem the command reports in one line (unknown dataset, nothing to evaluate)."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """What one evaluation runs (stereowide-eval's flags, typed; main builds it)."""
+
+    split: str
+    data_root: str | None = None
+    checkpoints: tuple[str, ...] = ()  # PATH[:LABEL] each
+    default_weights: bool = True  # without checkpoints, evaluate the shipped weights
+    sgbm: str = "both"  # none | defaults | tuned | both
+    max_disparity: int | None = None  # None: each dataset's published range
+    device: str = "cpu"
+    out: str = "runs/eval"
+    # the node's defaults, as the flags'
+    subpixel: bool = _NODE.subpixel
+    lr_check: bool = _READOUT.lr_check
+    refine: str = "both"  # none | sgm | both
+    sgm: SgmConfig = field(default_factory=_NODE.sgm_config)
+    precision: str = _NODE.precision
+    downscale: int = 1
+    images: bool = True
+    use_compile: bool = True
+
+    @classmethod
+    def from_args(cls, a: argparse.Namespace) -> "EvalConfig":
+        try:
+            sgm = sgm_config(a)
+        except ValueError as exc:  # e.g. --sgm-p2 below --sgm-p1: one line, exit 2
+            raise EvalError(str(exc)) from exc
+        return cls(
+            split=a.split,
+            data_root=a.data_root,
+            checkpoints=tuple(a.checkpoint),
+            default_weights=not a.no_default,
+            sgbm=a.sgbm,
+            max_disparity=a.max_disparity,
+            device=a.device,
+            out=a.out,
+            subpixel=a.subpixel,
+            lr_check=a.lr_check,
+            refine=a.refine,
+            sgm=sgm,
+            precision=a.precision,
+            downscale=a.downscale,
+            images=not a.no_images,
+            use_compile=not a.no_compile,
+        )
 
 
 # Disparity search range D (disparities 0..D) per dataset, fixed from the datasets' published
@@ -165,27 +213,23 @@ def _unique(label: str, taken: set[str], path: Path) -> str:
     return alt
 
 
-def load_methods(args: argparse.Namespace) -> list[Method]:
-    specs = [parse_checkpoint_spec(s) for s in args.checkpoint]
-    if not specs and not args.no_default:
+def load_methods(cfg: EvalConfig) -> list[Method]:
+    specs = [parse_checkpoint_spec(s) for s in cfg.checkpoints]
+    if not specs and cfg.default_weights:
         p = default_weights_path()
         if p.is_file():
             specs.append((p, None))
         else:
             log.warning("shipped default weights %s not found; evaluating without them", p)
-    inference = InferenceConfig(use_compile=not args.no_compile, precision=args.precision)
-    refines = REFINES if args.refine == "both" else (args.refine,)
-    try:
-        sgm = sgm_config(args)
-    except ValueError as exc:  # e.g. --sgm-p2 below --sgm-p1: one line, exit 2
-        raise EvalError(str(exc)) from exc
+    inference = InferenceConfig(use_compile=cfg.use_compile, precision=cfg.precision)
+    refines = REFINES if cfg.refine == "both" else (cfg.refine,)
     methods: list[Method] = []
     taken: set[str] = set()
     for path, label in specs:
-        matcher = StereoMatcher.from_checkpoint(path, args.device, inference)
+        matcher = StereoMatcher.from_checkpoint(path, cfg.device, inference)
         for refine in refines:
             readout_config = ReadoutConfig(
-                subpixel=args.subpixel, lr_check=args.lr_check, refine=refine, sgm=sgm
+                subpixel=cfg.subpixel, lr_check=cfg.lr_check, refine=refine, sgm=cfg.sgm
             )
             base = label or matcher.model.config.name
             name = _unique(base + (" + SGM" if refine == "sgm" else ""), taken, path)
@@ -204,11 +248,11 @@ def load_methods(args: argparse.Namespace) -> list[Method]:
                     matcher.model.corr is not None,
                 ),
             }
-            info["downscale"] = args.downscale
-            methods.append(network_method(matcher, name, readout_config, info, args.downscale))
-    if args.sgbm in ("defaults", "both"):
+            info["downscale"] = cfg.downscale
+            methods.append(network_method(matcher, name, readout_config, info, cfg.downscale))
+    if cfg.sgbm in ("defaults", "both"):
         methods.append(sgbm_method("defaults"))
-    if args.sgbm in ("tuned", "both"):
+    if cfg.sgbm in ("tuned", "both"):
         methods.append(sgbm_method("tuned"))
     return methods
 
@@ -357,11 +401,10 @@ def format_report(agg: dict, per_frame: list[dict], header: list[str]) -> str:
     return "\n".join(parts)
 
 
-def sgm_summary(args: argparse.Namespace) -> str:
+def sgm_summary(sgm: SgmConfig) -> str:
     return (
-        f"P1 {args.sgm_p1:g}, P2 {args.sgm_p2:g}, {args.sgm_paths} paths, P2 gradient "
-        f"{args.sgm_p2_gradient:g}, "
-        f"fill_holes={args.fill_holes}"
+        f"P1 {sgm.p1:g}, P2 {sgm.p2:g}, {sgm.paths} paths, P2 gradient {sgm.p2_gradient:g}, "
+        f"fill_holes={sgm.fill_holes}"
     )
 
 
@@ -475,18 +518,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def run(args: argparse.Namespace) -> tuple[dict, list[dict], str]:
-    if args.max_disparity is not None and args.max_disparity < 1:
-        raise EvalError(f"--max-disparity must be >= 1, got {args.max_disparity}")
-    samples = load_split(args.split, args.data_root)
-    methods = load_methods(args)
+def run(cfg: EvalConfig) -> tuple[dict, list[dict], str]:
+    if cfg.max_disparity is not None and cfg.max_disparity < 1:
+        raise EvalError(f"--max-disparity must be >= 1, got {cfg.max_disparity}")
+    samples = load_split(cfg.split, cfg.data_root)
+    methods = load_methods(cfg)
     if not methods:
         raise EvalError(
             "nothing to evaluate: no checkpoint (and no default weights) and --sgbm none"
         )
-    out = Path(args.out)
+    out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    ranges = {s.name: args.max_disparity or search_range(s.name) for s in samples}
+    ranges = {s.name: cfg.max_disparity or search_range(s.name) for s in samples}
     for s in samples:
         if s.max_gt > ranges[s.name]:
             log.warning(
@@ -517,16 +560,16 @@ def run(args: argparse.Namespace) -> tuple[dict, list[dict], str]:
                     **evaluate_prediction(pred, s),
                 }
             )
-            if not args.no_images:
+            if cfg.images:
                 save_png(out / m.slug / f"{slug(s.name)}.png", frame_picture(s, pred, d))
     agg = aggregate(per_frame)
     header = [
-        f"Split: `{args.split}` ({len(samples)} frames); device: `{args.device}`; precision: "
-        f"{args.precision}; "
-        f"downscale: {args.downscale}; "
-        f"network readout: subpixel={args.subpixel}, lr_check={args.lr_check}, "
-        f"refine={args.refine}"
-        + (f" (SGM: {sgm_summary(args)})" if args.refine != "none" else "")
+        f"Split: `{cfg.split}` ({len(samples)} frames); device: `{cfg.device}`; precision: "
+        f"{cfg.precision}; "
+        f"downscale: {cfg.downscale}; "
+        f"network readout: subpixel={cfg.subpixel}, lr_check={cfg.lr_check}, "
+        f"refine={cfg.refine}"
+        + (f" (SGM: {sgm_summary(cfg.sgm)})" if cfg.refine != "none" else "")
         + ".",
         "Search range D per frame: " + ", ".join(f"{k} {v}" for k, v in ranges.items()) + ".",
         "Methods: "
@@ -541,9 +584,9 @@ def run(args: argparse.Namespace) -> tuple[dict, list[dict], str]:
     report = format_report(agg, per_frame, header)
     (out / "results.md").write_text(report)
     payload = {
-        "split": str(args.split),
-        "data_root": args.data_root,
-        "device": args.device,
+        "split": str(cfg.split),
+        "data_root": cfg.data_root,
+        "device": cfg.device,
         "max_disparity": ranges,
         "methods": {m.label: {"slug": m.slug, "kind": m.kind, **m.info} for m in methods},
         "aggregate": agg,
@@ -570,12 +613,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         # which kernel variant each stage runs (a fallback is logged at WARN as it loads)
         print(native_kernels.header(), file=sys.stderr)
-        _, _, report = run(args)
+        cfg = EvalConfig.from_args(args)
+        _, _, report = run(cfg)
     except (DatasetError, CheckpointError, EvalError, OSError, IsaError) as exc:
         print(f"stereowide-eval: error: {exc}", file=sys.stderr)
         return 2
     print(report)
-    print(f"wrote {Path(args.out) / 'results.md'} and results.json", file=sys.stderr)
+    print(f"wrote {Path(cfg.out) / 'results.md'} and results.json", file=sys.stderr)
     return 0
 
 

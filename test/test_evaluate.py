@@ -434,3 +434,14 @@ def test_bad_device_is_a_usage_error_not_a_traceback(capsys):
     err = capsys.readouterr().err
     assert "--device: expected cpu, cuda, cuda:N or auto, got 'gpu'" in err
     assert "Traceback" not in err
+
+
+def test_the_config_defaults_are_the_flags_defaults():
+    """EvalConfig is what the library takes; built from no flags it is EvalConfig's own defaults,
+    so code calling evaluate.run directly evaluates as the command line does."""
+    parsed = evaluate.EvalConfig.from_args(evaluate.build_parser().parse_args(["--split", "s"]))
+    assert parsed == evaluate.EvalConfig(split="s")
+    with pytest.raises(evaluate.EvalError, match="p2"):
+        evaluate.EvalConfig.from_args(
+            evaluate.build_parser().parse_args(["--split", "s", "--sgm-p1", "50", "--sgm-p2", "9"])
+        )
