@@ -74,6 +74,42 @@ def test_runtime_memory_budget_and_precision_reach_the_matcher(weights, monkeypa
         rclpy.try_shutdown(context=ctx)
 
 
+def test_a_set_another_callback_refuses_changes_nothing(weights):
+    """The node's own check passes, a later callback refuses: the set fails as a whole, and
+    neither the parameters nor the synchroniser (with its queued images) change."""
+    from rcl_interfaces.msg import SetParametersResult
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        node = StereoWideNode(
+            context=ctx,
+            parameter_overrides=[
+                Parameter("weights", value=weights),
+                Parameter("use_compile", value=False),
+            ],
+        )
+        try:
+            # rclpy calls the newest callback first: re-added, ours runs before the refusal
+            node.remove_on_set_parameters_callback(node._on_set_parameters)
+            node.add_on_set_parameters_callback(
+                lambda params: SetParametersResult(successful=False, reason="not now")
+            )
+            node.add_on_set_parameters_callback(node._on_set_parameters)
+            sync, params = node.sync, node.params
+            res = node.set_parameters(
+                [Parameter("approximate_sync", value=True), Parameter("precision", value="fp32")]
+            )
+            assert not any(r.successful for r in res)
+            assert node.sync is sync and node.params is params
+            assert node.get_parameter("approximate_sync").value is False
+        finally:
+            node.shutdown()
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
 @pytest.mark.parametrize(
     "name,label",
     [

@@ -76,6 +76,12 @@ def descriptor(spec: ParamSpec) -> ParameterDescriptor:
     return d
 
 
+def _ours(params) -> dict:
+    """name -> value of the node's own parameters in a set (use_sim_time and the QoS overrides
+    are rclpy's)."""
+    return {prm.name: prm.value for prm in params if prm.name in BY_NAME}
+
+
 class StereoWideNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("stereowide", **kwargs)
@@ -91,6 +97,7 @@ class StereoWideNode(Node):
         if problem:
             raise ValueError(f"invalid parameter: {problem}")
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._after_set_parameters)
         self.matcher = load_matcher(self.params)
         # which kernel each CPU stage runs; loading them now makes a bad STEREOWIDE_ISA a start
         # error and a slow fallback a warning before the first frame, not a silent slow robot
@@ -193,15 +200,19 @@ class StereoWideNode(Node):
 
     # ------------------------------------------------------------------ parameters
     def _on_set_parameters(self, params) -> SetParametersResult:
-        # use_sim_time and the QoS overrides are rclpy's own
-        values = {prm.name: prm.value for prm in params if prm.name in BY_NAME}
+        """The check only: another callback may still refuse the set, so nothing changes here
+        (_after_set_parameters applies it)."""
         try:
-            new = with_values(self.params, values)
+            new = with_values(self.params, _ours(params))
         except TypeError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         problem = check_params(new)
         if problem:
             return SetParametersResult(successful=False, reason=problem)
+        return SetParametersResult(successful=True)
+
+    def _after_set_parameters(self, params) -> None:
+        new = with_values(self.params, _ours(params))  # checked by _on_set_parameters
         if new.sync_config() != self.params.sync_config():
             old = self.sync
             self.sync = PairSynchronizer(new.sync_config())
@@ -212,7 +223,6 @@ class StereoWideNode(Node):
             # the worker applies it with the pairs that arrive from now on (_process)
             self._diag_info["precision"] = self._precision(new)
         self.params = new  # one reference swap: the worker reads a consistent snapshot per frame
-        return SetParametersResult(successful=True)
 
     # ------------------------------------------------------------------ intake (executor thread)
     def _on_info(self, side: str, msg: CameraInfo) -> None:
