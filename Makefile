@@ -5,6 +5,7 @@ export ROS_DOMAIN_ID ?= 57
 export RMW_IMPLEMENTATION ?= rmw_fastrtps_cpp
 
 PYTHON ?= python3
+TORCH_INDEX ?=
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.stereowide-installed
@@ -16,8 +17,10 @@ venv: $(STAMP)
 $(STAMP): setup.py setup.cfg package.xml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	# the CPU build of torch first; the package's range then installs nothing more
-	$(PY) -m pip install -q 'torch==2.13.0'
+	# the CPU build of torch first; the package's range then installs nothing more.  From
+	# public PyPI the Linux x86-64 wheel is the CUDA build: there pass
+	# TORCH_INDEX=--index-url=https://download.pytorch.org/whl/cpu
+	$(PY) -m pip install -q 'torch==2.13.0' $(TORCH_INDEX)
 	$(PY) -m pip install -q '.[ros,test]'
 	touch $@
 
