@@ -5,7 +5,7 @@ For every frame and method: run it (wall time), score it with ``metrics.evaluate
 prediction and after KITTI-style background interpolation, optionally write a picture
 (left | disparity | error).  Writes ``<out>/results.md`` (also printed) and ``<out>/results.json``.
 
-    stereowide-eval --split /work/shared/data/splits/val.txt --sgbm both --out runs/eval
+    stereowide-eval --split ../shared/data/splits/val.txt --sgbm both --out runs/eval
 """
 
 from __future__ import annotations

@@ -202,7 +202,7 @@ def test_node_rectifies_from_camera_info():
 
 # ------------------------------------------------------------------------------- bags
 def test_unrectified_compressed_bag_matches_the_rectified_raw_bag(tmp_path):
-    """The issue's goal on a synthetic rig: a PNG-compressed, unrectified bag with --rectify gives
+    """On a synthetic rig: a PNG-compressed, unrectified bag with --rectify gives
     disparities within 1 px of the rectified raw bag's on >= 95 % of the pixels valid in both."""
     kw = dict(height=H, width=W, max_disp=16, seed=3, n_objects=3)
     ref = write_synthetic_bag(tmp_path / "ref", 2, **kw)

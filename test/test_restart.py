@@ -1,4 +1,4 @@
-"""The node SIGKILLed mid-stream and started again (issue: killed and restarted): every restart
+"""The node SIGKILLed mid-stream and started again: every restart
 answers again within its first-frame time, and nothing the killed node left behind (kernel cache,
 temporary files) breaks the next start.  Over real DDS, the installed node.
 

@@ -70,7 +70,7 @@ def _refused(p: subprocess.CompletedProcess, message: str, out: Path | None = No
         assert not out.exists() or not any(out.iterdir()), sorted(out.iterdir())
 
 
-# the issue's table: what a new user typed, and the one line that answers it
+# what a new user types wrong, and the one line that answers each
 def test_missing_split_file(tmp_path):
     out, split = tmp_path / "out", tmp_path / "nonexistent.txt"
     p = _run("--train-split", str(split), "--iterations", "1", "--out", str(out))
@@ -234,7 +234,7 @@ def test_resume_from_a_checkpoint_that_does_not_fit(capsys, tmp_path, weights, d
 
 
 def test_every_numeric_flag_has_a_check():
-    """A new int / float flag comes with its check beside it (the issue's rule)."""
+    """A new int / float flag comes with its check beside it (TrainConfig validates each)."""
     from dataclasses import fields
 
     from stereowide_ros.train import TrainConfig
