@@ -45,7 +45,7 @@ def bag(tmp_path_factory):
 @pytest.mark.xfail(
     strict=True,
     reason="the recipe does not yet lower the error on this source within a test's budget: "
-    "40 steps raise the raw non-occluded error (docs/adaptation.md, What it gives)",
+    "40 steps raise the raw non-occluded error (docs/adaptation.md, Synthetic source)",
 )
 def test_adaptation_on_a_synthetic_bag_lowers_the_error(bag, tmp_path):
     frames = read_source(bag.path, D)
