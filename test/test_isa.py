@@ -151,6 +151,19 @@ def test_a_cpu_without_avx512_never_loads_an_avx512_library(epyc, tmp_path, monk
     assert loader.status(corr.SOURCE) == "avx2"
 
 
+def test_an_installed_library_is_named_by_its_source_and_its_flags():
+    """A library built from the same source with other flags (an older release's generic
+    build, say) never carries the name the loader looks for."""
+    from dataclasses import replace
+
+    src, v = NATIVE / "sgm_kernel.c", isa.VARIANTS["generic"]
+    text = src.read_bytes()
+    name = isa.library_name(src, v, text)
+    assert name == isa.library_name(src, v, text) and name.startswith("sgm_kernel-generic-")
+    assert name != isa.library_name(src, replace(v, cflags=("-march=x86-64-v2",)), text)
+    assert name != isa.library_name(src, v, text + b"\n")
+
+
 def _compile(cc: str, source: Path, variant: isa.Variant, out: Path, mach: str | None) -> Path:
     res = subprocess.run(
         isa.compile_command(cc, source, variant, out, mach), capture_output=True, text=True

@@ -262,6 +262,7 @@ def test_params_file_and_invalid_start_values(weights, pair, tmp_path):
     for bad, says in (
         ({"max_disparity": 0}, "max_disparity"),
         ({"sgm_p1": 8}, "'sgm_p1' to '8' of type 'INTEGER'"),
+        ({"sgm_p1": 8}, "wants a decimal point: 8.0, not 8"),
     ):
         with NodeProcess({"weights": weights, **bad}) as node:
             node.proc.wait(60)

@@ -68,11 +68,18 @@ def _closure(extras: set[str]) -> set[str]:
     return seen
 
 
+@pytest.fixture(autouse=True)
+def _pip_install():
+    """The check reads pip's metadata: of the package (make install) and of the ROS wheels (a
+    colcon workspace on apt's ROS has neither in this form)."""
+    for dist in ("stereowide_ros", "ros-jazzy-rclpy"):
+        try:
+            md.distribution(dist)
+        except md.PackageNotFoundError:
+            pytest.skip(f"{dist} is not pip-installed here (make install)")
+
+
 def test_every_import_of_the_package_is_a_requirement():
-    try:
-        md.distribution("stereowide_ros")
-    except md.PackageNotFoundError:
-        pytest.skip("stereowide_ros is not installed (make install)")
     provided = _closure({"ros"})
     by_module = md.packages_distributions()
     ours = {"stereowide_ros"}

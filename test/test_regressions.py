@@ -53,6 +53,8 @@ def test_runtime_memory_budget_and_precision_reach_the_matcher(weights, monkeypa
             assert node.matcher.inference.memory_budget_mb == 64.0
             assert node.matcher.inference.precision == "fp32"
             # and the kernels of a frame computed after the change get the new budget
+            if nc.library() is None:
+                pytest.skip("the C correlation kernel is not available: nothing to spy on")
             seen = []
             real = nc._chunk_rows
 

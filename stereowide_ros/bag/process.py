@@ -363,7 +363,14 @@ def load_matcher(params: NodeParams):
 def _write_png(png_dir: Path, index: int, stamp_ns: int, msg) -> None:
     d = decode_disparity(msg)
     span = max(float(msg.max_disparity - msg.min_disparity), 1.0)
-    save_png(png_dir / f"{index:06d}_{stamp_ns}.png", colorize_disparity(d, span))
+    path = png_dir / f"{index:06d}_{stamp_ns}.png"
+    save_png(path, colorize_disparity(d, span))
+    # durable before the pair is: --resume skips a pair the bag holds, so its picture must exist
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 @dataclass

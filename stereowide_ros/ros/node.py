@@ -515,6 +515,8 @@ def main(args=None) -> int:
             hint = (
                 " (a double parameter wants a decimal point: 8.0, not 8)"
                 if isinstance(exc, InvalidParameterTypeException)
+                and "of type 'INTEGER', expecting type" in str(exc)
+                and "DOUBLE" in str(exc).rsplit("expecting type", 1)[-1]
                 else ""
             )
             print(f"[stereowide] cannot start: {exc}{hint}", file=sys.stderr, flush=True)

@@ -232,6 +232,9 @@ def compile_command(
 
 
 def library_name(source: Path, variant: Variant, text: bytes) -> str:
-    """The installed library's file name: the source's hash in it, so a library never outlives
-    the source it was built from (an edited checkout, a partial upgrade)."""
-    return f"{source.stem}-{variant.name}-{hashlib.sha256(text).hexdigest()[:12]}.so"
+    """The installed library's file name: the hash of the source and its compiler flags in it,
+    so a library never outlives the source or flags it was built from (an edited checkout, a
+    partial upgrade)."""
+    flags = " ".join(compile_command("cc", source, variant, Path("out"))).encode()
+    digest = hashlib.sha256(text + b"\0" + flags).hexdigest()[:12]
+    return f"{source.stem}-{variant.name}-{digest}.so"
