@@ -20,6 +20,7 @@ from node_harness import (
     Driver,
     NodeProcess,
     ParamClient,
+    camera_info,
     colour_pair,
     disparity_array,
     stamp,
@@ -171,6 +172,30 @@ def test_unsupported_encoding_is_logged_and_skipped(weights, pair):
         (-5, 250),
         (31, 0),
     ]
+
+
+def test_a_camera_info_that_arrives_after_its_images_is_the_one_used(weights, pair):
+    """camera_info travels on its own topic: when the focal length changes and the new info
+    reaches the node a little after the pair it belongs to, the pair still gets it (not the
+    previous frame's)."""
+    h, w = pair.left.shape[:2]
+    drv = Driver(ns="/t6b")
+    try:
+        with NodeProcess(_base(weights), ns="/t6b") as node:
+            drv.wait_for_node()
+            drv.publish_pair(pair.left, pair.right, stamp(41))  # infos first: f = FX
+            assert drv.wait_for(1, 30), node.output
+            drv.publish_pair(pair.left, pair.right, stamp(42), info=False)
+            time.sleep(0.05)  # the images are on their way; the new infos follow
+            for side, pub in (("left", drv.left_info), ("right", drv.right_info)):
+                m = camera_info(stamp(42), w, h, side == "right")
+                m.k[0] = m.k[4] = m.p[0] = m.p[5] = 2 * FX
+                m.p[3] = -2 * FX * BASELINE if side == "right" else 0.0
+                pub.publish(m)
+            assert drv.wait_for(2, 30), node.output
+    finally:
+        drv.close()
+    assert [(m.header.stamp.sec, m.f) for m in drv.received] == [(41, FX), (42, 2 * FX)]
 
 
 def test_confidence_and_no_camera_info(weights, pair):

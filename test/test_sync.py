@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from stereowide_ros.ros.sync import ApproximateTimeSync, PairSynchronizer, SyncConfig
+from stereowide_ros.ros.sync import ApproximateTimeSync, PairSynchronizer, StampCache, SyncConfig
 
 S = 10**9  # the cases' time unit: one second
 
@@ -198,3 +198,19 @@ def test_pair_synchronizer_exact_unchanged():
     assert ps.add("left", 7, "x") == [("x", "r7", 7)] and ps.flush() == []
     with pytest.raises(ValueError):
         ps.add("middle", 1, "m")
+
+
+def test_stamp_cache_wait_for_ends_when_that_stamp_or_a_later_one_arrives():
+    import threading
+
+    c = StampCache(5)
+    c.add(10, "a")
+    assert c.wait_for(10, 0.0) and c.wait_for(5, 0.0)  # already there: no wait
+    assert not c.wait_for(11, 0.05)  # nothing newer comes
+    t = threading.Timer(0.05, lambda: (c.add(9, "old"), c.add(12, "b")))
+    t.start()
+    try:
+        assert c.wait_for(11, 10.0)  # the later stamp ends the wait (an older one does not)
+    finally:
+        t.join()
+    assert c.get(12) == ("b", True)

@@ -76,6 +76,10 @@ def descriptor(spec: ParamSpec) -> ParameterDescriptor:
     return d
 
 
+# how long a pair waits for the camera_info of its stamp when the cameras send one per image
+INFO_WAIT_S = 0.2
+
+
 def _ours(params) -> dict:
     """name -> value of the node's own parameters in a set (use_sim_time and the QoS overrides
     are rclpy's)."""
@@ -110,6 +114,8 @@ class StereoWideNode(Node):
         # images the synchronisers replaced by parameter changes had discarded
         self._unmatched_before = 0
         self.info = {"left": StampCache(20), "right": StampCache(20)}
+        # did the last pair find camera_info of its own stamp (then the next one waits for its)
+        self._info_per_frame = True
         self.health = HealthMonitor(self.params.diagnostics_stall_seconds)
         self.frames_in = 0
         self.frames_out = 0
@@ -366,8 +372,16 @@ class StereoWideNode(Node):
         """The (left, right) camera_info for a pair stamped ``stamp_ns`` (None: none yet);
         without one, rectification cannot run (the pair is rejected), plain matching publishes
         f = t = 0."""
+        if self._info_per_frame:
+            # the driver stamps a camera_info per image, but it travels on its own topic and may
+            # arrive after the pair: wait briefly for it rather than take the previous frame's
+            # (a focal length or baseline change would be published one frame late)
+            deadline = time.monotonic() + INFO_WAIT_S
+            for side in ("left", "right"):
+                self.info[side].wait_for(stamp_ns, max(0.0, deadline - time.monotonic()))
         li, l_exact = self.info["left"].get(stamp_ns)
         ri, r_exact = self.info["right"].get(stamp_ns)
+        self._info_per_frame = l_exact and r_exact
         if li is None or ri is None:
             if rectify:
                 self._warn_once(

@@ -312,6 +312,8 @@ class StampCache(Generic[T]):
         self._sorted: list[int] | None = None
         self.size = size
         self._lock = threading.Lock()
+        self._added = threading.Condition(self._lock)
+        self._newest: int | None = None
 
     def add(self, stamp_ns: int, item: T) -> None:
         with self._lock:
@@ -320,6 +322,16 @@ class StampCache(Generic[T]):
             while self.size is not None and len(self._d) > self.size:
                 self._d.popitem(last=False)
             self._sorted = None
+            self._newest = stamp_ns if self._newest is None else max(self._newest, stamp_ns)
+            self._added.notify_all()
+
+    def wait_for(self, stamp_ns: int, timeout: float) -> bool:
+        """Wait (at most ``timeout`` s) until an item stamped ``stamp_ns`` or later is in; True
+        when one is.  Another thread's ``add`` ends the wait."""
+        with self._lock:
+            return self._added.wait_for(
+                lambda: self._newest is not None and self._newest >= stamp_ns, timeout
+            )
 
     def __len__(self) -> int:
         return len(self._d)
