@@ -3,6 +3,7 @@ checkpoint loads and runs, the bag tool refuses an output inside its input, and 
 readout flags give the library's numbers."""
 
 import time
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -20,6 +21,28 @@ from stereowide_ros.ros.node import StereoWideNode
 from test_bag import TS, _messages
 
 
+@contextmanager
+def _node(weights):
+    """The node in this process, on a context of its own (its callbacks called directly)."""
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        node = StereoWideNode(
+            context=ctx,
+            parameter_overrides=[
+                Parameter("weights", value=weights),
+                Parameter("use_compile", value=False),
+            ],
+        )
+        try:
+            yield node
+        finally:
+            node.shutdown()
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
 def test_runtime_memory_budget_and_precision_reach_the_matcher(weights, monkeypatch):
     """A runtime set of memory_budget_mb (or precision) must change the InferenceConfig the next
     frame is computed with, not only the parameter.  The worker applies the parameters a pair
@@ -27,53 +50,38 @@ def test_runtime_memory_budget_and_precision_reach_the_matcher(weights, monkeypa
     from stereowide_ros.image_msgs import numpy_to_image
     from stereowide_ros.model.native import corr as nc
 
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    try:
-        node = StereoWideNode(
-            context=ctx,
-            parameter_overrides=[
-                Parameter("weights", value=weights),
-                Parameter("use_compile", value=False),
-            ],
+    with _node(weights) as node:
+        assert node.matcher.inference.memory_budget_mb == 512.0
+        res = node.set_parameters(
+            [Parameter("memory_budget_mb", value=64.0), Parameter("precision", value="fp32")]
         )
-        try:
-            assert node.matcher.inference.memory_budget_mb == 512.0
-            res = node.set_parameters(
-                [Parameter("memory_budget_mb", value=64.0), Parameter("precision", value="fp32")]
-            )
-            assert all(r.successful for r in res), [r.reason for r in res]
-            bad = node.set_parameters([Parameter("precision", value="fp8")])[0]
-            assert not bad.successful and "precision" in bad.reason
-            assert node.params.memory_budget_mb == 64.0 and node.params.precision == "fp32"
-            # the next pair is computed with them (what the inference thread runs per pair)
-            s0 = make_pair(SyntheticConfig(height=24, width=40, max_disp=6), seed=2)
-            lm, rm = numpy_to_image(s0.left, "mono8"), numpy_to_image(s0.right, "mono8")
-            node._process((lm, 0.0), (rm, 0.0), 0, node.params, [False])
-            assert node.matcher.inference.memory_budget_mb == 64.0
-            assert node.matcher.inference.precision == "fp32"
-            # and the kernels of a frame computed after the change get the new budget
-            if nc.library() is None:
-                pytest.skip("the C correlation kernel is not available: nothing to spy on")
-            seen = []
-            real = nc._chunk_rows
+        assert all(r.successful for r in res), [r.reason for r in res]
+        bad = node.set_parameters([Parameter("precision", value="fp8")])[0]
+        assert not bad.successful and "precision" in bad.reason
+        assert node.params.memory_budget_mb == 64.0 and node.params.precision == "fp32"
+        # the next pair is computed with them (what the inference thread runs per pair)
+        s0 = make_pair(SyntheticConfig(height=24, width=40, max_disp=6), seed=2)
+        lm, rm = numpy_to_image(s0.left, "mono8"), numpy_to_image(s0.right, "mono8")
+        node._process((lm, 0.0), (rm, 0.0), 0, node.params, [False])
+        assert node.matcher.inference.memory_budget_mb == 64.0
+        assert node.matcher.inference.precision == "fp32"
+        # and the kernels of a frame computed after the change get the new budget
+        if nc.library() is None:
+            pytest.skip("the C correlation kernel is not available: nothing to spy on")
+        seen = []
+        real = nc._chunk_rows
 
-            def spy(h, w, bytes_per_row, memory_budget_mb):
-                seen.append(memory_budget_mb)
-                return real(h, w, bytes_per_row, memory_budget_mb)
+        def spy(h, w, bytes_per_row, memory_budget_mb):
+            seen.append(memory_budget_mb)
+            return real(h, w, bytes_per_row, memory_budget_mb)
 
-            monkeypatch.setattr(nc, "_chunk_rows", spy)
-            s = make_pair(SyntheticConfig(height=24, width=40, max_disp=6), seed=1)
-            lm, rm = numpy_to_image(s.left, "mono8"), numpy_to_image(s.right, "mono8")
-            assert node.set_parameters([Parameter("memory_budget_mb", value=16.0)])[0].successful
-            published = [False]
-            node._process((lm, 0.0), (rm, 0.0), 1, node.params, published)
-            assert published[0] and seen and set(seen) == {16.0}, seen
-        finally:
-            node.shutdown()
-            node.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=ctx)
+        monkeypatch.setattr(nc, "_chunk_rows", spy)
+        s = make_pair(SyntheticConfig(height=24, width=40, max_disp=6), seed=1)
+        lm, rm = numpy_to_image(s.left, "mono8"), numpy_to_image(s.right, "mono8")
+        assert node.set_parameters([Parameter("memory_budget_mb", value=16.0)])[0].successful
+        published = [False]
+        node._process((lm, 0.0), (rm, 0.0), 1, node.params, published)
+        assert published[0] and seen and set(seen) == {16.0}, seen
 
 
 def test_a_set_another_callback_refuses_changes_nothing(weights):
@@ -81,35 +89,20 @@ def test_a_set_another_callback_refuses_changes_nothing(weights):
     neither the parameters nor the synchroniser (with its queued images) change."""
     from rcl_interfaces.msg import SetParametersResult
 
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    try:
-        node = StereoWideNode(
-            context=ctx,
-            parameter_overrides=[
-                Parameter("weights", value=weights),
-                Parameter("use_compile", value=False),
-            ],
+    with _node(weights) as node:
+        # rclpy calls the newest callback first: re-added, ours runs before the refusal
+        node.remove_on_set_parameters_callback(node._on_set_parameters)
+        node.add_on_set_parameters_callback(
+            lambda params: SetParametersResult(successful=False, reason="not now")
         )
-        try:
-            # rclpy calls the newest callback first: re-added, ours runs before the refusal
-            node.remove_on_set_parameters_callback(node._on_set_parameters)
-            node.add_on_set_parameters_callback(
-                lambda params: SetParametersResult(successful=False, reason="not now")
-            )
-            node.add_on_set_parameters_callback(node._on_set_parameters)
-            sync, params = node.sync, node.params
-            res = node.set_parameters(
-                [Parameter("approximate_sync", value=True), Parameter("precision", value="fp32")]
-            )
-            assert not any(r.successful for r in res)
-            assert node.sync is sync and node.params is params
-            assert node.get_parameter("approximate_sync").value is False
-        finally:
-            node.shutdown()
-            node.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=ctx)
+        node.add_on_set_parameters_callback(node._on_set_parameters)
+        sync, params = node.sync, node.params
+        res = node.set_parameters(
+            [Parameter("approximate_sync", value=True), Parameter("precision", value="fp32")]
+        )
+        assert not any(r.successful for r in res)
+        assert node.sync is sync and node.params is params
+        assert node.get_parameter("approximate_sync").value is False
 
 
 @pytest.mark.parametrize(
