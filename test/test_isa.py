@@ -162,6 +162,8 @@ def test_an_installed_library_is_named_by_its_source_and_its_flags():
     assert name == isa.library_name(src, v, text) and name.startswith("sgm_kernel-generic-")
     assert name != isa.library_name(src, replace(v, cflags=("-march=x86-64-v2",)), text)
     assert name != isa.library_name(src, v, text + b"\n")
+    # the same name whatever folder the source is read from (the checkout, site-packages)
+    assert name == isa.library_name(Path("elsewhere") / src.name, v, text)
 
 
 def _compile(cc: str, source: Path, variant: isa.Variant, out: Path, mach: str | None) -> Path:

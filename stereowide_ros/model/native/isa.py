@@ -235,6 +235,7 @@ def library_name(source: Path, variant: Variant, text: bytes) -> str:
     """The installed library's file name: the hash of the source and its compiler flags in it,
     so a library never outlives the source or flags it was built from (an edited checkout, a
     partial upgrade)."""
-    flags = " ".join(compile_command("cc", source, variant, Path("out"))).encode()
+    # the file's name only: setup.py builds from the checkout, the loader looks in site-packages
+    flags = " ".join(compile_command("cc", Path(source.name), variant, Path("out"))).encode()
     digest = hashlib.sha256(text + b"\0" + flags).hexdigest()[:12]
     return f"{source.stem}-{variant.name}-{digest}.so"
