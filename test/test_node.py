@@ -288,15 +288,33 @@ def test_params_file_and_invalid_start_values(weights, pair, tmp_path):
         ({"max_disparity": 0}, "max_disparity"),
         ({"sgm_p1": 8}, "'sgm_p1' to '8' of type 'INTEGER'"),
         ({"sgm_p1": 8}, "wants a decimal point: 8.0, not 8"),
+        ({"sgm_p1": 80}, "wants a decimal point: 80.0, not 80"),
     ):
         with NodeProcess({"weights": weights, **bad}) as node:
             node.proc.wait(60)
             out = node.output
             assert node.proc.returncode == 2 and "cannot start" in out and says in out, out
             assert "Traceback" not in out, out
+    with NodeProcess({}, args=["--params-file", str(tmp_path / "missing.yaml")]) as node:
+        node.proc.wait(60)
+        out = node.output
+        assert node.proc.returncode == 2 and "cannot start" in out and "missing.yaml" in out, out
+        assert "Traceback" not in out, out
     with NodeProcess({"weights": weights, "device": "tpu"}) as node:
         node.proc.wait(60)
         assert node.proc.returncode == 2 and "device 'tpu'" in node.output, node.output
+
+
+def test_the_launcher_runs_the_installed_package_from_any_folder(tmp_path, weights):
+    """Started from a folder holding a stereowide_ros/ of its own (a checkout), `ros2 run`'s
+    launcher still runs the installed package, not that folder's sources."""
+    (tmp_path / "stereowide_ros").mkdir()
+    (tmp_path / "stereowide_ros" / "__init__.py").write_text("raise SystemExit('the cwd copy')\n")
+    with NodeProcess({"weights": str(tmp_path / "none.pt")}, cwd=tmp_path) as node:
+        node.proc.wait(60)
+        out = node.output
+    assert "the cwd copy" not in out and node.proc.returncode == 2, out
+    assert "cannot start" in out, out
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])

@@ -12,6 +12,7 @@ complete pair is processed, older unprocessed pairs are dropped and counted.
 
 from __future__ import annotations
 
+import re
 import signal
 import sys
 import threading
@@ -497,15 +498,24 @@ class StereoWideNode(Node):
         self._worker.join(timeout=30.0)
 
 
+class StartError(RuntimeError):
+    """rclpy could not start with the given arguments."""
+
+
 @contextmanager
 def ros_session(args=None, signal_handlers: bool = True):
     """``with ros_session(): ...`` - rclpy.init / try_shutdown (Jazzy's rclpy.init is not yet a
     context manager).  ``signal_handlers=False``: the caller handles SIGINT/SIGTERM itself."""
     from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init(
-        args=args, signal_handler_options=None if signal_handlers else SignalHandlerOptions.NO
-    )
+    from rclpy._rclpy_pybind11 import RCLError
+
+    try:
+        rclpy.init(
+            args=args, signal_handler_options=None if signal_handlers else SignalHandlerOptions.NO
+        )
+    except RCLError as exc:  # the ROS arguments: an unreadable --params-file, a bad remap
+        raise StartError(f"ROS arguments refused: {exc}") from exc
     try:
         yield
     finally:
@@ -519,44 +529,50 @@ def main(args=None) -> int:
     # 0.1 s, so shutdown is deterministic (rclpy's handler shuts the context down under the node,
     # /rosout and the frame in flight included) and a second Ctrl-C changes nothing.
     stop = threading.Event()
-    with ros_session(args, signal_handlers=False):
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
-        try:
-            node = StereoWideNode()
-        except (WeightsError, ValueError, ParameterException) as exc:
-            # rclpy's ParameterException: a -p value of the wrong type or outside its range
-            hint = (
-                " (a double parameter wants a decimal point: 8.0, not 8)"
-                if isinstance(exc, InvalidParameterTypeException)
-                and "of type 'INTEGER', expecting type" in str(exc)
-                and "DOUBLE" in str(exc).rsplit("expecting type", 1)[-1]
-                else ""
-            )
-            print(f"[stereowide] cannot start: {exc}{hint}", file=sys.stderr, flush=True)
-            return 2
-        node.get_logger().info(note)
-        if tuned and not single_arena():
-            node.get_logger().warning(
-                "MALLOC_ARENA_MAX is not 1: the inference thread page-faults its frame memory in "
-                "again on every frame (~0.5 s at KITTI size); `ros2 run stereowide_ros node` sets "
-                "it, or export MALLOC_ARENA_MAX=1 before starting the node"
-            )
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        try:
-            while not stop.is_set() and rclpy.ok():
-                executor.spin_once(timeout_sec=0.1)
-        except ExternalShutdownException:
-            pass
-        finally:
-            node.get_logger().info(
-                f"shutting down: {node.frames_out} disparity images published, "
-                f"{node.dropped_stale} stale pairs dropped, rejected {node.rejected or 'none'}"
-            )
-            node.shutdown()
-            executor.shutdown()
-            node.destroy_node()
+    try:
+        with ros_session(args, signal_handlers=False):
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: stop.set())
+            try:
+                node = StereoWideNode()
+            except (WeightsError, ValueError, ParameterException) as exc:
+                # rclpy's ParameterException: a -p value of the wrong type or outside its range
+                given = re.search(
+                    r"to '(-?\d+)' of type 'INTEGER', expecting type '\w*\.?DOUBLE", str(exc)
+                )
+                hint = (
+                    f" (a double parameter wants a decimal point: {given[1]}.0, not {given[1]})"
+                    if isinstance(exc, InvalidParameterTypeException) and given
+                    else ""
+                )
+                print(f"[stereowide] cannot start: {exc}{hint}", file=sys.stderr, flush=True)
+                return 2
+            node.get_logger().info(note)
+            if tuned and not single_arena():
+                node.get_logger().warning(
+                    "MALLOC_ARENA_MAX is not 1: the inference thread page-faults its frame "
+                    "memory in again on every frame (~0.5 s at KITTI size); `ros2 run "
+                    "stereowide_ros node` sets it, or export MALLOC_ARENA_MAX=1 before starting "
+                    "the node"
+                )
+            executor = SingleThreadedExecutor()
+            executor.add_node(node)
+            try:
+                while not stop.is_set() and rclpy.ok():
+                    executor.spin_once(timeout_sec=0.1)
+            except ExternalShutdownException:
+                pass
+            finally:
+                node.get_logger().info(
+                    f"shutting down: {node.frames_out} disparity images published, "
+                    f"{node.dropped_stale} stale pairs dropped, rejected {node.rejected or 'none'}"
+                )
+                node.shutdown()
+                executor.shutdown()
+                node.destroy_node()
+    except StartError as exc:
+        print(f"[stereowide] cannot start: {exc}", file=sys.stderr, flush=True)
+        return 2
     return 0
 
 

@@ -32,7 +32,9 @@ class NodeProcess:
         log_path: Path | None = None,
         exe: Path | None = None,
         profile_from_env: bool = False,
+        cwd: Path | None = None,
     ) -> None:
+        self.cwd = cwd
         self.cmd = [str(exe or node_executable()), "--ros-args"]
         for k, v in params.items():
             self.cmd += ["-p", f"{k}:={str(v).lower() if isinstance(v, bool) else v}"]
@@ -57,7 +59,7 @@ class NodeProcess:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = open(self.log_path, "w")
         self.proc = subprocess.Popen(
-            self.cmd, stdout=self._log, stderr=subprocess.STDOUT, env=self.env
+            self.cmd, stdout=self._log, stderr=subprocess.STDOUT, env=self.env, cwd=self.cwd
         )
         return self
 
