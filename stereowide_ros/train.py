@@ -905,10 +905,24 @@ def train(cfg: TrainConfig) -> TrainResult:
     digest = params_digest(net)
     print(f"rank {rank} weights sha256 {digest}", flush=True)
     if world > 1:
-        import torch.distributed as dist
-
-        dist.destroy_process_group()
+        # the wrapper's reducer must not be the process group's last owner: freed from there the
+        # group's destructor joins Gloo's worker threads holding the GIL, while a worker still
+        # needs the GIL to free the tensors of the last collective (a deadlock, both ranks hung
+        # after their checkpoint); freed by destroy_process_group the group lets the GIL go
+        model = scores = loss = None
+        _leave_process_group()
     return TrainResult(step, history, str(last))
+
+
+def _leave_process_group() -> None:
+    """Destroy the default process group once nothing else holds it (see the caller)."""
+    import gc
+
+    import torch.distributed as dist
+
+    gc.collect()
+    dist.barrier()
+    dist.destroy_process_group()
 
 
 @torch.no_grad()
