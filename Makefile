@@ -33,7 +33,7 @@ test: install
 	AMENT_PREFIX_PATH=$(abspath $(VENV)) $(PY) -m pytest -q test
 
 demo: install
-	AMENT_PREFIX_PATH=$(abspath $(VENV)) $(PY) -m stereowide_ros.demo
+	AMENT_PREFIX_PATH=$(abspath $(VENV)) $(PY) -m stereowide_ros.cli.demo
 
 bench: install
 	AMENT_PREFIX_PATH=$(abspath $(VENV)) $(PY) benchmarks/bench_inference.py

@@ -112,10 +112,10 @@ setup(
     entry_points={
         "console_scripts": [
             "stereowide-node = stereowide_ros.ros.node:main",
-            "stereowide-train = stereowide_ros.train:main",
-            "stereowide-eval = stereowide_ros.evaluate:main",
-            "stereowide-bag = stereowide_ros.bag.cli:main",
-            "stereowide-adapt = stereowide_ros.adapt:main",
+            "stereowide-train = stereowide_ros.cli.train:main",
+            "stereowide-eval = stereowide_ros.cli.eval:main",
+            "stereowide-bag = stereowide_ros.cli.bag:main",
+            "stereowide-adapt = stereowide_ros.cli.adapt:main",
         ],
     },
 )

@@ -26,11 +26,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from stereowide_ros.adapt import AdaptConfig, adapt
-from stereowide_ros.adapt_source import SourceFrame
+from stereowide_ros.training.adapt import AdaptConfig, adapt
+from stereowide_ros.training.adapt_source import SourceFrame
 from stereowide_ros.data.datasets import load_split
-from stereowide_ros.evaluate import evaluate_prediction, search_range
-from stereowide_ros.matcher import StereoMatcher
+from stereowide_ros.evaluation.evaluate import evaluate_prediction, search_range
+from stereowide_ros.model.matcher import StereoMatcher
 from stereowide_ros.model.network import InferenceConfig
 from stereowide_ros.model.readout import ReadoutConfig
 

@@ -2,7 +2,7 @@
 train split only): for every frame the node's ``refine: sgm`` output (left-right check, no filled
 pixels, the shipped defaults), then for each threshold the labels' density (% of all pixels) and
 their own > 3 px error against the GT over the labelled GT pixels.  Also prints each frame's
-GT-free score (stereowide_ros.self_score) beside the node output's GT error, to see that the two
+GT-free score (training/self_score.py) beside the node output's GT error, to see that the two
 agree.
 
     .venv/bin/python benchmarks/adapt_labels.py --split ../shared/data/splits/train.txt
@@ -21,18 +21,18 @@ import numpy as np
 import torch
 
 from stereowide_ros.data.datasets import load_split
-from stereowide_ros.evaluate import search_range
-from stereowide_ros.matcher import StereoMatcher
-from stereowide_ros.metrics import bad_pixel_rate, interpolate_background
+from stereowide_ros.evaluation.evaluate import search_range
+from stereowide_ros.model.matcher import StereoMatcher
+from stereowide_ros.evaluation.metrics import bad_pixel_rate, interpolate_background
 from stereowide_ros.model.network import InferenceConfig
-from stereowide_ros.pseudo_labels import (
+from stereowide_ros.training.pseudo_labels import (
     LabelCache,
     cached_node_output,
     label_quality,
     labels_from,
 )
-from stereowide_ros.self_score import frame_score
-from stereowide_ros.train import params_digest
+from stereowide_ros.training.self_score import frame_score
+from stereowide_ros.training.train import params_digest
 
 ROOT = Path(__file__).resolve().parents[1]
 THRESHOLDS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)

@@ -16,11 +16,16 @@ import time
 
 import torch
 
-from stereowide_ros import calib_health
+from stereowide_ros.camera import calib_health
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
-from stereowide_ros.image_msgs import numpy_to_image
-from stereowide_ros.params import BY_NAME
-from stereowide_ros.pipeline import Calibration, NodeParams, compute_disparity_msg, load_matcher
+from stereowide_ros.camera.image_msgs import numpy_to_image
+from stereowide_ros.pipeline.params import BY_NAME
+from stereowide_ros.pipeline.pair import (
+    Calibration,
+    NodeParams,
+    compute_disparity_msg,
+    load_matcher,
+)
 
 
 def main() -> int:

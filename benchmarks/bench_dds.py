@@ -27,7 +27,7 @@ import rclpy
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image
 from stereo_msgs.msg import DisparityImage
-from stereowide_ros.image_msgs import float_image, numpy_to_image
+from stereowide_ros.camera.image_msgs import float_image, numpy_to_image
 kind, frames, hz = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
 rclpy.init()
 n = rclpy.create_node("bench_pub")

@@ -30,7 +30,7 @@ from stereowide_ros import (
     StereoMatcher,
     StereoNetwork,
 )
-from stereowide_ros.memory import reuse_freed_memory
+from stereowide_ros.model.memory import reuse_freed_memory
 from stereowide_ros.model.correlation import learned_fast, learned_reference
 from stereowide_ros.model.native import corr as native_corr
 from stereowide_ros.model.native import kernels as native_kernels
@@ -112,7 +112,7 @@ def node_overhead(matcher_cfg: InferenceConfig, frames: int = 10) -> tuple[float
     from sensor_msgs.msg import Image
     from stereo_msgs.msg import DisparityImage
 
-    from stereowide_ros.image_msgs import numpy_to_image
+    from stereowide_ros.camera.image_msgs import numpy_to_image
     from stereowide_ros.model.checkpoint import save_checkpoint
     from stereowide_ros.ros.node import StereoWideNode
     from stereowide_ros.ros.ros_env import apply_dds_profile
@@ -189,9 +189,9 @@ def node_round_trip(
     node frame, the same pair through the library in this process with the node's settings
     (NodeParams' inference and readout), while the node idles: the node's overhead, interleaved."""
     from stereowide_ros.data.datasets import load_entry
-    from stereowide_ros.demo import Client
-    from stereowide_ros.evaluate import search_range
-    from stereowide_ros.image_msgs import header_at, numpy_to_image, stereo_camera_infos
+    from stereowide_ros.cli.demo import Client
+    from stereowide_ros.evaluation.evaluate import search_range
+    from stereowide_ros.camera.image_msgs import header_at, numpy_to_image, stereo_camera_infos
     from stereowide_ros.ros.node_process import NodeProcess
     from stereowide_ros.ros.ros_env import apply_dds_profile
 
@@ -200,8 +200,8 @@ def node_round_trip(
     D = search_range(frame)
     h, w = s.left.shape[:2]
     enc = "rgb8" if s.left.ndim == 3 else "mono8"
-    from stereowide_ros.params import NodeParams
-    from stereowide_ros.pipeline import load_matcher
+    from stereowide_ros.pipeline.params import NodeParams
+    from stereowide_ros.pipeline.pair import load_matcher
 
     params = NodeParams(max_disparity=D)
     matcher = load_matcher(params)

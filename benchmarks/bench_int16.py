@@ -52,9 +52,9 @@ def main() -> None:
     from bench_isa import textured_pair
     from stereowide_ros import InferenceConfig, StereoMatcher
     from stereowide_ros.data.datasets import load_entry
-    from stereowide_ros.memory import reuse_freed_memory
+    from stereowide_ros.model.memory import reuse_freed_memory
     from stereowide_ros.model.native import kernels
-    from stereowide_ros.params import NodeParams
+    from stereowide_ros.pipeline.params import NodeParams
 
     reuse_freed_memory()  # the node's allocator setting (memory.py)
     if args.data.is_dir():

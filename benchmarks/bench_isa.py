@@ -66,7 +66,7 @@ def child(row: str, size: str, frames: int) -> None:
     from bench_inference import correlation_flops, feature_flops, matmul_gflops
 
     from stereowide_ros import InferenceConfig, StereoMatcher
-    from stereowide_ros.memory import reuse_freed_memory
+    from stereowide_ros.model.memory import reuse_freed_memory
     from stereowide_ros.model.native import kernels
 
     reuse_freed_memory()  # the node's allocator setting (memory.py): no page faults per frame
@@ -81,7 +81,7 @@ def child(row: str, size: str, frames: int) -> None:
         )
     )
     uses = {u.stage: u.describe() for u in kernels.in_use("cpu", m.inference.native_kernel)}
-    from stereowide_ros.params import NodeParams
+    from stereowide_ros.pipeline.params import NodeParams
 
     rc = NodeParams().readout_config()  # the node's defaults: SGM, sub-pixel (with alignment)
     assert rc.refine == "sgm"

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from stereowide_ros import InferenceConfig, NetworkConfig, StereoMatcher, StereoNetwork
-from stereowide_ros.memory import reuse_freed_memory
+from stereowide_ros.model.memory import reuse_freed_memory
 
 
 def main() -> None:

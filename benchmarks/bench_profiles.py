@@ -21,11 +21,11 @@ import torch
 
 from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
-from stereowide_ros.memory import reuse_freed_memory
+from stereowide_ros.model.memory import reuse_freed_memory
 from stereowide_ros.model.checkpoint import default_weights_path
 from stereowide_ros.model.native import corr as native_corr
 from stereowide_ros.model.sgm import SgmConfig
-from stereowide_ros.sgbm import run_sgbm, stereo_image_proc_defaults, tuned
+from stereowide_ros.evaluation.sgbm import run_sgbm, stereo_image_proc_defaults, tuned
 
 PROFILES = {  # name: (weights file, precision, downscale, refine, sgm paths)
     "S7-learned fp32 full (the default but precision)": ("s7_learned.pt", "fp32", 1, "sgm", 4),

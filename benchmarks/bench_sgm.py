@@ -28,11 +28,11 @@ import numpy as np
 import torch
 
 from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
-from stereowide_ros.matcher import to_gray
-from stereowide_ros.memory import reuse_freed_memory
+from stereowide_ros.model.matcher import to_gray
+from stereowide_ros.model.memory import reuse_freed_memory
 from stereowide_ros.model import sgm
 from stereowide_ros.model.sgm import SgmConfig
-from stereowide_ros.params import NodeParams
+from stereowide_ros.pipeline.params import NodeParams
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -200,7 +200,7 @@ def main() -> None:
     )
 
     import cv2  # noqa: F401  (OpenCV's own timing below)
-    from stereowide_ros.sgbm import run_sgbm, tuned
+    from stereowide_ros.evaluation.sgbm import run_sgbm, tuned
 
     run_sgbm(left, right, tuned(), D)
     t_sgbm = statistics.median(

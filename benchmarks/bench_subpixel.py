@@ -56,7 +56,7 @@ def main() -> int:
     if args.repeats < 1 or args.frames < 0:
         print("bench_subpixel: error: --repeats must be >= 1, --frames >= 0", file=sys.stderr)
         return 2
-    from stereowide_ros.matcher import to_gray
+    from stereowide_ros.model.matcher import to_gray
     from stereowide_ros.model import sgm
 
     z = np.load(folder / "nb.npz")

@@ -10,7 +10,7 @@
 Both steps do the same work per step apart from what the flags change: sample a batch of patches
 (28x28 for S7, 12 px context, D = 128), bf16 autocast towers (on AMX/AVX512-BF16 CPUs, as the
 trainer's --bf16 auto), forward, cross-entropy, backward, Adam step.  "old" is the trainer's step
-as it was before the fast head (stereowide_ros.train._Forward with fast=False: model.correlation's
+as it was before the fast head (training/train.py TrainingForward with fast=False: correlation.py's
 learned_sparse, 64 GT pixels per patch, one patch per crop); "new" is the trainer's default path
 (learned_sparse_train, --new-* flags).  The two alternate round by round, so machine load hits both
 alike; each prints the median over rounds of patches/s and GT pixels/s (loss terms per second).
@@ -76,7 +76,7 @@ def main(argv=None) -> int:
     from stereowide_ros.model.checkpoint import load_checkpoint
     from stereowide_ros.model.network import NetworkConfig, StereoNetwork
     from stereowide_ros.model.siamese import SiameseConfig
-    from stereowide_ros.train import TrainConfig, _Forward, _use_bf16, masked_loss
+    from stereowide_ros.training.train import TrainConfig, TrainingForward, _use_bf16, masked_loss
 
     if os.path.isfile(args.split):
         samples = load_split(args.split)
@@ -99,12 +99,12 @@ def main(argv=None) -> int:
         raise SystemExit("--batch must be a multiple of --new-strip")
     steps = {
         "old": (
-            _Forward(net, D, bf16, rows, fast=False),
+            TrainingForward(net, D, bf16, rows, fast=False),
             PatchSampler(samples, PatchConfig(P, D, m, 64, True), 1),
             args.batch,
         ),
         "new": (
-            _Forward(net, D, bf16, rows, fast=True, bf16_head=args.new_bf16_head == "on"),
+            TrainingForward(net, D, bf16, rows, fast=True, bf16_head=args.new_bf16_head == "on"),
             PatchSampler(
                 samples, PatchConfig(P, D, m, args.new_pixels, True, strip=args.new_strip), 1
             ),

@@ -21,15 +21,15 @@ from pathlib import Path
 import numpy as np
 
 from stereowide_ros.data.datasets import load_split
-from stereowide_ros.demo import Client
-from stereowide_ros.evaluate import evaluate_prediction, search_range
-from stereowide_ros.image_msgs import decode_disparity, header_at, stereo_camera_infos
+from stereowide_ros.cli.demo import Client
+from stereowide_ros.evaluation.evaluate import evaluate_prediction, search_range
+from stereowide_ros.camera.image_msgs import decode_disparity, header_at, stereo_camera_infos
 from stereowide_ros.ros.node_process import NodeProcess
 from stereowide_ros.ros.ros_env import apply_dds_profile, use_local_discovery
 
 
 def publish(client: Client, img_l: np.ndarray, img_r: np.ndarray, stamp_ns: int) -> None:
-    from stereowide_ros.image_msgs import numpy_to_image
+    from stereowide_ros.camera.image_msgs import numpy_to_image
 
     h, w = img_l.shape[:2]
     li, ri = stereo_camera_infos(stamp_ns, w, h, 0.8 * w, 0.12)

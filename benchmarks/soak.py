@@ -35,8 +35,8 @@ from pathlib import Path
 import numpy as np
 import psutil
 
-from stereowide_ros.image_msgs import numpy_to_image
-from stereowide_ros.params import NodeParams, with_values
+from stereowide_ros.camera.image_msgs import numpy_to_image
+from stereowide_ros.pipeline.params import NodeParams, with_values
 from stereowide_ros.ros.node_process import NodeProcess, StereoClient
 from stereowide_ros.ros.ros_env import apply_dds_profile, use_local_discovery
 

@@ -7,7 +7,7 @@
         --train runs/strip/train.txt --held runs/strip/held.txt \
         --data-root ../shared/data --seconds 240 --seeds 11 12 --out runs/strip
 
-Each arm (strip K, seed S) is one ``stereowide-train`` run (``stereowide_ros.train.train``, the
+Each arm (strip K, seed S) is one ``stereowide-train`` run (``training.train.train``, the
 trainer's defaults apart from the flags below) from the same random init for a seed, for as many
 steps as fit into ``--seconds`` of CPU time at that strip's CPU time per step.  The time per step
 is measured first per strip, as the difference of a 3-step and a ``--calibrate``-step run (start-up
@@ -31,11 +31,11 @@ import numpy as np
 import torch
 
 from stereowide_ros.data.datasets import load_split
-from stereowide_ros.evaluate import evaluate_prediction, search_range
-from stereowide_ros.matcher import StereoMatcher
+from stereowide_ros.evaluation.evaluate import evaluate_prediction, search_range
+from stereowide_ros.model.matcher import StereoMatcher
 from stereowide_ros.model.network import InferenceConfig
 from stereowide_ros.model.readout import ReadoutConfig
-from stereowide_ros.train import TrainConfig, train
+from stereowide_ros.training.train import TrainConfig, train
 
 
 def held_out_errors(checkpoint: str, samples) -> dict[str, float]:

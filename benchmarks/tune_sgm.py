@@ -24,9 +24,9 @@ from tqdm import tqdm
 
 from stereowide_ros import StereoMatcher
 from stereowide_ros.data.datasets import load_entry, read_split
-from stereowide_ros.evaluate import search_range
-from stereowide_ros.matcher import to_gray
-from stereowide_ros.metrics import evaluate_frame, interpolate_background
+from stereowide_ros.evaluation.evaluate import search_range
+from stereowide_ros.model.matcher import to_gray
+from stereowide_ros.evaluation.metrics import evaluate_frame, interpolate_background
 from stereowide_ros.model import sgm
 
 SYNTHETIC = ("flyingthings3d/",)
@@ -125,7 +125,7 @@ def main() -> None:
     root = args.data_root or Path(args.split).resolve().parent.parent
     frames = list(cached_volumes(read_split(args.split), root, args.cache))
     if args.baselines:
-        from stereowide_ros.sgbm import run_sgbm, tuned
+        from stereowide_ros.evaluation.sgbm import run_sgbm, tuned
 
         base = {}
         for e, path in frames:

@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from stereowide_ros.data.datasets import load_entry, read_split
-from stereowide_ros.evaluate import search_range
-from stereowide_ros.matcher import to_gray
-from stereowide_ros.metrics import evaluate_frame, interpolate_background
+from stereowide_ros.evaluation.evaluate import search_range
+from stereowide_ros.model.matcher import to_gray
+from stereowide_ros.evaluation.metrics import evaluate_frame, interpolate_background
 from stereowide_ros.model import photometric, sgm, subpixel
 
 SYNTHETIC = ("flyingthings3d/",)

@@ -1,5 +1,5 @@
 # stereowide_ros node parameters, generated from params.py by
-# `python -m stereowide_ros.param_docs --write` (README: Parameters).
+# `python -m stereowide_ros.cli.param_docs --write` (README: Parameters).
 #   ros2 run stereowide_ros node --ros-args --params-file config/params.yaml
 /**:
   ros__parameters:

@@ -1,6 +1,6 @@
 """stereowide_ros: widened siamese stereo matching (Brandao et al.) for ROS 2."""
 
-from .matcher import DisparityResult, StereoMatcher, resolve_device, to_gray
+from .model.matcher import DisparityResult, StereoMatcher, resolve_device, to_gray
 from .model.network import InferenceConfig, NetworkConfig, StereoNetwork
 from .model.readout import ReadoutConfig
 from .model.sgm import SgmConfig

@@ -4,6 +4,10 @@ import pytest
 
 from stereowide_ros.ros.ros_env import PROFILE_ENV, shipped_profile, use_local_discovery
 
+# the skips grouped by reason at the end of the run; in CI a skip for a reason outside the allowed
+# list (a missing package, a failed build) fails the run
+pytest_plugins = ["skip_policy"]
+
 # Every rclpy process the tests start (in-process or children) keeps DDS discovery on loopback and
 # uses a domain of its own, so parallel runs and other machines' traffic never mix with ours.
 use_local_discovery()

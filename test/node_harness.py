@@ -15,7 +15,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
-from stereowide_ros.image_msgs import numpy_to_image
+from stereowide_ros.camera.image_msgs import numpy_to_image
 from stereowide_ros.ros.node_process import NodeProcess, StereoClient  # noqa: F401 - NodeProcess for the tests
 
 FX, CX, CY, BASELINE = 400.0, 48.0, 32.0, 0.12

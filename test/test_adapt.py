@@ -12,16 +12,27 @@ import numpy as np
 import pytest
 import torch
 
-from stereowide_ros.adapt import AdaptConfig, AdaptError, adapt, main, resume_path, split_frames
-from stereowide_ros.adapt_source import SourceError, read_source
+from stereowide_ros.training.adapt import (
+    AdaptConfig,
+    AdaptError,
+    adapt,
+    main,
+    resume_path,
+    split_frames,
+)
+from stereowide_ros.training.adapt_source import SourceError, read_source
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
-from stereowide_ros.data.synthetic_bag import write_synthetic_bag
-from stereowide_ros.matcher import StereoMatcher
-from stereowide_ros.metrics import bad_pixel_rate
+from stereowide_ros.bag.synthetic import write_synthetic_bag
+from stereowide_ros.model.matcher import StereoMatcher
+from stereowide_ros.evaluation.metrics import bad_pixel_rate
 from stereowide_ros.model.checkpoint import read_checkpoint
 from stereowide_ros.model.network import InferenceConfig
-from stereowide_ros.self_score import frame_score, window_residual, window_residual_reference
-from stereowide_ros.train import params_digest
+from stereowide_ros.training.self_score import (
+    frame_score,
+    window_residual,
+    window_residual_reference,
+)
+from stereowide_ros.training.train import params_digest
 
 D = 16
 FAST = dict(train_disp=D, eval_every=5, threads=1, progress=False, minutes=30.0)
@@ -68,7 +79,7 @@ def test_written_model_beat_the_start_on_held_out_frames_and_records_its_origin(
     assert res.written, res.message
     assert res.best_score["confirmed"] > res.start_score["confirmed"]
     # the guard's figure, recomputed from the written file on the held-out frame
-    from stereowide_ros.pseudo_labels import node_output
+    from stereowide_ros.training.pseudo_labels import node_output
 
     m = StereoMatcher.from_checkpoint(out, inference=InferenceConfig(use_compile=False))
     f = frames[3]

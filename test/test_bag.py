@@ -21,7 +21,7 @@ from sensor_msgs.msg import CameraInfo, Image
 from stereo_msgs.msg import DisparityImage
 
 from stereowide_ros import InferenceConfig, StereoMatcher
-from stereowide_ros.bag.cli import main
+from stereowide_ros.cli.bag import main
 from stereowide_ros.bag.io import (
     BAG_VERSION,
     IMAGE_TYPE,
@@ -29,9 +29,9 @@ from stereowide_ros.bag.io import (
     BagTopics,
     bag_storage,
 )
-from stereowide_ros.data.synthetic_bag import write_synthetic_bag
-from stereowide_ros.image_msgs import decode_disparity, numpy_to_image
-from stereowide_ros.pipeline import Calibration, NodeParams, compute_disparity_msg
+from stereowide_ros.bag.synthetic import write_synthetic_bag
+from stereowide_ros.camera.image_msgs import decode_disparity, numpy_to_image
+from stereowide_ros.pipeline.pair import Calibration, NodeParams, compute_disparity_msg
 
 from node_harness import NodeProcess
 
@@ -333,8 +333,8 @@ def test_process_writes_depth_and_points(tmp_path, weights, capsys):
     disparities), registered types, one per disparity; without camera_info none, and said so."""
     from sensor_msgs.msg import PointCloud2
 
-    from stereowide_ros.pipeline import compute_3d_msgs
-    from stereowide_ros.pointcloud import cloud_arrays, unpack_rgb
+    from stereowide_ros.pipeline.pair import compute_3d_msgs
+    from stereowide_ros.pipeline.pointcloud import cloud_arrays, unpack_rgb
 
     bag = write_synthetic_bag(tmp_path / "in", 2, height=48, width=64, max_disp=8, encoding="rgb8")
     out = tmp_path / "out"

@@ -19,10 +19,10 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import String
 from stereo_msgs.msg import DisparityImage
 
-from stereowide_ros.bag.cli import main
+from stereowide_ros.cli.bag import main
 from stereowide_ros.bag.io import BAG_VERSION, STORAGES, bag_qos, typestore
 from stereowide_ros.bag.salvage import SalvageReader
-from stereowide_ros.data.synthetic_bag import write_synthetic_bag
+from stereowide_ros.bag.synthetic import write_synthetic_bag
 
 TOPIC = "/stereo/disparity"
 LEFT = "/stereo/left/image_rect"

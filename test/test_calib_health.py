@@ -4,10 +4,10 @@ the levels, the node's calibration status on /diagnostics over real DDS, and the
 import numpy as np
 import pytest
 
-from stereowide_ros import calib_health as ch
-from stereowide_ros.bag.cli import main as bag_main
+from stereowide_ros.camera import calib_health as ch
+from stereowide_ros.cli.bag import main as bag_main
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
-from stereowide_ros.data.synthetic_bag import shift_down, write_synthetic_bag
+from stereowide_ros.bag.synthetic import shift_down, write_synthetic_bag
 
 from node_harness import Driver, NodeProcess, stamp
 

@@ -169,7 +169,7 @@ def test_hostile_metadata_is_a_clean_checkpoint_error(tmp_path, s4_ckpt, edit, m
 
 
 def test_hostile_checkpoint_cli_exits_2_with_a_message(tmp_path, s4_ckpt, capsys):
-    from stereowide_ros.model.checkpoint import main
+    from stereowide_ros.cli.checkpoint import main
 
     path = _hostile(tmp_path, s4_ckpt, _sia(theta=10**9))
     assert main(["info", str(path)]) == 2

@@ -15,9 +15,9 @@ from stereo_msgs.msg import DisparityImage
 
 import stereowide_ros
 from stereowide_ros import InferenceConfig, StereoMatcher
-from stereowide_ros.bag.cli import main as bag_main
+from stereowide_ros.cli.bag import main as bag_main
 from stereowide_ros.bag.io import iter_bag
-from stereowide_ros.compressed import (
+from stereowide_ros.camera.compressed import (
     CORRUPT,
     UNKNOWN_FORMAT,
     decode_compressed,
@@ -25,9 +25,9 @@ from stereowide_ros.compressed import (
     parse_format,
 )
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
-from stereowide_ros.data.synthetic_bag import write_synthetic_bag
-from stereowide_ros.image_msgs import ImageConversionError, decode_disparity, image_to_numpy
-from stereowide_ros.pipeline import NodeParams
+from stereowide_ros.bag.synthetic import write_synthetic_bag
+from stereowide_ros.camera.image_msgs import ImageConversionError, decode_disparity, image_to_numpy
+from stereowide_ros.pipeline.pair import NodeParams
 
 from node_harness import Driver, NodeProcess, camera_info, colour_pair, disparity_array, stamp
 

@@ -280,7 +280,7 @@ def test_hard_sampling_reaches_left_border_and_textureless_pixels():
 def test_frame_weights_zero_never_sampled():
     a, b = _frame(40, 80, 3, name="kitti/a"), _frame(40, 80, 9, name="synthetic/b")
     cfg = PatchConfig(patch=10, max_disp=16, context=4, pixels_per_patch=8, augment=False)
-    from stereowide_ros.train import frame_weights
+    from stereowide_ros.training.train import frame_weights
 
     w = frame_weights([a.name, b.name], "synthetic=0")
     assert w == [1.0, 0.0]

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
-from stereowide_ros.demo import DemoConfig, make_frames
-from stereowide_ros.metrics import bad_pixel_rate, epe
+from stereowide_ros.cli.demo import DemoConfig, make_frames
+from stereowide_ros.evaluation.metrics import bad_pixel_rate, epe
 
 REPO = Path(__file__).resolve().parent.parent
 FRAMES, H, W, D = 3, 64, 96, 16
@@ -29,7 +29,7 @@ def _env():
 
 def _run(*args, timeout=150):
     return subprocess.run(
-        [sys.executable, "-m", "stereowide_ros.demo", *map(str, args)],
+        [sys.executable, "-m", "stereowide_ros.cli.demo", *map(str, args)],
         cwd=REPO,
         env=_env(),
         capture_output=True,

@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 import torch
 
-from stereowide_ros import evaluate
-from stereowide_ros.colorize import (
+from stereowide_ros.cli import eval as eval_cli
+from stereowide_ros.evaluation import evaluate
+from stereowide_ros.evaluation.colorize import (
     ERROR_BAD_RGB,
     ERROR_MISSING_RGB,
     ERROR_OK_RGB,
@@ -23,11 +24,11 @@ from stereowide_ros.colorize import (
     side_by_side,
 )
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
-from stereowide_ros.metrics import bad_pixel_rate, interpolate_background
+from stereowide_ros.evaluation.metrics import bad_pixel_rate, interpolate_background
 from stereowide_ros.model.checkpoint import save_checkpoint
 from stereowide_ros.model.network import NetworkConfig, StereoNetwork, arithmetic
 from stereowide_ros.model.siamese import SiameseConfig
-from stereowide_ros.sgbm import (
+from stereowide_ros.evaluation.sgbm import (
     SGBMConfig,
     num_disparities_for,
     run_sgbm,
@@ -312,7 +313,7 @@ def tiny_split(tmp_path) -> tuple[Path, Path]:
 def test_end_to_end(tiny_split, tmp_path, capsys):
     split, ckpt = tiny_split
     out = tmp_path / "eval"
-    rc = evaluate.main(
+    rc = eval_cli.main(
         [
             "--split",
             str(split),
@@ -389,7 +390,7 @@ def test_no_images_and_usage_errors(tiny_split, tmp_path):
     split, _ = tiny_split
     out = tmp_path / "eval"
     assert (
-        evaluate.main(
+        eval_cli.main(
             [
                 "--split",
                 str(split),
@@ -410,17 +411,17 @@ def test_no_images_and_usage_errors(tiny_split, tmp_path):
     assert set(res["max_disparity"].values()) == {24}
     assert not (out / "sgbm_tuned").exists()
     assert (
-        evaluate.main(["--split", str(split), "--no-default", "--sgbm", "none", "--out", str(out)])
+        eval_cli.main(["--split", str(split), "--no-default", "--sgbm", "none", "--out", str(out)])
         == 2
     )
     assert (
-        evaluate.main(
+        eval_cli.main(
             ["--split", str(tmp_path / "missing.txt"), "--sgbm", "tuned", "--out", str(out)]
         )
         == 2
     )
     assert (
-        evaluate.main(
+        eval_cli.main(
             ["--split", str(split), "--checkpoint", str(tmp_path / "nope.pt"), "--out", str(out)]
         )
         == 2
@@ -429,7 +430,7 @@ def test_no_images_and_usage_errors(tiny_split, tmp_path):
 
 def test_bad_device_is_a_usage_error_not_a_traceback(capsys):
     with pytest.raises(SystemExit) as exc:
-        evaluate.main(["--device", "gpu"])
+        eval_cli.main(["--device", "gpu"])
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "--device: expected cpu, cuda, cuda:N or auto, got 'gpu'" in err
@@ -438,10 +439,10 @@ def test_bad_device_is_a_usage_error_not_a_traceback(capsys):
 
 def test_the_config_defaults_are_the_flags_defaults():
     """EvalConfig is what the library takes; built from no flags it is EvalConfig's own defaults,
-    so code calling evaluate.run directly evaluates as the command line does."""
-    parsed = evaluate.EvalConfig.from_args(evaluate.build_parser().parse_args(["--split", "s"]))
+    so code calling evaluation.evaluate.run directly evaluates as the command line does."""
+    parsed = eval_cli.config_from_args(eval_cli.build_parser().parse_args(["--split", "s"]))
     assert parsed == evaluate.EvalConfig(split="s")
     with pytest.raises(evaluate.EvalError, match="p2"):
-        evaluate.EvalConfig.from_args(
-            evaluate.build_parser().parse_args(["--split", "s", "--sgm-p1", "50", "--sgm-p2", "9"])
+        eval_cli.config_from_args(
+            eval_cli.build_parser().parse_args(["--split", "s", "--sgm-p1", "50", "--sgm-p2", "9"])
         )

@@ -13,7 +13,7 @@ from sensor_msgs.msg import Image
 
 from stereowide_ros import InferenceConfig, StereoMatcher
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
-from stereowide_ros.image_msgs import ENCODINGS
+from stereowide_ros.camera.image_msgs import ENCODINGS
 from stereowide_ros.model.checkpoint import save_checkpoint
 from stereowide_ros.model.network import NetworkConfig, StereoNetwork
 from stereowide_ros.model.siamese import SiameseConfig
@@ -172,7 +172,7 @@ def test_after_the_fuzz_a_valid_pair_still_works(fuzz_node):
     assert len(drv.received) > before, node.output[-3000:]
     m = drv.received[-1]
     # the node's default readout (refinement included)
-    from stereowide_ros.pipeline import NodeParams
+    from stereowide_ros.pipeline.pair import NodeParams
 
     r = StereoMatcher.from_checkpoint(
         weights, inference=InferenceConfig(use_compile=False)

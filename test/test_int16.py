@@ -12,12 +12,12 @@ import torch
 
 from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
 from stereowide_ros.data.datasets import load_entry
-from stereowide_ros.metrics import evaluate_frame, interpolate_background
+from stereowide_ros.evaluation.metrics import evaluate_frame, interpolate_background
 from stereowide_ros.model import native
 from stereowide_ros.model.correlation import LearnedCorrelation, learned_fast, learned_reference
 from stereowide_ros.model.native import corr as native_corr
 from stereowide_ros.model.network import arithmetic, cpu_has_bf16, int16_correlation
-from stereowide_ros.pseudo_labels import LabelCache, cached_node_output
+from stereowide_ros.training.pseudo_labels import LabelCache, cached_node_output
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 MAGIC = np.float32(12582912.0)

@@ -110,7 +110,7 @@ def test_forcing_a_variant_hides_the_features_it_lacks(monkeypatch):
     features go with the forced variant's missing flags; forcing the variant the CPU chooses
     anyway, or no override, keeps them."""
     from stereowide_ros.model.network import autocast_dtype, cpu_has_bf16
-    from stereowide_ros.train import TrainConfig, _use_bf16
+    from stereowide_ros.training.train import TrainConfig, _use_bf16
 
     cpu = torch.device("cpu")
     monkeypatch.setattr(isa, "machine", lambda: "x86_64")
@@ -500,8 +500,8 @@ def test_node_refuses_a_variant_the_cpu_lacks(weights):
 
 
 def test_bag_tool_refuses_a_variant_the_cpu_lacks(tmp_path, weights, monkeypatch, capsys):
-    from stereowide_ros.bag.cli import main
-    from stereowide_ros.data.synthetic_bag import write_synthetic_bag
+    from stereowide_ros.cli.bag import main
+    from stereowide_ros.bag.synthetic import write_synthetic_bag
 
     bag = write_synthetic_bag(tmp_path / "in", 1, height=32, width=48, max_disp=8)
     forced = "neon" if isa.machine() in ("x86_64", "amd64") else "avx2"

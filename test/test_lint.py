@@ -53,7 +53,7 @@ def _calls(attr: str):
 
 
 def test_every_command_line_flag_has_a_help_string():
-    # a **mapping (cli_args.py builds the node's parameter flags so) is trusted to carry it
+    # a **mapping (cli/args.py builds the node's parameter flags so) is trusted to carry it
     bare = [
         f"{f}:{line}"
         for f, line, call in _calls("add_argument")

@@ -7,7 +7,7 @@ import textwrap
 
 import pytest
 
-from stereowide_ros import evaluate
+from stereowide_ros.cli import eval as eval_cli
 from stereowide_ros.ros import node
 
 # Allocates, fills and frees a 256 MB tensor WARMUP + CYCLES times, as frames do, and prints the
@@ -18,7 +18,7 @@ from stereowide_ros.ros import node
 WARMUP, CYCLES = 6, 4
 _PROBE = textwrap.dedent(f"""
     import resource, sys, threading, torch
-    from stereowide_ros.memory import reuse_freed_memory
+    from stereowide_ros.model.memory import reuse_freed_memory
     applied = reuse_freed_memory() if sys.argv[1] == "1" else False
     n = 64 * 2**20
     out = []
@@ -106,10 +106,10 @@ def test_entry_points_apply_it(monkeypatch, tmp_path):
     monkeypatch.setattr(node, "apply_dds_profile", _stop)  # stop right after, before rclpy starts
     with pytest.raises(_Stop):
         node.main([])
-    monkeypatch.setattr(evaluate, "reuse_freed_memory", lambda: calls.append("eval"))
-    monkeypatch.setattr(evaluate, "run", _stop)
+    monkeypatch.setattr(eval_cli, "reuse_freed_memory", lambda: calls.append("eval"))
+    monkeypatch.setattr(eval_cli, "run", _stop)
     with pytest.raises(_Stop):
-        evaluate.main(["--split", str(tmp_path / "split.txt"), "--out", str(tmp_path)])
+        eval_cli.main(["--split", str(tmp_path / "split.txt"), "--out", str(tmp_path)])
     assert calls == ["node", "eval"]
 
 
@@ -151,7 +151,7 @@ def test_trim_policy_bounds_the_refaulting_whatever_the_frame_time():
     """The node gives freed memory back when the stream has stopped (10 s idle), and under load at
     most once per 10 frames: a slow frame (45 s on an AVX2 CPU) no longer trims after every frame,
     and a slow camera (a pair every 5 s) no longer trims between every pair."""
-    from stereowide_ros.memory import BUSY_TRIM_FRAMES, IDLE_TRIM_S, trim_due
+    from stereowide_ros.model.memory import BUSY_TRIM_FRAMES, IDLE_TRIM_S, trim_due
 
     assert not trim_due(idle_s=1e6, frames_since_trim=0, since_trim_s=1e6)  # nothing freed since
     assert trim_due(idle_s=IDLE_TRIM_S, frames_since_trim=1, since_trim_s=0.0)  # stream stopped

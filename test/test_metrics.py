@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from stereowide_ros.metrics import (
+from stereowide_ros.evaluation.metrics import (
     bad_pixel_rate,
     d1_error,
     density,

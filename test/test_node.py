@@ -12,7 +12,7 @@ from rcl_interfaces.msg import ParameterType, ParameterValue
 
 from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
-from stereowide_ros.image_msgs import numpy_to_image
+from stereowide_ros.camera.image_msgs import numpy_to_image
 
 from node_harness import (
     BASELINE,
@@ -39,7 +39,7 @@ def _base(weights, **kw):
 def _node_default_readout():
     """The readout the node runs with its default parameters (refinement included), as the
     library's ReadoutConfig: the node must publish exactly what the library computes with it."""
-    from stereowide_ros.pipeline import NodeParams
+    from stereowide_ros.pipeline.pair import NodeParams
 
     return NodeParams().readout_config()
 

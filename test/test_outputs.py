@@ -10,7 +10,7 @@ import torch
 
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
 from stereowide_ros.model.network import cpu_has_bf16, int16_correlation
-from stereowide_ros.pointcloud import cloud_arrays
+from stereowide_ros.pipeline.pointcloud import cloud_arrays
 
 from node_harness import (
     BASELINE,
@@ -161,7 +161,7 @@ def test_colour_max_range_and_mono(weights, pair):
             assert "Traceback" not in node.output
     finally:
         drv.close()
-    from stereowide_ros.pointcloud import unpack_rgb
+    from stereowide_ros.pipeline.pointcloud import unpack_rgb
 
     for disp, depth, cloud in ((d1, z1, c1), (d2, z2, c2)):
         assert [(f.name, f.offset) for f in cloud.fields] == [

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 import rclpy
 
-from stereowide_ros.bag.cli import TOOL_PARAMETERS, build_parser
-from stereowide_ros.params import BY_NAME, PARAMETERS, NodeParams, check_params
+from stereowide_ros.cli.bag import TOOL_PARAMETERS, build_parser
+from stereowide_ros.pipeline.params import BY_NAME, PARAMETERS, NodeParams, check_params
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -30,7 +30,7 @@ def test_every_parameter_is_declared_with_a_description_of_its_type():
 
 def test_readme_table_and_params_yaml_are_generated_from_the_declaration():
     r = subprocess.run(
-        [sys.executable, "-m", "stereowide_ros.param_docs", "--check", "--root", str(REPO)],
+        [sys.executable, "-m", "stereowide_ros.cli.param_docs", "--check", "--root", str(REPO)],
         capture_output=True,
         text=True,
     )
@@ -56,7 +56,14 @@ def test_a_stale_readme_is_detected(tmp_path):
     (tmp_path / "README.md").write_text(text)
     (tmp_path / "config" / "params.yaml").write_text((REPO / "config" / "params.yaml").read_text())
     r = subprocess.run(
-        [sys.executable, "-m", "stereowide_ros.param_docs", "--check", "--root", str(tmp_path)],
+        [
+            sys.executable,
+            "-m",
+            "stereowide_ros.cli.param_docs",
+            "--check",
+            "--root",
+            str(tmp_path),
+        ],
         capture_output=True,
         text=True,
     )

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from std_msgs.msg import Header
 
-from stereowide_ros.image_msgs import float_image
-from stereowide_ros.pointcloud import (
+from stereowide_ros.camera.image_msgs import float_image
+from stereowide_ros.pipeline.pointcloud import (
     XYZ_STEP,
     XYZRGB_STEP,
     StereoGeometry,

@@ -11,7 +11,7 @@ import torch
 
 from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
 from stereowide_ros.data.datasets import load_entry
-from stereowide_ros.metrics import evaluate_frame, interpolate_background
+from stereowide_ros.evaluation.metrics import evaluate_frame, interpolate_background
 from stereowide_ros.model.native import corr as native_corr
 from stereowide_ros.model.network import arithmetic, autocast_dtype, cpu_has_bf16
 

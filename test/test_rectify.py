@@ -13,18 +13,18 @@ from sensor_msgs.msg import CameraInfo
 from stereo_msgs.msg import DisparityImage
 
 import stereowide_ros
-from stereowide_ros.bag.cli import main as bag_main
+from stereowide_ros.cli.bag import main as bag_main
 from stereowide_ros.bag.io import iter_bag
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
-from stereowide_ros.data.synthetic_bag import generic_rig_infos, write_synthetic_bag
-from stereowide_ros.image_msgs import (
+from stereowide_ros.bag.synthetic import generic_rig_infos, write_synthetic_bag
+from stereowide_ros.camera.image_msgs import (
     ImageConversionError,
     decode_disparity,
     image_to_numpy,
     numpy_to_image,
     stereo_camera_infos,
 )
-from stereowide_ros.rectify import (
+from stereowide_ros.camera.rectify import (
     BAD_INFO,
     SIZE_MISMATCH,
     CameraModel,

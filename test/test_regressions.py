@@ -11,9 +11,9 @@ import rclpy
 from rclpy.parameter import Parameter
 
 from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
-from stereowide_ros.bag.cli import main
-from stereowide_ros.data.synthetic_bag import write_synthetic_bag
-from stereowide_ros.image_msgs import decode_disparity
+from stereowide_ros.cli.bag import main
+from stereowide_ros.bag.synthetic import write_synthetic_bag
+from stereowide_ros.camera.image_msgs import decode_disparity
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
 from stereowide_ros.model.checkpoint import default_weights_path
 from stereowide_ros.ros.node import StereoWideNode
@@ -47,7 +47,7 @@ def test_runtime_memory_budget_and_precision_reach_the_matcher(weights, monkeypa
     """A runtime set of memory_budget_mb (or precision) must change the InferenceConfig the next
     frame is computed with, not only the parameter.  The worker applies the parameters a pair
     was formed under when it computes that pair."""
-    from stereowide_ros.image_msgs import numpy_to_image
+    from stereowide_ros.camera.image_msgs import numpy_to_image
     from stereowide_ros.model.native import corr as nc
 
     with _node(weights) as node:

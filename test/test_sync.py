@@ -6,7 +6,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from stereowide_ros.ros.sync import ApproximateTimeSync, PairSynchronizer, StampCache, SyncConfig
+from stereowide_ros.camera.sync import (
+    ApproximateTimeSync,
+    PairSynchronizer,
+    StampCache,
+    SyncConfig,
+)
 
 S = 10**9  # the cases' time unit: one second
 

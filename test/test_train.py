@@ -14,9 +14,9 @@ import torch
 
 from stereowide_ros import InferenceConfig, StereoMatcher
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
-from stereowide_ros.metrics import bad_pixel_rate
+from stereowide_ros.evaluation.metrics import bad_pixel_rate
 from stereowide_ros.model.checkpoint import read_checkpoint
-from stereowide_ros.train import TrainConfig, params_digest, train
+from stereowide_ros.training.train import TrainConfig, params_digest, train
 
 SMALL = dict(
     variant="S4",
@@ -75,7 +75,7 @@ _KILL_MID_WRITE = r"""
 import os, signal, sys
 import torch
 import stereowide_ros.model.checkpoint as ck
-from stereowide_ros.train import TrainConfig, train
+from stereowide_ros.training.train import TrainConfig, train
 cfg = dict(variant="S4", synthetic=4, batch=2, strip=1, max_disp=16, context=4,
            pixels_per_patch=8, bf16="off", checkpoint_every=1, threads=1)
 train(TrainConfig(iterations=3, out=sys.argv[1], **cfg))
@@ -130,7 +130,7 @@ def test_torchrun_two_processes_identical_weights(tmp_path):
             "--nproc_per_node",
             "2",
             "-m",
-            "stereowide_ros.train",
+            "stereowide_ros.cli.train",
             "--variant",
             "S4",
             "--synthetic",
@@ -241,7 +241,7 @@ def test_fast_training_head_equals_learned_sparse():
     - 1, several rows and crops) and with chunks smaller than the pixel count."""
     from stereowide_ros.model.network import NetworkConfig, StereoNetwork
     from stereowide_ros.model.siamese import SiameseConfig
-    from stereowide_ros.train import learned_sparse_train
+    from stereowide_ros.training.train import learned_sparse_train
 
     torch.manual_seed(0)
     net = StereoNetwork(
@@ -274,7 +274,7 @@ def test_fast_training_step_matches_the_original_step():
     from stereowide_ros.data.patches import PatchConfig, PatchSampler
     from stereowide_ros.model.network import NetworkConfig, StereoNetwork
     from stereowide_ros.model.siamese import SiameseConfig
-    from stereowide_ros.train import _Forward
+    from stereowide_ros.training.train import TrainingForward
 
     torch.manual_seed(1)
     net = StereoNetwork(NetworkConfig(SiameseConfig("S4"), "learned")).to(
@@ -284,10 +284,10 @@ def test_fast_training_step_matches_the_original_step():
     b = PatchSampler(pairs, PatchConfig(10, 24, 6, 32, True, strip=2), 0).sample(3)
     rows = slice(6, 16)
     args = (b.left, b.right, b.bi, b.yi, b.xi)
-    old = _Forward(net, 24, False, rows, fast=False)(*args)
-    new = _Forward(net, 24, False, rows, fast=True)(*args)
+    old = TrainingForward(net, 24, False, rows, fast=False)(*args)
+    new = TrainingForward(net, 24, False, rows, fast=True)(*args)
     assert torch.allclose(old, new, atol=1e-4, rtol=1e-4)
-    bf = _Forward(net, 24, True, rows, fast=True, bf16_head=True)(*args)
+    bf = TrainingForward(net, 24, True, rows, fast=True, bf16_head=True)(*args)
     assert (bf.argmax(1) == old.argmax(1)).float().mean() > 0.8
 
 

@@ -1,4 +1,4 @@
-"""stereowide-train (and python -m stereowide_ros.model.checkpoint) answer bad flags, data and
+"""stereowide-train (and python -m stereowide_ros.cli.checkpoint) answer bad flags, data and
 checkpoints with one line naming them, exit code 2, no traceback and nothing written to --out;
 under torchrun the line comes from rank 0 only and every rank exits 2.  Every case fails before
 training starts, so each subprocess takes about as long as importing torch."""
@@ -21,15 +21,15 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run(*args: str, timeout: float = 120, runner: tuple[str, ...] | None = None):
-    cmd = (runner or (sys.executable, "-m")) + ("stereowide_ros.train",) + args
+    cmd = (runner or (sys.executable, "-m")) + ("stereowide_ros.cli.train",) + args
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env)
 
 
 def _main(capsys, *args: str) -> subprocess.CompletedProcess:
-    """stereowide_ros.train.main in this process, as a CompletedProcess (argparse's refusals exit
+    """cli.train.main in this process, as a CompletedProcess (argparse's refusals exit
     through SystemExit)."""
-    from stereowide_ros.train import main
+    from stereowide_ros.cli.train import main
 
     try:
         # --iterations 1 first (a later flag wins): a case that is not refused ends in seconds
@@ -178,9 +178,9 @@ def test_torchrun_error_once_and_every_rank_exits(tmp_path, data):
 
 
 def test_checkpoint_cli_missing_file_and_unwritable_destination(capsys, tmp_path, weights):
-    from stereowide_ros.model.checkpoint import main
+    from stereowide_ros.cli.checkpoint import main
 
-    module = "stereowide_ros.model.checkpoint"
+    module = "stereowide_ros.cli.checkpoint"
     missing = tmp_path / "nope.pt"
     p = subprocess.run(
         [sys.executable, "-m", module, "info", str(missing)],
@@ -190,8 +190,7 @@ def test_checkpoint_cli_missing_file_and_unwritable_destination(capsys, tmp_path
         timeout=120,
     )
     assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr[-3000:]
-    # model/__init__ imports checkpoint, so runpy warns about running it as __main__
-    lines = [ln for ln in p.stderr.strip().splitlines() if "<frozen runpy>" not in ln]
+    lines = p.stderr.strip().splitlines()
     assert lines == [f"python -m {module}: error: weights file not found: {missing}"], p.stderr
 
     (tmp_path / "file").write_text("a file where export wants a folder")
@@ -237,7 +236,7 @@ def test_every_numeric_flag_has_a_check():
     """A new int / float flag comes with its check beside it (TrainConfig validates each)."""
     from dataclasses import fields
 
-    from stereowide_ros.train import TrainConfig
+    from stereowide_ros.training.train import TrainConfig
 
     unchecked = [
         f.name

@@ -31,7 +31,9 @@ ROOT = Path(__file__).resolve().parents[2]
 # the multi-process tests of the suite, by a short name
 NAMED = {
     "torchrun": "test/test_train.py::test_torchrun_two_processes_identical_weights",
-    "restart": "test/test_restart.py::test_node_killed_mid_stream_answers_again_after_each_restart",
+    "restart": (
+        "test/test_restart.py::test_node_killed_mid_stream_answers_again_after_each_restart"
+    ),
     "soak": "test/test_reliability.py::test_soak_with_churn_60s",
     "bag-resume": "test/test_bag_resume.py::test_killed_run_resumes_to_identical_output",
 }

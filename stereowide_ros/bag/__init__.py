@@ -1,5 +1,8 @@
-"""Recorded stereo through the node's computation: ``stereowide-bag process`` (process.py) and
-``play`` (play.py), their command line (cli.py) and the rosbags plumbing they share (io.py)."""
+"""Recorded stereo through the node's computation: ``stereowide-bag process`` (process.py),
+``play`` (play.py), synthetic recordings (synthetic.py), the salvage of damaged ones (salvage.py)
+and the rosbags plumbing they share (io.py); the command line is ``cli/bag.py``.
+
+May import: ``model``, ``camera``, ``data``, ``pipeline``, ``evaluation``; not ``ros``."""
 
 from .io import BagError, BagTopics, bag_storage, iter_bag
 from .play import PlayConfig, play_bag, playback_qos

@@ -29,17 +29,18 @@ from rosbags.rosbag2 import Reader, ReaderError, Writer, WriterError
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from tqdm import tqdm
 
-from .. import calib_health, pipeline
-from ..colorize import colorize_disparity, save_png
-from ..compressed import decode_compressed, parse_format
-from ..image_msgs import (
+from ..camera import calib_health
+from ..pipeline import pair as pipeline
+from ..evaluation.colorize import colorize_disparity, save_png
+from ..camera.compressed import decode_compressed, parse_format
+from ..camera.image_msgs import (
     ENCODINGS,
     ImageConversionError,
     decode_disparity,
     image_to_numpy,
     stamp_ns,
 )
-from ..pipeline import (
+from ..pipeline.pair import (
     Calibration,
     NodeParams,
     WeightsError,
@@ -49,8 +50,8 @@ from ..pipeline import (
     rectify_pair,
     valid_camera_info,
 )
-from ..rectify import RectifyCache
-from ..ros.sync import PairSynchronizer, StampCache
+from ..camera.rectify import RectifyCache
+from ..camera.sync import PairSynchronizer, StampCache
 from .io import (
     BAG_VERSION,
     COMPRESSED_TYPE,
@@ -374,14 +375,14 @@ def _write_png(png_dir: Path, index: int, stamp_ns: int, msg) -> None:
 
 
 @dataclass
-class _Inputs:
+class BagInputs:
     left: Connection
     right: Connection
     infos: dict[str, StampCache]
     foreign: tuple = ()  # connections of another message type on the image topics
 
 
-def _open_inputs(reader: Reader, t: BagTopics, report: ProcessReport) -> _Inputs:
+def open_inputs(reader: Reader, t: BagTopics, report: ProcessReport) -> BagInputs:
     """Topic and encoding checks (BagError naming the problem), then every camera_info."""
     image_types = (IMAGE_TYPE, COMPRESSED_TYPE)
     lconn = _topic_connection(reader, t.left_image, image_types, required=True)
@@ -422,10 +423,10 @@ def _open_inputs(reader: Reader, t: BagTopics, report: ProcessReport) -> _Inputs
             "with f = t = 0 (depth cannot be computed from them)",
             file=sys.stderr,
         )
-    return _Inputs(lconn, rconn, _load_infos(reader, iconns, report), foreign)
+    return BagInputs(lconn, rconn, _load_infos(reader, iconns, report), foreign)
 
 
-def _infos(inputs: _Inputs, stamp_ns: int, report: ProcessReport):
+def _infos(inputs: BagInputs, stamp_ns: int, report: ProcessReport):
     """The (left, right) camera_info of a pair (None where there is none), counted."""
     li, l_exact = inputs.infos["left"].get(stamp_ns)
     ri, r_exact = inputs.infos["right"].get(stamp_ns)
@@ -436,8 +437,8 @@ def _infos(inputs: _Inputs, stamp_ns: int, report: ProcessReport):
     return li, ri
 
 
-def _pairs(
-    reader: Reader, inputs: _Inputs, sync: PairSynchronizer, bar, report: ProcessReport
+def iter_pairs(
+    reader: Reader, inputs: BagInputs, sync: PairSynchronizer, bar, report: ProcessReport
 ) -> Iterator[tuple[int, Image, Image, int]]:
     """(left bag timestamp, left, right, left stamp) for every pair, in bag order; compressed
     images are decoded first (undecodable ones counted in ``report`` and left out)."""
@@ -527,7 +528,7 @@ class _WriteFailed(RuntimeError):
 
 def _write_disparities(
     reader,
-    inputs: _Inputs,
+    inputs: BagInputs,
     w: Writer,
     cfg: ProcessConfig,
     matcher,
@@ -547,7 +548,7 @@ def _write_disparities(
         desc="disparity",
         disable=None if cfg.progress else True,
     ) as bar:
-        for bag_ts, lmsg, rmsg, stamp in _pairs(reader, inputs, sync, bar, report):
+        for bag_ts, lmsg, rmsg, stamp in iter_pairs(reader, inputs, sync, bar, report):
             if bag_ts in skip:
                 report.written += 1
                 continue
@@ -649,7 +650,7 @@ def process_bag(cfg: ProcessConfig, matcher=None) -> ProcessReport:
     reader = _open_reader(cfg.input)
     keep = opened = False
     try:
-        inputs = _open_inputs(reader, cfg.topics, report)
+        inputs = open_inputs(reader, cfg.topics, report)
         report.left_images = reader.topics[inputs.left.topic].msgcount
         matcher = matcher if matcher is not None else load_matcher(cfg.params)
         kept = _recover(cfg, storage) if resuming else []

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..matcher import to_gray
+from ..model.matcher import to_gray
 from .datasets import StereoSample
 
 DEFAULT_PATCH = {"S4": 10, "S7": 28, "S9": 56}

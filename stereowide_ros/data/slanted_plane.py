@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from .datasets import StereoSample
-from .synthetic import _texture
+from .synthetic import texture
 
 
 @dataclass(frozen=True)
@@ -51,7 +51,7 @@ def make_slanted_plane(plane: SlantedPlane = SlantedPlane(), seed: int = 0) -> S
     rng = np.random.default_rng(seed)
     h, w = plane.height, plane.width
     pad = int(np.ceil(plane.disparity().max())) + 4
-    tex = _texture(rng, h, w + pad)
+    tex = texture(rng, h, w + pad)
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
     # right pixel x_r sees the left column x_l with x_l - (a + b x_l + c y) = x_r
     xl = (xs + plane.a + plane.c * ys) / (1.0 - plane.b)

@@ -35,7 +35,7 @@ class SyntheticConfig:
             raise ValueError("need 0 <= min_disp < max_disp")
 
 
-def _texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+def texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     """Multi-scale noise in [0, 255]: matchable at every scale the networks look at."""
     acc = np.zeros((h, w), np.float32)
     for scale, amp in ((1, 0.35), (3, 0.3), (9, 0.25), (27, 0.2)):
@@ -101,7 +101,7 @@ def make_pair(
     h, w = cfg.height, cfg.width
     layers = _layers(cfg, rng)
     pad = int(np.ceil(cfg.max_disp)) + 4
-    tex = [_texture(rng, h, w + pad) for _ in layers]
+    tex = [texture(rng, h, w + pad) for _ in layers]
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
 
     def render(view: str) -> tuple[np.ndarray, np.ndarray]:

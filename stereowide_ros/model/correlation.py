@@ -236,7 +236,7 @@ def _shift(e: torch.Tensor, s: int, n: int) -> torch.Tensor:
     return F.pad(e, (0, 0, -s, n - (e.shape[-2] - s)))
 
 
-def _projection_weights(corr: LearnedCorrelation, c_in: int) -> tuple[torch.Tensor, torch.Tensor]:
+def projection_weights(corr: LearnedCorrelation, c_in: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The hidden layer's weights as two (3Hd, C) projections (docs/design.md, "Learned
     correlation"). WA rows: a_mid (all three taps valid, 0 < d < D), a_0 (d = 0: tap k = -1
     invalid), a_D (d = D: tap k = +1 invalid).  WB rows: the psi_r taps k = -1, 0, +1."""
@@ -255,7 +255,7 @@ def fast_parts(
     w = fl.shape[-1]
     D = max_disp
     hd = corr.hidden.out_channels
-    WA, WB = _projection_weights(corr, c_in)
+    WA, WB = projection_weights(corr, c_in)
     flp = fl.permute(0, 2, 3, 1)  # (B, H, W, C)
     frp = fr.permute(0, 2, 3, 1)
     a_mid, a_0, a_D = (flp @ WA[t * hd : (t + 1) * hd].t() for t in range(3))
@@ -268,7 +268,7 @@ def fast_parts(
     return FastParts(a_mid, a_0, a_D, c, c_0, c_D)
 
 
-def _combine(
+def combine_taps(
     g: torch.Tensor, g0: torch.Tensor, gd: torch.Tensor, b2: torch.Tensor
 ) -> torch.Tensor:
     """Output layer from the per-tap products g (..., D+1, 3) in i-order (i = D - d); g0 / gd are
@@ -292,7 +292,7 @@ def _scores_core(a_mid, a_0, a_D, cw, c_0, c_D, b1, v, b2):
     g = hm @ v.t()  # (..., D+1, 3)
     g0 = torch.relu(a_0 + c_0 + b1) @ v.t()  # d = 0 (i = D)
     gd = torch.relu(a_D + c_D + b1) @ v.t()  # d = D (i = 0)
-    return _combine(g, g0, gd, b2)
+    return combine_taps(g, g0, gd, b2)
 
 
 def _g_outer(
@@ -324,14 +324,14 @@ def _get_compiled() -> Callable | None:
     return _compiled_g
 
 
-def _weights(corr: LearnedCorrelation):
+def head_weights(corr: LearnedCorrelation):
     return corr.hidden.bias, corr.out.weight[0, :, 0, :].t().contiguous(), corr.out.bias[0]
 
 
 def _native_weights(corr: LearnedCorrelation, c_in: int) -> tuple:
     """(WA, WB, b1, v, b2) as the C kernel's driver takes them (model/native/corr.py)."""
-    WA, WB = _projection_weights(corr, c_in)
-    b1, v, b2 = _weights(corr)
+    WA, WB = projection_weights(corr, c_in)
+    b1, v, b2 = head_weights(corr)
     return WA, WB, b1, v, b2
 
 
@@ -373,7 +373,7 @@ def learned_fast(
             int16=int16,
         )
     b, _, h, w = fl.shape
-    b1, v, b2 = _weights(corr)
+    b1, v, b2 = head_weights(corr)
     hd = corr.hidden.out_channels
     kernel = _get_compiled() if use_compile and not torch.is_grad_enabled() else None
     # eager: hidden + relu mask + product per row; fused: only the projections (~14 Hd per column)
@@ -398,7 +398,7 @@ def learned_fast(
                 g = kernel(a_t.contiguous(), c_t.contiguous(), b1, v, max_disp + 1)[:, :n]
                 g0 = torch.relu(p.a_0 + p.c_0 + b1) @ v.t()
                 gd = torch.relu(p.a_D + p.c_D + b1) @ v.t()
-                out[:, sl] = _combine(g, g0, gd, b2)
+                out[:, sl] = combine_taps(g, g0, gd, b2)
                 continue
             # broad on purpose: any compiler failure falls back to eager, exactly
             except Exception as exc:
@@ -461,7 +461,7 @@ def learned_sparse(
     """The same factorised form evaluated only at pixels (bi, yi, xi): (P, D+1).  Used in training,
     where the loss needs a few hundred pixels per crop, not the whole volume."""
     parts = fast_parts(fl, fr, max_disp, corr, offset)
-    b1, v, b2 = _weights(corr)
+    b1, v, b2 = head_weights(corr)
     b, h, w, hd = parts.a_mid.shape
     # flat index_select rather than multi-tensor advanced indexing: its backward is a row-wise
     # index_add, not a sort-based scatter (10x faster on CPU)

@@ -66,9 +66,9 @@ def refine(
     the refined (H, W) float32 disparities (invalid pixels unchanged).  The C kernels
     (native/sgm_kernel.c) when they are built, else ``refine_numpy``; both against
     ``refine_reference`` in the tests."""
-    from .sgm import _native
+    from .sgm import native_kernels
 
-    ns = _native()
+    ns = native_kernels()
     if ns is None:
         return refine_numpy(left, right, disp, valid, window, iterations, max_correction, max_step)
     d0 = _start(left, right, disp, valid, window, iterations)

@@ -288,7 +288,7 @@ def fill_reference(disp: np.ndarray, kind: np.ndarray) -> tuple[np.ndarray, np.n
 # ------------------------------------------------------------------------------------------------
 # the C kernels (model/native/sgm.py), each with its reference as the fallback
 # ------------------------------------------------------------------------------------------------
-def _native():
+def native_kernels():
     """The SGM kernels' drivers, or None where they cannot be built (logged once)."""
     from .native import sgm as native_sgm
 
@@ -319,7 +319,7 @@ def _logsumexp_torch(vol: np.ndarray) -> np.ndarray:
 def costs(vol: np.ndarray, cost_cap: float, with_lse: bool = False):
     """costs_reference through the C kernel (numpy reference where it is unavailable); with
     ``with_lse`` also logsumexp_reference's figure, from the same pass over the volume."""
-    ns = _native()
+    ns = native_kernels()
     if ns is None:
         vol = np.ascontiguousarray(vol, dtype=np.float32)
         c, best = costs_reference(vol, cost_cap)
@@ -329,7 +329,7 @@ def costs(vol: np.ndarray, cost_cap: float, with_lse: bool = False):
 
 def aggregate(cost: np.ndarray, gray: np.ndarray, config: SgmConfig) -> np.ndarray:
     """aggregate_reference through the C kernels."""
-    ns = _native()
+    ns = native_kernels()
     if ns is None:
         return aggregate_reference(cost, gray, config)
     return ns.aggregate(cost, gray, PATHS[config.paths], *config.quantised()[1:], readout=False)
@@ -338,7 +338,7 @@ def aggregate(cost: np.ndarray, gray: np.ndarray, config: SgmConfig) -> np.ndarr
 def aggregate_readout(cost: np.ndarray, gray: np.ndarray, config: SgmConfig):
     """readout_reference(aggregate_reference(...)) through the C kernels, with the readout fused
     into the last (horizontal) pass, so S is never read again."""
-    ns = _native()
+    ns = native_kernels()
     if ns is None:
         return readout_reference(aggregate_reference(cost, gray, config))
     return ns.aggregate(cost, gray, PATHS[config.paths], *config.quantised()[1:], readout=True)
@@ -348,7 +348,7 @@ def costs_aggregate_readout(vol: np.ndarray, gray: np.ndarray, config: SgmConfig
     """(best, lse, (d_L, offset, d_R)): costs(vol, with_lse=True) then aggregate_readout on its
     costs, through the C kernels with the costs pass fused into the first aggregation pass (the
     costs never come back from memory for it)."""
-    ns = _native()
+    ns = native_kernels()
     if ns is None:
         cost, best, lse = costs(vol, config.cost_cap, with_lse=True)
         return best, lse, aggregate_readout(cost, gray, config)
@@ -359,13 +359,13 @@ def costs_aggregate_readout(vol: np.ndarray, gray: np.ndarray, config: SgmConfig
 
 def readout_native(S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """readout_reference through the C kernel."""
-    ns = _native()
+    ns = native_kernels()
     return readout_reference(S) if ns is None else ns.readout(S)
 
 
 def fill(disp: np.ndarray, kind: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """fill_reference through the C kernels."""
-    ns = _native()
+    ns = native_kernels()
     return fill_reference(disp, kind) if ns is None else ns.fill(disp, kind)
 
 
@@ -374,7 +374,7 @@ def fill(disp: np.ndarray, kind: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 # ------------------------------------------------------------------------------------------------
 def occlusion_kind(dl: np.ndarray, dr: np.ndarray, tol: float, max_disp: int) -> np.ndarray:
     """occlusion_kind_reference through the C kernel."""
-    ns = _native()
+    ns = native_kernels()
     if ns is None:
         return occlusion_kind_reference(dl, dr, tol, max_disp)
     return ns.lr_kind(dl, dr, tol, max_disp)

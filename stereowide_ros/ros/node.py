@@ -4,7 +4,7 @@ out (and on request depth, an organised PointCloud2 and the confidence), health 
     ros2 run stereowide_ros node [--ros-args -p max_disparity:=192 -r __ns:=/robot]
 
 Behaves like stereo_image_proc's DisparityNode (topics, QoS, sync parameters, message fields).
-The parameters and the computation of a frame are pipeline.py's; this module is the ROS side:
+The parameters and the computation of a frame are pipeline/pair.py's; this module is the ROS side:
 subscriptions, synchronisation, the worker thread, publishers, runtime parameter changes and
 diagnostics.  Intake (executor thread) never waits for inference (worker thread): the newest
 complete pair is processed, older unprocessed pairs are dropped and counted.
@@ -36,13 +36,13 @@ from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
-from .. import calib_health
+from ..camera import calib_health
 from .diagnostics import HealthMonitor, Report, diagnostic_array, diagnostic_status
-from ..compressed import decode_compressed
-from ..image_msgs import ImageConversionError, image_to_numpy, stamp_ns
-from ..memory import give_back_freed_memory, reuse_freed_memory, single_arena, trim_due
+from ..camera.compressed import decode_compressed
+from ..camera.image_msgs import ImageConversionError, image_to_numpy, stamp_ns
+from ..model.memory import give_back_freed_memory, reuse_freed_memory, single_arena, trim_due
 from ..model.native import kernels as native_kernels
-from ..pipeline import (
+from ..pipeline.pair import (
     BY_NAME,
     PARAMETERS,
     Calibration,
@@ -57,9 +57,9 @@ from ..pipeline import (
     valid_camera_info,
     with_values,
 )
-from ..rectify import NO_INFO, RectifyCache
+from ..camera.rectify import NO_INFO, RectifyCache
 from .ros_env import apply_dds_profile
-from .sync import PairSynchronizer, StampCache
+from ..camera.sync import PairSynchronizer, StampCache
 
 
 def descriptor(spec: ParamSpec) -> ParameterDescriptor:

@@ -402,7 +402,7 @@ def learned(
 ):
     """learned_fast (model/correlation.py) through the C kernel; the caller checks
     ``serves(fl)``.  ``weights`` = (WA, WB, b1, v, b2): the hidden layer's two (3 Hd, C)
-    projections (correlation._projection_weights), its bias (Hd,), the output taps (3, Hd) and
+    projections (correlation.projection_weights), its bias (Hd,), the output taps (3, Hd) and
     bias.  ``peak``: return only each pixel's masked peak (best, argmax, logsumexp), never the
     volume.  ``int16``: the per-(pixel, d) pass in int16 arithmetic (learned_scores).
 

@@ -9,8 +9,8 @@ import math
 from dataclasses import replace
 from typing import Iterable
 
-from .model.sgm import SgmConfig
-from .params import BY_NAME, NodeParams, ParamSpec
+from ..model.sgm import SgmConfig
+from ..pipeline.params import BY_NAME, NodeParams, ParamSpec
 
 SGM_PARAMETERS = ("sgm_p1", "sgm_p2", "sgm_paths", "sgm_p2_gradient", "fill_holes")
 

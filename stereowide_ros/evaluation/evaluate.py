@@ -10,7 +10,6 @@ prediction and after KITTI-style background interpolation, optionally write a pi
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
@@ -25,25 +24,24 @@ from typing import Any, Callable, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from .model.native import kernels as native_kernels
-from .model.native.isa import IsaError
+from ..data.datasets import StereoSample, load_split
+from ..model.checkpoint import default_weights_path
+from ..model.matcher import StereoMatcher
+from ..model.network import InferenceConfig, arithmetic
+from ..model.readout import ReadoutConfig
+from ..model.sgm import REFINES, SgmConfig
+from ..pipeline.params import NodeParams
 from .colorize import colorize_disparity, error_image, save_png, side_by_side
-from .data.datasets import DatasetError, StereoSample, load_split
-from .matcher import StereoMatcher
-from .model.network import arithmetic
-from .memory import reuse_freed_memory
 from .metrics import evaluate_frame, interpolate_background
-from .model.checkpoint import CheckpointError, default_weights_path
-from .cli_args import add_precision_argument, add_sgm_arguments, sgm_config
-from .model.network import InferenceConfig
-from .model.readout import ReadoutConfig
-from .model.sgm import REFINES, SgmConfig
-from .params import NodeParams
 from .sgbm import run_sgbm, stereo_image_proc_defaults, tuned
 
 log = logging.getLogger(__name__)
-_READOUT = ReadoutConfig()  # the node's raw-readout defaults (this module must not import rclpy)
-_NODE = NodeParams()  # the node's parameter defaults (params.py imports neither rclpy nor torch)
+NODE_READOUT = (
+    ReadoutConfig()
+)  # the node's raw-readout defaults (this module must not import rclpy)
+NODE_DEFAULTS = (
+    NodeParams()
+)  # the node's parameter defaults (params.py imports neither rclpy nor torch)
 
 
 class EvalError(ValueError):
@@ -63,39 +61,14 @@ class EvalConfig:
     device: str = "cpu"
     out: str = "runs/eval"
     # the node's defaults, as the flags'
-    subpixel: bool = _NODE.subpixel
-    lr_check: bool = _READOUT.lr_check
+    subpixel: bool = NODE_DEFAULTS.subpixel
+    lr_check: bool = NODE_READOUT.lr_check
     refine: str = "both"  # none | sgm | both
-    sgm: SgmConfig = field(default_factory=_NODE.sgm_config)
-    precision: str = _NODE.precision
+    sgm: SgmConfig = field(default_factory=NODE_DEFAULTS.sgm_config)
+    precision: str = NODE_DEFAULTS.precision
     downscale: int = 1
     images: bool = True
     use_compile: bool = True
-
-    @classmethod
-    def from_args(cls, a: argparse.Namespace) -> "EvalConfig":
-        try:
-            sgm = sgm_config(a)
-        except ValueError as exc:  # e.g. --sgm-p2 below --sgm-p1: one line, exit 2
-            raise EvalError(str(exc)) from exc
-        return cls(
-            split=a.split,
-            data_root=a.data_root,
-            checkpoints=tuple(a.checkpoint),
-            default_weights=not a.no_default,
-            sgbm=a.sgbm,
-            max_disparity=a.max_disparity,
-            device=a.device,
-            out=a.out,
-            subpixel=a.subpixel,
-            lr_check=a.lr_check,
-            refine=a.refine,
-            sgm=sgm,
-            precision=a.precision,
-            downscale=a.downscale,
-            images=not a.no_images,
-            use_compile=not a.no_compile,
-        )
 
 
 # Disparity search range D (disparities 0..D) per dataset, fixed from the datasets' published
@@ -421,103 +394,6 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="stereowide-eval",
-        description="Evaluate network checkpoints and OpenCV SGBM on a split; writes results.md "
-        "(the paper's table layout), results.json and per-frame pictures.",
-    )
-    p.add_argument(
-        "--split", required=True, help="split file listing <folder>/<frame or scene> entries"
-    )
-    p.add_argument(
-        "--data-root",
-        default=None,
-        help="data folder the split entries are relative to (default: the split folder's parent)",
-    )
-    p.add_argument(
-        "--checkpoint",
-        action="append",
-        default=[],
-        metavar="PATH[:LABEL]",
-        help="network checkpoint to evaluate (repeatable); LABEL defaults to its architecture, "
-        "e.g. S7-learned",
-    )
-    p.add_argument(
-        "--no-default",
-        action="store_true",
-        help="without --checkpoint, do not evaluate the shipped default weights",
-    )
-    p.add_argument(
-        "--sgbm",
-        choices=("none", "defaults", "tuned", "both"),
-        default="both",
-        help="OpenCV SGBM baselines: stereo_image_proc's defaults, a tuned setting, both or none "
-        "(default: both)",
-    )
-    p.add_argument(
-        "--max-disparity",
-        type=int,
-        default=None,
-        help="search range D for every frame (default: the dataset's published range, see "
-        "SEARCH_RANGES)",
-    )
-    p.add_argument(
-        "--device",
-        default="cpu",
-        type=_device,
-        help="torch device for the networks: cpu, cuda, cuda:N or auto (default: cpu)",
-    )
-    p.add_argument(
-        "--out",
-        default="runs/eval",
-        help="output folder for results.md, results.json and pictures (default: runs/eval)",
-    )
-    p.add_argument(
-        "--subpixel",
-        action=argparse.BooleanOptionalAction,
-        default=_NODE.subpixel,
-        help="networks: sub-pixel disparities (SGM: the parabola on its aggregated cost, "
-        f"smoothed along the surface; raw: the parabola on the scores); default {_NODE.subpixel}, "
-        "as the node",
-    )
-    p.add_argument(
-        "--lr-check",
-        action=argparse.BooleanOptionalAction,
-        default=_READOUT.lr_check,
-        help="networks, raw readout (refine none): left-right consistency check, invalidating "
-        "failures "
-        f"(default {_READOUT.lr_check}, as the node; SGM always runs its own)",
-    )
-    p.add_argument(
-        "--refine",
-        choices=(*REFINES, "both"),
-        default="both",
-        help="networks: raw argmax (none), semi-global matching on the network's cost (sgm), or "
-        "both "
-        "as two methods per checkpoint (default both)",
-    )
-    add_sgm_arguments(p)
-    add_precision_argument(p)
-    p.add_argument(
-        "--downscale",
-        type=int,
-        choices=range(1, 9),
-        default=1,
-        metavar="{1..8}",
-        help="networks: match at 1/N resolution and scale back, as the node's downscale (default "
-        "1)",
-    )
-    p.add_argument("--no-images", action="store_true", help="do not write per-frame pictures")
-    p.add_argument(
-        "--no-compile",
-        action="store_true",
-        help="networks: eager learned correlation instead of torch.compile (no compile wait; for "
-        "small runs)",
-    )
-    return p
-
-
 def run(cfg: EvalConfig) -> tuple[dict, list[dict], str]:
     if cfg.max_disparity is not None and cfg.max_disparity < 1:
         raise EvalError(f"--max-disparity must be >= 1, got {cfg.max_disparity}")
@@ -596,32 +472,3 @@ def run(cfg: EvalConfig) -> tuple[dict, list[dict], str]:
         json.dumps(_jsonable(payload), indent=2, allow_nan=False) + "\n"
     )
     return agg, per_frame, report
-
-
-def _device(text: str) -> str:
-    """--device's check at parse time (a bad name is a usage error, exit 2, not a traceback)."""
-    if text in ("cpu", "auto", "cuda") or re.fullmatch(r"cuda:\d+", text):
-        return text
-    raise argparse.ArgumentTypeError(f"expected cpu, cuda, cuda:N or auto, got {text!r}")
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    reuse_freed_memory()  # frame n + 1 reuses frame n's pages (memory.py)
-    try:
-        # which kernel variant each stage runs (a fallback is logged at WARN as it loads)
-        print(native_kernels.header(), file=sys.stderr)
-        cfg = EvalConfig.from_args(args)
-        _, _, report = run(cfg)
-    except (DatasetError, CheckpointError, EvalError, OSError, IsaError) as exc:
-        print(f"stereowide-eval: error: {exc}", file=sys.stderr)
-        return 2
-    print(report)
-    print(f"wrote {Path(cfg.out) / 'results.md'} and results.json", file=sys.stderr)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .data.patches import normalized_gray
+from ..data.patches import normalized_gray
 
 PHOTO_TOL = 0.5  # std units of the normalised grey image
 RADIUS = 1  # 3x3 window

@@ -16,7 +16,7 @@ import numpy as np
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
-from .image_msgs import ENCODINGS, ImageConversionError, float_image, image_to_numpy
+from ..camera.image_msgs import ENCODINGS, ImageConversionError, float_image, image_to_numpy
 from .params import (  # noqa: F401 - the pipeline's parameters, re-exported
     BY_NAME,
     PARAMETERS,
@@ -25,7 +25,7 @@ from .params import (  # noqa: F401 - the pipeline's parameters, re-exported
     check_params,
     with_values,
 )
-from .rectify import NO_INFO, RectifyCache, rectify_image
+from ..camera.rectify import NO_INFO, RectifyCache, rectify_image
 from .pointcloud import (
     StereoGeometry,
     depth_from_disparity,
@@ -43,8 +43,8 @@ class WeightsError(RuntimeError):
 def load_matcher(p: NodeParams):
     """The StereoMatcher for ``p`` (checkpoint, device, inference settings); WeightsError for a
     checkpoint that cannot be used."""
-    from .matcher import StereoMatcher
-    from .model.checkpoint import CheckpointError
+    from ..model.matcher import StereoMatcher
+    from ..model.checkpoint import CheckpointError
 
     try:
         return StereoMatcher.from_checkpoint(p.weights or None, p.device, p.inference_config())

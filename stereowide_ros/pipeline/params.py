@@ -1,6 +1,6 @@
 """The node's parameters, declared once: each NodeParams field holds its type, default, range or
 choices, description and whether it may change while the node runs.  The node declares its ROS
-parameters from it, stereowide-bag and stereowide-eval build their flags from it (cli_args.py),
+parameters from it, stereowide-bag and stereowide-eval build their flags from it (cli/args.py),
 and the README table and config/params.yaml are generated from it (param_docs.py).
 
 No ROS and no torch imports: the offline tools use it without either."""
@@ -11,8 +11,8 @@ import math
 from dataclasses import MISSING, dataclass, field, fields, replace
 from typing import Any
 
-from .model.sgm import PRECISIONS, REFINES, SgmConfig
-from .ros.sync import SyncConfig
+from ..model.sgm import PRECISIONS, REFINES, SgmConfig
+from ..camera.sync import SyncConfig
 
 _SGM = SgmConfig()
 
@@ -274,7 +274,7 @@ class NodeParams:
         )
 
     def inference_config(self):
-        from .model.network import InferenceConfig  # torch: imported when the matcher is built
+        from ..model.network import InferenceConfig  # torch: imported when the matcher is built
 
         return InferenceConfig(
             memory_budget_mb=self.memory_budget_mb,
@@ -284,7 +284,7 @@ class NodeParams:
         )
 
     def readout_config(self):
-        from .model.readout import ReadoutConfig  # torch: imported when a frame is computed
+        from ..model.readout import ReadoutConfig  # torch: imported when a frame is computed
 
         return ReadoutConfig(
             self.subpixel,

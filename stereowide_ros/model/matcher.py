@@ -16,16 +16,16 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .model.checkpoint import load_checkpoint
-from .model.network import InferenceConfig, StereoNetwork, autocast_dtype
-from .model.readout import (
+from .checkpoint import load_checkpoint
+from .network import InferenceConfig, StereoNetwork, autocast_dtype
+from .readout import (
     INVALID,
     SUBPIXEL_STEP,
     ReadoutConfig,
     readout,
     readout_from_peak,
 )
-from .model.siamese import normalize_image
+from .siamese import normalize_image
 
 log = logging.getLogger(__name__)
 
@@ -264,7 +264,7 @@ class StereoMatcher:
     ) -> DisparityResult:
         """SGM on the (1, D+1, H, W) volume (model/sgm.py); the confidence of a pixel is the
         network's softmax probability of the disparity SGM chose (0 for filled pixels)."""
-        from .model import sgm
+        from . import sgm
 
         vol = (
             cost[0].permute(1, 2, 0).float().cpu().contiguous()

@@ -9,31 +9,29 @@ SRC is a rosbag2 bag (topics and pairing as ``stereowide-bag process``) or a fol
   1. pseudo-labels from the node's own computation: ``refine: sgm`` with its left-right check, no
      filled pixels, only pixels whose confidence reaches ``--confidence`` (chosen on the train
      split, docs/adaptation.md);
-  2. the trainer's patch loss on those labels (stereowide_ros.train: fast head, ``--strip``
+  2. the trainer's patch loss on those labels (training/train.py: fast head, ``--strip``
      patches per crop), BatchNorm statistics frozen by default;
   3. optionally, self-training rounds: labels recomputed by the adapting model every
      ``--refresh-every`` steps;
   4. a guard: a share of SRC's frames is held out, scored without GT every ``--eval-every`` steps
-     (stereowide_ros.self_score: left-right consistent and photometrically confirmed pixels of the
+     (self_score.py: left-right consistent and photometrically confirmed pixels of the
      node's output); the best-scoring weights are written only if they beat the starting weights
      there, else nothing is written (exit code 1).
 
 The state is kept in ``<out>.resume`` while the run lasts (``--resume`` continues it); the written
 checkpoint records its starting weights, the source and the recipe (``python -m
-stereowide_ros.model.checkpoint info adapted.pt``).  Usage errors: one line, exit code 2, nothing
+stereowide_ros.cli.checkpoint info adapted.pt``).  Usage errors: one line, exit code 2, nothing
 written.
 """
 
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 import logging
 import os
-import sys
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -41,22 +39,21 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .adapt_source import SourceError, SourceFrame, read_source, source_digest
-from .data.datasets import StereoSample
-from .data.patches import DEFAULT_PATCH, PatchConfig, PatchSampler
-from .matcher import StereoMatcher
-from .model.checkpoint import (
+from ..data.datasets import StereoSample
+from ..data.patches import DEFAULT_PATCH, PatchConfig, PatchSampler
+from ..model.checkpoint import (
     CheckpointError,
     default_weights_path,
     load_checkpoint,
     read_checkpoint,
     save_checkpoint,
 )
-from .model.network import InferenceConfig, cpu_has_bf16
-from .model.sgm import PRECISIONS
+from ..model.matcher import StereoMatcher
+from ..model.network import InferenceConfig, cpu_has_bf16
+from .adapt_source import SourceFrame, source_digest
 from .pseudo_labels import LabelCache, NodeOutput, cached_node_output, labels_from, node_output
 from .self_score import frame_score, mean_score
-from .train import _Forward, masked_loss, params_digest
+from .train import TrainingForward, masked_loss, params_digest
 
 log = logging.getLogger("stereowide.adapt")
 
@@ -225,7 +222,9 @@ def adapt(
     start_digest = params_digest(net)
     start_matcher = _matcher(net, cfg.precision)
     bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and cpu_has_bf16())
-    fwd = _Forward(net, cfg.train_disp, bf16, slice(pcfg.context, pcfg.context + pcfg.patch))
+    fwd = TrainingForward(
+        net, cfg.train_disp, bf16, slice(pcfg.context, pcfg.context + pcfg.patch)
+    )
     opt = (
         torch.optim.Adam(net.parameters(), lr=cfg.lr)
         if cfg.optimizer == "adam"
@@ -377,143 +376,3 @@ def adapt(
         f"{best_score[SCORE_KEY]:.2f} % (step {best_step} of {step}, {seconds / 60:.1f} min)"
     )
     return result
-
-
-def build_parser() -> argparse.ArgumentParser:
-    from .bag.io import BagTopics
-
-    d, t = AdaptConfig(out=""), BagTopics()
-    ap = argparse.ArgumentParser(
-        prog="stereowide-adapt",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    ap.add_argument("src", metavar="SRC", help="rosbag2 bag, or a folder with left/ and right/")
-    ap.add_argument("--out", required=True, help="adapted checkpoint to write (must not exist)")
-    ap.add_argument(
-        "--max-disparity", type=int, default=128, help="D of the source's camera (default 128)"
-    )
-    ap.add_argument(
-        "--weights", default=None, help="starting checkpoint (default: the shipped S7 + learned)"
-    )
-    ap.add_argument(
-        "--minutes", type=float, default=d.minutes, help=f"time budget (default {d.minutes:g})"
-    )
-    ap.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
-    ap.add_argument("--resume", action="store_true", help="continue an interrupted run")
-    ap.add_argument(
-        "--confidence",
-        type=float,
-        default=d.confidence,
-        help=f"pseudo-label confidence threshold (default {d.confidence:g}, chosen on the "
-        "train split)",
-    )
-    ap.add_argument("--lr", type=float, default=d.lr, help=f"learning rate ({d.lr:g})")
-    ap.add_argument(
-        "--optimizer",
-        choices=("adam", "sgd"),
-        default=d.optimizer,
-        help="adam, or sgd (momentum 0.9)",
-    )
-    ap.add_argument("--batch", type=int, default=d.batch, help=f"patches per step ({d.batch})")
-    ap.add_argument("--strip", type=int, default=d.strip, help=f"patches per crop ({d.strip})")
-    ap.add_argument(
-        "--holdout", type=float, default=d.holdout, help=f"held-out share ({d.holdout:g})"
-    )
-    ap.add_argument("--max-holdout", type=int, default=d.max_holdout, help="most held-out frames")
-    ap.add_argument(
-        "--eval-every", type=int, default=d.eval_every, help="steps between held-out checks"
-    )
-    ap.add_argument(
-        "--refresh-every",
-        type=int,
-        default=d.refresh_every,
-        help="steps between label refreshes by the adapting model (self-training; 0 = off)",
-    )
-    ap.add_argument(
-        "--train-disparity", type=int, default=d.train_disp, help="training D (default 128)"
-    )
-    ap.add_argument("--bn", choices=("frozen", "train"), default=d.bn, help="BatchNorm statistics")
-    ap.add_argument(
-        "--max-frames", type=int, default=64, help="at most this many frames, evenly spread"
-    )
-    ap.add_argument(
-        "--precision",
-        choices=PRECISIONS,
-        default=d.precision,
-        help="arithmetic of the node computation that makes labels and scores",
-    )
-    ap.add_argument(
-        "--cache-dir", default=d.cache_dir, help=f"pseudo-label cache (default {d.cache_dir})"
-    )
-    ap.add_argument("--seed", type=int, default=d.seed, help="random seed")
-    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
-    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
-    for flag, name, what in (
-        ("left-topic", "left_image", "left rectified image topic"),
-        ("right-topic", "right_image", "right rectified image topic"),
-    ):
-        ap.add_argument(
-            f"--{flag}",
-            dest=name,
-            default=getattr(t, name),
-            metavar="TOPIC",
-            help=f"bag source: {what} (default {getattr(t, name)})",
-        )
-    return ap
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-
-    def fail(text: str) -> int:
-        print(f"stereowide-adapt: error: {text}", file=sys.stderr)
-        return 2
-
-    try:
-        cfg = AdaptConfig(
-            out=args.out,
-            weights=args.weights,
-            minutes=args.minutes,
-            max_steps=args.max_steps,
-            lr=args.lr,
-            optimizer=args.optimizer,
-            batch=args.batch,
-            strip=args.strip,
-            confidence=args.confidence,
-            holdout=args.holdout,
-            max_holdout=args.max_holdout,
-            eval_every=args.eval_every,
-            refresh_every=args.refresh_every,
-            train_disp=args.train_disparity,
-            bn=args.bn,
-            seed=args.seed,
-            precision=args.precision,
-            cache_dir=args.cache_dir or None,
-            resume=args.resume,
-            threads=args.threads,
-            progress=not args.no_progress,
-        )
-        if not 1 <= args.max_disparity <= 1024:
-            raise AdaptError(f"--max-disparity must be in 1..1024, got {args.max_disparity}")
-        out = Path(cfg.out)
-        if out.exists():
-            raise AdaptError(f"refusing to overwrite existing {out}; choose a new --out")
-        if not out.parent.is_dir():
-            raise AdaptError(f"--out: folder {out.parent} does not exist")
-        if cfg.weights is not None:
-            read_checkpoint(cfg.weights)  # a bad file is refused before the source is read
-        from .bag.io import BagTopics
-
-        topics = replace(BagTopics(), left_image=args.left_image, right_image=args.right_image)
-        frames = read_source(args.src, args.max_disparity, args.max_frames, topics)
-        res = adapt(frames, cfg, source=os.path.abspath(args.src))
-    except (AdaptError, SourceError, CheckpointError) as exc:
-        return fail(str(exc).splitlines()[0])
-    print(res.message)
-    return 0 if res.written else 1
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

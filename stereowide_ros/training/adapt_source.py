@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .data.datasets import DatasetError, read_image
+from ..data.datasets import DatasetError, read_image
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 MIN_SIZE = 16  # px: smaller images cannot hold one training crop's worth of structure
@@ -72,10 +72,10 @@ def read_bag(path: Path, max_disp: int, max_frames: int, topics, params) -> list
     evenly thinned to at most ``max_frames`` by the left topic's message count."""
     from rosbags.rosbag2 import Reader, ReaderError
 
-    from .bag.io import BagError
-    from .bag.process import ProcessReport, _open_inputs, _pairs
-    from .image_msgs import ImageConversionError, image_to_numpy
-    from .ros.sync import PairSynchronizer
+    from ..bag.io import BagError
+    from ..bag.process import ProcessReport, open_inputs, iter_pairs
+    from ..camera.image_msgs import ImageConversionError, image_to_numpy
+    from ..camera.sync import PairSynchronizer
 
     class _NoBar:
         def update(self, n: int) -> None:
@@ -90,11 +90,11 @@ def read_bag(path: Path, max_disp: int, max_frames: int, topics, params) -> list
     bad = 0
     try:
         report = ProcessReport()
-        inputs = _open_inputs(reader, topics, report)
+        inputs = open_inputs(reader, topics, report)
         count = reader.topics[inputs.left.topic].msgcount
         stride = max(1, math.ceil(count / max_frames))
         sync = PairSynchronizer(params.sync_config())
-        pairs = _pairs(reader, inputs, sync, _NoBar(), report)
+        pairs = iter_pairs(reader, inputs, sync, _NoBar(), report)
         for i, (_, lmsg, rmsg, stamp) in enumerate(pairs):
             if i % stride or len(frames) >= max_frames:
                 continue
@@ -132,8 +132,8 @@ def read_source(
             f"{src}: neither a folder with left/ and right/ nor a rosbag2 bag "
             "(a directory with metadata.yaml, or a .db3 / .mcap file)"
         )
-    from .bag.io import BagTopics
-    from .params import NodeParams
+    from ..bag.io import BagTopics
+    from ..pipeline.params import NodeParams
 
     return read_bag(path, max_disp, max_frames, topics or BagTopics(), params or NodeParams())
 

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .model.readout import ReadoutConfig
-from .model.sgm import SgmConfig
+from ..model.readout import ReadoutConfig
+from ..model.sgm import SgmConfig
 
 
 @dataclass(frozen=True)
@@ -129,7 +129,7 @@ def cached_node_output(
     """node_output through ``cache`` (``weights``: a digest of the matcher's weights; keyed on the
     arithmetic that really runs, so that ``auto`` on another CPU, or after auto's meaning changed,
     never serves another arithmetic's labels)."""
-    from .model.network import arithmetic
+    from ..model.network import arithmetic
 
     inf = matcher.inference
     used = arithmetic(

@@ -2,7 +2,7 @@
 
     stereowide-train --variant S7 --correlation learned \
         --train-split ../shared/data/splits/train.txt --iterations 20000 --out runs/s7_learned
-    torchrun --nproc_per_node 2 -m stereowide_ros.train ...     # DistributedDataParallel
+    torchrun --nproc_per_node 2 -m stereowide_ros.cli.train ...     # DistributedDataParallel
 
 Softmax cross-entropy over the D+1 disparities (Luo et al.'s smoothed target by default), Adam (lr
 1e-3, the paper's), checkpoints written atomically every ``--checkpoint-every`` steps and at the
@@ -18,7 +18,6 @@ measurements behind them.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import logging
@@ -34,15 +33,14 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .cli_errors import OneLineParser, fail
-from .data.datasets import DatasetError, StereoSample, load_entry, read_split
-from .data.patches import DEFAULT_PATCH, PatchBatch, PatchConfig, PatchSampler, soft_targets
-from .data.synthetic import SyntheticConfig, make_dataset
-from .matcher import resolve_device
-from .model.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
-from .model.correlation import _combine, _projection_weights, _weights
-from .model.network import NetworkConfig, StereoNetwork, cpu_has_bf16
-from .model.siamese import SiameseConfig
+from ..data.datasets import DatasetError, StereoSample, load_entry, read_split
+from ..data.patches import DEFAULT_PATCH, PatchBatch, PatchConfig, PatchSampler, soft_targets
+from ..data.synthetic import SyntheticConfig, make_dataset
+from ..model.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
+from ..model.correlation import combine_taps, head_weights, projection_weights
+from ..model.matcher import resolve_device
+from ..model.network import NetworkConfig, StereoNetwork, cpu_has_bf16
+from ..model.siamese import SiameseConfig
 
 log = logging.getLogger("stereowide.train")
 
@@ -463,8 +461,8 @@ def learned_sparse_train(
             f"{fl.shape}"
         )
     hd = corr.hidden.out_channels
-    WA, WB = _projection_weights(corr, c_in)
-    b1, v, b2 = _weights(corr)
+    WA, WB = projection_weights(corr, c_in)
+    b1, v, b2 = head_weights(corr)
     wr = w + D
     ft = torch.promote_types(fr.dtype, torch.float32)  # the hidden layer's dtype
     left = fl.permute(0, 2, 3, 1)[bi, yi, xi]  # (N, C)
@@ -485,10 +483,10 @@ def learned_sparse_train(
     c_D = r[2 * n : 3 * n] @ WB[:hd].t() + r[3 * n :] @ WB[hd : 2 * hd].t()
     g0 = torch.relu(a_0 + c_0.to(ft) + b1) @ v.t()
     gd = torch.relu(a_D + c_D.to(ft) + b1) @ v.t()
-    return _combine(g, g0, gd, b2)
+    return combine_taps(g, g0, gd, b2)
 
 
-class _Forward(torch.nn.Module):
+class TrainingForward(torch.nn.Module):
     """The training forward as a module, so DistributedDataParallel sees it (its hooks need it).
 
     ``fast`` (default): the correlation through learned_sparse_train (same function, see there);
@@ -768,7 +766,7 @@ def train(cfg: TrainConfig) -> TrainResult:
     )
     net = net.to(memory_format=torch.channels_last)
     bf16 = _use_bf16(cfg, device)
-    fwd = _Forward(
+    fwd = TrainingForward(
         net,
         cfg.max_disp,
         bf16,
@@ -950,44 +948,3 @@ def _jsonable(cfg: TrainConfig) -> dict:
     d["lr_drops"] = list(d["lr_drops"])
     d["scale"] = list(d["scale"])
     return d
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """The ``stereowide-train`` flags, one per ``TrainConfig`` field (from its metadata)."""
-    ap = OneLineParser(
-        prog="stereowide-train",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    for f in fields(TrainConfig):
-        meta = f.metadata
-        kw = {"default": f.default, **meta["argparse"]}
-        ap.add_argument(flag_name(f), dest=f.name, help=meta["help"], **kw)
-    return ap
-
-
-def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    """The ``TrainConfig`` of parsed ``stereowide-train`` flags."""
-    values = {}
-    for f in fields(TrainConfig):
-        value, parse = getattr(args, f.name), f.metadata["parse"]
-        values[f.name] = parse(value) if parse is not None else value
-    return TrainConfig(**values)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Bad flags, data or checkpoints: one line naming them, exit code 2 (cli_errors), before
-    anything is written."""
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    try:
-        res = train(config_from_args(args))
-    except (ConfigError, DatasetError, CheckpointError, TrainError) as exc:
-        return fail("stereowide-train", exc)
-    if int(os.environ.get("RANK", "0")) == 0:
-        print(f"done: {res.step} steps, checkpoint {res.checkpoint}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -1,22 +1,22 @@
 """The README's parameter table and config/params.yaml, generated from the parameter table
 (params.py) so that every parameter is described once.
 
-    python -m stereowide_ros.param_docs --write    # after changing a parameter
-    python -m stereowide_ros.param_docs --check    # exit 1 when they are stale (a test runs it)
+    python -m stereowide_ros.cli.param_docs --write    # after changing a parameter
+    python -m stereowide_ros.cli.param_docs --check    # exit 1 when stale (a test runs it)
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 import textwrap
 from pathlib import Path
 
-from .params import PARAMETERS, ParamSpec
+from ..pipeline.params import PARAMETERS, ParamSpec
+from .errors import OneLineParser
 
-BEGIN = "<!-- parameters: generated from params.py by python -m stereowide_ros.param_docs -->"
+BEGIN = "<!-- parameters: generated from params.py by python -m stereowide_ros.cli.param_docs -->"
 END = "<!-- end of parameters -->"
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _value(spec: ParamSpec) -> str:
@@ -44,7 +44,7 @@ def markdown_table() -> str:
 def params_yaml() -> str:
     out = [
         "# stereowide_ros node parameters, generated from params.py by",
-        "# `python -m stereowide_ros.param_docs --write` (README: Parameters).",
+        "# `python -m stereowide_ros.cli.param_docs --write` (README: Parameters).",
         "#   ros2 run stereowide_ros node --ros-args --params-file config/params.yaml",
         "/**:",
         "  ros__parameters:",
@@ -68,7 +68,7 @@ def readme_with_table(readme: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = OneLineParser(description=__doc__.splitlines()[0])
     mode = ap.add_mutually_exclusive_group(required=True)
     mode.add_argument("--write", action="store_true", help="rewrite README.md and params.yaml")
     mode.add_argument("--check", action="store_true", help="exit 1 if either file is stale")
@@ -85,7 +85,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"wrote {p}")
         return 0
     for p in stale:
-        print(f"{p} is stale: run python -m stereowide_ros.param_docs --write", file=sys.stderr)
+        print(
+            f"{p} is stale: run python -m stereowide_ros.cli.param_docs --write", file=sys.stderr
+        )
     return 1 if stale else 0
 
 

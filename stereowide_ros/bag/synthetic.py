@@ -14,7 +14,7 @@ from rclpy.serialization import serialize_message
 from rosbags.rosbag2 import Writer
 from sensor_msgs.msg import CameraInfo
 
-from ..bag.io import (
+from .io import (
     BAG_VERSION,
     COMPRESSED_TYPE,
     DEFAULT_START_NS,
@@ -26,11 +26,11 @@ from ..bag.io import (
     bag_qos,
     typestore,
 )
-from ..compressed import encode_compressed
-from ..image_msgs import ENCODINGS, header_at, numpy_to_image, stereo_camera_infos
-from ..rectify import CameraModel, distort_image
-from .datasets import StereoSample
-from .synthetic import SyntheticConfig, make_pair
+from ..camera.compressed import encode_compressed
+from ..camera.image_msgs import ENCODINGS, header_at, numpy_to_image, stereo_camera_infos
+from ..camera.rectify import CameraModel, distort_image
+from ..data.datasets import StereoSample
+from ..data.synthetic import SyntheticConfig, make_pair
 
 
 def encode_image(img: np.ndarray, encoding: str) -> np.ndarray:

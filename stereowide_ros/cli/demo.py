@@ -1,6 +1,6 @@
 """``make demo``: the installed node on a synthetic stereo sequence with exact ground truth.
 
-    python -m stereowide_ros.demo [--frames 10] [--weights PATH] [--out out/demo]
+    python -m stereowide_ros.cli.demo [--frames 10] [--weights PATH] [--out out/demo]
 
 Starts the node executable as a real process (real DDS topics, loopback only), publishes the frames
 and their camera_info one pair at a time, waits for each DisparityImage, then writes colorized PNGs
@@ -22,15 +22,16 @@ from typing import Sequence
 
 import numpy as np
 
-from .colorize import colorize_disparity, error_image, save_png, side_by_side
-from .data.datasets import StereoSample
-from .data.synthetic import SyntheticConfig, make_pair
-from .metrics import bad_pixel_rate, density, epe
-from .image_msgs import decode_disparity, header_at, stereo_camera_infos
-from .model.checkpoint import default_weights_path
-from .model.sgm import REFINES
-from .ros.node_process import NodeProcess, StereoClient
-from .ros.ros_env import RosEnvError, apply_dds_profile, node_executable, use_local_discovery
+from ..camera.image_msgs import decode_disparity, header_at, stereo_camera_infos
+from ..data.datasets import StereoSample
+from ..data.synthetic import SyntheticConfig, make_pair
+from ..evaluation.colorize import colorize_disparity, error_image, save_png, side_by_side
+from ..evaluation.metrics import bad_pixel_rate, density, epe
+from ..model.checkpoint import default_weights_path
+from ..model.sgm import REFINES
+from ..ros.node_process import NodeProcess, StereoClient
+from ..ros.ros_env import RosEnvError, apply_dds_profile, node_executable, use_local_discovery
+from .errors import OneLineParser
 
 
 class DemoError(RuntimeError):
@@ -109,7 +110,7 @@ class Client(StereoClient):
             self._cv.notify_all()
 
     def publish(self, sample: StereoSample, stamp_ns: int, fx: float, baseline_m: float) -> None:
-        from .image_msgs import numpy_to_image
+        from ..camera.image_msgs import numpy_to_image
 
         h, w = sample.left.shape[:2]
         li, ri = stereo_camera_infos(stamp_ns, w, h, fx, baseline_m)
@@ -300,8 +301,8 @@ def run_demo(cfg: DemoConfig) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     d = DemoConfig()
-    ap = argparse.ArgumentParser(
-        prog="python -m stereowide_ros.demo",
+    ap = OneLineParser(
+        prog="python -m stereowide_ros.cli.demo",
         description="The installed stereowide node on a "
         "synthetic stereo sequence with exact ground truth: PNGs, error and frame rate.",
     )

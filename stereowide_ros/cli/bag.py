@@ -18,13 +18,14 @@ from typing import Sequence
 import rclpy
 from rclpy.signals import SignalHandlerOptions
 
-from ..cli_args import add_param_arguments, nonneg_float
-from ..memory import reuse_freed_memory
-from ..params import PARAMETERS, NodeParams
+from ..bag.io import STORAGES, BagError, BagTopics
+from ..bag.play import PlayConfig, play_bag
+from ..bag.process import ProcessConfig, process_bag
+from ..model.memory import reuse_freed_memory
+from ..pipeline.params import PARAMETERS, NodeParams
 from ..ros.ros_env import apply_dds_profile
-from .io import STORAGES, BagError, BagTopics
-from .play import PlayConfig, play_bag
-from .process import ProcessConfig, process_bag
+from .args import add_param_arguments, nonneg_float
+from .errors import OneLineParser
 
 # every node parameter a bag run can use (diagnostics are the running node's only)
 TOOL_PARAMETERS = tuple(s.name for s in PARAMETERS if s.flag is not None)
@@ -43,7 +44,7 @@ TOPIC_FLAGS = (
 
 def build_parser() -> argparse.ArgumentParser:
     t = BagTopics()
-    ap = argparse.ArgumentParser(
+    ap = OneLineParser(
         prog="stereowide-bag",
         description="The stereowide node's computation on recorded "
         "rosbag2 bags (process), and a small bag player (play).",
