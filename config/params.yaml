@@ -39,6 +39,10 @@
     # also publish depth on stereo/depth (32FC1, metres, Z = f T / d, NaN unknown; REP 118);
     # needs camera_info
     publish_depth: false
+    # stereo/depth encoding (REP 118): 32FC1 metres, NaN unknown; 16UC1 millimetres, 0 unknown,
+    # depths beyond 65.535 m also 0 (saturated pixels are invalid, never wrapped) [one of
+    # 32FC1, 16UC1]
+    depth_encoding: "32FC1"
     # also publish an organised PointCloud2 on stereo/points2 (x, y, z in the left optical
     # frame, + rgb for colour input; NaN where invalid), as stereo_image_proc's
     # point_cloud_node; needs camera_info

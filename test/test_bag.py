@@ -393,3 +393,27 @@ def test_process_writes_depth_and_points(tmp_path, weights, capsys):
     assert (
         _process(bag.path, tmp_path / "out3", weights, "--max-range", "5") == 2
     )  # needs --points
+
+
+def test_process_depth_16uc1(tmp_path, weights, capsys):
+    """--depth --depth-encoding 16UC1: the node's millimetre depth (round(1000 x the 32FC1 depth),
+    0 unknown or beyond 65.535 m) for every pair of the bag."""
+    bag = write_synthetic_bag(tmp_path / "in", 2, height=48, width=64, max_disp=8)
+    outs = {}
+    for enc in ("32FC1", "16UC1"):
+        out = tmp_path / enc
+        assert _process(bag.path, out, weights, "--depth", "--depth-encoding", enc) == 0
+        outs[enc] = [
+            deserialize_message(raw, Image) for _, raw in _messages(out, "/stereo/depth")[1]
+        ]
+    assert "wrote 2 depth image(s)" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exc:  # argparse: one line and exit code 2
+        _process(bag.path, tmp_path / "bad", weights, "--depth-encoding", "16UC2")
+    assert exc.value.code == 2 and "16UC1" in capsys.readouterr().err
+    for m32, m16 in zip(outs["32FC1"], outs["16UC1"]):
+        assert m32.encoding == "32FC1" and m16.encoding == "16UC1" and m16.header == m32.header
+        z = np.frombuffer(bytes(m32.data), "<f4").astype(np.float64)
+        mm = np.frombuffer(bytes(m16.data), "<u2")
+        both = np.isfinite(z) & (mm > 0)
+        assert both.any() and np.array_equal(mm[both], np.rint(z[both] * 1000.0))
+        assert np.all(np.isnan(z[mm == 0]) | (z[mm == 0] * 1000.0 > 65535.5))

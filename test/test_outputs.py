@@ -19,6 +19,7 @@ from node_harness import (
     FX,
     Driver,
     NodeProcess,
+    ParamClient,
     camera_info,
     colour_pair,
     disparity_array,
@@ -353,3 +354,40 @@ def test_approximate_sync_over_dds(weights, pair):
         drv.close()
     got = [m.header.stamp.nanosec // 10_000_000 for m in drv.received]
     assert got == [0, 6]  # stamped with the left image: a, then c (paired with B)
+
+
+def test_depth_16uc1_over_dds(weights, pair):
+    """depth_encoding switched at runtime from 32FC1 to 16UC1: the same pair gives the same
+    disparity, and the 16UC1 depth is round(1000 x the 32FC1 one) wherever both are valid, read
+    by a consumer as REP 118 says (uint16 mm, 0 = unknown)."""
+    from test_pointcloud import rep118_depth_metres
+
+    ns = "/o6"
+    drv = Driver(ns=ns)
+    try:
+        with NodeProcess(_base(weights, publish_depth=True), ns=ns) as node:
+            drv.wait_for_node()
+            drv.publish_pair(pair.left, pair.right, stamp(1))
+            d1, z1, _ = _outputs(drv, 1, points=False)
+            results = ParamClient(drv, f"{ns}/stereowide").set(depth_encoding="16UC1")
+            assert all(r.successful for r in results), results
+            refused = ParamClient(drv, f"{ns}/stereowide").set(depth_encoding="16UC2")
+            assert not refused[0].successful and "16UC1" in refused[0].reason
+            drv.publish_pair(pair.left, pair.right, stamp(2))
+            d2, z2, _ = _outputs(drv, 2, points=False)
+            assert "Traceback" not in node.output
+    finally:
+        drv.close()
+    assert np.array_equal(disparity_array(d1), disparity_array(d2))
+    assert z1.encoding == "32FC1" and z2.encoding == "16UC1"
+    assert z2.header == d2.header and (z2.width, z2.height) == (z1.width, z1.height)
+    metres = _depth_array(z1).astype(np.float64)
+    mm = np.frombuffer(bytes(z2.data), "<u2").reshape(z2.height, z2.step // 2)[:, : z2.width]
+    both = np.isfinite(metres) & (mm > 0)
+    assert both.sum() > 0.5 * mm.size
+    assert np.array_equal(mm[both], np.rint(metres[both] * 1000.0))
+    # 0 only where the metres are unknown or beyond 65.535 m
+    assert np.all(np.isnan(metres[mm == 0]) | (metres[mm == 0] * 1000.0 > 65535.5))
+    got = rep118_depth_metres(z2)
+    assert np.array_equal(np.isfinite(got), both)
+    assert np.abs(got[both] - metres[both]).max() <= 0.0005 + 1e-6

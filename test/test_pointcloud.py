@@ -167,3 +167,70 @@ def test_point_cloud2_layout(colour):
     )
     if colour:
         assert np.array_equal(unpack_rgb(a["rgb"]), rgb)
+
+
+def rep118_depth_metres(img) -> np.ndarray:
+    """A consumer's reading of a REP 118 depth image from the message fields alone: 16UC1 is
+    uint16 millimetres with 0 = no measurement, 32FC1 float32 metres with NaN = none."""
+    if img.encoding == "16UC1":
+        dt, scale, unknown = np.dtype(">u2" if img.is_bigendian else "<u2"), 1e-3, 0
+    else:
+        assert img.encoding == "32FC1"
+        dt, scale, unknown = np.dtype(">f4" if img.is_bigendian else "<f4"), 1.0, None
+    assert img.step >= img.width * dt.itemsize
+    raw = (
+        np.frombuffer(bytes(img.data), np.uint8)
+        .reshape(img.height, img.step)[:, : img.width * dt.itemsize]
+        .copy()
+        .view(dt)
+    )
+    z = raw.astype(np.float64) * scale
+    if unknown is not None:
+        z[raw == unknown] = np.nan
+    return z
+
+
+def test_depth_16uc1_is_rounded_millimetres_and_saturates_to_unknown():
+    """depth_encoding 16UC1: round(1000 x the 32FC1 depth) where both are valid; a pixel deeper
+    than 65.535 m is 0 (unknown), not 65535 and not wrapped (70 m would wrap to 4464 mm)."""
+    from stereo_msgs.msg import DisparityImage
+
+    from stereowide_ros.pipeline.pair import NodeParams, compute_3d_msgs
+
+    pl, pr = projections()  # f T = 48 m px
+    g = StereoGeometry.from_projections(pl, pr)
+    rng = np.random.default_rng(5)
+    d = rng.uniform(0.8, 60.0, (H, W)).astype(np.float32)
+    d[0, 0] = 48.0 / 70.0  # 70 m: beyond 16UC1
+    d[0, 1] = np.float32(48.0 / 65.535)  # at the limit: still representable (or just beyond)
+    d[0, 2] = 48.0 / 65.0  # 65 m: kept
+    d[1, 0] = -1.0  # invalid (min_disparity - 1)
+    d[1, 1] = 1e-6  # d > 0 but ~4.8e7 m away
+    dmsg = DisparityImage()
+    dmsg.header.frame_id = "cam"
+    dmsg.min_disparity, dmsg.max_disparity = 0.0, 64.0
+    dmsg.f, dmsg.t = g.f, g.baseline
+    dmsg.image = float_image(d, dmsg.header)
+    left = float_image(np.zeros((H, W), np.float32))
+    left.encoding = "mono8"  # compute_3d_msgs only reads the left image for the cloud's colour
+    metres, _ = compute_3d_msgs(dmsg, left, g, NodeParams(), True, False)
+    mm, _ = compute_3d_msgs(dmsg, left, g, NodeParams(depth_encoding="16UC1"), True, False)
+    assert metres.encoding == "32FC1" and mm.encoding == "16UC1"
+    assert (mm.width, mm.height, mm.step, mm.is_bigendian) == (W, H, 2 * W, False)
+    assert mm.header == metres.header == dmsg.header
+    z32 = np.frombuffer(bytes(metres.data), "<f4").reshape(H, W)
+    z16 = np.frombuffer(bytes(mm.data), "<u2").reshape(H, W)
+    both = np.isfinite(z32) & (z16 > 0)
+    assert both.sum() >= H * W - 4
+    assert np.array_equal(z16[both], np.rint(z32[both].astype(np.float64) * 1000.0))
+    assert z16[0, 0] == 0 and z32[0, 0] == pytest.approx(70.0)  # saturated: unknown
+    assert z16[1, 1] == 0 and z16[1, 0] == 0 and np.isnan(z32[1, 0])
+    assert z16[0, 2] == 65000
+    assert z16[0, 1] in (0, 65535) and (z16[0, 1] == 0) == (round(z32[0, 1] * 1000) > 65535)
+    # the consumer side: REP 118 read from the message alone agrees with the metres to 0.5 mm
+    # and calls the saturated pixel unknown
+    got = rep118_depth_metres(mm)
+    assert np.isnan(got[0, 0]) and np.isnan(got[1, 1])
+    ok = np.isfinite(got)
+    assert np.array_equal(ok, both)
+    assert np.abs(got[ok] - z32[ok]).max() <= 0.0005 + 1e-9

@@ -16,7 +16,13 @@ import numpy as np
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
-from ..camera.image_msgs import ENCODINGS, ImageConversionError, float_image, image_to_numpy
+from ..camera.image_msgs import (
+    ENCODINGS,
+    ImageConversionError,
+    float_image,
+    image_to_numpy,
+    numpy_to_image,
+)
 from .params import (  # noqa: F401 - the pipeline's parameters, re-exported
     BY_NAME,
     PARAMETERS,
@@ -29,6 +35,7 @@ from ..camera.rectify import NO_INFO, RectifyCache, rectify_image
 from .pointcloud import (
     StereoGeometry,
     depth_from_disparity,
+    depth_millimetres,
     disparity_values,
     point_cloud2,
     points_from_disparity,
@@ -146,14 +153,23 @@ def compute_3d_msgs(
     points: bool,
 ) -> tuple[Image | None, PointCloud2 | None]:
     """A published DisparityImage -> (depth Image, PointCloud2), each None when not asked for.
-    Depth: 32FC1 metres, ``f * t / d`` from the message's own fields, the disparity's header.
+    Depth: 32FC1 metres, ``f * t / d`` from the message's own fields, the disparity's header
+    (``depth_encoding`` 16UC1: the same depth rounded to millimetres, 0 unknown or beyond 65.535
+    m).
     Points: the left optical frame and header, organised, NaN where invalid or beyond
     ``max_range``; rgb from the left image when it has colour (pointcloud.py: the conventions)."""
     d, valid = disparity_values(dmsg.image, dmsg.min_disparity)
     # f and t as the message carries them (float32 fields): a consumer that recomputes depth from
     # the published DisparityImage gets these bytes, also for sub-pixel disparities
     f, t = float(np.float32(dmsg.f)), float(np.float32(dmsg.t))
-    depth_msg = float_image(depth_from_disparity(d, valid, f, t), dmsg.header) if depth else None
+    depth_msg = None
+    if depth:
+        z = depth_from_disparity(d, valid, f, t)
+        depth_msg = (
+            numpy_to_image(depth_millimetres(z), "16UC1", dmsg.header)
+            if p.depth_encoding == "16UC1"
+            else float_image(z, dmsg.header)
+        )
     cloud = None
     if points:
         xyz = points_from_disparity(d, valid, geom, p.max_range)

@@ -14,6 +14,9 @@ from typing import Any
 from ..model.sgm import PRECISIONS, REFINES, SgmConfig
 from ..camera.sync import SyncConfig
 
+# REP 118's two depth encodings (pointcloud.depth_image writes them)
+DEPTH_ENCODINGS = ("32FC1", "16UC1")
+
 _SGM = SgmConfig()
 
 
@@ -154,6 +157,12 @@ class NodeParams:
         "also publish depth on `stereo/depth` (32FC1, metres, Z = f T / d, NaN unknown; REP 118); "
         "needs camera_info",
         flag="depth",
+    )
+    depth_encoding: str = param(
+        "32FC1",
+        "`stereo/depth` encoding (REP 118): `32FC1` metres, NaN unknown; `16UC1` millimetres, "
+        "0 unknown, depths beyond 65.535 m also 0 (saturated pixels are invalid, never wrapped)",
+        choices=DEPTH_ENCODINGS,
     )
     publish_points: bool = param(
         False,

@@ -101,17 +101,45 @@ def depth_from_disparity(d: np.ndarray, valid: np.ndarray, f: float, t: float) -
     return z
 
 
+# 16UC1 depth (REP 118): millimetres, 0 = unknown; the largest depth it can hold
+MAX_DEPTH_MM = 65535
+
+
+def depth_millimetres(z: np.ndarray) -> np.ndarray:
+    """REP 118 16UC1 depth from 32FC1 metres: ``round(1000 z)`` as uint16, 0 where ``z`` is
+    unknown (NaN) or deeper than 65.535 m. Saturated pixels become 0 rather than 65535 or a
+    wrapped value: a consumer must read them as "no measurement", never as a near obstacle or
+    a wall at the sensor's limit."""
+    mm = np.rint(np.asarray(z, dtype=np.float64) * 1000.0)
+    ok = np.isfinite(mm) & (mm >= 0) & (mm <= MAX_DEPTH_MM)
+    return np.where(ok, mm, 0).astype("<u2")
+
+
+def strided_shape(h: int, w: int, stride: int) -> tuple[int, int]:
+    """The organised size of every ``stride``-th row and column: ceil(h / s) x ceil(w / s) (rows
+    and columns 0, s, 2s, ... are kept, so the last partial step counts)."""
+    return -(-h // stride), -(-w // stride)
+
+
 def points_from_disparity(
-    d: np.ndarray, valid: np.ndarray, geom: StereoGeometry, max_range: float = 0.0
+    d: np.ndarray,
+    valid: np.ndarray,
+    geom: StereoGeometry,
+    max_range: float = 0.0,
+    stride: int = 1,
 ) -> np.ndarray:
     """HxWx3 float32 (x, y, z) in the left rectified optical frame (metres), NaN where the
     disparity is invalid, ``d <= 0``, or the depth exceeds ``max_range`` (> 0; 0 = no limit).
-    Q applied to the raw disparity ``d + (cx_l - cx_r)``: see the module docstring."""
-    d = np.asarray(d, dtype=np.float64)
+    Q applied to the raw disparity ``d + (cx_l - cx_r)``: see the module docstring.
+    ``stride`` > 1: only every stride-th row and column, starting at 0 (strided_shape), each
+    point where it is in the full image."""
+    s = int(stride)
+    d = np.asarray(d, dtype=np.float64)[::s, ::s]
+    valid = np.asarray(valid, dtype=bool)[::s, ::s]
     h, w = d.shape
     q = geom.q_matrix()
-    u = np.arange(w, dtype=np.float64)[None, :]
-    v = np.arange(h, dtype=np.float64)[:, None]
+    u = (np.arange(w, dtype=np.float64) * s)[None, :]
+    v = (np.arange(h, dtype=np.float64) * s)[:, None]
     raw = d + geom.dcx
     wh = q[3, 2] * raw + q[3, 3]  # = -fy * d
     ok = np.asarray(valid, dtype=bool) & np.isfinite(d) & (d > 0)
