@@ -16,11 +16,11 @@ from stereowide_ros.training.adapt import (
     AdaptConfig,
     AdaptError,
     adapt,
-    main,
     resume_path,
     split_frames,
 )
 from stereowide_ros.training.adapt_source import SourceError, read_source
+from stereowide_ros.cli.adapt import main
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
 from stereowide_ros.bag.synthetic import write_synthetic_bag
 from stereowide_ros.model.matcher import StereoMatcher
@@ -94,7 +94,7 @@ def test_written_model_beat_the_start_on_held_out_frames_and_records_its_origin(
     # the shipped default weights are only read
     assert params_digest(load_checkpoint(default_weights_path())[0]) == shipped
     info = subprocess.run(
-        [sys.executable, "-m", "stereowide_ros.model.checkpoint", "info", str(out)],
+        [sys.executable, "-m", "stereowide_ros.cli.checkpoint", "info", str(out)],
         capture_output=True,
         text=True,
     )
