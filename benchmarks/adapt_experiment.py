@@ -45,7 +45,7 @@ def errors(weights, samples) -> dict[str, dict[str, float]]:
         for refine in ("none", "sgm"):
             r = m.compute(s.left, s.right, d, ReadoutConfig(refine=refine))
             pred = np.where(r.valid, r.disparity, np.nan)
-            row["raw" if refine == "none" else "sgm"] = evaluate_prediction(pred, s)["interp"][
+            row["raw" if refine == "none" else "sgm"] = evaluate_prediction(pred, s, d)["interp"][
                 ">3px all"
             ]
         out[s.name] = row

@@ -93,16 +93,22 @@ def main() -> int:
                         )
                         continue
                     pred = decode_disparity(got[0])
-                    m = evaluate_prediction(pred, s)
+                    m = evaluate_prediction(pred, s, D)
                     rows[s.name] = {
                         "D": D,
                         "raw": m["raw"][">3px all"],
                         "interp": m["interp"][">3px all"],
                         "density": m["raw"]["density"],
+                        "coverage": m["published"]["coverage"],
+                        "published": m["published"][">3px published"],
+                        "bottom": m["published"][">3px published bottom"],
                     }
+                    r = rows[s.name]
                     print(
-                        f"{s.name} (D {D}): >3px All raw {rows[s.name]['raw']:.2f} / interpolated "
-                        f"{rows[s.name]['interp']:.2f}, density {rows[s.name]['density']:.1f} %",
+                        f"{s.name} (D {D}): >3px All raw {r['raw']:.2f} / interpolated "
+                        f"{r['interp']:.2f}, density {r['density']:.1f} %; published: coverage "
+                        f"{r['coverage']:.1f} %, >3px {r['published']:.2f} %, bottom rows "
+                        f"{r['bottom']:.2f} %",
                         flush=True,
                     )
             finally:
@@ -113,7 +119,9 @@ def main() -> int:
     print(
         f"mean over {len(rows)} frames, through the node with its defaults: >3px All interpolated "
         f"{mean:.2f} %, "
-        f"raw {np.mean([r['raw'] for r in rows.values()]):.2f} %"
+        f"raw {np.mean([r['raw'] for r in rows.values()]):.2f} %; published: coverage "
+        f"{np.mean([r['coverage'] for r in rows.values()]):.1f} %, >3px "
+        f"{np.mean([r['published'] for r in rows.values()]):.2f} %"
     )
     if args.compare is not None:
         ev = json.loads(args.compare.read_text())

@@ -45,7 +45,8 @@ def held_out_errors(checkpoint: str, samples) -> dict[str, float]:
     for s in samples:
         r = m.compute(s.left, s.right, search_range(s.name), ReadoutConfig(refine="none"))
         pred = np.where(r.valid, r.disparity, np.nan)
-        out[s.name] = evaluate_prediction(pred, s)["interp"][">3px all"]
+        d = search_range(s.name)
+        out[s.name] = evaluate_prediction(pred, s, d)["interp"][">3px all"]
     return out
 
 

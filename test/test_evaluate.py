@@ -338,8 +338,8 @@ def test_end_to_end(tiny_split, tmp_path, capsys):
     rows = [ln for ln in md.splitlines() if ln.startswith("| ")]
     for label in labels:
         assert (
-            sum(ln.startswith(f"| {label} |") for ln in rows) == 2
-        )  # raw and interpolated tables
+            sum(ln.startswith(f"| {label} |") for ln in rows) == 3
+        )  # raw, interpolated and published-pixel tables
     assert "1 of 2 frames" in md and "middlebury/venus" in md
     # what the default precision (auto) resolved to, named beside each network
     used = arithmetic("auto", torch.device("cpu"))
@@ -354,6 +354,10 @@ def test_end_to_end(tiny_split, tmp_path, capsys):
         assert a["frames"] == 2 and a["nonocc_frames"] == 1
         assert 0 <= a["raw"][">3px all"] <= 100 and a["runtime_s"] > 0
         assert a["interp"]["density"] >= a["raw"]["density"]
+        pub = a["published"]
+        assert 0 <= pub["coverage"] <= 100 and 0 <= pub[">3px published"] <= 100
+        # among published pixels, holes count neither way: never more wrong than the raw rate
+        assert pub[">3px published"] * pub["coverage"] / 100 <= a["raw"][">3px all"] + 1e-6
 
     # the same checkpoint under two labels: evaluated twice, the same numbers (only the time
     # differs)
@@ -375,7 +379,7 @@ def test_end_to_end(tiny_split, tmp_path, capsys):
     def cells(label):
         return [ln.split(" | ")[1:-1] for ln in rows if ln.startswith(f"| {label} |")]
 
-    assert len(cells("S4-learned")) == 2 and cells("S4-learned") == cells("untrained")
+    assert len(cells("S4-learned")) == 3 and cells("S4-learned") == cells("untrained")
     venus = [r for r in res["per_frame"] if r["frame"] == "middlebury/venus"]
     assert all(r["raw"][">3px noc"] is None for r in venus)  # NaN written as null
     tuned_agg = res["aggregate"]["SGBM (tuned)"]["interp"][">3px all"]
@@ -446,3 +450,31 @@ def test_the_config_defaults_are_the_flags_defaults():
         eval_cli.config_from_args(
             eval_cli.build_parser().parse_args(["--split", "s", "--sgm-p1", "50", "--sgm-p2", "9"])
         )
+
+
+def test_a_confidence_threshold_publishes_fewer_pixels(tiny_split, tmp_path):
+    """--confidence-threshold reaches the network's readout: fewer GT pixels covered, and the
+    published-pixel table reports it; out of [0, 1] it is a usage error."""
+    split, ckpt = tiny_split
+    cover = {}
+    for t in ("0", "0.2"):
+        out = tmp_path / t
+        args = ["--split", str(split), "--checkpoint", str(ckpt), "--sgbm", "none", "--out"]
+        rc = eval_cli.main(
+            [
+                *args,
+                str(out),
+                "--no-compile",
+                "--refine",
+                "sgm",
+                "--no-images",
+                "--confidence-threshold",
+                t,
+            ]
+        )
+        assert rc == 0
+        res = json.loads((out / "results.json").read_text())
+        cover[t] = res["aggregate"]["S4-learned + SGM"]["published"]["coverage"]
+        assert f"confidence_threshold={t}" in (out / "results.md").read_text()
+    assert cover["0.2"] < cover["0"]
+    assert eval_cli.main(["--split", str(split), "--confidence-threshold", "1.5"]) == 2

@@ -4,12 +4,17 @@ import numpy as np
 import pytest
 
 from stereowide_ros.evaluation.metrics import (
+    BAND_ROWS,
     bad_pixel_rate,
+    border_bands,
+    coverage,
     d1_error,
     density,
     epe,
     evaluate_frame,
     interpolate_background,
+    published_error,
+    published_metrics,
 )
 
 NAN = np.nan
@@ -65,3 +70,39 @@ def test_interpolation_takes_background():
 def test_shape_mismatch():
     with pytest.raises(ValueError, match="shape"):
         bad_pixel_rate(np.zeros((2, 3)), np.zeros((2, 2)), 3)
+
+
+def test_published_error_counts_only_predicted_gt_pixels():
+    gt = np.array([[10.0, 10.0, 10.0, np.nan], [10.0, 10.0, 10.0, 10.0]], np.float32)
+    pred = np.array([[10.5, 20.0, np.nan, 10.0], [-1.0, 10.0, 14.0, 9.0]], np.float32)
+    # GT pixels: 7; predicted among them: 5 (NaN and -1 are holes); wrong (> 3 px): 20 and 14
+    assert coverage(pred, gt) == pytest.approx(100.0 * 5 / 7)
+    assert published_error(pred, gt, 3.0) == pytest.approx(100.0 * 2 / 5)
+    # the same holes are errors for bad_pixel_rate, which is what filling hides
+    assert bad_pixel_rate(pred, gt, 3.0) == pytest.approx(100.0 * 4 / 7)
+    assert math.isnan(published_error(np.full_like(gt, np.nan), gt, 3.0))
+    mask = np.zeros_like(gt, bool)
+    mask[1] = True
+    assert published_error(pred, gt, 3.0, mask) == pytest.approx(100.0 / 3)
+
+
+def test_border_bands():
+    bands = border_bands((40, 50), 20)
+    assert bands["top"][:BAND_ROWS].all() and not bands["top"][BAND_ROWS:].any()
+    assert bands["bottom"][-BAND_ROWS:].all() and not bands["bottom"][:-BAND_ROWS].any()
+    assert bands["left"][:, :20].all() and not bands["left"][:, 20:].any()
+    # a search range wider than the image: the whole width
+    assert border_bands((8, 10), 64)["left"].all()
+
+
+def test_published_metrics_per_band():
+    gt = np.full((40, 60), 12.0, np.float32)
+    pred = gt.copy()
+    pred[-BAND_ROWS:, :30] = 40.0  # wrong in the bottom band's left half
+    pred[:5] = np.nan  # holes at the top
+    m = published_metrics(pred, gt, 10)
+    assert m[">3px published bottom"] == pytest.approx(50.0)
+    assert m[">3px published top"] == 0.0
+    assert m["coverage top"] == pytest.approx(100.0 * 11 / 16)
+    assert m["coverage"] == pytest.approx(100.0 * 35 / 40)
+    assert m[">3px published"] == pytest.approx(100.0 * (16 * 30) / (35 * 60))

@@ -23,11 +23,15 @@ from ..model.native import kernels as native_kernels
 from ..model.native.isa import IsaError
 from ..model.sgm import REFINES
 from .args import add_precision_argument, add_sgm_arguments, sgm_config
-from .errors import OneLineParser
+from .errors import OneLineParser, fail
 
 
 def config_from_args(a: argparse.Namespace) -> EvalConfig:
     """The EvalConfig of parsed ``stereowide-eval`` flags."""
+    if not 0.0 <= a.confidence_threshold <= 1.0:
+        raise EvalError(
+            f"--confidence-threshold must be in [0, 1], got {a.confidence_threshold:g}"
+        )
     try:
         sgm = sgm_config(a)
     except ValueError as exc:  # e.g. --sgm-p2 below --sgm-p1: one line, exit 2
@@ -43,6 +47,7 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
         out=a.out,
         subpixel=a.subpixel,
         lr_check=a.lr_check,
+        confidence_threshold=a.confidence_threshold,
         refine=a.refine,
         sgm=sgm,
         precision=a.precision,
@@ -121,6 +126,13 @@ def build_parser() -> argparse.ArgumentParser:
         f"(default {NODE_READOUT.lr_check}, as the node; SGM always runs its own)",
     )
     p.add_argument(
+        "--confidence-threshold",
+        type=float,
+        default=NODE_DEFAULTS.confidence_threshold,
+        help="networks: invalidate pixels whose confidence is lower (default "
+        f"{NODE_DEFAULTS.confidence_threshold:g}, as the node; 0 publishes every valid pixel)",
+    )
+    p.add_argument(
         "--refine",
         choices=(*REFINES, "both"),
         default="both",
@@ -167,8 +179,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg = config_from_args(args)
         _, _, report = run(cfg)
     except (DatasetError, CheckpointError, EvalError, OSError, IsaError) as exc:
-        print(f"stereowide-eval: error: {exc}", file=sys.stderr)
-        return 2
+        return fail("stereowide-eval", exc)
     print(report)
     print(f"wrote {Path(cfg.out) / 'results.md'} and results.json", file=sys.stderr)
     return 0

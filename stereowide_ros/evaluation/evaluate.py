@@ -32,7 +32,7 @@ from ..model.readout import ReadoutConfig
 from ..model.sgm import REFINES, SgmConfig
 from ..pipeline.params import NodeParams
 from .colorize import colorize_disparity, error_image, save_png, side_by_side
-from .metrics import evaluate_frame, interpolate_background
+from .metrics import BAND_ROWS, evaluate_frame, interpolate_background, published_metrics
 from .sgbm import run_sgbm, stereo_image_proc_defaults, tuned
 
 log = logging.getLogger(__name__)
@@ -63,6 +63,7 @@ class EvalConfig:
     # the node's defaults, as the flags'
     subpixel: bool = NODE_DEFAULTS.subpixel
     lr_check: bool = NODE_READOUT.lr_check
+    confidence_threshold: float = NODE_DEFAULTS.confidence_threshold
     refine: str = "both"  # none | sgm | both
     sgm: SgmConfig = field(default_factory=NODE_DEFAULTS.sgm_config)
     precision: str = NODE_DEFAULTS.precision
@@ -105,7 +106,7 @@ METRIC_COLUMNS: tuple[tuple[str, str], ...] = (
     ("density", "density %"),
     ("runtime_s", "runtime (s)"),
 )
-VARIANTS = ("raw", "interp")  # raw prediction / after interpolate_background
+VARIANTS = ("raw", "interp", "published")  # raw / after interpolate_background / valid pixels only
 SGBM_LABELS = {"defaults": "SGBM (stereo_image_proc defaults)", "tuned": "SGBM (tuned)"}
 
 
@@ -202,7 +203,11 @@ def load_methods(cfg: EvalConfig) -> list[Method]:
         matcher = StereoMatcher.from_checkpoint(path, cfg.device, inference)
         for refine in refines:
             readout_config = ReadoutConfig(
-                subpixel=cfg.subpixel, lr_check=cfg.lr_check, refine=refine, sgm=cfg.sgm
+                subpixel=cfg.subpixel,
+                lr_check=cfg.lr_check,
+                confidence_threshold=cfg.confidence_threshold,
+                refine=refine,
+                sgm=cfg.sgm,
             )
             base = label or matcher.model.config.name
             name = _unique(base + (" + SGM" if refine == "sgm" else ""), taken, path)
@@ -230,11 +235,15 @@ def load_methods(cfg: EvalConfig) -> list[Method]:
     return methods
 
 
-def evaluate_prediction(pred: np.ndarray, sample: StereoSample) -> dict[str, dict[str, float]]:
-    """Metrics without and with KITTI-style background interpolation."""
+def evaluate_prediction(
+    pred: np.ndarray, sample: StereoSample, max_disparity: int
+) -> dict[str, dict[str, float]]:
+    """Metrics without and with KITTI-style background interpolation, and over the published
+    pixels alone (what a robot consuming the output trusts; no filling)."""
     return {
         "raw": evaluate_frame(pred, sample.disparity, sample.nonocc),
         "interp": evaluate_frame(interpolate_background(pred), sample.disparity, sample.nonocc),
+        "published": published_metrics(pred, sample.disparity, max_disparity),
     }
 
 
@@ -272,9 +281,9 @@ def aggregate(per_frame: list[dict]) -> dict:
             "runtime_s": _nanmean([r["runtime_s"] for r in recs]),
         }
         for variant in VARIANTS:
-            keys = list(dict.fromkeys(k for r in recs for k in r[variant]))
+            keys = list(dict.fromkeys(k for r in recs for k in r.get(variant, {})))
             agg[variant] = {
-                k: _nanmean([r[variant].get(k, float("nan")) for r in recs]) for k in keys
+                k: _nanmean([r.get(variant, {}).get(k, float("nan")) for r in recs]) for k in keys
             }
         out[method] = agg
     return out
@@ -303,6 +312,31 @@ def format_table(rows: dict[str, dict]) -> str:
 
 def table_rows(agg: dict, variant: str) -> dict[str, dict]:
     return {m: {**a[variant], "runtime_s": a["runtime_s"]} for m, a in agg.items()}
+
+
+PUBLISHED_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("coverage", "coverage %"),
+    (">3px published", ">3px %"),
+    (">1px published", ">1px %"),
+    ("EPE published", "EPE px"),
+    ("coverage bottom", "bottom: coverage %"),
+    (">3px published bottom", "bottom: >3px %"),
+    (">3px published top", "top: >3px %"),
+    (">3px published left", "left D: >3px %"),
+)
+
+
+def format_published(agg: dict) -> str:
+    """Markdown table of the published-pixel metrics, one row per method."""
+    lines = [
+        "| method | " + " | ".join(t for _, t in PUBLISHED_COLUMNS) + " |",
+        "|---|" + "---:|" * len(PUBLISHED_COLUMNS),
+    ]
+    for method, a in agg.items():
+        row = a.get("published", {})
+        cells = [_fmt(row.get(k), k) for k, _ in PUBLISHED_COLUMNS]
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def format_per_frame(per_frame: list[dict], metric: str = ">3px all") -> str:
@@ -365,6 +399,14 @@ def format_report(agg: dict, per_frame: list[dict], header: list[str]) -> str:
         format_table(table_rows(agg, "interp")),
         "",
         f"Note: {note}",
+        "",
+        "## Published pixels (no filling)",
+        "",
+        "What a consumer of the output gets: coverage = % of the GT pixels that have a "
+        "prediction; the error rates are among those pixels only (holes count neither way).  "
+        f"Bands: the top and bottom {BAND_ROWS} rows, the left D columns.",
+        "",
+        format_published(agg),
         "",
         "## Per frame: >3px All (raw / with background interpolation)",
         "",
@@ -433,7 +475,7 @@ def run(cfg: EvalConfig) -> tuple[dict, list[dict], str]:
                     "max_disparity": d,
                     "runtime_s": dt,
                     "has_nonocc": s.nonocc is not None,
-                    **evaluate_prediction(pred, s),
+                    **evaluate_prediction(pred, s, d),
                 }
             )
             if cfg.images:
@@ -444,6 +486,7 @@ def run(cfg: EvalConfig) -> tuple[dict, list[dict], str]:
         f"{cfg.precision}; "
         f"downscale: {cfg.downscale}; "
         f"network readout: subpixel={cfg.subpixel}, lr_check={cfg.lr_check}, "
+        f"confidence_threshold={cfg.confidence_threshold:g}, "
         f"refine={cfg.refine}"
         + (f" (SGM: {sgm_summary(cfg.sgm)})" if cfg.refine != "none" else "")
         + ".",

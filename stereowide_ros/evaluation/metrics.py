@@ -103,3 +103,59 @@ def evaluate_frame(
     res["EPE all"] = epe(pred, gt)
     res["density"] = density(pred)
     return res
+
+
+def coverage(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """% of the GT pixels (in mask) that have a prediction: a method's density where it can be
+    checked.  NaN when no pixel is evaluated."""
+    m = _mask(gt, mask)
+    n = int(m.sum())
+    if n == 0:
+        return float("nan")
+    return 100.0 * float(np.isfinite(_abs_err(pred, gt)[m]).sum()) / n
+
+
+def published_error(
+    pred: np.ndarray, gt: np.ndarray, threshold: float, mask: np.ndarray | None = None
+) -> float:
+    """% of the GT pixels (in mask) that have a prediction whose error is > threshold: how often
+    a pixel the method published as valid is wrong.  Holes do not count either way (``coverage``
+    says how many there are).  NaN when no predicted pixel is evaluated."""
+    m = _mask(gt, mask)
+    e = _abs_err(pred, gt)[m]
+    e = e[np.isfinite(e)]
+    return 100.0 * float((e > threshold).sum()) / e.size if e.size else float("nan")
+
+
+BAND_ROWS = 16  # the border bands: top and bottom 16 rows, where SGM paths and padding start
+
+
+def border_bands(shape: tuple[int, int], max_disparity: int) -> dict[str, np.ndarray]:
+    """Masks of the image's border bands: the top and bottom ``BAND_ROWS`` rows and the left
+    ``max_disparity`` columns (where the right image holds no match for part of the range)."""
+    h, w = shape
+    out = {}
+    for name, rows, cols in (
+        ("top", slice(0, BAND_ROWS), slice(None)),
+        ("bottom", slice(max(h - BAND_ROWS, 0), h), slice(None)),
+        ("left", slice(None), slice(0, min(max_disparity, w))),
+    ):
+        m = np.zeros((h, w), bool)
+        m[rows, cols] = True
+        out[name] = m
+    return out
+
+
+def published_metrics(pred: np.ndarray, gt: np.ndarray, max_disparity: int) -> dict[str, float]:
+    """Coverage and the error among published pixels (no filling), over the frame and in each
+    border band (``border_bands``)."""
+    res = {
+        "coverage": coverage(pred, gt),
+        ">3px published": published_error(pred, gt, 3.0),
+        ">1px published": published_error(pred, gt, 1.0),
+        "EPE published": epe(pred, gt),
+    }
+    for name, band in border_bands(gt.shape, max_disparity).items():
+        res[f"coverage {name}"] = coverage(pred, gt, band)
+        res[f">3px published {name}"] = published_error(pred, gt, 3.0, band)
+    return res

@@ -1,0 +1,186 @@
+"""Which pixels should the node publish?  The density-error (sparsification) curve of the node's
+default output ranked by its confidence, beside OpenCV SGBM's published pixels, on a split.
+
+    python benchmarks/sparsification.py --split ../shared/data/splits/train.txt \\
+        --out runs/sparsification
+
+For each frame the shipped weights compute the node's default output (library, the node's
+parameters with ``confidence_threshold`` 0) once; every threshold is then applied afterwards.  Per
+threshold: coverage (% of the GT pixels published) and the error among the published pixels
+(> 3 px, holes counting neither way; evaluation/metrics.py), each the mean over the frames as
+``stereowide-eval`` averages, and the same in the bottom border band.  SGBM: stereo_image_proc's
+defaults, ``sgbm.tuned()`` (MODE_HH) and the same setting in MODE_SGBM_3WAY.  Also the confidence's
+calibration: the share of pixels within 3 px per confidence bin, pooled over the frames.
+
+It prints the table, picks the smallest threshold whose error among published pixels is at most
+the best SGBM's while publishing at least 5 points more (the goal of the published-pixel policy,
+docs/accuracy.md), and with ``--out`` writes ``curve.json`` and ``curve.png``.  Choose on train;
+run val once to report.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from stereowide_ros.data.datasets import load_split
+from stereowide_ros.evaluation.evaluate import search_range
+from stereowide_ros.evaluation.metrics import border_bands, coverage, published_error
+from stereowide_ros.evaluation.sgbm import run_sgbm, stereo_image_proc_defaults, tuned
+from stereowide_ros.model.matcher import StereoMatcher
+from stereowide_ros.model.memory import reuse_freed_memory
+from stereowide_ros.pipeline.params import NodeParams
+
+THRESHOLDS = (0.0, 0.02, 0.05, 0.08, 0.1, 0.12, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6, 0.7)
+SGBM = {
+    "SGBM stereo_image_proc defaults": stereo_image_proc_defaults(),
+    "SGBM tuned (MODE_HH)": tuned(),
+    "SGBM tuned, MODE_SGBM_3WAY": replace(tuned(), mode="3way"),
+}
+BINS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.01)
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown CPU"
+
+
+def frame_rows(pred: np.ndarray, gt: np.ndarray, d: int) -> dict[str, float]:
+    bottom = border_bands(gt.shape, d)["bottom"]
+    return {
+        "coverage": coverage(pred, gt),
+        "err3": published_error(pred, gt, 3.0),
+        "bottom_err3": published_error(pred, gt, 3.0, bottom),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--split", required=True, help="split file (e.g. splits/train.txt)")
+    ap.add_argument("--data-root", default=None, help="data folder (default: the split's parent)")
+    ap.add_argument("--weights", default=None, help="checkpoint (default: the shipped weights)")
+    ap.add_argument("--out", default=None, help="folder for curve.json and curve.png")
+    ap.add_argument("--margin", type=float, default=5.0, help="coverage points above SGBM")
+    args = ap.parse_args(argv)
+    reuse_freed_memory()
+    samples = load_split(args.split, args.data_root)
+    matcher = StereoMatcher.from_checkpoint(args.weights)
+    rc = replace(NodeParams().readout_config(), confidence_threshold=0.0)
+    node: dict[float, list[dict]] = {t: [] for t in THRESHOLDS}
+    sgbm: dict[str, list[dict]] = {k: [] for k in SGBM}
+    right_in_bin = np.zeros(len(BINS) - 1)
+    in_bin = np.zeros(len(BINS) - 1)
+    for s in tqdm(samples, desc="frames", file=sys.stderr):
+        d = search_range(s.name)
+        gt = s.disparity
+        r = matcher.compute(s.left, s.right, d, rc)
+        ok = np.isfinite(gt) & r.valid
+        e = np.abs(r.disparity - np.nan_to_num(gt))
+        b = np.digitize(r.confidence[ok], BINS) - 1
+        np.add.at(in_bin, b, 1)
+        np.add.at(right_in_bin, b, (e[ok] <= 3.0).astype(float))
+        for t in THRESHOLDS:
+            keep = r.valid & (r.confidence >= t)
+            node[t].append(frame_rows(np.where(keep, r.disparity, np.nan), gt, d))
+        for name, cfg in SGBM.items():
+            sgbm[name].append(frame_rows(run_sgbm(s.left, s.right, cfg, d), gt, d))
+
+    def mean(rows: list[dict], k: str) -> float:
+        v = np.array([r[k] for r in rows], float)
+        return float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
+
+    print(
+        f"{len(samples)} frames of {args.split}; {cpu_name()}, {os.cpu_count()} CPUs, torch "
+        f"{torch.__version__}\n"
+    )
+    print(f"{'published pixels of':<36} {'coverage %':>10} {'>3px %':>8} {'bottom >3px %':>14}")
+    curve = {}
+    for t in THRESHOLDS:
+        row = {k: mean(node[t], k) for k in ("coverage", "err3", "bottom_err3")}
+        curve[t] = row
+        print(
+            f"{'node, confidence >= ' + format(t, 'g'):<36} {row['coverage']:10.2f} "
+            f"{row['err3']:8.2f} {row['bottom_err3']:14.2f}"
+        )
+    base = {}
+    for name in SGBM:
+        base[name] = {k: mean(sgbm[name], k) for k in ("coverage", "err3", "bottom_err3")}
+        b = base[name]
+        print(f"{name:<36} {b['coverage']:10.2f} {b['err3']:8.2f} {b['bottom_err3']:14.2f}")
+    best = min(base, key=lambda k: base[k]["err3"])
+    target = base[best]
+    chosen = next(
+        (
+            t
+            for t in THRESHOLDS
+            if curve[t]["err3"] <= target["err3"]
+            and curve[t]["coverage"] >= target["coverage"] + args.margin
+        ),
+        None,
+    )
+    print(
+        f"\nleast wrong SGBM: {best} ({target['err3']:.2f} % wrong at {target['coverage']:.1f} % "
+        f"coverage); the goal: <= that error at >= {target['coverage'] + args.margin:.1f} %"
+    )
+    if chosen is None:
+        print("no threshold meets both")
+    else:
+        print(
+            f"smallest threshold meeting it: {chosen:g} ({curve[chosen]['err3']:.2f} % wrong at "
+            f"{curve[chosen]['coverage']:.1f} % coverage)"
+        )
+    print("\ncalibration (pooled): confidence bin -> pixels within 3 px")
+    for lo, hi, n, k in zip(BINS[:-1], BINS[1:], in_bin, right_in_bin):
+        if n:
+            print(f"  [{lo:.2f}, {min(hi, 1.0):.2f}): {100 * k / n:6.2f} % of {int(n)}")
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "curve.json").write_text(
+            json.dumps(
+                {"split": args.split, "node": curve, "sgbm": base, "chosen": chosen}, indent=1
+            )
+        )
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6, 4))
+        ax.plot(
+            [curve[t]["coverage"] for t in THRESHOLDS],
+            [curve[t]["err3"] for t in THRESHOLDS],
+            "o-",
+            label="node defaults, by confidence threshold",
+        )
+        for t in (0.0, chosen):
+            if t is not None:
+                ax.annotate(f"{t:g}", (curve[t]["coverage"], curve[t]["err3"]))
+        for name, b in base.items():
+            ax.plot([b["coverage"]], [b["err3"]], "s", label=name)
+        ax.set_xlabel("coverage: % of GT pixels published")
+        ax.set_ylabel("> 3 px among published (%)")
+        ax.set_title(f"published pixels, {Path(args.split).stem} split")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / "curve.png", dpi=110)
+        print(f"wrote {out / 'curve.json'} and {out / 'curve.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
