@@ -36,7 +36,7 @@ demo: install
 	AMENT_PREFIX_PATH=$(abspath $(VENV)) $(PY) -m stereowide_ros.cli.demo
 
 bench: install
-	AMENT_PREFIX_PATH=$(abspath $(VENV)) $(PY) benchmarks/bench_inference.py
+	AMENT_PREFIX_PATH=$(abspath $(VENV)) $(PY) -m benchmarks.bench_inference
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -71,7 +71,7 @@ setup(
     description="Widened siamese stereo matching (Brandao et al.) as a ROS 2 node",
     license="Apache-2.0",
     python_requires=">=3.10",
-    packages=find_packages(exclude=["test", "test.*", "benchmarks"]),
+    packages=find_packages(exclude=["test", "test.*", "benchmarks", "benchmarks.*"]),
     package_data={PACKAGE: ["weights/*.pt", "config/*", "model/native/*.c"]},
     cmdclass={"build_py": BuildWithKernels},
     data_files=[

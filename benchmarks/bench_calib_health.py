@@ -2,8 +2,8 @@
 pipeline.compute_disparity_msg (the node's computation of one pair) and of calib_health.estimate
 on the same rectified pair, interleaved, and the check's share of the frame time at a period.
 
-    .venv/bin/python benchmarks/bench_calib_health.py --width 640 --height 480 --repeat 3
-    .venv/bin/python benchmarks/bench_calib_health.py \\
+    .venv/bin/python -m benchmarks.bench_calib_health --width 640 --height 480 --repeat 3
+    .venv/bin/python -m benchmarks.bench_calib_health \\
         --weights stereowide_ros/weights/s4_learned.pt --downscale 2
 """
 

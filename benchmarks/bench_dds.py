@@ -1,6 +1,6 @@
 """Large images between processes over Fast DDS: with and without the shipped participant profile.
 
-    python benchmarks/bench_dds.py [--frames 20] [--hz 10]
+    python -m benchmarks.bench_dds [--frames 20] [--hz 10]
 
 A child process publishes KITTI-size 32FC1 DisparityImages (1242x375, 1.9 MB: what the node
 publishes) and bgr8 Images (1.4 MB: what a camera driver publishes) best-effort at --hz; this

@@ -1,6 +1,6 @@
 """Inference speed of S7 + inner product vs S7 + learned correlation (fast form), on this machine.
 
-    python benchmarks/bench_inference.py [--repeats 2] [--skip-node] [--quick]
+    python -m benchmarks.bench_inference [--repeats 2] [--skip-node] [--quick]
 
 Prints, in one run: per-frame time split into features / correlation / readout at KITTI size
 (1242x375, D=228) and VGA (640x480, D=128); the learned / inner ratio; the materialised-Psi
@@ -37,69 +37,22 @@ from stereowide_ros.model.native import kernels as native_kernels
 from stereowide_ros.model.readout import readout
 from stereowide_ros.ros.ros_env import use_local_discovery
 
-
-def cpu_name() -> str:
-    """/proc/cpuinfo's model name: every speed figure names its CPU."""
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown CPU"
-
-
-def feature_flops(net: StereoNetwork, h: int, w: int) -> float:
-    """Multiply-adds x 2 of the siamese branch at H x W (padded size), per image."""
-    m = net.features.multiple
-    hh, ww = -(-h // m) * m, -(-w // m) * m
-    flops, scale = 0.0, 1
-    for layer in net.features.layers.modules():
-        if isinstance(layer, torch.nn.Conv2d):
-            flops += 2 * layer.in_channels * layer.out_channels * 9 * (hh // scale) * (ww // scale)
-        elif isinstance(layer, torch.nn.MaxPool2d):
-            scale *= 2
-        elif isinstance(layer, torch.nn.ConvTranspose2d):
-            flops += 2 * layer.in_channels * layer.out_channels * 9 * (hh // scale) * (ww // scale)
-            scale //= 2
-    return flops
-
-
-def correlation_flops(corr: str, h: int, w: int, d: int, theta: int = 64) -> float:
-    n = h * w * (d + 1)
-    if corr == "inner":
-        return 2.0 * theta * n
-    hd = 2 * theta
-    proj = 2.0 * h * w * theta * hd * 6  # 3 left + 3 right projections
-    return proj + n * hd * (3 + 6)  # add a, add b1, relu; 3 taps x (mul + add)
-
-
-def matmul_gflops(n: int = 2048, repeats: int = 10, dtype: torch.dtype = torch.float32) -> float:
-    """Best single 2048^3 matmul of ``repeats`` in ``dtype``: the practical ceiling.  The best, not
-    the mean: this machine's matmul rate swings by up to 1.8x between runs, and ratios to a ceiling
-    measured in a slow moment would flatter the network."""
-    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    a @ b
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        a @ b
-        best = min(best, time.perf_counter() - t)
-    return 2 * n**3 / best / 1e9
+from benchmarks.common import (
+    DATA,
+    correlation_flops,
+    cpu_name,
+    feature_flops,
+    matmul_gflops,
+    medians,
+    timed_compute,
+)
 
 
 def time_frame(
     matcher: StereoMatcher, left, right, d: int, repeats: int, rc: ReadoutConfig | None = None
 ) -> dict[str, float]:
     matcher.compute(left, right, d, rc)  # warm-up / compile
-    runs = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        r = matcher.compute(left, right, d, rc)
-        tt = dict(r.timings)
-        tt["total_s"] = time.perf_counter() - t
-        runs.append(tt)
-    return {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+    return medians([timed_compute(matcher, left, right, d, rc) for _ in range(repeats)])
 
 
 def node_overhead(matcher_cfg: InferenceConfig, frames: int = 10) -> tuple[float, float, float]:
@@ -269,7 +222,7 @@ def main() -> None:
     ap.add_argument(
         "--data",
         type=Path,
-        default=Path(__file__).resolve().parents[2] / "shared" / "data",
+        default=DATA,
         help="data folder for --node-frames",
     )
     ap.add_argument("--quick", action="store_true", help="VGA only (skip KITTI size)")

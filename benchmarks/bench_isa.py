@@ -1,7 +1,7 @@
 """The kernel variants side by side on this CPU: every instruction-set build it can run, and
 torch's own kernels (``native_kernel: false``), for S7 + learned + SGM at KITTI size.
 
-    python benchmarks/bench_isa.py [--repeats 2] [--size KITTI|VGA] [--rows avx2,avx2-int16]
+    python -m benchmarks.bench_isa [--repeats 2] [--size KITTI|VGA] [--rows avx2,avx2-int16]
 
 Each row runs in a child process with its instruction set capped for *everything* in it: our C
 kernels through STEREOWIDE_ISA (which below the CPU's own choice also hides bf16 units from
@@ -28,43 +28,30 @@ import json
 import os
 import statistics
 import subprocess
-import sys
-import tempfile
-import time
 
-import numpy as np
 import torch
 
 from stereowide_ros.model.native import isa
 
+# the same FLOP accounting and the same ceiling (best of 10 2048^3 matmuls) as bench_inference
+from benchmarks.common import (
+    capped_env,
+    correlation_flops,
+    cpu_name,
+    feature_flops,
+    matmul_gflops,
+    medians,
+    module_command,
+    textured_pair,
+    timed_compute,
+)
+
 SUFFIXES = ("-int16", "-bf16", "-auto")  # a row's precision; none = fp32
 SIZES = {"KITTI": (375, 1242, 228), "VGA": (480, 640, 128)}
-# torch's own instruction-set caps for a row whose kernels are capped at ``variant``
-TORCH_CAPS = {
-    "generic": {"MKL_ENABLE_INSTRUCTIONS": "AVX2", "ONEDNN_MAX_CPU_ISA": "AVX2",
-                "ATEN_CPU_CAPABILITY": "avx2"},
-    "avx2": {"MKL_ENABLE_INSTRUCTIONS": "AVX2", "ONEDNN_MAX_CPU_ISA": "AVX2",
-             "ATEN_CPU_CAPABILITY": "avx2"},
-    "avx512": {},
-    "avx512vnni": {},
-    "amx": {},
-    "neon": {},
-}  # fmt: skip
-
-
-def textured_pair(h: int, w: int, shift: int = 20) -> tuple[np.ndarray, np.ndarray]:
-    import cv2
-
-    rng = np.random.default_rng(0)
-    left = cv2.GaussianBlur(rng.random((h, w + shift)).astype(np.float32), (0, 0), 1.2)
-    return left[:, shift:].copy(), left[:, :w].copy()
 
 
 def child(row: str, size: str, frames: int) -> None:
     """One row in this process (its caps already in the environment): prints one JSON line."""
-    # the same FLOP accounting and the same ceiling (best of 10 2048^3 matmuls)
-    from bench_inference import correlation_flops, feature_flops, matmul_gflops
-
     from stereowide_ros import InferenceConfig, StereoMatcher
     from stereowide_ros.model.memory import reuse_freed_memory
     from stereowide_ros.model.native import kernels
@@ -86,12 +73,7 @@ def child(row: str, size: str, frames: int) -> None:
     rc = NodeParams().readout_config()  # the node's defaults: SGM, sub-pixel (with alignment)
     assert rc.refine == "sgm"
     m.compute(left, right, d, rc)  # warm-up: torch.compile, first-use builds, page mapping
-    runs = []
-    for _ in range(frames):
-        t0 = time.perf_counter()
-        r = m.compute(left, right, d, rc)
-        runs.append(dict(r.timings, total_s=time.perf_counter() - t0))
-    med = {k: statistics.median(x[k] for x in runs) for k in runs[0]}
+    med = medians([timed_compute(m, left, right, d, rc) for _ in range(frames)])
     print(
         json.dumps(
             {
@@ -106,17 +88,6 @@ def child(row: str, size: str, frames: int) -> None:
     )
 
 
-def capped_env(variant: str) -> dict[str, str]:
-    """os.environ with torch's instruction set capped as for ``variant`` (TORCH_CAPS) and a
-    torch.compile cache of its own per set of caps: that cache is not keyed on
-    ATEN_CPU_CAPABILITY, and a kernel cached by an uncapped process and loaded under the AVX2
-    caps computed garbage, the reverse aborted (torch 2.13, the Zen 4 EPYC)."""
-    caps = TORCH_CAPS[variant]
-    name = "-".join(f"{k}={v}" for k, v in sorted(caps.items())) or "uncapped"
-    cache = os.path.join(tempfile.gettempdir(), f"stereowide-inductor-{os.getuid()}", name)
-    return {**os.environ, **caps, "TORCHINDUCTOR_CACHE_DIR": cache}
-
-
 def run_row(row: str, size: str, frames: int) -> dict:
     variant = row.split("-")[-1] if row.startswith("torch") else row.split("-")[0]
     env = capped_env(variant)
@@ -125,7 +96,7 @@ def run_row(row: str, size: str, frames: int) -> dict:
     if os.environ.get("STEREOWIDE_MALLOC_TUNING", "1") != "0":
         env["MALLOC_ARENA_MAX"] = "1"  # as the node's launcher exports (memory.py)
     out = subprocess.run(
-        [sys.executable, __file__, "--child", row, "--size", size, "--frames", str(frames)],
+        module_command(__spec__.name, "--child", row, "--size", size, "--frames", str(frames)),
         env=env,
         capture_output=True,
         text=True,
@@ -134,12 +105,6 @@ def run_row(row: str, size: str, frames: int) -> dict:
     if out.returncode != 0:
         raise RuntimeError(f"row {row} failed:\n{out.stderr[-3000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
-
-
-def cpu_name() -> str:
-    from bench_inference import cpu_name as name
-
-    return name()
 
 
 def main() -> None:

@@ -1,6 +1,6 @@
 """Peak RSS of S7 + learned inference at KITTI size (1242x375, D = 228), a few frames in a row.
 
-    python benchmarks/bench_memory.py [--budget-mb 512] [--eager] [--default-allocator]
+    python -m benchmarks.bench_memory [--budget-mb 512] [--eager] [--default-allocator]
 
 Runs in a fresh process so ru_maxrss is the inference's peak (plus the interpreter and torch); with
 the allocator setting the node applies (memory.py) unless --default-allocator."""

@@ -1,7 +1,7 @@
 """Frame rate of the real-time profiles at VGA (640x480, D = 128) against OpenCV SGBM, side by
 side.
 
-    python benchmarks/bench_profiles.py [--repeats 5]
+    python -m benchmarks.bench_profiles [--repeats 5]
 
 Each profile is what a user sets on the node (weights, precision, downscale, refine, sgm_paths);
 every profile is timed through ``StereoMatcher.compute_downscaled``, the node's computation, on the
@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import time
 
 import torch
 
@@ -26,6 +25,8 @@ from stereowide_ros.model.checkpoint import default_weights_path
 from stereowide_ros.model.native import corr as native_corr
 from stereowide_ros.model.sgm import SgmConfig
 from stereowide_ros.evaluation.sgbm import run_sgbm, stereo_image_proc_defaults, tuned
+
+from benchmarks.common import timed
 
 PROFILES = {  # name: (weights file, precision, downscale, refine, sgm paths)
     "S7-learned fp32 full (the default but precision)": ("s7_learned.pt", "fp32", 1, "sgm", 4),
@@ -97,9 +98,7 @@ def main() -> None:
         args.repeats
     ):  # interleaved: every profile sees the same moments of the machine
         for name, fn in runners.items():
-            t = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - t)
+            times[name].append(timed(fn))
     sgbm = statistics.median(times["OpenCV SGBM tuned"])
     for name, ts in times.items():
         t = statistics.median(ts)

@@ -1,6 +1,6 @@
 """What the regularisation (refine: sgm) adds to a frame, at KITTI size, on this machine.
 
-    python benchmarks/bench_sgm.py [--repeats 3] [--frame kitti2015/000004] [--data ../shared/data]
+    python -m benchmarks.bench_sgm [--repeats 3] [--frame kitti2015/000004] [--data ../shared/data]
 
 Prints, side by side in one process (medians of --repeats after a warm-up): the raw readout (peak
 inside the C kernels, the volume never stored) against refine "sgm" (volume stored, SGM, left-right
@@ -20,7 +20,6 @@ import os
 import resource
 import statistics
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -34,7 +33,7 @@ from stereowide_ros.model import sgm
 from stereowide_ros.model.sgm import SgmConfig
 from stereowide_ros.pipeline.params import NodeParams
 
-REPO = Path(__file__).resolve().parents[1]
+from benchmarks.common import DATA, medians, module_command, timed, timed_compute
 
 
 def _pair(data: Path, frame: str):
@@ -48,24 +47,11 @@ def _pair(data: Path, frame: str):
     return left, np.roll(left, -10, axis=1), "random 1242x375"
 
 
-def _median_runs(fn, repeats: int) -> dict[str, float]:
-    fn()  # warm-up: kernels built, pages mapped
-    runs = [fn() for _ in range(repeats)]
-    return {k: statistics.median(r[k] for r in runs) for k in runs[0]}
-
-
-def _timed(fn) -> float:
-    t = time.perf_counter()
-    fn()
-    return time.perf_counter() - t
-
-
 def peak_rss_child(args) -> float:
     """Peak RSS (GB) of a fresh process that computes one SGM frame, as the node does."""
     out = subprocess.run(
-        [
-            sys.executable,
-            __file__,
+        module_command(
+            __spec__.name,
             "--one-frame",
             "--frame",
             args.frame,
@@ -73,7 +59,7 @@ def peak_rss_child(args) -> float:
             str(args.data),
             "--max-disparity",
             str(args.max_disparity),
-        ],
+        ),
         capture_output=True,
         text=True,
         check=True,
@@ -99,9 +85,7 @@ def main() -> None:
         default="kitti2015/000004",
         help="split entry to time (default kitti2015/000004)",
     )
-    ap.add_argument(
-        "--data", type=Path, default=REPO.parent / "shared" / "data", help="data folder"
-    )
+    ap.add_argument("--data", type=Path, default=DATA, help="data folder")
     ap.add_argument("--max-disparity", type=int, default=228, help="D (default 228, KITTI's)")
     ap.add_argument(
         "--one-frame",
@@ -134,13 +118,8 @@ def main() -> None:
     }
     res = {}
     for name, rc in configs.items():
-
-        def once(rc=rc):
-            t = time.perf_counter()
-            r = m.compute(left, right, D, rc)
-            return {**r.timings, "total_s": time.perf_counter() - t}
-
-        res[name] = _median_runs(once, args.repeats)
+        m.compute(left, right, D, rc)  # warm-up: kernels built, pages mapped
+        res[name] = medians([timed_compute(m, left, right, D, rc) for _ in range(args.repeats)])
     for name, t in res.items():
         print(
             f"{name:24s}: total {t['total_s']:.2f} s = features {t['features_s']:.2f} + "
@@ -165,15 +144,15 @@ def main() -> None:
         cost, _best = sgm.costs(vol, cfg4.cost_cap)
         st.setdefault("costs", []).append(time.perf_counter() - t)
         st.setdefault("costs with log-sum-exp", []).append(
-            _timed(lambda: sgm.costs(vol, cfg4.cost_cap, with_lse=True))
+            timed(lambda: sgm.costs(vol, cfg4.cost_cap, with_lse=True))
         )
         # what regularise runs: the costs pass fused into the first vertical pass, 4 paths,
         # the readout in the last pass
         st.setdefault("costs + lse + 4 paths + readout", []).append(
-            _timed(lambda: sgm.costs_aggregate_readout(vol, gray, cfg4))
+            timed(lambda: sgm.costs_aggregate_readout(vol, gray, cfg4))
         )
         st.setdefault("aggregate 4 paths", []).append(
-            _timed(lambda: sgm.aggregate(cost, gray, cfg4))
+            timed(lambda: sgm.aggregate(cost, gray, cfg4))
         )
         t = time.perf_counter()
         S = sgm.aggregate(cost, gray, cfg8)
@@ -184,7 +163,7 @@ def main() -> None:
         t = time.perf_counter()
         kind = sgm.occlusion_kind(dl, dr, 1.0, D)
         st.setdefault("LR classification", []).append(time.perf_counter() - t)
-        st.setdefault("fill", []).append(_timed(lambda: sgm.fill(dl.astype(np.float32), kind)))
+        st.setdefault("fill", []).append(timed(lambda: sgm.fill(dl.astype(np.float32), kind)))
         del S
     for k, v in st.items():
         print(f"  {k:30s}: {statistics.median(v[1:]):.3f} s")
@@ -192,8 +171,8 @@ def main() -> None:
     crop = (slice(0, 64), slice(0, 400))
     c_crop = np.ascontiguousarray(cost[crop])
     g_crop = np.ascontiguousarray(gray[crop])
-    t_ref = _timed(lambda: sgm.aggregate_reference(c_crop, g_crop, cfg4))
-    t_c = statistics.median(_timed(lambda: sgm.aggregate(c_crop, g_crop, cfg4)) for _ in range(5))
+    t_ref = timed(lambda: sgm.aggregate_reference(c_crop, g_crop, cfg4))
+    t_c = statistics.median(timed(lambda: sgm.aggregate(c_crop, g_crop, cfg4)) for _ in range(5))
     print(
         f"  aggregation 400x64, 4 paths: numpy reference {t_ref:.3f} s vs C {t_c:.4f} s = "
         f"{t_ref / t_c:.0f}x"
@@ -204,7 +183,7 @@ def main() -> None:
 
     run_sgbm(left, right, tuned(), D)
     t_sgbm = statistics.median(
-        _timed(lambda: run_sgbm(left, right, tuned(), D)) for _ in range(args.repeats)
+        timed(lambda: run_sgbm(left, right, tuned(), D)) for _ in range(args.repeats)
     )
     print(f"OpenCV SGBM (tuned, 8 paths) on the same pair: {t_sgbm:.3f} s")
     print(

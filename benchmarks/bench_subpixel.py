@@ -2,9 +2,9 @@
 parabola, smoothed, rounded) and with them (the photometric alignment and the second smoothing:
 the node's path), beside the whole frame through the library with the node's defaults.
 
-    python benchmarks/bench_subpixel.py --cache runs/subpix/vol --frame kitti2015/000000
+    python -m benchmarks.bench_subpixel --cache runs/subpix/vol --frame kitti2015/000000
 
-The frame comes from benchmarks/tune_subpixel.py's cache (its SGM result and images).  Prints the
+The frame comes from experiments/tune_subpixel.py's cache (its SGM result and images).  Prints the
 median and minimum of --repeats runs of each, the frame's median over --frames runs, the share of
 the frame the alignment adds, and the load average before and after (other jobs inflate both)."""
 
@@ -13,19 +13,11 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
-
-def _times(fn, repeats: int) -> list[float]:
-    out = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t)
-    return out
+from benchmarks.common import times
 
 
 def main() -> int:
@@ -36,7 +28,7 @@ def main() -> int:
         "--cache",
         type=Path,
         default=Path("runs/subpix/vol"),
-        help="benchmarks/tune_subpixel.py's cache folder (default runs/subpix/vol)",
+        help="experiments/tune_subpixel.py's cache folder (default runs/subpix/vol)",
     )
     ap.add_argument(
         "--frame", default="kitti2015/000000", help="split entry of the cached frame to time"
@@ -49,7 +41,8 @@ def main() -> int:
     folder = args.cache / args.frame.replace("/", "_")
     if not (folder / "nb.npz").is_file() or not (folder / "meta.npz").is_file():
         print(
-            f"bench_subpixel: error: no cached frame in {folder} (run tune_subpixel.py first)",
+            f"bench_subpixel: error: no cached frame in {folder} "
+            "(run experiments/tune_subpixel.py first)",
             file=sys.stderr,
         )
         return 2
@@ -74,7 +67,7 @@ def main() -> int:
         # "with numpy": the alignment's numpy form, what runs where the C kernels are not built
         photometric.refine = photometric.refine_numpy if name == "with numpy" else fast
         try:
-            ts = _times(
+            ts = times(
                 lambda imgs=imgs: sgm.refine_subpixel(z["dl"], z["off_c"], valid, *imgs),
                 args.repeats,
             )
@@ -96,7 +89,7 @@ def main() -> int:
         m = StereoMatcher.from_checkpoint()
         rc = ReadoutConfig(subpixel=True, refine="sgm")
         D = int(meta["D"])
-        ts = _times(lambda: m.compute(meta["left"], meta["right"], D, rc), args.frames)
+        ts = times(lambda: m.compute(meta["left"], meta["right"], D, rc), args.frames)
         frame = float(np.median(ts))
         added = res["with"] - res["without"]
         print(

@@ -1,11 +1,11 @@
 """Training throughput: the original training step and the current one, side by side in one run.
 
     # new: strip 4, 64 px/patch
-    OMP_NUM_THREADS=1 nice -n 10 python benchmarks/bench_train.py
+    OMP_NUM_THREADS=1 nice -n 10 python -m benchmarks.bench_train
     # same crops as old, fast head only
-    OMP_NUM_THREADS=1 python benchmarks/bench_train.py --new-strip 1
+    OMP_NUM_THREADS=1 python -m benchmarks.bench_train --new-strip 1
     # more loss pixels per patch
-    OMP_NUM_THREADS=1 python benchmarks/bench_train.py --new-pixels 256
+    OMP_NUM_THREADS=1 python -m benchmarks.bench_train --new-pixels 256
 
 Both steps do the same work per step apart from what the flags change: sample a batch of patches
 (28x28 for S7, 12 px context, D = 128), bf16 autocast towers (on AMX/AVX512-BF16 CPUs, as the

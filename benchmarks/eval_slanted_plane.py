@@ -4,7 +4,7 @@ installed node over real DDS, once with its defaults and once with `subpixel: fa
 disparities), beside OpenCV SGBM (stereo_image_proc's defaults and the tuned setting) on the same
 pair.
 
-    AMENT_PREFIX_PATH=.venv python benchmarks/eval_slanted_plane.py [--seeds 3] [--png DIR]
+    AMENT_PREFIX_PATH=.venv python -m benchmarks.eval_slanted_plane [--seeds 3] [--png DIR]
 
 Prints, per output, over the GT pixels it publishes (the band x < 40 has no GT): the mean error of
 those within 1 px, the EPE, the % more than 1 px off, and the share of GT pixels published; means

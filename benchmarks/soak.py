@@ -2,7 +2,7 @@
 sustains, while a second client changes one parameter every ``--churn-period`` seconds and the
 camera_info changes focal length and baseline every ``--info-period`` seconds.
 
-    AMENT_PREFIX_PATH=.venv python benchmarks/soak.py --seconds 600 --plot runs/soak_rss.png
+    AMENT_PREFIX_PATH=.venv python -m benchmarks.soak --seconds 600 --plot runs/soak_rss.png
 
 The node runs as the installed executable (a separate process, real DDS). This process holds two
 clients: the camera (pairs + camera_info, the consumer of every output and of /diagnostics) and the

@@ -1,7 +1,7 @@
 """Which pixels should the node publish?  The density-error (sparsification) curve of the node's
 default output ranked by its confidence, beside OpenCV SGBM's published pixels, on a split.
 
-    python benchmarks/sparsification.py --split ../shared/data/splits/train.txt \\
+    python -m benchmarks.sparsification --split ../shared/data/splits/train.txt \\
         --out runs/sparsification
 
 For each frame the shipped weights compute the node's default output (library, the node's
@@ -39,6 +39,8 @@ from stereowide_ros.model.matcher import StereoMatcher
 from stereowide_ros.model.memory import reuse_freed_memory
 from stereowide_ros.pipeline.params import NodeParams
 
+from benchmarks.common import cpu_name
+
 THRESHOLDS = (0.0, 0.02, 0.05, 0.08, 0.1, 0.12, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6, 0.7)
 SGBM = {
     "SGBM stereo_image_proc defaults": stereo_image_proc_defaults(),
@@ -46,16 +48,6 @@ SGBM = {
     "SGBM tuned, MODE_SGBM_3WAY": replace(tuned(), mode="3way"),
 }
 BINS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.01)
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown CPU"
 
 
 def frame_rows(pred: np.ndarray, gt: np.ndarray, d: int) -> dict[str, float]:

@@ -1,5 +1,5 @@
 """The code style gate: ruff with ament_flake8's 99-column limit and pycodestyle / pyflakes checks
-(ruff.toml), and ruff's formatter, over the package, its tests and benchmarks."""
+(ruff.toml), and ruff's formatter, over the package, its tests, benchmarks and experiments."""
 
 import shutil
 import subprocess
@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-TARGETS = ["stereowide_ros", "test", "benchmarks", "setup.py"]
+TARGETS = ["stereowide_ros", "test", "benchmarks", "experiments", "setup.py"]
 
 
 def _ruff() -> list[str]:

@@ -94,20 +94,18 @@ def _covers(L: dict, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return dx * dx + dy * dy <= 1
 
 
-def make_pair(
-    cfg: SyntheticConfig = SyntheticConfig(), seed: int = 0, name: str | None = None
-) -> StereoSample:
-    rng = np.random.default_rng(seed)
-    h, w = cfg.height, cfg.width
-    layers = _layers(cfg, rng)
-    pad = int(np.ceil(cfg.max_disp)) + 4
-    tex = [texture(rng, h, w + pad) for _ in layers]
+def render_layers(
+    layers: list[dict], textures: list[np.ndarray], h: int, w: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Left and right float images, the left disparity and the non-occluded mask of planar
+    ``layers`` (see the module docstring), each layer showing its own texture (at least
+    ``w`` + its largest disparity columns wide)."""
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
 
     def render(view: str) -> tuple[np.ndarray, np.ndarray]:
         best_d = np.full((h, w), -np.inf, np.float32)
         img = np.zeros((h, w), np.float32)
-        for L, t in zip(layers, tex):
+        for L, t in zip(layers, textures):
             if view == "left":
                 xl = xs
             else:  # x - (a + b x + c y) = x_r  ->  x = (x_r + a + c y) / (1 - b)
@@ -128,19 +126,32 @@ def make_pair(
     back = np.full((h, w), np.nan, np.float32)
     back[inside] = disp_r[ys.astype(int)[inside], xr[inside]]
     nonocc = inside & (np.abs(back - disp) < 0.5)
+    return left, right, disp.astype(np.float32), nonocc
+
+
+def to_uint8(a: np.ndarray) -> np.ndarray:
+    return np.clip(a, 0, 255).astype(np.uint8)
+
+
+def make_pair(
+    cfg: SyntheticConfig = SyntheticConfig(), seed: int = 0, name: str | None = None
+) -> StereoSample:
+    rng = np.random.default_rng(seed)
+    h, w = cfg.height, cfg.width
+    layers = _layers(cfg, rng)
+    pad = int(np.ceil(cfg.max_disp)) + 4
+    tex = [texture(rng, h, w + pad) for _ in layers]
+    left, right, disp, nonocc = render_layers(layers, tex, h, w)
     # photometric differences between the two cameras: gain, offset, noise
     right = right * rng.uniform(0.9, 1.1) + rng.uniform(-8, 8)
     left = left + rng.normal(0, cfg.noise, left.shape)
     right = right + rng.normal(0, cfg.noise, right.shape)
-    to8 = lambda a: np.clip(a, 0, 255).astype(np.uint8)  # noqa: E731
-    left8, right8 = to8(left), to8(right)
+    left8, right8 = to_uint8(left), to_uint8(right)
     if cfg.color:
         tint = rng.uniform(0.8, 1.2, 3)
-        left8 = to8(left[..., None] * tint)
-        right8 = to8(right[..., None] * tint)
-    return StereoSample(
-        name or f"synthetic/{seed}", left8, right8, disp.astype(np.float32), nonocc
-    )
+        left8 = to_uint8(left[..., None] * tint)
+        right8 = to_uint8(right[..., None] * tint)
+    return StereoSample(name or f"synthetic/{seed}", left8, right8, disp, nonocc)
 
 
 def make_dataset(

@@ -1,9 +1,15 @@
 """Does ``--strip 4`` train as well as ``--strip 1`` for the same CPU time?  Train split only.
 
+A finished experiment (commit b07a173).  It decided stereowide-train's default ``--strip 4``:
+2.6x the patches per CPU second, and at equal CPU time level with or better than strip 1 on the
+monitoring crops and the two held-out frames with both seeds (differences of the seeds' spread:
+not worse, not shown better).  docs/training.md, "Strip 4 against strip 1 at equal CPU time (why
+4 is the default)", has the table.
+
     grep -v -e middlebury/Art -e flyingthings3d/0008 ../shared/data/splits/train.txt \
         > runs/strip/train.txt
     printf 'middlebury/Art\\nflyingthings3d/0008\\n' > runs/strip/held.txt
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/strip_experiment.py \
+    OMP_NUM_THREADS=1 .venv/bin/python experiments/strip_experiment.py \
         --train runs/strip/train.txt --held runs/strip/held.txt \
         --data-root ../shared/data --seconds 240 --seeds 11 12 --out runs/strip
 

@@ -1,7 +1,7 @@
 """The learned-correlation C kernel alone, one thread, built with chosen vector widths and pixel
 tiles: how the variants' tiles were chosen (docs/design.md, "One build per instruction set").
 
-    python benchmarks/bench_kernel_tiles.py [BUILD ...]
+    python -m benchmarks.dev.bench_kernel_tiles [BUILD ...]
 
 A BUILD is NAME:VECTOR_BYTES:TILE_PIXELS:MARCH[:MACRO=VALUE...][:@FILE], e.g.
 ``avx2_p3:32:3:x86-64-v3``; extra macros such as ``XG=24`` (the pixel group) are passed as -D, and

@@ -5,7 +5,13 @@ their own > 3 px error against the GT over the labelled GT pixels.  Also prints 
 GT-free score (training/self_score.py) beside the node output's GT error, to see that the two
 agree.
 
-    .venv/bin/python benchmarks/adapt_labels.py --split ../shared/data/splits/train.txt
+A finished experiment (commit 6f0dc6e).  It decided stereowide-adapt's default confidence
+threshold, 0.3: 43 % of the pixels labelled, 0.62 % of the labels > 3 px off (0.2: 1.4x the
+density at 3x the error; 0.4: half the density); and it showed that the GT-free score ranks the
+frames as their GT error does.  docs/adaptation.md, "Choosing the confidence threshold (train
+split)", has the table.
+
+    .venv/bin/python experiments/adapt_labels.py --split ../shared/data/splits/train.txt
 
 Node outputs are cached in --cache (runs/adapt/cache), as stereowide-adapt caches them.
 """

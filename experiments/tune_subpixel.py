@@ -1,7 +1,15 @@
 """Choose the sub-pixel method on a split (the train split: never val), from cached volumes of the
 shipped weights.
 
-    python benchmarks/tune_subpixel.py --split ../shared/data/splits/train.txt --cache runs/subpix
+A finished experiment (commits 0fb9aad, b610264).  It decided ``subpixel: true``'s method: SGM's
+parabola on its aggregated cost (the C readout's 1/16 px), a bilateral filter of 7 px / 2 px
+(the network's scores and the soft-argmax measured worse; 9 and 13 px barely better at 1.6x and
+3x the time), then the photometric alignment (9 px window, 2 Gauss-Newton steps, at most 0.75 px)
+and the filter again; the left-right check stays on integer disparities.  docs/accuracy.md,
+"Sub-pixel disparity", has the tables.  benchmarks/bench_subpixel.py times the chosen step on
+this script's cache.
+
+    python experiments/tune_subpixel.py --split ../shared/data/splits/train.txt --cache runs/subpix
 
 Per frame, once: the S7 + learned score volume at the dataset's search range D (as
 stereowide-eval computes it; float32 under --cache/<frame>/vol.npy), then SGM with the shipped

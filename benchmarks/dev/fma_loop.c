@@ -1,7 +1,7 @@
 /* The learned-correlation kernel's inner loop with its data in L1: the rate this machine gives that
  * instruction mix (per channel: 3 + 6 broadcasts, 6 loads, 6 max, 18 FMAs on 18 accumulators).
  *
- *     gcc -O3 -march=native -o /tmp/fma_loop benchmarks/fma_loop.c && /tmp/fma_loop
+ *     gcc -O3 -march=native -o /tmp/fma_loop benchmarks/dev/fma_loop.c && /tmp/fma_loop
  *
  * Prints 16-wide FMAs per second for one thread; run two at once (`/tmp/fma_loop & /tmp/fma_loop`)
  * to see what the two cores give together.  Compare with corr_kernel.c's rate in the pipeline. */

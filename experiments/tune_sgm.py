@@ -1,7 +1,14 @@
 """Score SGM settings on a split (the train split: the regularisation's constants are chosen there,
 never on val), from cached cost volumes of the shipped weights.
 
-    python benchmarks/tune_sgm.py --split ../shared/data/splits/train.txt --cache runs/vol \
+A finished experiment (commits 1611c68, d7727d6, 7f105ff).  It decided ``SgmConfig``'s defaults:
+cost cap 4, P1 10, P2 96, P2 gradient 8 (the intensity-adaptive P2: 6.85 -> 6.63 % > 3 px on the
+real train frames), 4 paths (8 measured worse and cost twice the aggregation), the left band
+(margin 6) and the left-right check on; docs/accuracy.md, "How the regularisation was tuned", has
+the search and the per-frame table against the raw argmax and tuned SGBM (``--baselines``).  Kept
+to re-score a setting.
+
+    python experiments/tune_sgm.py --split ../shared/data/splits/train.txt --cache runs/vol \
         --config p1=10,p2=96,p2_gradient=8 --config p1=8,p2=64 [--config lr=0,...]
 
 For each frame the shipped S7 + learned cost volume is computed once (as stereowide-eval does:

@@ -1,6 +1,6 @@
 """The learned correlation's int16 kernel against the fp32 kernel on this CPU, side by side.
 
-    python benchmarks/bench_int16.py [--frames 6] [--isa avx2] [--frame kitti2015/000000]
+    python -m benchmarks.dev.bench_int16 [--frames 6] [--isa avx2] [--frame kitti2015/000000]
 
 One process, one matcher per precision (``fp32`` / ``int16``, the same shipped S7 + learned
 weights), frames alternated between them so that a slow minute of a shared machine hits both
@@ -8,21 +8,19 @@ alike: the median stage times of ``StereoMatcher.compute`` with the node's reado
 sub-pixel), the correlation's speed-up, and how far the int16 disparities are from fp32's (the
 share of pixels that differ by more than 0.5 / 1 px).  On a real frame of the train split
 (``--data``), or a synthetic textured pair when the data is not there.  ``--isa`` caps the C
-kernels (STEREOWIDE_ISA) and torch's (as bench_isa.py) for the whole process.
+kernels (STEREOWIDE_ISA) and torch's (as benchmarks/bench_isa.py) for the whole process.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+from benchmarks.common import DATA, capped_env, cpu_name, medians, textured_pair, timed_compute
 
 
 def main() -> None:
@@ -40,16 +38,13 @@ def main() -> None:
     )
     args = ap.parse_args()
     if args.isa and os.environ.get("STEREOWIDE_ISA") != args.isa:
-        # the caps must be in the environment before torch loads: re-run with them
-        from bench_isa import capped_env
-
+        # the caps must be in the environment before torch loads: re-run with them (this module
+        # again, from the same folder: the one ``python -m`` found ``benchmarks`` in)
         env = {**capped_env(args.isa), "STEREOWIDE_ISA": args.isa}
-        os.execve(sys.executable, [sys.executable, *sys.argv], env)
+        os.execve(sys.executable, [sys.executable, "-m", __spec__.name, *sys.argv[1:]], env)
 
     import torch
 
-    from bench_inference import cpu_name
-    from bench_isa import textured_pair
     from stereowide_ros import InferenceConfig, StereoMatcher
     from stereowide_ros.data.datasets import load_entry
     from stereowide_ros.model.memory import reuse_freed_memory
@@ -77,10 +72,8 @@ def main() -> None:
     runs: dict[str, list[dict]] = {k: [] for k in mats}
     for _ in range(args.frames):
         for k, m in mats.items():
-            t0 = time.perf_counter()
-            r = m.compute(left, right, d, rc)
-            runs[k].append(dict(r.timings, total_s=time.perf_counter() - t0))
-    med = {k: {s: statistics.median(x[s] for x in v) for s in v[0]} for k, v in runs.items()}
+            runs[k].append(timed_compute(m, left, right, d, rc))
+    med = {k: medians(v) for k, v in runs.items()}
     print(f"{'precision':<10} {'features':>9} {'corr':>8} {'SGM':>7} {'total':>8}  (medians)")
     for k, m in med.items():
         print(

@@ -1,11 +1,17 @@
 """stereowide-adapt on the images of a split's frames (their GT is never given to it), then the
 raw and + SGM errors of the starting and the adapted weights on a split, per frame.
 
+A finished experiment (commits 519cd5a, 370e68d, 6f40b52).  It found that adapting does not make
+the published (+ SGM) output better, neither transductively on the val frames nor on held-out
+KITTI val frames: the raw network's mean moves by -0.03 to -0.24 points, the + SGM mean is
+0.14-0.42 points worse; a denser label set (confidence 0.2) is not better either, so the default
+confidence stays 0.3.  docs/adaptation.md, "Measurements", has the tables.
+
     # transductive: adapt on the val frames' images, score the same frames
-    .venv/bin/python benchmarks/adapt_experiment.py --adapt ../shared/data/splits/val.txt \
+    .venv/bin/python experiments/adapt_experiment.py --adapt ../shared/data/splits/val.txt \
         --score ../shared/data/splits/val.txt --minutes 15 --out runs/adapt/val
     # held out inside a domain: adapt on KITTI train frames' images, score the KITTI val frames
-    .venv/bin/python benchmarks/adapt_experiment.py --adapt runs/adapt/kitti_train.txt \
+    .venv/bin/python experiments/adapt_experiment.py --adapt runs/adapt/kitti_train.txt \
         --score runs/adapt/kitti_val.txt --data-root ../shared/data --minutes 10 \
         --out runs/adapt/kitti
 
