@@ -47,6 +47,12 @@
     # frame, + rgb for colour input; NaN where invalid), as stereo_image_proc's
     # point_cloud_node; needs camera_info
     publish_points: false
+    # stereo/points2: publish the cloud of every n-th disparity frame only (the first, then
+    # every n-th; disparity and depth still go out for every frame); 1 = every frame [1..1000]
+    points_every_n: 1
+    # stereo/points2: every k-th row and column only, still organised (ceil(H / k) x ceil(W /
+    # k) points, about 1/k^2 of the bytes); 1 = every pixel [1..64]
+    points_stride: 1
     # points2: points deeper than this (Z, metres) are NaN; 0 = no limit [0..100000]
     max_range: 0.0
     # arithmetic of the network: fp32, bf16, int16 (fp32 features, the learned correlation's

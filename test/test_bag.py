@@ -417,3 +417,35 @@ def test_process_depth_16uc1(tmp_path, weights, capsys):
         both = np.isfinite(z) & (mm > 0)
         assert both.any() and np.array_equal(mm[both], np.rint(z[both] * 1000.0))
         assert np.all(np.isnan(z[mm == 0]) | (z[mm == 0] * 1000.0 > 65535.5))
+
+
+def test_process_points_stride_and_every_n(tmp_path, weights):
+    """--points --points-stride 3 --points-every-n 2 on 3 pairs of 64 x 48: clouds for pairs 0 and
+    2 only, organised 22 x 16 (ceil), the full cloud's every third point; every disparity kept."""
+    from sensor_msgs.msg import PointCloud2
+
+    from stereowide_ros.pipeline.pointcloud import cloud_arrays
+
+    bag = write_synthetic_bag(tmp_path / "in", 3, height=48, width=64, max_disp=8)
+    full, thin = tmp_path / "full", tmp_path / "thin"
+    assert _process(bag.path, full, weights, "--points") == 0
+    assert (
+        _process(
+            bag.path, thin, weights, "--points", "--points-stride", "3", "--points-every-n", "2"
+        )
+        == 0
+    )
+    _, disp = _messages(thin, "/stereo/disparity")
+    assert len(disp) == 3
+    _, want = _messages(full, "/stereo/points2")
+    _, got = _messages(thin, "/stereo/points2")
+    assert [ts for ts, _ in got] == [bag.bag_stamps_ns[0], bag.bag_stamps_ns[2]]
+    for (_, raw), i in zip(got, (0, 2)):
+        c = deserialize_message(raw, PointCloud2)
+        assert (c.height, c.width, c.row_step) == (16, 22, 22 * c.point_step)
+        ref = cloud_arrays(deserialize_message(want[i][1], PointCloud2))
+        for k, a in cloud_arrays(c).items():
+            assert np.array_equal(a.view(np.uint32), ref[k][::3, ::3].view(np.uint32)), k
+    assert (
+        _process(bag.path, tmp_path / "x", weights, "--points-stride", "2") == 2
+    )  # needs --points

@@ -80,3 +80,22 @@ def test_message():
         and kv["rejected camera_info"] == "1"
         and arr.header.stamp.sec == 3
     )
+
+
+def test_each_output_has_its_rate():
+    """points_every_n 5 at 10 Hz: points at 2 Hz beside 10 Hz disparity and depth; confidence
+    off: 0 Hz."""
+    c = Clock()
+    m = HealthMonitor(stall_s=2.0, clock=c)
+    for i in range(20):
+        c.t += 0.1
+        m.output("disparity")
+        m.output("depth")
+        if i % 5 == 0:
+            m.output("points")
+    r = m.report()
+    assert abs(float(r.value("output rate (Hz)")) - 10.0) < 0.1
+    assert abs(float(r.value("depth rate (Hz)")) - 10.0) < 0.1
+    assert abs(float(r.value("points rate (Hz)")) - 2.0) < 0.1
+    assert r.value("confidence rate (Hz)") == "0.00" and r.value("confidence published") == "0"
+    assert r.value("points published") == "4" and r.value("depth published") == "20"

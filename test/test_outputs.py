@@ -391,3 +391,59 @@ def test_depth_16uc1_over_dds(weights, pair):
     got = rep118_depth_metres(z2)
     assert np.array_equal(np.isfinite(got), both)
     assert np.abs(got[both] - metres[both]).max() <= 0.0005 + 1e-6
+
+
+def test_points_stride_and_every_n_over_dds(weights):
+    """points_stride 2 on a 95 x 63 image: an organised 48 x 32 cloud (rows and columns 0, 2, ...,
+    rounded up) holding the full cloud's every other point, ~1/4 of its bytes; points_every_n 5:
+    one cloud per 5 disparities, every disparity and depth still published; /diagnostics has
+    each output's count and rate."""
+    ns = "/o7"
+    odd = make_pair(SyntheticConfig(height=63, width=95, max_disp=20, n_objects=2), seed=7)
+    left, right = colour_pair(odd.left, odd.right)
+    drv = Driver(ns=ns)
+    name = f"{ns}/stereowide: stereo matching"
+    try:
+        params = _base(weights, publish_depth=True, publish_points=True, points_stride=2)
+        with NodeProcess(params, ns=ns) as node:
+            drv.wait_for_node()
+            drv.publish_pair(left, right, stamp(1), encoding="rgb8")
+            d1, _, c1 = _outputs(drv, 1)
+            pc = ParamClient(drv, f"{ns}/stereowide")
+            assert all(r.successful for r in pc.set(points_stride=1))
+            drv.publish_pair(left, right, stamp(2), encoding="rgb8")
+            d2, _, c2 = _outputs(drv, 2)
+            assert all(r.successful for r in pc.set(points_every_n=5))
+            clouds_before = len(drv.points)
+            for sec in range(10, 20):
+                drv.publish_pair(left, right, stamp(sec), encoding="rgb8")
+                _outputs(drv, sec, points=False)  # one at a time: no stale drops
+            time.sleep(1.5)  # a last cloud would have arrived by now
+            assert drv.wait_until(
+                lambda: (
+                    drv.status(name) is not None
+                    and _values(drv.status(name))["disparity published"] == "12"
+                ),
+                10,
+            )
+            v = _values(drv.status(name))
+            assert "Traceback" not in node.output
+    finally:
+        drv.close()
+    assert np.array_equal(disparity_array(d1), disparity_array(d2))
+    assert (c2.height, c2.width) == (63, 95) and (c1.height, c1.width) == (32, 48)
+    assert c1.row_step == 48 * c1.point_step and c1.point_step == c2.point_step == 32
+    assert abs(len(c1.data) / len(c2.data) - 0.25) < 0.01  # 32 x 48 of 63 x 95 points
+    full, strided = cloud_arrays(c2), cloud_arrays(c1)
+    for k in ("x", "y", "z", "rgb"):
+        assert np.array_equal(full[k][::2, ::2].view(np.uint32), strided[k].view(np.uint32)), (
+            k
+        )  # bit for bit, NaNs included
+    stamps = [m.header.stamp.sec for m in drv.received]
+    assert sorted(s for s in stamps if s >= 10) == list(range(10, 20))  # every disparity
+    assert len([m for m in drv.depth if m.header.stamp.sec >= 10]) == 10
+    clouds = [m.header.stamp.sec for m in drv.points[clouds_before:]]
+    assert len(clouds) == 2 and clouds[1] - clouds[0] == 5, clouds
+    assert v["points published"] == "4" and v["depth published"] == "12"
+    rates = {k: float(v[f"{k} rate (Hz)"]) for k in ("depth", "points", "confidence")}
+    assert rates["depth"] > 0 and rates["points"] <= rates["depth"] and rates["confidence"] == 0

@@ -47,6 +47,7 @@ from ..pipeline.pair import (
     check_params,
     compute_3d_msgs,
     compute_disparity_msg,
+    cloud_due,
     rectify_pair,
     valid_camera_info,
 )
@@ -594,13 +595,15 @@ def _write_pair(w, cfg, report, bag_ts, lmsg, dmsg, conf, calib, conns) -> None:
     w.write(out_conn, bag_ts, serialize_message(dmsg))
     if conf is not None:
         w.write(conf_conn, bag_ts, serialize_message(conf))
-    if cfg.depth or cfg.points:
+    # the node's points_every_n: the pair's index among those written (resumed ones included)
+    points = cfg.points and cloud_due(report.written, cfg.params)
+    if cfg.depth or points:
         # the node's rule: nothing 3D without a usable camera_info pair
         if calib.geometry is None:
             report.no_geometry += 1
         else:
             depth, cloud = compute_3d_msgs(
-                dmsg, lmsg, calib.geometry, cfg.params, cfg.depth, cfg.points
+                dmsg, lmsg, calib.geometry, cfg.params, cfg.depth, points
             )
             if depth is not None:
                 w.write(depth_conn, bag_ts, serialize_message(depth))

@@ -160,6 +160,8 @@ def _process_main(a: argparse.Namespace) -> int:
         raise BagError("--tolerance needs --approximate-sync")
     if a.max_range > 0 and not a.publish_points:
         raise BagError("--max-range needs --points")
+    if (a.points_every_n > 1 or a.points_stride > 1) and not a.publish_points:
+        raise BagError("--points-every-n and --points-stride need --points")
     if a.report and a.calibration_check_period == 0:
         raise BagError("--report needs --calibration-check-period > 0")
     params = NodeParams(**{name: getattr(a, name) for name in TOOL_PARAMETERS})

@@ -157,7 +157,8 @@ def compute_3d_msgs(
     (``depth_encoding`` 16UC1: the same depth rounded to millimetres, 0 unknown or beyond 65.535
     m).
     Points: the left optical frame and header, organised, NaN where invalid or beyond
-    ``max_range``; rgb from the left image when it has colour (pointcloud.py: the conventions)."""
+    ``max_range``, every ``points_stride``-th row and column; rgb from the left image when it has
+    colour (pointcloud.py: the conventions).  ``points_every_n`` is the caller's (cloud_due)."""
     d, valid = disparity_values(dmsg.image, dmsg.min_disparity)
     # f and t as the message carries them (float32 fields): a consumer that recomputes depth from
     # the published DisparityImage gets these bytes, also for sub-pixel disparities
@@ -172,9 +173,17 @@ def compute_3d_msgs(
         )
     cloud = None
     if points:
-        xyz = points_from_disparity(d, valid, geom, p.max_range)
+        k = p.points_stride
+        xyz = points_from_disparity(d, valid, geom, p.max_range, k)
         rgb = None
         if ENCODINGS.get(lmsg.encoding, (1,))[0] >= 3:
-            rgb = image_to_numpy(lmsg)  # HxWx3 RGB, alpha dropped, BGR reordered
+            # HxWx3 RGB, alpha dropped, BGR reordered; the points' rows and columns
+            rgb = image_to_numpy(lmsg)[::k, ::k]
         cloud = point_cloud2(xyz, lmsg.header, rgb)
     return depth_msg, cloud
+
+
+def cloud_due(frame_index: int, p: NodeParams) -> bool:
+    """``points_every_n``: a cloud goes with disparity frame 0, n, 2n, ... (the node counts the
+    frames it published, the bag tool the pairs it wrote)."""
+    return frame_index % p.points_every_n == 0

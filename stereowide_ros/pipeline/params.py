@@ -171,6 +171,18 @@ class NodeParams:
         "point_cloud_node; needs camera_info",
         flag="points",
     )
+    points_every_n: int = param(
+        1,
+        "`stereo/points2`: publish the cloud of every n-th disparity frame only (the first, then "
+        "every n-th; disparity and depth still go out for every frame); 1 = every frame",
+        range=(1, 1000, 1),
+    )
+    points_stride: int = param(
+        1,
+        "`stereo/points2`: every k-th row and column only, still organised (ceil(H / k) x "
+        "ceil(W / k) points, about 1/k^2 of the bytes); 1 = every pixel",
+        range=(1, 64, 1),
+    )
     max_range: float = param(
         0.0,
         "points2: points deeper than this (Z, metres) are NaN; 0 = no limit",

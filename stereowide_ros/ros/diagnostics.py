@@ -47,8 +47,10 @@ class HealthMonitor:
         self.pairs = 0  # pairs the synchroniser produced
         self.last_model_s = float("nan")
         self.last_latency_s = float("nan")
+        # each output's own rate: points_every_n and the publish_* switches make them differ
         self._events: dict[str, deque] = {
-            k: deque() for k in ("left", "right", "disparity", "rejected")
+            k: deque()
+            for k in ("left", "right", "disparity", "confidence", "depth", "points", "rejected")
         }
         self._model: deque[tuple[float, float]] = deque()
         self._latency: deque[tuple[float, float]] = deque()
@@ -71,8 +73,8 @@ class HealthMonitor:
         with self._lock:
             now = self.clock()
             self.published[kind] += 1
+            self._events[kind].append(now)
             if kind == "disparity":
-                self._events["disparity"].append(now)
                 self._last_publish = now
                 self._first_image_since_publish = None
             if model_s is not None:
@@ -193,8 +195,12 @@ class HealthMonitor:
                 ("pairs matched", str(self.pairs)),
                 ("disparity published", str(self.published["disparity"])),
                 ("output rate (Hz)", f"{rate('disparity'):.2f}"),
+                ("confidence published", str(self.published["confidence"])),
+                ("confidence rate (Hz)", f"{rate('confidence'):.2f}"),
                 ("depth published", str(self.published["depth"])),
+                ("depth rate (Hz)", f"{rate('depth'):.2f}"),
                 ("points published", str(self.published["points"])),
+                ("points rate (Hz)", f"{rate('points'):.2f}"),
                 ("model time (ms)", ms(self.last_model_s)),
                 ("model time mean (ms)", ms(mean(self._model)) if self._model else "nan"),
                 ("latency (ms)", ms(self.last_latency_s)),

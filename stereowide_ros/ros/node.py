@@ -47,6 +47,7 @@ from ..pipeline.pair import (
     PARAMETERS,
     Calibration,
     NodeParams,
+    cloud_due,
     ParamSpec,
     WeightsError,
     check_params,
@@ -337,8 +338,10 @@ class StereoWideNode(Node):
         self.health.output("disparity", self.last_model_s, self.last_latency_s)
         if conf is not None:
             self.pub_conf.publish(conf)
+            self.health.output("confidence")
         depth = cloud = None
-        if p.publish_depth or p.publish_points:
+        points = p.publish_points and cloud_due(self.frames_out - 1, p)
+        if p.publish_depth or points:
             if calib.geometry is None:
                 self._warn_once(
                     "no_geometry",
@@ -348,7 +351,7 @@ class StereoWideNode(Node):
                 )
             else:
                 depth, cloud = compute_3d_msgs(
-                    msg, lmsg, calib.geometry, p, p.publish_depth, p.publish_points
+                    msg, lmsg, calib.geometry, p, p.publish_depth, points
                 )
                 if depth is not None:
                     self.pub_depth.publish(depth)
