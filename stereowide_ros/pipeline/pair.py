@@ -111,8 +111,11 @@ def compute_disparity_msg(
     with_confidence: bool = True,
 ) -> tuple[DisparityImage, Image | None]:
     """One rectified pair -> (DisparityImage, confidence Image or None when not asked for).
-    Raises ImageConversionError for pairs that cannot be used."""
-    if lmsg.encoding != rmsg.encoding or (lmsg.width, lmsg.height) != (rmsg.width, rmsg.height):
+    Raises ImageConversionError for pairs that cannot be used.  The two images may differ in
+    encoding (colour / mono, 8 / 16 bit, decoded from different codecs): the network matches grey
+    levels, and each image is converted to grey on its own (matcher.to_gray); only their sizes
+    must agree."""
+    if (lmsg.width, lmsg.height) != (rmsg.width, rmsg.height):
         raise ImageConversionError(
             f"left/right mismatch: {lmsg.width}x{lmsg.height} {lmsg.encoding!r} vs "
             f"{rmsg.width}x{rmsg.height} {rmsg.encoding!r}",
