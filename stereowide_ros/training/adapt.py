@@ -37,7 +37,6 @@ from typing import Callable
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from ..data.datasets import StereoSample
 from ..data.patches import DEFAULT_PATCH, PatchConfig, PatchSampler
@@ -53,7 +52,8 @@ from ..model.network import InferenceConfig, cpu_has_bf16
 from .adapt_source import SourceFrame, source_digest
 from .pseudo_labels import LabelCache, NodeOutput, cached_node_output, labels_from, node_output
 from .self_score import frame_score, mean_score
-from .train import TrainingForward, masked_loss, params_digest
+from .loop import progress_bar, restore_sampler, run_steps, sampler_state
+from .train import TrainingForward, params_digest
 
 log = logging.getLogger("stereowide.adapt")
 
@@ -179,6 +179,139 @@ def resume_path(out: str | os.PathLike) -> Path:
     return out.with_name(out.name + ".resume")
 
 
+def _resume_state(cfg: AdaptConfig, state_file: Path, src_digest: str) -> dict | None:
+    """The interrupted run --resume continues (None without --resume), checked against this
+    source and recipe; a leftover state file without --resume is refused."""
+    if not cfg.resume:
+        if state_file.exists():
+            raise AdaptError(
+                f"{state_file} holds an interrupted run: continue it with --resume or remove it"
+            )
+        return None
+    if not state_file.is_file():
+        raise AdaptError(f"--resume: no interrupted run to continue ({state_file} not found)")
+    try:
+        state = read_checkpoint(state_file)["extra"]
+    except CheckpointError as exc:
+        raise AdaptError(f"--resume: {exc}") from exc
+    if state.get("source_digest") != src_digest:
+        raise AdaptError(f"--resume: {state_file} was made from another source")
+    if state.get("recipe") != json.loads(json.dumps(cfg.recipe())):
+        raise AdaptError(f"--resume: {state_file} was made with another recipe")
+    return state
+
+
+@dataclass
+class _Run:
+    """What an adaptation carries from step to step (its resume file holds all but the loss
+    window): the labels and their sampler, the guard's scores and best weights, the history."""
+
+    labels: list[np.ndarray]
+    start_score: dict
+    best_score: dict
+    best_step: int
+    best_sd: dict | None
+    history: list[dict]
+    rnd: int  # label rounds so far (self-training refreshes)
+    elapsed0: float  # seconds of the runs this one resumes
+    sampler: PatchSampler | None = None
+    run_loss: float = 0.0
+    run_n: int = 0
+
+
+def _fresh_run(outs: list[NodeOutput], held: list[int], hold_f, confidence: float) -> _Run:
+    """A new run: labels from the starting weights' node outputs, their held-out score."""
+    labels = [labels_from(o, confidence) for i, o in enumerate(outs) if i not in held]
+    start_score = _score(hold_f, [outs[i] for i in held])
+    return _Run(labels, start_score, start_score, 0, None, [], 0, 0.0)
+
+
+def _postfix(bar, run: _Run) -> None:
+    bar.set_postfix(
+        labels=f"{_density(run.labels):.1f}%",
+        held=f"{run.history[-1]['score'][SCORE_KEY]:.2f}" if run.history else "-",
+        start=f"{run.start_score[SCORE_KEY]:.2f}",
+        best=f"{run.best_score[SCORE_KEY]:.2f}",
+    )
+
+
+def _resumed_run(state: dict) -> _Run:
+    return _Run(
+        [t.numpy() for t in state["labels"]],
+        state["start_score"],
+        state["best_score"],
+        state["best_step"],
+        state["best_state_dict"],
+        state["history"],
+        state["round"],
+        state["elapsed_s"],
+    )
+
+
+def _check(run: _Run, step: int, net, cfg: AdaptConfig, hold_f, train_f, pcfg) -> None:
+    """The guard's held-out check after ``step``: keep the best weights; refresh the labels with
+    the adapting model when due."""
+    net.eval()
+    m = _matcher(net, cfg.precision)
+    sc = _score(hold_f, _outputs(m, hold_f, None, ""))
+    run.history.append({"step": step, "loss": run.run_loss / run.run_n, "score": sc})
+    run.run_loss, run.run_n = 0.0, 0
+    if sc[SCORE_KEY] > run.best_score[SCORE_KEY]:
+        run.best_score, run.best_step = sc, step
+        run.best_sd = {k: v.detach().clone() for k, v in net.state_dict().items()}
+    if cfg.refresh_every and step % cfg.refresh_every == 0:
+        run.rnd += 1
+        run.labels = [labels_from(o, cfg.confidence) for o in _outputs(m, train_f, None, "")]
+        run.sampler = _sampler(train_f, run.labels, pcfg, cfg.seed * 7919 + run.rnd)
+
+
+def _save_state(
+    run: _Run, step: int, elapsed: float, net, opt, cfg: AdaptConfig, state_file, src_digest
+) -> None:
+    extra = {
+        "step": step,
+        "elapsed_s": elapsed,
+        "optimizer": opt.state_dict(),
+        "labels": [torch.from_numpy(np.ascontiguousarray(lab)) for lab in run.labels],
+        "start_score": run.start_score,
+        "best_score": run.best_score,
+        "best_step": run.best_step,
+        "best_state_dict": run.best_sd,
+        "history": run.history,
+        "round": run.rnd,
+        "sampler_state": sampler_state(run.sampler),
+        "source_digest": src_digest,
+        "recipe": cfg.recipe(),
+    }
+    save_checkpoint(net, state_file, cfg.train_disp, extra)
+
+
+def _provenance(
+    run: _Run, cfg: AdaptConfig, source, start_path, start_digest, ck, frames, result, seconds
+) -> dict:
+    """What the written checkpoint records of its making (``source``: its digest, frame count)."""
+    src_digest, n_frames = frames
+    return {
+        "step": run.best_step,
+        "adaptation": {
+            "start_weights": str(start_path),
+            "start_weights_sha256": start_digest,
+            "start_train_config": ck.get("extra", {}).get("train_config"),
+            "source": str(source),
+            "source_sha256": src_digest,
+            "frames": n_frames,
+            "held_out": result.held_out,
+            "recipe": cfg.recipe(),
+            "start_score": run.start_score,
+            "best_score": run.best_score,
+            "best_step": run.best_step,
+            "steps": result.steps,
+            "seconds": seconds,
+            "history": run.history,
+        },
+    }
+
+
 def adapt(
     frames: list[SourceFrame],
     cfg: AdaptConfig,
@@ -202,22 +335,7 @@ def adapt(
     pcfg = PatchConfig(DEFAULT_PATCH[variant], cfg.train_disp, 12, 64, True, strip=cfg.strip)
     state_file = resume_path(cfg.out)
     src_digest = source_digest(frames)
-    state = None
-    if cfg.resume:
-        if not state_file.is_file():
-            raise AdaptError(f"--resume: no interrupted run to continue ({state_file} not found)")
-        try:
-            state = read_checkpoint(state_file)["extra"]
-        except CheckpointError as exc:
-            raise AdaptError(f"--resume: {exc}") from exc
-        if state.get("source_digest") != src_digest:
-            raise AdaptError(f"--resume: {state_file} was made from another source")
-        if state.get("recipe") != json.loads(json.dumps(cfg.recipe())):
-            raise AdaptError(f"--resume: {state_file} was made with another recipe")
-    elif state_file.exists():
-        raise AdaptError(
-            f"{state_file} holds an interrupted run: continue it with --resume or remove it"
-        )
+    state = _resume_state(cfg, state_file, src_digest)
     cache = LabelCache(cfg.cache_dir) if cfg.cache_dir else None
     start_digest = params_digest(net)
     start_matcher = _matcher(net, cfg.precision)
@@ -233,146 +351,78 @@ def adapt(
 
     if state is None:
         outs = _outputs(start_matcher, frames, cache, start_digest)
-        labels = [
-            labels_from(outs[i], cfg.confidence) for i in range(len(frames)) if i not in held
-        ]
-        start_score = _score(hold_f, [outs[i] for i in held])
-        best_score, best_step, best_sd = start_score, 0, None
-        step, elapsed0, history, rnd = 0, 0.0, [], 0
+        run, step = _fresh_run(outs, held, hold_f, cfg.confidence), 0
     else:
         net.load_state_dict(read_checkpoint(state_file)["state_dict"])
         opt.load_state_dict(state["optimizer"])
-        labels = [t.numpy() for t in state["labels"]]
-        start_score, best_score = state["start_score"], state["best_score"]
-        best_step, best_sd = state["best_step"], state["best_state_dict"]
-        step, elapsed0, history = state["step"], state["elapsed_s"], state["history"]
-        rnd = state["round"]
+        run, step = _resumed_run(state), state["step"]
         log.info("resumed %s at step %d", state_file, step)
-    if not any(np.isfinite(lab).any() for lab in labels):
+    if not any(np.isfinite(lab).any() for lab in run.labels):
         raise AdaptError(
             f"no pseudo-label in the frames to adapt on (no pixel passed the left-right check "
             f"with confidence >= {cfg.confidence})"
         )
     try:
-        sampler = _sampler(train_f, labels, pcfg, cfg.seed * 7919 + rnd)
+        run.sampler = _sampler(train_f, run.labels, pcfg, cfg.seed * 7919 + run.rnd)
     except ValueError as exc:
         raise AdaptError(f"no usable pseudo-label: {exc}") from exc
     if state is not None:
-        sampler.rng.bit_generator.state = json.loads(state["sampler_state"])
-
-    def save_state() -> None:
-        extra = {
-            "step": step,
-            "elapsed_s": spent(),
-            "optimizer": opt.state_dict(),
-            "labels": [torch.from_numpy(np.ascontiguousarray(lab)) for lab in labels],
-            "start_score": start_score,
-            "best_score": best_score,
-            "best_step": best_step,
-            "best_state_dict": best_sd,
-            "history": history,
-            "round": rnd,
-            "sampler_state": json.dumps(sampler.rng.bit_generator.state),
-            "source_digest": src_digest,
-            "recipe": cfg.recipe(),
-        }
-        save_checkpoint(net, state_file, cfg.train_disp, extra)
+        restore_sampler(run.sampler, state["sampler_state"])
 
     budget = cfg.minutes * 60.0
 
     def spent() -> float:
         """Seconds of this run so far, with those of the runs it resumes."""
-        return elapsed0 + time.perf_counter() - t_start
+        return run.elapsed0 + time.perf_counter() - t_start
 
-    bar = tqdm(
-        total=cfg.max_steps,
-        initial=step,
-        desc="adapt",
-        unit="step",
-        mininterval=2.0,
-        disable=None if cfg.progress else True,
+    bar = progress_bar(
+        cfg.max_steps, step, desc="adapt", unit="step", disable=None if cfg.progress else True
     )
 
-    def postfix() -> None:
-        bar.set_postfix(
-            labels=f"{_density(labels):.1f}%",
-            held=f"{history[-1]['score'][SCORE_KEY]:.2f}" if history else "-",
-            start=f"{start_score[SCORE_KEY]:.2f}",
-            best=f"{best_score[SCORE_KEY]:.2f}",
-        )
-
-    postfix()
-    run_loss, run_n = 0.0, 0
-    while True:
-        if spent() >= budget or (cfg.max_steps is not None and step >= cfg.max_steps):
-            break
+    def prepare(step: int):
         net.train(cfg.bn == "train")
-        batch = sampler.sample(cfg.batch // cfg.strip)
-        scores = fwd(batch.left, batch.right, batch.bi, batch.yi, batch.xi)
-        loss, _ = masked_loss(scores, batch, True)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        step += 1
-        run_loss += float(loss.detach())
-        run_n += 1
-        bar.update(1)
+        return run.sampler.sample(cfg.batch // cfg.strip)
+
+    def after(step: int, loss: float, bad) -> None:
+        run.run_loss += loss
+        run.run_n += 1
         if step % cfg.eval_every == 0:
-            net.eval()
-            m = _matcher(net, cfg.precision)
-            sc = _score(hold_f, _outputs(m, hold_f, None, ""))
-            history.append({"step": step, "loss": run_loss / run_n, "score": sc})
-            run_loss, run_n = 0.0, 0
-            if sc[SCORE_KEY] > best_score[SCORE_KEY]:
-                best_score, best_step = sc, step
-                best_sd = {k: v.detach().clone() for k, v in net.state_dict().items()}
-            if cfg.refresh_every and step % cfg.refresh_every == 0:
-                rnd += 1
-                labels = [labels_from(o, cfg.confidence) for o in _outputs(m, train_f, None, "")]
-                sampler = _sampler(train_f, labels, pcfg, cfg.seed * 7919 + rnd)
-            postfix()
-            save_state()
+            _check(run, step, net, cfg, hold_f, train_f, pcfg)
+            _postfix(bar, run)
+            _save_state(run, step, spent(), net, opt, cfg, state_file, src_digest)
         if on_step is not None:
             on_step(step)
-    bar.close()
+
+    def done(step: int) -> bool:
+        return spent() >= budget or (cfg.max_steps is not None and step >= cfg.max_steps)
+
+    _postfix(bar, run)
+    step = run_steps(step, bar, fwd, opt, True, torch.device("cpu"), done, prepare, after)
     net.eval()
     seconds = spent()
+    held_out = [f.name for f in hold_f]
     result = AdaptResult(
-        False, cfg.out, start_score, best_score, best_step, step, [f.name for f in hold_f], history
+        False, cfg.out, run.start_score, run.best_score, run.best_step, step, held_out, run.history
     )
-    if best_sd is None:
+    if run.best_sd is None:
         result.message = (
             f"not written: no held-out check scored better than the starting weights "
-            f"({SCORE_KEY} {start_score[SCORE_KEY]:.2f} % on {len(hold_f)} held-out frame(s), "
-            f"{step} steps); nothing was written"
+            f"({SCORE_KEY} {run.start_score[SCORE_KEY]:.2f} % on {len(hold_f)} held-out "
+            f"frame(s), {step} steps); nothing was written"
         )
         state_file.unlink(missing_ok=True)
         return result
-    net.load_state_dict(best_sd)
-    extra = {
-        "step": best_step,
-        "adaptation": {
-            "start_weights": str(start_path),
-            "start_weights_sha256": start_digest,
-            "start_train_config": ck.get("extra", {}).get("train_config"),
-            "source": str(source),
-            "source_sha256": src_digest,
-            "frames": len(frames),
-            "held_out": result.held_out,
-            "recipe": cfg.recipe(),
-            "start_score": start_score,
-            "best_score": best_score,
-            "best_step": best_step,
-            "steps": step,
-            "seconds": seconds,
-            "history": history,
-        },
-    }
+    net.load_state_dict(run.best_sd)
+    frames_info = (src_digest, len(frames))
+    extra = _provenance(
+        run, cfg, source, start_path, start_digest, ck, frames_info, result, seconds
+    )
     save_checkpoint(net, cfg.out, ck.get("train_max_disp", cfg.train_disp), extra)
     state_file.unlink(missing_ok=True)
     result.written = True
     result.message = (
-        f"wrote {cfg.out}: held-out {SCORE_KEY} {start_score[SCORE_KEY]:.2f} % -> "
-        f"{best_score[SCORE_KEY]:.2f} % (step {best_step} of {step}, {seconds / 60:.1f} min)"
+        f"wrote {cfg.out}: held-out {SCORE_KEY} {run.start_score[SCORE_KEY]:.2f} % -> "
+        f"{run.best_score[SCORE_KEY]:.2f} % (step {run.best_step} of {step}, "
+        f"{seconds / 60:.1f} min)"
     )
     return result

@@ -31,16 +31,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from ..data.datasets import DatasetError, StereoSample, load_entry, read_split
-from ..data.patches import DEFAULT_PATCH, PatchBatch, PatchConfig, PatchSampler, soft_targets
+from ..data.patches import DEFAULT_PATCH, PatchBatch, PatchConfig, PatchSampler
 from ..data.synthetic import SyntheticConfig, make_dataset
 from ..model.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
 from ..model.correlation import combine_taps, head_weights, projection_weights
 from ..model.matcher import resolve_device
 from ..model.network import NetworkConfig, StereoNetwork, cpu_has_bf16
 from ..model.siamese import SiameseConfig
+from .loop import masked_loss, progress_bar, restore_sampler, run_steps, sampler_state
 
 log = logging.getLogger("stereowide.train")
 
@@ -540,21 +540,6 @@ class TrainingForward(torch.nn.Module):
         )
 
 
-def masked_loss(
-    scores: torch.Tensor, batch: PatchBatch, smooth: bool
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Cross-entropy over the allowed disparities (d <= x in the image), and the >3 px errors."""
-    d = torch.arange(scores.shape[1], device=scores.device)
-    allowed = d[None, :] <= batch.x_image.to(scores.device)[:, None]
-    s = scores.masked_fill(~allowed, float("-inf"))
-    logp = torch.log_softmax(s, 1).masked_fill(~allowed, 0.0)
-    t = soft_targets(batch.disparity, scores.shape[1], smooth).to(scores.device) * allowed
-    t = t / t.sum(1, keepdim=True).clamp_min(1e-12)
-    loss = -(t * logp).sum(1).mean()
-    bad = (s.argmax(1).float() - batch.disparity.to(scores.device)).abs() > 3.0
-    return loss, bad
-
-
 def _merge(batches: list[PatchBatch]) -> PatchBatch:
     if len(batches) == 1:
         return batches[0]
@@ -698,36 +683,26 @@ def _checkpoint_for(path: str | os.PathLike, cfg: TrainConfig) -> dict:
     return ck
 
 
-def train(cfg: TrainConfig) -> TrainResult:
-    """Train as ``cfg`` says.  Everything a run starts from (the resumed checkpoint, the data,
-    the checkpoints of --init / --init-features) is read and checked before anything is written
-    to ``cfg.out`` and before the ranks of a torchrun launch meet: bad input raises ConfigError,
-    DatasetError, CheckpointError or TrainError on every rank alike, with ``cfg.out`` untouched."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    device = resolve_device(cfg.device)
-    if world > 1 and device.type == "cuda":
-        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
-        torch.cuda.set_device(device)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.seed)
-    out = Path(cfg.out)
-    last = out / "last.pt"
-    if out.exists() and not out.is_dir():
-        raise TrainError(f"--out {out} is a file, not a folder")
-    resumed = None
-    if cfg.resume:
-        if not last.is_file():
-            # a mistyped --out must not restart a long run from step 0
-            raise TrainError(f"--resume: no checkpoint {last} to continue from")
-        resumed = _checkpoint_for(last, cfg)
-        if not {"step", "optimizer"} <= resumed["extra"].keys():
-            raise TrainError(
-                f"--resume: {last} holds no training state (a release file?); --init CKPT "
-                "fine-tunes from one"
-            )
-    real, val, syn = _samples(cfg)
+def _resumed(cfg: TrainConfig, last: Path) -> dict | None:
+    """The checkpoint --resume continues from (None without --resume), checked."""
+    if not cfg.resume:
+        return None
+    if not last.is_file():
+        # a mistyped --out must not restart a long run from step 0
+        raise TrainError(f"--resume: no checkpoint {last} to continue from")
+    resumed = _checkpoint_for(last, cfg)
+    if not {"step", "optimizer"} <= resumed["extra"].keys():
+        raise TrainError(
+            f"--resume: {last} holds no training state (a release file?); --init CKPT "
+            "fine-tunes from one"
+        )
+    return resumed
+
+
+def _train_samplers(
+    cfg: TrainConfig, real: list[StereoSample], syn: list[StereoSample], rank: int
+) -> list[tuple[PatchSampler, int]]:
+    """(sampler, crops per step) of the real frames and of the synthetic pairs."""
     pcfg = PatchConfig(
         cfg.patch,
         cfg.max_disp,
@@ -751,16 +726,26 @@ def train(cfg: TrainConfig) -> TrainResult:
         samplers.append((_sampler(real, pcfg, seed, cfg.train_split, weights), crops - n_syn))
     if n_syn:
         samplers.append((_sampler(syn, pcfg, seed + 1, None), n_syn))
-    val_batches = []
-    if val:
-        vs = _sampler(
-            val,
-            PatchConfig(cfg.patch, cfg.max_disp, cfg.context, cfg.pixels_per_patch, False),
-            12345,
-            cfg.val_split,
-        )
-        val_batches = [vs.sample(cfg.batch) for _ in range(cfg.val_batches)]
+    return samplers
 
+
+def _val_batches(cfg: TrainConfig, val: list[StereoSample]) -> list[PatchBatch]:
+    """The fixed monitoring crops (the same for every run of a split: seed 12345)."""
+    if not val:
+        return []
+    vs = _sampler(
+        val,
+        PatchConfig(cfg.patch, cfg.max_disp, cfg.context, cfg.pixels_per_patch, False),
+        12345,
+        cfg.val_split,
+    )
+    return [vs.sample(cfg.batch) for _ in range(cfg.val_batches)]
+
+
+def _network(
+    cfg: TrainConfig, device: torch.device
+) -> tuple[StereoNetwork, bool, TrainingForward]:
+    """(the network, bf16 features or not, its training forward)."""
     net = StereoNetwork(NetworkConfig(SiameseConfig(variant=cfg.variant), cfg.correlation)).to(
         device
     )
@@ -774,20 +759,30 @@ def train(cfg: TrainConfig) -> TrainResult:
         fast=cfg.fast_head,
         bf16_head=cfg.bf16_head,
     )
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
-    step, history = 0, []
-    if resumed is not None:
-        net.load_state_dict(resumed["state_dict"])
-        ex = resumed["extra"]
-        opt.load_state_dict(ex["optimizer"])
-        step, history = int(ex["step"]), list(ex.get("history", []))
-        states = ex.get("sampler_states", [])
-        if len(states) == len(samplers) and world == 1:
-            for (s, _), st in zip(samplers, states):
-                s.rng.bit_generator.state = json.loads(st)
-        if rank == 0:
-            log.info("resumed from %s at step %d", last, step)
-    elif cfg.init:
+    return net, bf16, fwd
+
+
+def _restore(
+    resumed: dict,
+    net: StereoNetwork,
+    opt: torch.optim.Optimizer,
+    samplers: list[tuple[PatchSampler, int]],
+) -> tuple[int, list[dict]]:
+    """Load --resume's weights, optimizer and (when they fit: a run of one process) sampler
+    states; returns (step, history)."""
+    net.load_state_dict(resumed["state_dict"])
+    ex = resumed["extra"]
+    opt.load_state_dict(ex["optimizer"])
+    states = ex.get("sampler_states", [])
+    if samplers and len(states) == len(samplers):
+        for (s, _), st in zip(samplers, states):
+            restore_sampler(s, st)
+    return int(ex["step"]), list(ex.get("history", []))
+
+
+def _start_weights(net: StereoNetwork, cfg: TrainConfig, rank: int) -> None:
+    """--init (the whole network) or --init-features (the towers) of a run that does not resume."""
+    if cfg.init:
         try:
             net.load_state_dict(_checkpoint_for(cfg.init, cfg)["state_dict"])
         except CheckpointError as exc:
@@ -805,6 +800,92 @@ def train(cfg: TrainConfig) -> TrainResult:
                 cfg.init_features,
                 n,
             )
+
+
+class _Window:
+    """The training loss and > 3 px error over the steps since the last log record."""
+
+    def __init__(self) -> None:
+        self._restart()
+
+    def _restart(self) -> None:
+        self.loss, self.bad, self.n = 0.0, 0, 0
+        self.t0 = time.perf_counter()
+
+    def add(self, loss: float, bad: torch.Tensor) -> None:
+        self.loss += loss * len(bad)
+        self.bad += int(bad.sum())
+        self.n += len(bad)
+
+    def record(self, step: int, lr: float) -> dict:
+        """The log record of the window (50 steps), which then starts again."""
+        rec = {
+            "step": step,
+            "loss": self.loss / self.n,
+            "err3": 100.0 * self.bad / self.n,
+            "lr": lr,
+            "s_per_step": (time.perf_counter() - self.t0) / 50,
+        }
+        self._restart()
+        return rec
+
+
+def _save(
+    net: StereoNetwork,
+    opt: torch.optim.Optimizer,
+    cfg: TrainConfig,
+    step: int,
+    history: list[dict],
+    samplers: list[tuple[PatchSampler, int]],
+    bf16: bool,
+) -> None:
+    """<out>/last.pt with the state --resume continues from, the history and its curves."""
+    out = Path(cfg.out)
+    extra = {
+        "step": step,
+        "optimizer": opt.state_dict(),
+        "history": history,
+        "train_config": _jsonable(cfg),
+        "sampler_states": [sampler_state(s) for s, _ in samplers],
+        "bf16_features": bf16,
+    }
+    save_checkpoint(net, out / "last.pt", cfg.max_disp, extra)
+    (out / "history.json").write_text(json.dumps(history))
+    _plot(history, out / "curves.png")
+
+
+def train(cfg: TrainConfig) -> TrainResult:
+    """Train as ``cfg`` says.  Everything a run starts from (the resumed checkpoint, the data,
+    the checkpoints of --init / --init-features) is read and checked before anything is written
+    to ``cfg.out`` and before the ranks of a torchrun launch meet: bad input raises ConfigError,
+    DatasetError, CheckpointError or TrainError on every rank alike, with ``cfg.out`` untouched."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    device = resolve_device(cfg.device)
+    if world > 1 and device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(device)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    out = Path(cfg.out)
+    last = out / "last.pt"
+    if out.exists() and not out.is_dir():
+        raise TrainError(f"--out {out} is a file, not a folder")
+    resumed = _resumed(cfg, last)
+    real, val, syn = _samples(cfg)
+    samplers = _train_samplers(cfg, real, syn, rank)
+    val_batches = _val_batches(cfg, val)
+
+    net, bf16, fwd = _network(cfg, device)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    step, history = 0, []
+    if resumed is not None:
+        step, history = _restore(resumed, net, opt, samplers if world == 1 else [])
+        if rank == 0:
+            log.info("resumed from %s at step %d", last, step)
+    else:
+        _start_weights(net, cfg, rank)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -819,32 +900,14 @@ def train(cfg: TrainConfig) -> TrainResult:
 
         model = DDP(fwd, device_ids=[device.index] if device.type == "cuda" else None)
 
-    def save() -> None:
-        if rank != 0:
-            return
-        extra = {
-            "step": step,
-            "optimizer": opt.state_dict(),
-            "history": history,
-            "train_config": _jsonable(cfg),
-            "sampler_states": [json.dumps(s.rng.bit_generator.state) for s, _ in samplers],
-            "bf16_features": bf16,
-        }
-        save_checkpoint(net, last, cfg.max_disp, extra)
-        (out / "history.json").write_text(json.dumps(history))
-        _plot(history, out / "curves.png")
-
-    run_loss, run_bad, run_n = 0.0, 0, 0
-    bar = tqdm(
-        total=cfg.iterations,
-        initial=step,
-        disable=rank != 0,
-        desc=f"{cfg.variant}-{cfg.correlation}",
-        mininterval=2.0,
+    bar = progress_bar(
+        cfg.iterations, step, disable=rank != 0, desc=f"{cfg.variant}-{cfg.correlation}"
     )
-    t0 = time.perf_counter()
+    window = _Window()
     towers_frozen = False
-    while step < cfg.iterations:
+
+    def prepare(step: int) -> PatchBatch:
+        nonlocal towers_frozen
         net.train()
         for g in opt.param_groups:
             g["lr"] = _lr_at(cfg, step)
@@ -854,34 +917,12 @@ def train(cfg: TrainConfig) -> TrainResult:
             towers_frozen = step < cfg.head_warmup
             for prm in net.features.parameters():
                 prm.requires_grad_(not towers_frozen)
-        batch = _merge([s.sample(n) for s, n in samplers])
-        scores = model(
-            batch.left.to(device),
-            batch.right.to(device),
-            batch.bi.to(device),
-            batch.yi.to(device),
-            batch.xi.to(device),
-        )
-        loss, bad = masked_loss(scores, batch, cfg.smooth_targets)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        step += 1
-        run_loss += float(loss.detach()) * len(bad)
-        run_bad += int(bad.sum())
-        run_n += len(bad)
-        bar.update(1)
-        log_now = step % 50 == 0 or step == cfg.iterations
-        if log_now:
-            rec = {
-                "step": step,
-                "loss": run_loss / run_n,
-                "err3": 100.0 * run_bad / run_n,
-                "lr": _lr_at(cfg, step - 1),
-                "s_per_step": (time.perf_counter() - t0) / 50,
-            }
-            t0 = time.perf_counter()
-            run_loss, run_bad, run_n = 0.0, 0, 0
+        return _merge([s.sample(n) for s, n in samplers])
+
+    def after(step: int, loss: float, bad: torch.Tensor) -> None:
+        window.add(loss, bad)
+        if step % 50 == 0 or step == cfg.iterations:
+            rec = window.record(step, _lr_at(cfg, step - 1))
             if val_batches and (step % cfg.val_every == 0 or step == cfg.iterations):
                 rec["val_err3"] = validate(net, val_batches, cfg.max_disp, device)
             history.append(rec)
@@ -890,9 +931,20 @@ def train(cfg: TrainConfig) -> TrainResult:
                 err3=f"{rec['err3']:.1f}%",
                 **({"val3": f"{rec['val_err3']:.1f}%"} if "val_err3" in rec else {}),
             )
-        if step % cfg.checkpoint_every == 0 or step == cfg.iterations:
-            save()
-    bar.close()
+        if rank == 0 and (step % cfg.checkpoint_every == 0 or step == cfg.iterations):
+            _save(net, opt, cfg, step, history, samplers, bf16)
+
+    step = run_steps(
+        step,
+        bar,
+        model,
+        opt,
+        cfg.smooth_targets,
+        device,
+        lambda step: step >= cfg.iterations,
+        prepare,
+        after,
+    )
     if world > 1:
         # DDP syncs gradients, but each rank's BN running statistics follow its own batches: hand
         # every rank rank 0's (the ones its checkpoint holds)
@@ -906,8 +958,9 @@ def train(cfg: TrainConfig) -> TrainResult:
         # the wrapper's reducer must not be the process group's last owner: freed from there the
         # group's destructor joins Gloo's worker threads holding the GIL, while a worker still
         # needs the GIL to free the tensors of the last collective (a deadlock, both ranks hung
-        # after their checkpoint); freed by destroy_process_group the group lets the GIL go
-        model = scores = loss = None
+        # after their checkpoint); freed by destroy_process_group the group lets the GIL go.
+        # The last step's scores and loss, which lead to it too, died with loop.gradient_step.
+        model = None
         _leave_process_group()
     return TrainResult(step, history, str(last))
 
