@@ -56,7 +56,7 @@ def test_refine_matches_reference(window, iterations, max_correction, sgm_varian
     """The C kernels (once per variant this CPU runs) against the per-pixel reference."""
     from stereowide_ros.model import sgm
 
-    assert sgm._native() is not None
+    assert sgm.native_kernels() is not None
     _matches_reference(photometric.refine, window, iterations, max_correction)
 
 
@@ -142,7 +142,7 @@ def test_native_preparation_matches_numpy(sgm_variant):
     disp[:3, :4] = 6.0  # outside the right image
     valid = rng.random((h, w)) > 0.2
     want = photometric._prepare(left, right, disp, valid, 7, 0.75)
-    got = sgm._native().photo_prepare(left, right, disp, valid, 7, 0.75, 0.5)
+    got = sgm.native_kernels().photo_prepare(left, right, disp, valid, 7, 0.75, 0.5)
     assert set(got) >= set(want)
     for k, v in want.items():
         np.testing.assert_allclose(got[k], v, rtol=1e-5, atol=1e-4, err_msg=k)
