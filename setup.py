@@ -99,6 +99,8 @@ setup(
             # sensor_msgs, stereo_msgs and diagnostic_msgs (and the rest of common_interfaces)
             "ros-jazzy-common-interfaces",
             "ros-jazzy-rmw-fastrtps-cpp",
+            # the managed node's ChangeState / GetState (`--lifecycle`)
+            "ros-jazzy-lifecycle-msgs",
         ],
         "test": [
             "pytest",

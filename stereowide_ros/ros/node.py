@@ -2,6 +2,7 @@
 out (and on request depth, an organised PointCloud2 and the confidence), health on /diagnostics.
 
     ros2 run stereowide_ros node [--ros-args -p max_disparity:=192 -r __ns:=/robot]
+    ros2 run stereowide_ros node --lifecycle      # a managed node: configure, activate, ...
 
 Behaves like stereo_image_proc's DisparityNode (topics, QoS, sync parameters, message fields).
 The parameters and the computation of a frame are pipeline/pair.py's; this module is the ROS side:
@@ -12,6 +13,8 @@ complete pair is processed, older unprocessed pairs are dropped and counted.
 
 from __future__ import annotations
 
+import functools
+import gc
 import re
 import signal
 import sys
@@ -29,6 +32,7 @@ from rcl_interfaces.msg import (
 )
 from rclpy.exceptions import InvalidParameterTypeException, ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from rclpy.qos_overriding_options import QoSOverridingOptions
@@ -88,22 +92,32 @@ def _ours(params) -> dict:
     return {prm.name: prm.value for prm in params if prm.name in BY_NAME}
 
 
-class StereoWideNode(Node):
-    def __init__(self, **kwargs) -> None:
-        super().__init__("stereowide", **kwargs)
+class StereoCore:
+    """The node's work, mixed into an rclpy Node: the plain node does every step at construction,
+    the managed one each at its lifecycle transition (configure: parameters, model, kernels,
+    /diagnostics, the inference thread; activate: the topics; deactivate: intake stopped, the
+    pairs already taken computed and published; cleanup: the model freed)."""
+
+    def _configure(self) -> None:
+        """Everything but the topics; raises (ValueError, WeightsError, rclpy's
+        ParameterException...) with the reason when the node cannot run."""
         for spec in PARAMETERS:
-            self.declare_parameter(spec.name, spec.default, descriptor(spec))
+            # a re-configure keeps the parameters' current values (declared once per process)
+            if not self.has_parameter(spec.name):
+                self.declare_parameter(spec.name, spec.default, descriptor(spec))
         try:
-            self.params = with_values(
+            params = with_values(
                 NodeParams(), {s.name: self.get_parameter(s.name).value for s in PARAMETERS}
             )
         except TypeError as exc:
             raise ValueError(f"invalid parameter: {exc}") from exc
-        problem = check_params(self.params)
+        problem = check_params(params)
         if problem:
             raise ValueError(f"invalid parameter: {problem}")
+        self.params = params
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
+        self._param_checks = True
         self.matcher = load_matcher(self.params)
         # which kernel each CPU stage runs; loading them now makes a bad STEREOWIDE_ISA a start
         # error and a slow fallback a warning before the first frame, not a silent slow robot
@@ -134,53 +148,9 @@ class StereoWideNode(Node):
         self.rectify_cache = RectifyCache(4)  # worker thread only
         # (Misalignment or None, matches, check seconds, checks so far): one reference swap
         self._calib_check: tuple | None = None
+        self._topic_subs: list = []
+        self._output_pubs: list = []
 
-        qos_in = qos_profile_sensor_data
-        ov = QoSOverridingOptions.with_default_policies()
-        # image_transport's naming: the compressed stream of <topic> is <topic>/compressed
-        compressed = self.params.input_transport == "compressed"
-        image_type, suffix = (CompressedImage, "/compressed") if compressed else (Image, "")
-        self.image_topic = "stereo/left/image_rect" + suffix
-        self.create_subscription(
-            image_type,
-            "stereo/left/image_rect" + suffix,
-            lambda m: self._on_image("left", m),
-            qos_in,
-            qos_overriding_options=ov,
-        )
-        self.create_subscription(
-            image_type,
-            "stereo/right/image_rect" + suffix,
-            lambda m: self._on_image("right", m),
-            qos_in,
-            qos_overriding_options=ov,
-        )
-        self.create_subscription(
-            CameraInfo,
-            "stereo/left/camera_info",
-            lambda m: self._on_info("left", m),
-            qos_in,
-            qos_overriding_options=ov,
-        )
-        self.create_subscription(
-            CameraInfo,
-            "stereo/right/camera_info",
-            lambda m: self._on_info("right", m),
-            qos_in,
-            qos_overriding_options=ov,
-        )
-        self.pub = self.create_publisher(
-            DisparityImage, "stereo/disparity", QoSProfile(depth=10), qos_overriding_options=ov
-        )
-        self.pub_conf = self.create_publisher(
-            Image, "stereo/disparity/confidence", QoSProfile(depth=10), qos_overriding_options=ov
-        )
-        self.pub_depth = self.create_publisher(
-            Image, "stereo/depth", QoSProfile(depth=10), qos_overriding_options=ov
-        )
-        self.pub_points = self.create_publisher(
-            PointCloud2, "stereo/points2", QoSProfile(depth=10), qos_overriding_options=ov
-        )
         # diagnostic_updater's topic, absolute (aggregators listen there whatever the namespace)
         self.pub_diag = self.create_publisher(
             DiagnosticArray, "/diagnostics", QoSProfile(depth=10)
@@ -193,18 +163,103 @@ class StereoWideNode(Node):
         self._diag_info.update({f"{k.stage} kernel": k.describe() for k in self.kernels})
         for text in self._kernel_warnings:
             self.get_logger().warning(text)
-        self.create_timer(self.params.diagnostics_period_seconds, self._publish_diagnostics)
+        self._diag_timer = self.create_timer(
+            self.params.diagnostics_period_seconds, self._publish_diagnostics
+        )
         self._worker = threading.Thread(
             target=self._work, name="stereowide-inference", daemon=True
         )
         self._worker.start()
-        self.get_logger().info(
+
+    def _ready_line(self) -> str:
+        return (
             f"ready: {self.matcher.model.config.name} on {self.matcher.device}, "
             f"D={self.params.max_disparity}, "
             f"{'approximate' if self.params.approximate_sync else 'exact'} sync; "
             f"in: {self.resolve_topic_name(self.image_topic)}, out: "
             f"{self.resolve_topic_name('stereo/disparity')}"
         )
+
+    def _activate(self) -> None:
+        """Publishers, then the subscriptions that feed them."""
+        ov = QoSOverridingOptions.with_default_policies()
+        out = QoSProfile(depth=10)
+        self.pub = self.create_publisher(
+            DisparityImage, "stereo/disparity", out, qos_overriding_options=ov
+        )
+        self.pub_conf = self.create_publisher(
+            Image, "stereo/disparity/confidence", out, qos_overriding_options=ov
+        )
+        self.pub_depth = self.create_publisher(
+            Image, "stereo/depth", out, qos_overriding_options=ov
+        )
+        self.pub_points = self.create_publisher(
+            PointCloud2, "stereo/points2", out, qos_overriding_options=ov
+        )
+        self._output_pubs = [self.pub, self.pub_conf, self.pub_depth, self.pub_points]
+        qos_in = qos_profile_sensor_data
+        # image_transport's naming: the compressed stream of <topic> is <topic>/compressed
+        compressed = self.params.input_transport == "compressed"
+        image_type, suffix = (CompressedImage, "/compressed") if compressed else (Image, "")
+        self.image_topic = "stereo/left/image_rect" + suffix
+        inputs = [
+            (image_type, f"stereo/{side}/image_rect{suffix}", self._on_image, side)
+            for side in ("left", "right")
+        ] + [
+            (CameraInfo, f"stereo/{side}/camera_info", self._on_info, side)
+            for side in ("left", "right")
+        ]
+        self._topic_subs = [
+            self.create_subscription(
+                typ,
+                topic,
+                lambda m, cb=cb, side=side: cb(side, m),
+                qos_in,
+                qos_overriding_options=ov,
+            )
+            for typ, topic, cb, side in inputs
+        ]
+
+    def _deactivate(self, timeout_s: float = 60.0) -> None:
+        """Intake stopped, then the pair waiting and the one in progress computed and published
+        (the books stay whole); the publishers go last."""
+        for sub in self._topic_subs:
+            self.destroy_subscription(sub)
+        self._topic_subs = []
+        end = time.monotonic() + timeout_s
+        with self._cv:
+            while (self._pending is not None or self._in_progress) and time.monotonic() < end:
+                self._cv.wait(timeout=0.05)
+            if self._pending is not None:  # a stuck frame: the waiting pair is dropped, counted
+                self._pending = None
+                self.dropped_stale += 1
+                self.health.stale_pair()
+        for pub in self._output_pubs:
+            self.destroy_publisher(pub)
+        self._output_pubs = []
+
+    def _cleanup(self) -> None:
+        """The inference thread stopped, /diagnostics and the parameter checks removed, the model
+        and its memory freed; safe on a partly configured node (a configure that failed)."""
+        self.shutdown()
+        timer = getattr(self, "_diag_timer", None)
+        if timer is not None:
+            self.destroy_timer(timer)
+            self._diag_timer = None
+        pub = getattr(self, "pub_diag", None)
+        if pub is not None:
+            self.destroy_publisher(pub)
+            self.pub_diag = None
+        if getattr(self, "_param_checks", False):
+            # unconfigured, a parameter may be set to anything its type allows: the next
+            # configure checks the lot
+            self.remove_on_set_parameters_callback(self._on_set_parameters)
+            self.remove_post_set_parameters_callback(self._after_set_parameters)
+            self._param_checks = False
+        self.matcher = None
+        self.kernels = []
+        gc.collect()  # the network's tensors: the last references go with the matcher
+        give_back_freed_memory()
 
     # ------------------------------------------------------------------ parameters
     def _on_set_parameters(self, params) -> SetParametersResult:
@@ -272,7 +327,7 @@ class StereoWideNode(Node):
                 # the parameters in force when the pair arrived are the ones it is computed with,
                 # whatever changes while it waits
                 self._pending = (pair, self.params)
-                self._cv.notify()
+                self._cv.notify_all()  # the worker, and a deactivate draining
 
     # ------------------------------------------------------------------ inference (worker thread)
     def _work(self) -> None:
@@ -309,6 +364,7 @@ class StereoWideNode(Node):
             finally:
                 with self._cv:
                     self._in_progress = 0
+                    self._cv.notify_all()  # a deactivate waits for this
             frames += 1
             last_end = time.monotonic()
             if trim_due(0.0, frames, last_end - last_trim):
@@ -495,10 +551,109 @@ class StereoWideNode(Node):
             self.get_logger().warning(text)
 
     def shutdown(self) -> None:
+        """The inference thread stopped after its frame in progress (nothing if never started)."""
+        worker = getattr(self, "_worker", None)
+        if worker is None:
+            return
         with self._cv:
             self._stop = True
             self._cv.notify_all()
-        self._worker.join(timeout=30.0)
+        worker.join(timeout=30.0)
+        self._worker = None
+
+
+class StereoWideNode(StereoCore, Node):
+    """The plain node: configured and active from construction to shutdown."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__("stereowide", **kwargs)
+        self._configure()
+        self._activate()
+        self.get_logger().info(self._ready_line())
+
+
+def _logged(transition):
+    """rclpy turns an exception in a transition callback into ERROR without a word: say why."""
+
+    @functools.wraps(transition)
+    def run(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            return transition(self, state)
+        except Exception as exc:  # noqa: BLE001 - logged, then rclpy's ERROR path (on_error)
+            name = transition.__name__.removeprefix("on_")
+            self.get_logger().error(f"{name} failed: {type(exc).__name__}: {exc}")
+            return TransitionCallbackReturn.ERROR
+
+    return run
+
+
+class StereoWideLifecycleNode(StereoCore, LifecycleNode):
+    """``--lifecycle``: the managed node (REP / ros2 lifecycle). It starts unconfigured; each
+    transition does its part of StereoCore and answers SUCCESS, or FAILURE with the reason in the
+    log (a configure that fails leaves it unconfigured). ``finalized`` once shut down."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__("stereowide", **kwargs)
+        self._configured = self._active = self.finalized = False
+        # what the exit line reports when the node was never configured
+        self.frames_out = self.dropped_stale = 0
+        self.rejected: dict[str, int] = {}
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        t0 = time.monotonic()
+        try:
+            self._configure()
+        except Exception as exc:  # noqa: BLE001 - any reason is FAILURE, said, and unconfigured
+            self.get_logger().error(f"configure failed: {exc}")
+            self._cleanup()
+            return TransitionCallbackReturn.FAILURE
+        self._configured = True
+        self.get_logger().info(
+            f"configured in {time.monotonic() - t0:.1f} s: {self.matcher.model.config.name} on "
+            f"{self.matcher.device}"
+        )
+        return TransitionCallbackReturn.SUCCESS
+
+    @_logged
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._activate()
+        self._active = True
+        self.get_logger().info(self._ready_line())
+        return TransitionCallbackReturn.SUCCESS
+
+    @_logged
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._deactivate()
+        self._active = False
+        self.get_logger().info(
+            f"inactive: {self.frames_out} disparity images published so far, intake stopped"
+        )
+        return TransitionCallbackReturn.SUCCESS
+
+    @_logged
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._cleanup()
+        self._configured = False
+        self.get_logger().info("unconfigured: model freed")
+        return TransitionCallbackReturn.SUCCESS
+
+    def _tear_down(self) -> None:
+        """Back to unconfigured from wherever the node is (a partial configure included)."""
+        if self._active:
+            self._deactivate()
+        self._cleanup()
+        self._configured = self._active = False
+
+    @_logged
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._tear_down()
+        self.finalized = True
+        return TransitionCallbackReturn.SUCCESS
+
+    @_logged
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._tear_down()
+        return TransitionCallbackReturn.SUCCESS
 
 
 class StartError(RuntimeError):
@@ -525,7 +680,20 @@ def ros_session(args=None, signal_handlers: bool = True):
         rclpy.try_shutdown()
 
 
+LIFECYCLE_FLAG = "--lifecycle"
+
+
+def split_node_args(argv: list[str]) -> tuple[bool, list[str]]:
+    """(--lifecycle given, the arguments for rclpy): the flag counts only before ``--ros-args``
+    (after it everything is rclpy's)."""
+    end = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
+    own = [a for a in argv[1:end] if a == LIFECYCLE_FLAG]
+    rest = [argv[0]] + [a for a in argv[1:end] if a != LIFECYCLE_FLAG] + argv[end:]
+    return bool(own), rest
+
+
 def main(args=None) -> int:
+    lifecycle, args = split_node_args(list(sys.argv if args is None else args))
     tuned = reuse_freed_memory()  # frame n + 1 reuses frame n's pages (memory.py)
     note = apply_dds_profile()
     # Our own SIGINT/SIGTERM handling: a flag checked by a spin loop that returns to Python every
@@ -537,7 +705,7 @@ def main(args=None) -> int:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: stop.set())
             try:
-                node = StereoWideNode()
+                node = StereoWideLifecycleNode() if lifecycle else StereoWideNode()
             except (WeightsError, ValueError, ParameterException) as exc:
                 # rclpy's ParameterException: a -p value of the wrong type or outside its range
                 given = re.search(
@@ -563,6 +731,12 @@ def main(args=None) -> int:
             try:
                 while not stop.is_set() and rclpy.ok():
                     executor.spin_once(timeout_sec=0.1)
+                    if getattr(node, "finalized", False):
+                        # shut down through its lifecycle: answer the transition, then exit
+                        end = time.monotonic() + 0.5
+                        while time.monotonic() < end:
+                            executor.spin_once(timeout_sec=0.05)
+                        break
             except ExternalShutdownException:
                 pass
             finally:

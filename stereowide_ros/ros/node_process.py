@@ -21,7 +21,7 @@ class NodeProcess:
 
     The child inherits ``os.environ`` (call ros_env.use_local_discovery first) except a Fast DDS
     profile, so that the node applies its own shipped one, unless ``profile_from_env`` or ``env``
-    hands it one."""
+    hands it one.  ``node_args``: the node's own flags (``["--lifecycle"]``)."""
 
     def __init__(
         self,
@@ -33,9 +33,11 @@ class NodeProcess:
         exe: Path | None = None,
         profile_from_env: bool = False,
         cwd: Path | None = None,
+        node_args: list[str] | None = None,
     ) -> None:
         self.cwd = cwd
-        self.cmd = [str(exe or node_executable()), "--ros-args"]
+        # node_args (``--lifecycle``) are the node's own: before --ros-args, which rclpy reads
+        self.cmd = [str(exe or node_executable()), *(node_args or []), "--ros-args"]
         for k, v in params.items():
             self.cmd += ["-p", f"{k}:={str(v).lower() if isinstance(v, bool) else v}"]
         if ns:
@@ -210,3 +212,58 @@ class StereoClient:
             self._thread.join(timeout=5.0)
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.ctx)
+
+
+class LifecycleSupervisor:
+    """The lifecycle_msgs services of a managed node (``--lifecycle``), called from a
+    StereoClient's node (it spins in its own thread): what a launch system or nav2's lifecycle
+    manager does, for the tests and benchmarks."""
+
+    # lifecycle_msgs/Transition ids by label (ChangeState takes either)
+    TRANSITIONS = {
+        "configure": 1,
+        "cleanup": 2,
+        "activate": 3,
+        "deactivate": 4,
+        "unconfigured_shutdown": 5,
+        "inactive_shutdown": 6,
+        "active_shutdown": 7,
+    }
+
+    def __init__(self, client: StereoClient, node_name: str) -> None:
+        from lifecycle_msgs.srv import ChangeState, GetState
+
+        self._change = client.node.create_client(ChangeState, f"{node_name}/change_state")
+        self._get = client.node.create_client(GetState, f"{node_name}/get_state")
+
+    def wait_for_services(self, timeout: float = 60.0) -> bool:
+        return self._change.wait_for_service(timeout_sec=timeout) and self._get.wait_for_service(
+            timeout_sec=timeout
+        )
+
+    @staticmethod
+    def _call(cli, req, timeout: float):
+        fut = cli.call_async(req)
+        end = time.monotonic() + timeout
+        while not fut.done() and time.monotonic() < end:
+            time.sleep(0.005)
+        if not fut.done():
+            cli.remove_pending_request(fut)
+            raise TimeoutError(f"{cli.srv_name}: no answer within {timeout:g} s")
+        return fut.result()
+
+    def transition(self, label: str, timeout: float = 60.0) -> tuple[bool, float]:
+        """(success, seconds until the answer) of one transition by its label."""
+        from lifecycle_msgs.msg import Transition
+        from lifecycle_msgs.srv import ChangeState
+
+        t0 = time.monotonic()
+        req = ChangeState.Request(transition=Transition(id=self.TRANSITIONS[label]))
+        res = self._call(self._change, req, timeout)
+        return bool(res.success), time.monotonic() - t0
+
+    def state(self, timeout: float = 10.0) -> str:
+        """The node's current state label: unconfigured, inactive, active, finalized..."""
+        from lifecycle_msgs.srv import GetState
+
+        return self._call(self._get, GetState.Request(), timeout).current_state.label
