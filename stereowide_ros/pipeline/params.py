@@ -141,10 +141,14 @@ class NodeParams:
         "`refine: none` only: invalidate pixels failing the left-right check of the raw volume "
         "(`sgm` always runs its own)",
     )
+    # chosen on the train split (benchmarks/sparsification.py, docs/accuracy.md "Published
+    # pixels"): the smallest threshold whose published pixels are less often wrong than the
+    # strongest SGBM's while covering at least 5 points more of the ground truth
     confidence_threshold: float = param(
-        0.0,
+        0.02,
         "invalidate pixels whose confidence (softmax probability of the chosen disparity) is "
-        "lower",
+        "lower; 0 publishes every pixel that passed SGM's checks (docs/ros.md, Which pixels to "
+        "trust)",
         range=(0.0, 1.0, 0.0),
     )
     publish_confidence: bool = param(
