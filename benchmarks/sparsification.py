@@ -41,7 +41,9 @@ from stereowide_ros.pipeline.params import NodeParams
 
 from benchmarks.common import cpu_name
 
-THRESHOLDS = (0.0, 0.02, 0.05, 0.08, 0.1, 0.12, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6, 0.7)
+# beyond 0.4 fewer than a fifth of the pixels remain (the softmax peak rarely exceeds 0.5), and
+# the frame means are then dominated by the frames that keep a handful
+THRESHOLDS = (0.0, 0.02, 0.05, 0.08, 0.1, 0.12, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4)
 SGBM = {
     "SGBM stereo_image_proc defaults": stereo_image_proc_defaults(),
     "SGBM tuned (MODE_HH)": tuned(),
@@ -158,9 +160,14 @@ def main(argv: list[str] | None = None) -> int:
             "o-",
             label="node defaults, by confidence threshold",
         )
-        for t in (0.0, chosen):
-            if t is not None:
-                ax.annotate(f"{t:g}", (curve[t]["coverage"], curve[t]["err3"]))
+        for t in THRESHOLDS[::3] + ((chosen,) if chosen is not None else ()):
+            ax.annotate(
+                f"{t:g}",
+                (curve[t]["coverage"], curve[t]["err3"]),
+                fontsize=7,
+                xytext=(3, -10),
+                textcoords="offset points",
+            )
         for name, b in base.items():
             ax.plot([b["coverage"]], [b["err3"]], "s", label=name)
         ax.set_xlabel("coverage: % of GT pixels published")

@@ -110,6 +110,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
     env.setdefault("ROS_DOMAIN_ID", "61")
+    # the installed node is found through the ament index of this interpreter's prefix, as `make
+    # test` (and a sourced setup.bash) give it
+    env.setdefault("AMENT_PREFIX_PATH", sys.prefix)
     logs = Path(args.logs)
     logs.mkdir(parents=True, exist_ok=True)
     rows = []
