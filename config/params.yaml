@@ -3,6 +3,11 @@
 #   ros2 run stereowide_ros node --ros-args --params-file config/params.yaml
 /**:
   ros__parameters:
+    # a documented set of parameters and weights: accurate (the defaults in this table),
+    # balanced (S4 + learned weights at half resolution), fast (the same at a third, integer
+    # disparities); parameters given explicitly override it (docs/performance.md, Profiles)
+    # [one of accurate, balanced, fast] (read-only: set at start)
+    profile: "accurate"
     # D, the largest disparity searched (px at full resolution); the same weights serve any D
     # [1..1024]
     max_disparity: 128

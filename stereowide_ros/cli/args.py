@@ -10,7 +10,7 @@ from dataclasses import replace
 from typing import Iterable
 
 from ..model.sgm import SgmConfig
-from ..pipeline.params import BY_NAME, NodeParams, ParamSpec
+from ..pipeline.params import BY_NAME, NodeParams, ParamSpec, profile_defaults
 
 SGM_PARAMETERS = ("sgm_p1", "sgm_p2", "sgm_paths", "sgm_p2_gradient", "fill_holes")
 
@@ -19,6 +19,16 @@ def nonneg_float(text: str) -> float:
     v = float(text)
     if not math.isfinite(v) or v < 0:
         raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return v
+
+
+def positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an int: {text}")
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
     return v
 
 
@@ -77,3 +87,44 @@ def sgm_config(a: argparse.Namespace) -> SgmConfig:
     return replace(
         NodeParams(), **{name: getattr(a, name) for name in SGM_PARAMETERS}
     ).sgm_config()
+
+
+def given_flags(parser: argparse.ArgumentParser, argv: Iterable[str]) -> set[str]:
+    """The destinations of the optional flags that ``argv`` sets explicitly (abbreviations and
+    ``--no-`` forms included, as argparse reads them)."""
+    options: dict[str, str] = {}
+    for action in _actions(parser):
+        for opt in action.option_strings:
+            options[opt] = action.dest
+    given = set()
+    for token in argv:
+        if not token.startswith("--") or token == "--":
+            continue
+        name = token.split("=", 1)[0]
+        if name in options:
+            given.add(options[name])
+            continue
+        hits = {dest for opt, dest in options.items() if opt.startswith(name)}
+        if len(hits) == 1:
+            given |= hits
+    return given
+
+
+def _actions(parser: argparse.ArgumentParser):
+    for action in parser._actions:  # noqa: SLF001 - argparse keeps no public list
+        yield action
+        if isinstance(action, argparse._SubParsersAction):  # noqa: SLF001
+            for sub in action.choices.values():
+                yield from _actions(sub)
+
+
+def with_profile(values: dict, profile: str, given: set[str], names: Iterable[str]) -> dict:
+    """``values`` (parameter name -> parsed flag value) with the profile's value for every named
+    parameter whose flag was not given explicitly: a flag on the command line overrides the
+    profile, as ``-p`` does on the node."""
+    base = profile_defaults(profile)
+    out = dict(values)
+    for name in names:
+        if name not in given:
+            out[name] = getattr(base, name)
+    return out

@@ -22,12 +22,26 @@ from ..model.memory import reuse_freed_memory
 from ..model.native import kernels as native_kernels
 from ..model.native.isa import IsaError
 from ..model.sgm import REFINES
-from .args import add_precision_argument, add_sgm_arguments, sgm_config
+from ..pipeline.params import PROFILE_NAMES, profile_defaults
+from .args import add_precision_argument, add_sgm_arguments, given_flags, sgm_config, with_profile
 from .errors import OneLineParser, fail
 
 
-def config_from_args(a: argparse.Namespace) -> EvalConfig:
-    """The EvalConfig of parsed ``stereowide-eval`` flags."""
+# the profile's parameters that stereowide-eval has flags for (weights: --checkpoint)
+PROFILE_FLAGS = ("subpixel", "downscale", "confidence_threshold", "precision")
+
+
+def config_from_args(a: argparse.Namespace, given: frozenset[str] = frozenset()) -> EvalConfig:
+    """The EvalConfig of parsed ``stereowide-eval`` flags; ``given``: the flags set explicitly,
+    which override ``--profile``'s values."""
+    vals = with_profile(
+        {k: getattr(a, k) for k in PROFILE_FLAGS}, a.profile, set(given), PROFILE_FLAGS
+    )
+    a = argparse.Namespace(**{**vars(a), **vals})
+    checkpoints = tuple(a.checkpoint)
+    weights = profile_defaults(a.profile).weights
+    if not checkpoints and weights and not a.no_default:
+        checkpoints = (weights,)  # the profile's network in place of the shipped default
     if not 0.0 <= a.confidence_threshold <= 1.0:
         raise EvalError(
             f"--confidence-threshold must be in [0, 1], got {a.confidence_threshold:g}"
@@ -39,7 +53,7 @@ def config_from_args(a: argparse.Namespace) -> EvalConfig:
     return EvalConfig(
         split=a.split,
         data_root=a.data_root,
-        checkpoints=tuple(a.checkpoint),
+        checkpoints=checkpoints,
         default_weights=not a.no_default,
         sgbm=a.sgbm,
         max_disparity=a.max_disparity,
@@ -126,6 +140,13 @@ def build_parser() -> argparse.ArgumentParser:
         f"(default {NODE_READOUT.lr_check}, as the node; SGM always runs its own)",
     )
     p.add_argument(
+        "--profile",
+        choices=PROFILE_NAMES,
+        default="accurate",
+        help="networks: the node's profile (its weights, downscale, sub-pixel, confidence "
+        "threshold, precision); the flags given explicitly override it (default accurate)",
+    )
+    p.add_argument(
         "--confidence-threshold",
         type=float,
         default=NODE_DEFAULTS.confidence_threshold,
@@ -169,14 +190,17 @@ def _device(text: str) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    given = frozenset(given_flags(parser, argv))
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     reuse_freed_memory()  # frame n + 1 reuses frame n's pages (memory.py)
     try:
         # which kernel variant each stage runs (a fallback is logged at WARN as it loads)
         print(native_kernels.header(), file=sys.stderr)
-        cfg = config_from_args(args)
+        cfg = config_from_args(args, given)
         _, _, report = run(cfg)
     except (DatasetError, CheckpointError, EvalError, OSError, IsaError) as exc:
         return fail("stereowide-eval", exc)

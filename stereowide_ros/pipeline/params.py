@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import MISSING, dataclass, field, fields, replace
+from importlib import resources
 from typing import Any
 
 from ..model.sgm import PRECISIONS, REFINES, SgmConfig
@@ -18,6 +19,24 @@ from ..camera.sync import SyncConfig
 DEPTH_ENCODINGS = ("32FC1", "16UC1")
 
 _SGM = SgmConfig()
+
+
+def shipped_weights(name: str) -> str:
+    """The path of a weights file that ships in the package (stereowide_ros/weights/)."""
+    return str(resources.files("stereowide_ros") / "weights" / name)
+
+
+# A profile is a documented set of parameters and weights; parameters given explicitly (-p, a
+# params file, a tool's flag) override it.  accurate is the table's defaults; the others trade
+# accuracy for rate (docs/performance.md, "Profiles", measures each on the machine it runs on).
+PROFILE_NAMES = ("accurate", "balanced", "fast")
+PROFILES: dict[str, dict[str, Any]] = {
+    "accurate": {},
+    # the shipped S4 + learned towers at half resolution, SGM and sub-pixel as the default
+    "balanced": {"weights": "s4_learned.pt", "downscale": 2},
+    # the same at a third of the resolution, integer disparities
+    "fast": {"weights": "s4_learned.pt", "downscale": 3, "subpixel": False},
+}
 
 
 @dataclass(frozen=True)
@@ -89,6 +108,15 @@ def param(
 class NodeParams:
     """Every node parameter, its default and its description: the one declaration."""
 
+    profile: str = param(
+        "accurate",
+        "a documented set of parameters and weights: `accurate` (the defaults in this table), "
+        "`balanced` (S4 + learned weights at half resolution), `fast` (the same at a third, "
+        "integer disparities); parameters given explicitly override it (docs/performance.md, "
+        "Profiles)",
+        runtime=False,
+        choices=PROFILE_NAMES,
+    )
     max_disparity: int = param(
         128,
         "D, the largest disparity searched (px at full resolution); the same weights serve any D",
@@ -366,6 +394,16 @@ def check_params(p: NodeParams) -> str | None:
     except ValueError as exc:
         return str(exc)
     return None
+
+
+def profile_defaults(name: str) -> NodeParams:
+    """The table's defaults with profile ``name`` applied (ValueError for an unknown name)."""
+    if name not in PROFILES:
+        raise ValueError(f"profile {name!r} is not one of {', '.join(PROFILE_NAMES)}")
+    values = dict(PROFILES[name])
+    if "weights" in values:
+        values["weights"] = shipped_weights(values["weights"])
+    return replace(NodeParams(), profile=name, **values)
 
 
 def with_values(p: NodeParams, values: dict[str, Any]) -> NodeParams:

@@ -46,6 +46,7 @@ from ..camera.compressed import decode_compressed
 from ..camera.image_msgs import ImageConversionError, image_to_numpy, stamp_ns
 from ..model.memory import give_back_freed_memory, reuse_freed_memory, single_arena, trim_due
 from ..model.native import kernels as native_kernels
+from ..pipeline.params import profile_defaults
 from ..pipeline.pair import (
     BY_NAME,
     PARAMETERS,
@@ -101,10 +102,17 @@ class StereoCore:
     def _configure(self) -> None:
         """Everything but the topics; raises (ValueError, WeightsError, rclpy's
         ParameterException...) with the reason when the node cannot run."""
+        # the profile first: its values are the other parameters' defaults, so that a parameter
+        # given explicitly (-p, a params file) overrides it
+        if not self.has_parameter("profile"):
+            self.declare_parameter(
+                "profile", BY_NAME["profile"].default, descriptor(BY_NAME["profile"])
+            )
+        base = profile_defaults(self.get_parameter("profile").value)
         for spec in PARAMETERS:
             # a re-configure keeps the parameters' current values (declared once per process)
             if not self.has_parameter(spec.name):
-                self.declare_parameter(spec.name, spec.default, descriptor(spec))
+                self.declare_parameter(spec.name, getattr(base, spec.name), descriptor(spec))
         try:
             params = with_values(
                 NodeParams(), {s.name: self.get_parameter(s.name).value for s in PARAMETERS}
@@ -156,6 +164,7 @@ class StereoCore:
             DiagnosticArray, "/diagnostics", QoSProfile(depth=10)
         )
         self._diag_info = {
+            "profile": self.params.profile,
             "device": str(self.matcher.device),
             "precision": self._precision(),
             "network": self.matcher.model.config.name,
@@ -173,7 +182,8 @@ class StereoCore:
 
     def _ready_line(self) -> str:
         return (
-            f"ready: {self.matcher.model.config.name} on {self.matcher.device}, "
+            f"ready: profile {self.params.profile}, "
+            f"{self.matcher.model.config.name} on {self.matcher.device}, "
             f"D={self.params.max_disparity}, "
             f"{'approximate' if self.params.approximate_sync else 'exact'} sync; "
             f"in: {self.resolve_topic_name(self.image_topic)}, out: "
