@@ -9,7 +9,8 @@ parameters with ``confidence_threshold`` 0) once; every threshold is then applie
 threshold: coverage (% of the GT pixels published) and the error among the published pixels
 (> 3 px, holes counting neither way; evaluation/metrics.py), each the mean over the frames as
 ``stereowide-eval`` averages, and the same in the bottom border band.  SGBM: stereo_image_proc's
-defaults, ``sgbm.tuned()`` (MODE_HH) and the same setting in MODE_SGBM_3WAY.  Also the confidence's
+defaults, OpenCV's recommendations (MODE_HH) and the same in MODE_SGBM_3WAY, and
+``sgbm.tuned()`` (the strongest on train).  Also the confidence's
 calibration: the share of pixels within 3 px per confidence bin, pooled over the frames.
 
 It prints the table, picks the smallest threshold whose error among published pixels is at most
@@ -34,7 +35,12 @@ from tqdm import tqdm
 from stereowide_ros.data.datasets import load_split
 from stereowide_ros.evaluation.evaluate import search_range
 from stereowide_ros.evaluation.metrics import border_bands, coverage, published_error
-from stereowide_ros.evaluation.sgbm import run_sgbm, stereo_image_proc_defaults, tuned
+from stereowide_ros.evaluation.sgbm import (
+    opencv_recommended,
+    run_sgbm,
+    stereo_image_proc_defaults,
+    tuned,
+)
 from stereowide_ros.model.matcher import StereoMatcher
 from stereowide_ros.model.memory import reuse_freed_memory
 from stereowide_ros.pipeline.params import NodeParams
@@ -46,8 +52,9 @@ from benchmarks.common import cpu_name
 THRESHOLDS = (0.0, 0.02, 0.05, 0.08, 0.1, 0.12, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4)
 SGBM = {
     "SGBM stereo_image_proc defaults": stereo_image_proc_defaults(),
-    "SGBM tuned (MODE_HH)": tuned(),
-    "SGBM tuned, MODE_SGBM_3WAY": replace(tuned(), mode="3way"),
+    "SGBM OpenCV's recommendations (MODE_HH)": opencv_recommended(),
+    "SGBM the same, MODE_SGBM_3WAY": replace(opencv_recommended(), mode="3way"),
+    "SGBM tuned on train (MODE_HH4)": tuned(),
 }
 BINS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.01)
 

@@ -29,6 +29,7 @@ from stereowide_ros.model.checkpoint import save_checkpoint
 from stereowide_ros.model.network import NetworkConfig, StereoNetwork, arithmetic
 from stereowide_ros.model.siamese import SiameseConfig
 from stereowide_ros.evaluation.sgbm import (
+    opencv_recommended,
     SGBMConfig,
     num_disparities_for,
     run_sgbm,
@@ -83,7 +84,9 @@ def test_stereo_image_proc_defaults_are_the_nodes_defaults():
 def test_tuned_penalties_scale_with_block_size():
     c = tuned(96)
     assert c.num_disparities == 96
-    assert c.p1 == 8 * c.block_size**2 and c.p2 == 32 * c.block_size**2
+    assert c.p1 == 16 * c.block_size**2 and c.p2 == 64 * c.block_size**2
+    r = opencv_recommended(96)
+    assert r.p1 == 8 * r.block_size**2 and r.p2 == 32 * r.block_size**2 and r.mode == "hh"
 
 
 @pytest.mark.parametrize("seed", [0, 1])

@@ -1,8 +1,9 @@
 """OpenCV semi-global block matching (SGBM) baseline.
 
-Two presets: what ROS users get out of the box (``stereo_image_proc_defaults``) and a carefully
-set-up SGBM (``tuned``), so the network is compared against both the common and a strong classical
-baseline.  Output convention as in ``metrics``: float32 px, NaN = no prediction.
+Presets: what ROS users get out of the box (``stereo_image_proc_defaults``), OpenCV's documented
+recommendations (``opencv_recommended``) and the strongest setting on the train split (``tuned``),
+so the network is compared against both the common and a strong classical baseline.
+Output convention as in ``metrics``: float32 px, NaN = no prediction.
 """
 
 from __future__ import annotations
@@ -87,11 +88,11 @@ def stereo_image_proc_defaults() -> SGBMConfig:
     )
 
 
-def tuned(num_disparities: int = 64) -> SGBMConfig:
-    """A well set-up SGBM, following OpenCV's documented recommendations (not fitted to our data):
-    small 5x5 blocks, P1 = 8 cn bs^2 and P2 = 32 cn bs^2 (cn = 1: matching is on gray images),
-    uniqueness 10 %, speckle filter 100 px / 2 px, a 1 px left-right check, the full prefilter
-    range and full 8-direction dynamic programming (MODE_HH, the most accurate mode)."""
+def opencv_recommended(num_disparities: int = 64) -> SGBMConfig:
+    """SGBM set up by OpenCV's documented recommendations (not fitted to any data): 5x5 blocks,
+    P1 = 8 cn bs^2 and P2 = 32 cn bs^2 (cn = 1: matching is on gray images), uniqueness 10 %,
+    speckle filter 100 px / 2 px, a 1 px left-right check, the full prefilter range and full
+    8-direction dynamic programming (MODE_HH).  ``tuned`` starts from it."""
     bs, cn = 5, 1
     return SGBMConfig(
         min_disparity=0,
@@ -105,6 +106,29 @@ def tuned(num_disparities: int = 64) -> SGBMConfig:
         speckle_window_size=100,
         speckle_range=2,
         mode="hh",
+    )
+
+
+def tuned(num_disparities: int = 64) -> SGBMConfig:
+    """The strongest SGBM on the train split, the baseline the node is compared against: chosen by
+    ``experiments/tune_sgbm.py`` (coordinate descent from ``opencv_recommended`` over mode, block
+    size, the penalties, uniqueness, speckle filter, left-right tolerance and prefilter cap;
+    > 3 px All after KITTI's interpolation 15.83 % against 16.63 % on train): 3x3 blocks,
+    P1 = 16 bs^2, P2 = 64 bs^2, uniqueness 15 %, speckle 100 px / 2 px, an exact left-right
+    check, the 4-direction full dynamic programming (MODE_HH4)."""
+    bs = 3
+    return SGBMConfig(
+        min_disparity=0,
+        num_disparities=num_disparities,
+        block_size=bs,
+        p1=16 * bs * bs,
+        p2=64 * bs * bs,
+        disp12_max_diff=0,
+        pre_filter_cap=63,
+        uniqueness_ratio=15,
+        speckle_window_size=100,
+        speckle_range=2,
+        mode="hh4",
     )
 
 
