@@ -65,6 +65,9 @@ class BuildWithKernels(build_py):
                 print(f"stereowide_ros: {line}")
 
 
+# stereowide-bag process-many (bag/fleet.py); [client] for a cluster's ray:// address
+FLEET = ["ray[client]==2.61.0"]
+
 setup(
     name=PACKAGE,
     version="0.1.0",
@@ -109,7 +112,9 @@ setup(
             "colcon-common-extensions",
             # the lint gate (test/test_lint.py, ruff.toml)
             "ruff==0.17.7",  # pinned: the formatter's output changes between releases
+            *FLEET,  # test/test_fleet.py runs a real local Ray
         ],
+        "fleet": FLEET,
     },
     entry_points={
         "console_scripts": [

@@ -191,6 +191,15 @@ def _interrupted(out: Path) -> Path:
     return out.with_name(out.name + ".interrupted")
 
 
+def output_state(out: Path) -> str:
+    """``absent``, ``partial`` (an interrupted run's, for ``resume``) or ``complete``: how a
+    finished output is told from an unfinished one (its settings file is removed last, and a
+    resume in progress keeps the old output aside), as process_bag itself tells them."""
+    if _interrupted(out).exists() or (out / SIDECAR).exists():
+        return "partial"
+    return "complete" if out.exists() else "absent"
+
+
 def _check_paths(inp: Path, out: Path, resume: bool = False) -> bool:
     """True when there is an interrupted output to resume."""
     if not inp.exists():
@@ -200,12 +209,12 @@ def _check_paths(inp: Path, out: Path, resume: bool = False) -> bool:
         raise BagError(
             f"refusing to write {out}: it is (or contains, or is inside) the input bag {inp}"
         )
-    if not (out.exists() or _interrupted(out).exists()):
+    state = output_state(out)
+    if state == "absent":
         return False
     # ours, unfinished: its settings file is written right after the bag is created (anything
     # else in the way is someone's folder, never moved or resumed into)
-    partial = _interrupted(out).exists() or (out / SIDECAR).exists()
-    if not partial:
+    if state == "complete":
         if resume:
             raise BagError(f"{out} is a complete bag: nothing to resume")
         raise BagError(f"refusing to overwrite existing {out}; choose a new output path")
@@ -636,7 +645,8 @@ def process_bag(cfg: ProcessConfig, matcher=None) -> ProcessReport:
     Raises BagError for unusable input (nothing computed: the output is removed) and for an output
     that cannot be written (the pairs written so far stay, to be finished with ``resume``).  Frames
     refused and input damage are named in ``report.errors``; the output then holds every pair
-    that could be computed."""
+    that could be computed.  ``matcher``: one loaded by ``load_matcher(cfg.params)`` to reuse
+    over many bags (weights and kernels loaded once, bag/fleet.py); None loads it here."""
     problem = check_params(cfg.params)  # the node's own parameter rules
     if problem:
         raise BagError(f"invalid parameters: {problem}")

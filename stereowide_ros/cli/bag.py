@@ -2,15 +2,18 @@
 
     stereowide-bag process recording/ disparity/ --max-disparity 128 --png-dir out/frames
     stereowide-bag play recording/ --clock --rate 0.5
+    stereowide-bag process-many 'recordings/*' --out disparity/ --max-disparity 128
 
 ``process`` (bag/process.py) writes the DisparityImages the node would publish for every pair of
-a bag into a new bag; ``play`` (bag/play.py) publishes a bag paced by bag time, where no ros2 CLI
-is installed.  The node's parameters are flags here, made from the same table (params.py).
+a bag into a new bag, ``process-many`` (bag/fleet.py) that for many bags on Ray; ``play``
+(bag/play.py) publishes a bag paced by bag time, where no ros2 CLI is installed.  The node's
+parameters are flags here, made from the same table (params.py).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -19,12 +22,13 @@ import rclpy
 from rclpy.signals import SignalHandlerOptions
 
 from ..bag.io import STORAGES, BagError, BagTopics
+from ..bag.fleet import FleetConfig, expand_inputs, process_many
 from ..bag.play import PlayConfig, play_bag
 from ..bag.process import ProcessConfig, process_bag
 from ..model.memory import reuse_freed_memory
 from ..pipeline.params import PARAMETERS, NodeParams
 from ..ros.ros_env import apply_dds_profile
-from .args import add_param_arguments, nonneg_float
+from .args import add_param_arguments, nonneg_float, positive_int
 from .errors import OneLineParser
 
 # every node parameter a bag run can use (diagnostics are the running node's only)
@@ -49,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="The stereowide node's computation on recorded "
         "rosbag2 bags (process), and a small bag player (play).",
     )
-    sub = ap.add_subparsers(dest="command", required=True, metavar="{process,play}")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="{process,process-many,play}")
 
     pr = sub.add_parser(
         "process",
@@ -81,15 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="write a colorized PNG per frame here",
     )
-    for flag, name, what in TOPIC_FLAGS:
-        default = getattr(t, name)
-        pr.add_argument(
-            f"--{flag}",
-            dest=name,
-            default=default,
-            metavar="TOPIC",
-            help=f"{what} (default {default})",
-        )
+    _add_topic_arguments(pr, t)
     pr.add_argument("--no-progress", action="store_true", help="no progress bar")
     pr.add_argument(
         "--resume",
@@ -104,6 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
         "(rectified) pairs, checked every --calibration-check-period pairs, as the node's "
         "/diagnostics calibration status",
     )
+
+    _add_process_many(sub, t)
 
     pl = sub.add_parser(
         "play",
@@ -155,7 +153,84 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _process_main(a: argparse.Namespace) -> int:
+def _add_topic_arguments(p: argparse.ArgumentParser, t: BagTopics) -> None:
+    for flag, name, what in TOPIC_FLAGS:
+        default = getattr(t, name)
+        p.add_argument(
+            f"--{flag}",
+            dest=name,
+            default=default,
+            metavar="TOPIC",
+            help=f"{what} (default {default})",
+        )
+
+
+def _add_process_many(sub, t: BagTopics) -> None:
+    pm = sub.add_parser(
+        "process-many",
+        help="process many bags on Ray: each into OUT/<name>/ as process writes it",
+        description="Runs process on every input bag, on a pool of Ray actors that each keep "
+        "one matcher warm: OUT/<name>/ is what `stereowide-bag process <bag> OUT/<name>` writes. "
+        "A rerun of the same command skips the finished bags and completes the partial ones; a "
+        "bag whose worker dies is resumed on another. Needs Ray: pip install "
+        "'stereowide_ros[fleet]' (docs/fleet.md).",
+    )
+    pm.add_argument(
+        "inputs",
+        nargs="+",
+        metavar="INPUT",
+        help="bag directory or .db3/.mcap file, a glob of them (quoted), or a text file listing "
+        "them one per line",
+    )
+    pm.add_argument(
+        "--out", type=Path, required=True, metavar="DIR", help="folder of the output bags"
+    )
+    pm.add_argument(
+        "--storage",
+        choices=sorted(STORAGES),
+        default=None,
+        help="storage plugin of the output bags (default: that of each input)",
+    )
+    add_param_arguments(pm, TOOL_PARAMETERS)
+    _add_topic_arguments(pm, t)
+    pm.add_argument(
+        "--workers",
+        type=positive_int,
+        default=None,
+        metavar="N",
+        help="Ray actors, one matcher each (default: the CPUs Ray sees // --threads-per-worker, "
+        "at least 1)",
+    )
+    pm.add_argument(
+        "--threads-per-worker",
+        type=positive_int,
+        default=1,
+        metavar="T",
+        help="torch threads (and Ray CPUs) of each actor (default 1)",
+    )
+    pm.add_argument(
+        "--address",
+        default=None,
+        metavar="ADDR",
+        help="an existing Ray cluster: auto (this machine's) or ray://HEAD:10001 (default: a "
+        "local Ray started for the run)",
+    )
+    pm.add_argument(
+        "--report-json",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="write the per-bag table (and the run's totals) here as JSON",
+    )
+    pm.add_argument("--no-progress", action="store_true", help="no progress bar")
+    pm.add_argument(
+        "--report",
+        action="store_true",
+        help="also give each bag's calibration health (as process --report) in the JSON report",
+    )
+
+
+def _check_flags(a: argparse.Namespace) -> None:
     if a.approximate_sync_tolerance_seconds > 0 and not a.approximate_sync:
         raise BagError("--tolerance needs --approximate-sync")
     if a.max_range > 0 and not a.publish_points:
@@ -164,6 +239,10 @@ def _process_main(a: argparse.Namespace) -> int:
         raise BagError("--points-every-n and --points-stride need --points")
     if a.report and a.calibration_check_period == 0:
         raise BagError("--report needs --calibration-check-period > 0")
+
+
+def _process_main(a: argparse.Namespace) -> int:
+    _check_flags(a)
     params = NodeParams(**{name: getattr(a, name) for name in TOOL_PARAMETERS})
     topics = BagTopics(**{name: getattr(a, name) for _, name, _ in TOPIC_FLAGS})
     cfg = ProcessConfig(
@@ -186,6 +265,34 @@ def _process_main(a: argparse.Namespace) -> int:
         print(f"calibration {'OK' if level == 0 else 'WARN'}: {text}")
     if report.errors:  # refused frames or a damaged input: the output holds the rest
         raise BagError(report.error_line(a.output))
+    return 0
+
+
+def _process_many_main(a: argparse.Namespace) -> int:
+    _check_flags(a)
+    cfg = FleetConfig(
+        expand_inputs(a.inputs),
+        a.out,
+        NodeParams(**{name: getattr(a, name) for name in TOOL_PARAMETERS}),
+        BagTopics(**{name: getattr(a, name) for _, name, _ in TOPIC_FLAGS}),
+        a.storage,
+        a.report,
+        a.workers,
+        a.threads_per_worker,
+        a.address,
+        not a.no_progress,
+    )
+    report = process_many(cfg)
+    print(report.table())
+    if a.report_json is not None:
+        try:
+            a.report_json.write_text(json.dumps(report.as_json(), indent=1) + "\n")
+        except OSError as exc:
+            raise BagError(f"cannot write {a.report_json}: {exc}") from exc
+    failed = report.failed
+    if failed:  # every other bag is done: the table above says which failed and why
+        names = ", ".join(r.bag for r in failed[:5]) + (" ..." if len(failed) > 5 else "")
+        raise BagError(f"{len(failed)} of {len(report.results)} bag(s) failed: {names}")
     return 0
 
 
@@ -231,6 +338,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if a.command == "process":
             reuse_freed_memory()  # frame n + 1 reuses frame n's pages (memory.py)
             return _process_main(a)
+        if a.command == "process-many":
+            return _process_many_main(a)
         return _play_main(a, ros_args)
     except BagError as exc:
         print(f"stereowide-bag: error: {exc}", file=sys.stderr)
