@@ -39,7 +39,7 @@
     # invalidate pixels whose confidence (softmax probability of the chosen disparity) is
     # lower; 0 publishes every pixel that passed SGM's checks (docs/ros.md, Which pixels to
     # trust) [0..1]
-    confidence_threshold: 0.02
+    confidence_threshold: 0.05
     # also publish the confidence (32FC1) on stereo/disparity/confidence
     publish_confidence: false
     # also publish depth on stereo/depth (32FC1, metres, Z = f T / d, NaN unknown; REP 118);

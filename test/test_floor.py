@@ -68,7 +68,7 @@ def test_the_default_output_has_no_phantom_obstacles(shipped, seed):
 
 @pytest.mark.xfail(
     strict=True,
-    reason="known: a surface nearer than D reaches is published at a wrong disparity (42-59 % of "
+    reason="known: a surface nearer than D reaches is published at a wrong disparity (17-31 % of "
     "its pixels with the defaults; docs/accuracy.md, Published pixels)",
 )
 def test_a_surface_beyond_the_search_range_is_not_published(shipped):

@@ -87,3 +87,22 @@ def test_eval_profile_sets_the_network_and_its_readout_flags_override_it():
     assert (fast.downscale, fast.subpixel) == (3, False)
     mixed = _eval_config("--profile", "fast", "--down", "2", "--subpixel", "--checkpoint", "x.pt")
     assert (mixed.downscale, mixed.subpixel, mixed.checkpoints) == (2, True, ("x.pt",))
+
+
+def test_bag_process_profile_with_the_same_rule():
+    from stereowide_ros.cli import bag as bag_cli
+    from stereowide_ros.cli.args import given_flags
+
+    def params(*flags):
+        argv = ["process", "in", "out", *flags]
+        parser = bag_cli.build_parser()
+        a = parser.parse_args(argv)
+        a.given = given_flags(parser, argv) | {"profile"}
+        return bag_cli.node_params(a)
+
+    assert params() == NodeParams()
+    p = params("--profile", "balanced", "--no-subpixel")
+    assert (p.profile, p.downscale, p.subpixel) == ("balanced", 2, False)
+    assert p.weights == shipped_weights("s4_learned.pt")
+    p = params("--profile", "fast", "--downscale", "1", "--weights", "w.pt")
+    assert (p.downscale, p.weights, p.subpixel) == (1, "w.pt", False)

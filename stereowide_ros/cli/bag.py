@@ -28,7 +28,7 @@ from ..bag.process import ProcessConfig, process_bag
 from ..model.memory import reuse_freed_memory
 from ..pipeline.params import PARAMETERS, NodeParams
 from ..ros.ros_env import apply_dds_profile
-from .args import add_param_arguments, nonneg_float, positive_int
+from .args import given_flags, with_profile, add_param_arguments, nonneg_float, positive_int
 from .errors import OneLineParser
 
 # every node parameter a bag run can use (diagnostics are the running node's only)
@@ -241,9 +241,18 @@ def _check_flags(a: argparse.Namespace) -> None:
         raise BagError("--report needs --calibration-check-period > 0")
 
 
+def node_params(a: argparse.Namespace) -> NodeParams:
+    """The node parameters of ``process`` / ``process-many``: the flags given explicitly, the rest
+    from ``--profile`` (``a.given``: set by main)."""
+    values = {name: getattr(a, name) for name in TOOL_PARAMETERS}
+    return NodeParams(
+        **with_profile(values, a.profile, getattr(a, "given", set()), TOOL_PARAMETERS)
+    )
+
+
 def _process_main(a: argparse.Namespace) -> int:
     _check_flags(a)
-    params = NodeParams(**{name: getattr(a, name) for name in TOOL_PARAMETERS})
+    params = node_params(a)
     topics = BagTopics(**{name: getattr(a, name) for _, name, _ in TOPIC_FLAGS})
     cfg = ProcessConfig(
         a.input,
@@ -273,7 +282,7 @@ def _process_many_main(a: argparse.Namespace) -> int:
     cfg = FleetConfig(
         expand_inputs(a.inputs),
         a.out,
-        NodeParams(**{name: getattr(a, name) for name in TOOL_PARAMETERS}),
+        node_params(a),
         BagTopics(**{name: getattr(a, name) for _, name, _ in TOPIC_FLAGS}),
         a.storage,
         a.report,
@@ -333,7 +342,10 @@ def _split_ros_args(argv: list[str]) -> tuple[list[str], list[str]]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     own, ros_args = _split_ros_args(list(sys.argv[1:] if argv is None else argv))
-    a = build_parser().parse_args(own)
+    parser = build_parser()
+    a = parser.parse_args(own)
+    # the flags given explicitly win over --profile's values, as -p does on the node
+    a.given = given_flags(parser, own) | {"profile"}
     try:
         if a.command == "process":
             reuse_freed_memory()  # frame n + 1 reuses frame n's pages (memory.py)

@@ -173,7 +173,7 @@ class NodeParams:
     # pixels"): the smallest threshold whose published pixels are less often wrong than the
     # strongest SGBM's while covering at least 5 points more of the ground truth
     confidence_threshold: float = param(
-        0.02,
+        0.05,
         "invalidate pixels whose confidence (softmax probability of the chosen disparity) is "
         "lower; 0 publishes every pixel that passed SGM's checks (docs/ros.md, Which pixels to "
         "trust)",
