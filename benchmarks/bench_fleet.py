@@ -78,10 +78,10 @@ def _fleet(a, bags: list[Path], root: Path, workers: int) -> tuple[float, float]
     """(wall seconds of a process-many run, of which Ray's start and the actors' warm-up)."""
     import ray
 
-    from stereowide_ros.bag.fleet import FleetConfig, process_many
+    from stereowide_ros.bag.fleet import FleetConfig, local_ray_options, process_many
 
     tmp = tempfile.mkdtemp(prefix="swray")
-    ray.init(num_cpus=os.cpu_count(), include_dashboard=False, _temp_dir=tmp, log_to_driver=False)
+    ray.init(num_cpus=os.cpu_count(), _temp_dir=tmp, log_to_driver=False, **local_ray_options())
     try:
         cfg = FleetConfig(
             tuple(bags),

@@ -19,7 +19,7 @@ from rosbags.rosbag2 import Reader
 from sensor_msgs.msg import Image
 from stereo_msgs.msg import DisparityImage
 
-from stereowide_ros.bag.fleet import FleetConfig, process_many
+from stereowide_ros.bag.fleet import FleetConfig, local_ray_options, process_many
 from stereowide_ros.bag.io import BagTopics
 from stereowide_ros.bag.salvage import SalvageReader
 from stereowide_ros.bag.synthetic import write_synthetic_bag
@@ -37,7 +37,7 @@ def ray_session():
     """One local Ray for the module: its start-up (~10 s here) would dominate every test.  A
     short temp dir of its own: Ray's socket paths under it must stay within 107 bytes."""
     tmp = tempfile.mkdtemp(prefix="swray")
-    ray.init(num_cpus=2, include_dashboard=False, _temp_dir=tmp, log_to_driver=False)
+    ray.init(num_cpus=2, _temp_dir=tmp, log_to_driver=False, **local_ray_options())
     yield
     ray.shutdown()
     shutil.rmtree(tmp, ignore_errors=True)

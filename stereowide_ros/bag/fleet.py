@@ -304,11 +304,22 @@ def _first_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {lines[0] if lines else ''}"
 
 
+def local_ray_options() -> dict:
+    """ray.init options for a Ray started on this machine alone: every Ray process listens on the
+    loopback address only (by default Ray binds the machine's network address), and Ray's usage
+    statistics, which it would send out of the machine, stay off unless the user turns them on."""
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    return {"include_dashboard": False, "_node_ip_address": "127.0.0.1"}
+
+
 def _init_ray(ray, address: str | None) -> bool:
     """True when this run started Ray (and shuts it down at the end)."""
     if ray.is_initialized():  # a caller's session (the tests share one)
         return False
-    ray.init(address=address, include_dashboard=False, log_to_driver=True)
+    if address is None:
+        ray.init(log_to_driver=True, **local_ray_options())
+    else:  # an existing cluster: its own addresses
+        ray.init(address=address, include_dashboard=False, log_to_driver=True)
     return True
 
 
