@@ -9,7 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
+from stereowide_ros.pipeline.params import NodeParams
+
+from stereowide_ros import InferenceConfig, StereoMatcher
 from stereowide_ros.cli.demo import DemoConfig, make_frames
 from stereowide_ros.evaluation.metrics import bad_pixel_rate, epe
 
@@ -82,7 +84,7 @@ def test_demo_runs_the_node_and_reports_measured_figures(tmp_path, weights):
     want = {"b1": [], "b3": [], "epe": []}
     for s in make_frames(DemoConfig(frames=FRAMES, height=H, width=W, max_disparity=D)):
         res = matcher.compute(
-            s.left, s.right, D, ReadoutConfig(refine="sgm", subpixel=True)
+            s.left, s.right, D, NodeParams().readout_config()
         )  # the node's default
         pred = np.where(res.valid, res.disparity, np.nan)
         want["b1"].append(bad_pixel_rate(pred, s.disparity, 1.0, s.nonocc))
@@ -123,4 +125,10 @@ def test_demo_with_the_shipped_weights(tmp_path):
     )
     assert r.returncode == 0, r.stdout + r.stderr
     assert "S7-learned" in r.stdout
-    assert _number(r"^>3px noc: ([\d.]+) %$", r.stdout) < 20.0, r.stdout
+    # holes count as errors in > 3 px noc; the default's confidence threshold opens some, so
+    # what it publishes is judged on its own too (untrained weights: 86 % > 3 px)
+    assert _number(r"^>3px noc: ([\d.]+) %$", r.stdout) < 30.0, r.stdout
+    published = re.search(
+        r"^published: ([\d.]+) % of the noc GT pixels, ([\d.]+) %", r.stdout, re.M
+    )
+    assert published and float(published[1]) > 50.0 and float(published[2]) < 10.0, r.stdout

@@ -79,6 +79,11 @@ def _pip_install():
             pytest.skip(f"{dist} is not pip-installed here (make install)")
 
 
+# modules whose third-party imports an optional extra brings instead (each says which extra to
+# install when it is missing: test_fleet.py checks that message)
+OPTIONAL = {"stereowide_ros/bag/fleet.py": "fleet"}
+
+
 def test_every_import_of_the_package_is_a_requirement():
     provided = _closure({"ros"})
     by_module = md.packages_distributions()
@@ -88,7 +93,8 @@ def test_every_import_of_the_package_is_a_requirement():
         if module in ours or module in sys.stdlib_module_names or module == "__future__":
             continue
         dists = {_norm(d) for d in by_module.get(module, [])}
-        if not dists & provided:
+        extra = OPTIONAL.get(where)
+        if not dists & (_closure({"ros", extra}) if extra else provided):
             missing.append(f"{module} (imported by {where}; from {sorted(dists) or '?'})")
     assert not missing, "not brought by pip install '.[ros]': " + ", ".join(missing)
 

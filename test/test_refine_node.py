@@ -7,6 +7,8 @@ import time
 import numpy as np
 import pytest
 
+from stereowide_ros.pipeline.params import NodeParams
+
 from stereowide_ros import InferenceConfig, ReadoutConfig, SgmConfig, StereoMatcher
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
 
@@ -62,18 +64,24 @@ def test_sgm_is_the_default_and_runtime_changes_apply(weights, pair):
     assert all(not r.successful and r.reason for r in refused)
     assert "p2" in refused[1].reason and "refine" in refused[2].reason
     first, second, third = drv.received[:3]
-    want1, lib1 = _library(weights, pair, ReadoutConfig(refine="sgm", subpixel=True))
+    conf = NodeParams().confidence_threshold  # the node's default, which the node runs
+    want1, lib1 = _library(
+        weights, pair, ReadoutConfig(refine="sgm", subpixel=True, confidence_threshold=conf)
+    )
     assert np.array_equal(disparity_array(first), want1)
     dense_cfg = ReadoutConfig(
         lr_check=True,
         refine="sgm",
         subpixel=True,
         sgm=SgmConfig(p1=2.0, p2=24.0, paths=8, fill_holes=True),
+        confidence_threshold=conf,
     )
     want2, lib2 = _library(weights, pair, dense_cfg)
     assert np.array_equal(disparity_array(second), want2)
     assert lib2.filled.any()  # the LR check found holes, and the node published them filled
-    want3, _ = _library(weights, pair, ReadoutConfig(lr_check=True, subpixel=True))
+    want3, _ = _library(
+        weights, pair, ReadoutConfig(lr_check=True, subpixel=True, confidence_threshold=conf)
+    )
     assert np.array_equal(disparity_array(third), want3)
     assert not np.array_equal(want1, want3)
     assert len(drv.confidence) == 3

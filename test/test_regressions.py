@@ -7,6 +7,8 @@ from contextlib import contextmanager
 
 import numpy as np
 import pytest
+
+from stereowide_ros.pipeline.params import NodeParams
 import rclpy
 from rclpy.parameter import Parameter
 
@@ -151,23 +153,37 @@ def test_bag_output_inside_the_input_is_refused(tmp_path, weights, capsys):
     assert sorted(p.name for p in bag.path.iterdir()) == before
 
 
+# the bag tool runs the node's default confidence threshold unless told otherwise
+_CONF = NodeParams().confidence_threshold
+
+
 @pytest.mark.parametrize(
     "flags,rc,downscale",
     [
-        (["--refine", "none", "--subpixel"], ReadoutConfig(subpixel=True), 1),
+        (
+            ["--refine", "none", "--subpixel"],
+            ReadoutConfig(subpixel=True, confidence_threshold=_CONF),
+            1,
+        ),
         (
             ["--refine", "none", "--lr-check", "--confidence-threshold", "0.2"],
             ReadoutConfig(lr_check=True, confidence_threshold=0.2, subpixel=True),
             1,
         ),
         (["--refine", "sgm", "--fill-holes"], None, 1),
-        (["--refine", "none", "--downscale", "2"], ReadoutConfig(subpixel=True), 2),
+        (
+            ["--refine", "none", "--downscale", "2"],
+            ReadoutConfig(subpixel=True, confidence_threshold=_CONF),
+            2,
+        ),
     ],
 )
 def test_bag_process_readout_flags_equal_the_library(tmp_path, weights, flags, rc, downscale):
     from stereowide_ros import SgmConfig
 
-    rc = rc or ReadoutConfig(refine="sgm", subpixel=True, sgm=SgmConfig(fill_holes=True))
+    rc = rc or ReadoutConfig(
+        refine="sgm", subpixel=True, sgm=SgmConfig(fill_holes=True), confidence_threshold=_CONF
+    )
     bag = write_synthetic_bag(tmp_path / "in", 1, height=48, width=64, max_disp=10)
     out = tmp_path / "out"
     assert (

@@ -26,7 +26,7 @@ from ..camera.image_msgs import decode_disparity, header_at, stereo_camera_infos
 from ..data.datasets import StereoSample
 from ..data.synthetic import SyntheticConfig, make_pair
 from ..evaluation.colorize import colorize_disparity, error_image, save_png, side_by_side
-from ..evaluation.metrics import bad_pixel_rate, density, epe
+from ..evaluation.metrics import bad_pixel_rate, coverage, density, epe, published_error
 from ..model.checkpoint import default_weights_path
 from ..model.sgm import REFINES
 from ..ros.node_process import NodeProcess, StereoClient
@@ -61,6 +61,8 @@ class FrameResult:
     bad3_noc: float
     epe_noc: float
     density: float
+    published3_noc: float  # > 3 px among the published non-occluded GT pixels (holes not counted)
+    coverage_noc: float  # % of the non-occluded GT pixels published
 
 
 @dataclass
@@ -150,6 +152,8 @@ def score(index: int, sample: StereoSample, pred: np.ndarray, latency_s: float) 
         bad_pixel_rate(pred, sample.disparity, 3.0, noc),
         epe(pred, sample.disparity, noc),
         density(pred),
+        published_error(pred, sample.disparity, 3.0, noc),
+        coverage(pred, sample.disparity, noc),
     )
 
 
@@ -206,7 +210,7 @@ def run_frames(
 
 
 def _model_name(log: str) -> str:
-    m = re.search(r"ready: (\S+) on (\S+),", log)
+    m = re.search(r"ready: (?:profile \S+, )?(\S+) on (\S+),", log)
     return f"{m.group(1)} on {m.group(2)}" if m else "?"
 
 
@@ -235,6 +239,8 @@ def report(cfg: DemoConfig, weights: Path, res: RunResult) -> str:
             f">3px noc: {mean('bad3_noc'):.2f} %",
             f"EPE noc: {mean('epe_noc'):.3f} px",
             f"density: {mean('density'):.1f} %",
+            f"published: {mean('coverage_noc'):.1f} % of the noc GT pixels, "
+            f"{mean('published3_noc'):.2f} % of them > 3 px off",
             f"end-to-end: {n_ok / res.wall_s:.3f} frames/s over {res.wall_s:.2f} s "
             f"(lock-step publish -> DisparityImage received)",
             f"latency: median {1000 * statistics.median(lat):.0f} ms, first frame "

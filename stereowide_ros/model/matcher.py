@@ -294,7 +294,11 @@ class StereoMatcher:
         valid = r.valid | (r.filled if rc.sgm.fill_holes else np.zeros_like(r.valid))
         conf[~np.isfinite(conf)] = 0.0
         if rc.confidence_threshold > 0:
-            valid &= conf >= rc.confidence_threshold
+            keep = conf >= rc.confidence_threshold
+            if rc.sgm.fill_holes:
+                # a filled pixel has no confidence of its own (0): fill_holes asks for it anyway
+                keep |= r.filled
+            valid &= keep
         disp = np.where(valid, r.disparity, np.float32(INVALID)).astype(np.float32)
         return DisparityResult(
             disp,

@@ -698,7 +698,7 @@ def split_node_args(argv: list[str]) -> tuple[bool, list[str]]:
     (after it everything is rclpy's)."""
     end = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
     own = [a for a in argv[1:end] if a == LIFECYCLE_FLAG]
-    rest = [argv[0]] + [a for a in argv[1:end] if a != LIFECYCLE_FLAG] + argv[end:]
+    rest = argv[:1] + [a for a in argv[1:end] if a != LIFECYCLE_FLAG] + argv[end:]
     return bool(own), rest
 
 
