@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import argparse
 import statistics
+
+import psutil
 import sys
 import threading
 import time
@@ -116,6 +118,12 @@ def run(a: argparse.Namespace) -> int:
             if not sup.wait_for_services(60):
                 print(node.output[-3000:], file=sys.stderr)
                 return 1
+
+            def rss_mb() -> float:
+                return psutil.Process(node.proc.pid).memory_info().rss / 2**20
+
+            # unconfigured, nothing loaded yet: what cleanup must come back to
+            rss_start, rss_after_cleanup = rss_mb(), []
             cam.start()
             for _ in range(a.cycles):
                 quiet(step("configure", "inactive"))
@@ -127,6 +135,7 @@ def run(a: argparse.Namespace) -> int:
                 t = step("deactivate", "inactive")
                 step("cleanup", "unconfigured")
                 quiet(t)
+                rss_after_cleanup.append(rss_mb())
             step("configure", "inactive")
             step("activate", "active")
             frames()
@@ -144,6 +153,13 @@ def run(a: argparse.Namespace) -> int:
             f"{label:16s} n={len(v):3d}  median {statistics.median(v):.3f} s  max {max(v):.3f} s"
         )
     print(f"disparities received: {cam.count()}, outside the active state: {outside}")
+    growth = max(rss_after_cleanup, default=rss_start) - rss_start
+    print(
+        f"node RSS: {rss_start:.0f} MB unconfigured at start; after each cleanup "
+        f"{', '.join(f'{v:.0f}' for v in rss_after_cleanup)} MB (largest growth {growth:.0f} MB)"
+    )
+    if growth > a.rss_limit:
+        problems.append(f"RSS after cleanup {growth:.0f} MB above the start's (> {a.rss_limit:g})")
     print(f"node exit code: {code}")
     for p in problems:
         print(f"PROBLEM: {p}")
@@ -155,6 +171,12 @@ def main() -> int:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--cycles", type=int, default=10, help="rounds of the transition sequence")
+    ap.add_argument(
+        "--rss-limit",
+        type=float,
+        default=50.0,
+        help="MB the RSS after cleanup may exceed the start's",
+    )
     ap.add_argument("--weights", default="", help="checkpoint (default: the shipped weights)")
     ap.add_argument("--max-disparity", type=int, default=32, help="the node's max_disparity")
     ap.add_argument("--height", type=int, default=64, help="image height (px)")
