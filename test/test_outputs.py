@@ -36,7 +36,15 @@ def _auto_precision() -> str:
 
 
 def _base(weights, **kw):
-    return {"weights": weights, "use_compile": False, "max_disparity": 24, **kw}
+    # these tests check the outputs' conventions with small untrained weights, whose confidence
+    # is near uniform: the default threshold would leave few pixels to compare
+    return {
+        "weights": weights,
+        "use_compile": False,
+        "max_disparity": 24,
+        "confidence_threshold": 0.0,
+        **kw,
+    }
 
 
 def _depth_array(msg):
