@@ -153,13 +153,17 @@ def run(a: argparse.Namespace) -> int:
             f"{label:16s} n={len(v):3d}  median {statistics.median(v):.3f} s  max {max(v):.3f} s"
         )
     print(f"disparities received: {cam.count()}, outside the active state: {outside}")
-    growth = max(rss_after_cleanup, default=rss_start) - rss_start
+    after = rss_after_cleanup or [rss_start]
+    # the first configure imports torch and loads the kernels' libraries, which stay mapped: the
+    # limit is on what cleanups keep beyond the first one (a leak per cycle)
+    growth = max(after) - after[0]
     print(
-        f"node RSS: {rss_start:.0f} MB unconfigured at start; after each cleanup "
-        f"{', '.join(f'{v:.0f}' for v in rss_after_cleanup)} MB (largest growth {growth:.0f} MB)"
+        f"node RSS: {rss_start:.0f} MB unconfigured at start (torch not imported yet); after each "
+        f"cleanup {', '.join(f'{v:.0f}' for v in after)} MB: {after[0] - rss_start:.0f} MB above "
+        f"the start after the first, at most {growth:.0f} MB more after the later ones"
     )
     if growth > a.rss_limit:
-        problems.append(f"RSS after cleanup {growth:.0f} MB above the start's (> {a.rss_limit:g})")
+        problems.append(f"RSS grew {growth:.0f} MB over the cleanups (> {a.rss_limit:g})")
     print(f"node exit code: {code}")
     for p in problems:
         print(f"PROBLEM: {p}")
@@ -175,7 +179,7 @@ def main() -> int:
         "--rss-limit",
         type=float,
         default=50.0,
-        help="MB the RSS after cleanup may exceed the start's",
+        help="MB the RSS after later cleanups may exceed the first cleanup's",
     )
     ap.add_argument("--weights", default="", help="checkpoint (default: the shipped weights)")
     ap.add_argument("--max-disparity", type=int, default=32, help="the node's max_disparity")
