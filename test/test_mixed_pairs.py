@@ -190,3 +190,28 @@ def test_mixed_raw_pairs_through_the_node(weights, images):
 
 def test_mixed_compressed_pairs_through_the_node(weights, images):
     _node_case(weights, images, "/mx2", compressed=True)
+
+
+@pytest.mark.parametrize("lenc,renc", [("rgb8", "mono8"), ("mono8", "bgr8")])
+def test_a_jpeg_colour_mono_pair_is_matched_each_image_on_its_own(images, matcher, lenc, renc):
+    """JPEG is lossy, so a colour JPEG's grey is not the mono JPEG's: the pair is matched (not
+    refused) on each decoded image's own grey, bit for bit the library on the decoded images, and
+    the cloud takes the left image's colour when it has colour."""
+    from stereowide_ros.camera.image_msgs import image_to_numpy
+
+    # threshold 0: the untrained test weights' confidence is near uniform, and the comparison
+    # needs the pixels
+    p = NodeParams(max_disparity=24, weights="x", use_compile=False, confidence_threshold=0.0)
+    calib = Calibration.from_infos(*[camera_info(stamp(1), W, H, r) for r in (False, True)])
+    msgs = []
+    for side, enc in ((0, lenc), (1, renc)):
+        msg = decode_compressed(encode_compressed(images[enc][side], enc, "jpeg"))
+        msg.header.stamp, msg.header.frame_id = stamp(1), "cam"
+        msgs.append(msg)
+    got, _ = compute_disparity_msg(matcher, *msgs, calib, p, False)
+    left, right = (image_to_numpy(m) for m in msgs)
+    res = matcher.compute_downscaled(left, right, 24, 1, p.readout_config())
+    want = np.where(res.valid, res.disparity, np.float32(got.min_disparity - 1))
+    assert res.valid.mean() > 0.5 and np.array_equal(disparity_array(got), want)
+    _, cloud = compute_3d_msgs(got, msgs[0], calib.geometry, p, False, True)
+    assert [f.name for f in cloud.fields][3:] == (["rgb"] if lenc != "mono8" else [])
