@@ -26,22 +26,7 @@ import numpy as np
 from stereowide_ros.data.datasets import load_split
 from stereowide_ros.evaluation.evaluate import search_range
 from stereowide_ros.evaluation.metrics import bad_pixel_rate, interpolate_background
-from stereowide_ros.evaluation.sgbm import SGBMConfig, run_sgbm
-
-
-def start() -> SGBMConfig:
-    bs = 5
-    return SGBMConfig(
-        block_size=bs,
-        p1=8 * bs * bs,
-        p2=32 * bs * bs,
-        disp12_max_diff=1,
-        pre_filter_cap=63,
-        uniqueness_ratio=10,
-        speckle_window_size=100,
-        speckle_range=2,
-        mode="hh",
-    )
+from stereowide_ros.evaluation.sgbm import SGBMConfig, opencv_recommended, run_sgbm
 
 
 def with_block(cfg: SGBMConfig, bs: int, f1: int, f2: int) -> SGBMConfig:
@@ -112,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     samples = load_split(args.split, args.data_root)
     cache: dict = {}
-    best = start()
+    best = opencv_recommended()  # the descent starts from OpenCV's documented setting
     err, sec = score(best, samples, cache)
     print(f"start: {err:.2f} % in {sec * 1e3:.0f} ms/frame: {describe(best)}", flush=True)
     for rnd in range(args.rounds):
