@@ -232,6 +232,59 @@ def test_resume_from_a_checkpoint_that_does_not_fit(capsys, tmp_path, weights, d
     assert sorted(out.iterdir()) == [last]
 
 
+def test_slim_towers_train_and_refuse_another_width(capsys, tmp_path, weights, data):
+    """--channels / --theta build the narrower network the fast profiles use, its checkpoint says
+    so, and --init from a checkpoint of another width is refused by name (a state_dict shape
+    error would otherwise be the user's first hint)."""
+    import torch
+
+    from stereowide_ros.model.checkpoint import load_checkpoint
+
+    out = tmp_path / "slim"
+    p = _main(
+        capsys,
+        "--train-split",
+        str(data),
+        "--variant",
+        "S4",
+        "--channels",
+        "8",
+        "--theta",
+        "4",
+        "--max-disp",
+        "16",
+        "--batch",
+        "4",
+        "--out",
+        str(out),
+    )
+    assert p.returncode == 0, p.stderr[-3000:]
+    net, _ = load_checkpoint(out / "last.pt")
+    assert (net.config.siamese.channels, net.config.siamese.theta) == (8, 4)
+    convs = [m for m in net.features.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert convs[0].out_channels == 8  # the towers really are narrower, not just labelled so
+    p = _main(
+        capsys,
+        "--train-split",
+        str(data),
+        "--variant",
+        "S4",
+        "--init",
+        weights,
+        "--channels",
+        "8",
+        "--theta",
+        "4",
+        "--out",
+        str(tmp_path / "other"),
+    )
+    _refused(
+        p,
+        f"--init: {weights}: channels 64, theta 64; this run has channels 8, theta 4 "
+        "(--channels / --theta)",
+    )
+
+
 def test_every_numeric_flag_has_a_check():
     """A new int / float flag comes with its check beside it (TrainConfig validates each)."""
     from dataclasses import fields

@@ -161,6 +161,12 @@ class TrainConfig:
         type=int,
         check=_optional(_int_min(1)),
     )
+    # slimmer towers and head for the fast profiles: the FLOPs of the convolutions scale with
+    # channels**2, the learned correlation's with theta (docs/performance.md, "Profiles")
+    channels: int = _flag(64, "width of the siamese conv layers", type=int, check=_int_min(1))
+    theta: int = _flag(
+        64, "feature dimension (the learned head is 2*theta wide)", type=int, check=_int_min(1)
+    )
     # training D (inference may use any D)
     max_disp: int = _flag(128, "training max disparity D", type=int, check=_int_min(1))
     context: int = _flag(
@@ -673,12 +679,19 @@ def _sampler(
 def _checkpoint_for(path: str | os.PathLike, cfg: TrainConfig) -> dict:
     """A checkpoint to continue or fine-tune from, refused unless of this run's architecture."""
     ck = read_checkpoint(path)
-    variant = ck["config"].get("siamese", {}).get("variant")
+    sia = ck["config"].get("siamese", {})
+    variant = sia.get("variant")
     correlation = ck["config"].get("correlation", cfg.correlation)
     if (variant, correlation) != (cfg.variant, cfg.correlation):
         raise CheckpointError(
             f"{path}: an {variant}-{correlation} checkpoint, this run is {cfg.variant}-"
             f"{cfg.correlation} (--variant / --correlation)"
+        )
+    width = (sia.get("channels", 64), sia.get("theta", 64))
+    if width != (cfg.channels, cfg.theta):
+        raise CheckpointError(
+            f"{path}: channels {width[0]}, theta {width[1]}; this run has channels "
+            f"{cfg.channels}, theta {cfg.theta} (--channels / --theta)"
         )
     return ck
 
@@ -746,9 +759,9 @@ def _network(
     cfg: TrainConfig, device: torch.device
 ) -> tuple[StereoNetwork, bool, TrainingForward]:
     """(the network, bf16 features or not, its training forward)."""
-    net = StereoNetwork(NetworkConfig(SiameseConfig(variant=cfg.variant), cfg.correlation)).to(
-        device
-    )
+    net = StereoNetwork(
+        NetworkConfig(SiameseConfig(cfg.variant, cfg.channels, cfg.theta), cfg.correlation)
+    ).to(device)
     net = net.to(memory_format=torch.channels_last)
     bf16 = _use_bf16(cfg, device)
     fwd = TrainingForward(
