@@ -8,6 +8,12 @@
     # disparities); parameters given explicitly override it (docs/performance.md, Profiles)
     # [one of accurate, balanced, fast] (read-only: set at start)
     profile: "accurate"
+    # 0: off. Else the node picks the most accurate profile whose frames it computes within 1 /
+    # target_rate_hz on this machine, measured on the first frames of the stream, and steps to
+    # a faster one when the rate is no longer held; log and /diagnostics say which and at what
+    # rate. A profile given explicitly wins (pipeline/rate.py) [0..1000] (read-only: set at
+    # start)
+    target_rate_hz: 0.0
     # D, the largest disparity searched (px at full resolution); the same weights serve any D
     # [1..1024]
     max_disparity: 128

@@ -51,7 +51,11 @@ class NetworkConfig:
 
     @property
     def name(self) -> str:
-        return f"{self.siamese.variant}-{self.correlation}"
+        """``S7-learned``; a width other than the paper's 64 / 64 is part of the name
+        (``S7-learned-c32t16``), so logs and tables tell the slim networks apart."""
+        base = f"{self.siamese.variant}-{self.correlation}"
+        width = (self.siamese.channels, self.siamese.theta)
+        return base if width == (64, 64) else f"{base}-c{width[0]}t{width[1]}"
 
 
 @dataclass(frozen=True)

@@ -117,6 +117,16 @@ class NodeParams:
         runtime=False,
         choices=PROFILE_NAMES,
     )
+    target_rate_hz: float = param(
+        0.0,
+        "0: off. Else the node picks the most accurate profile whose frames it computes within "
+        "1 / target_rate_hz on this machine, measured on the first frames of the stream, and "
+        "steps to a faster one when the rate is no longer held; log and /diagnostics say which "
+        "and at what rate. A `profile` given explicitly wins (pipeline/rate.py)",
+        runtime=False,
+        range=(0.0, 1000.0, 0.0),
+        flag=None,
+    )
     max_disparity: int = param(
         128,
         "D, the largest disparity searched (px at full resolution); the same weights serve any D",

@@ -46,7 +46,8 @@ from ..camera.compressed import decode_compressed
 from ..camera.image_msgs import ImageConversionError, image_to_numpy, stamp_ns
 from ..model.memory import give_back_freed_memory, reuse_freed_memory, single_arena, trim_due
 from ..model.native import kernels as native_kernels
-from ..pipeline.params import profile_defaults
+from ..pipeline.params import PROFILE_NAMES, PROFILES, profile_defaults
+from ..pipeline.rate import RateGovernor
 from ..pipeline.pair import (
     BY_NAME,
     PARAMETERS,
@@ -123,10 +124,19 @@ class StereoCore:
         if problem:
             raise ValueError(f"invalid parameter: {problem}")
         self.params = params
+        # given with -p, a params file or the constructor's overrides: a profile switch by
+        # target_rate_hz keeps them (rclpy keeps no public record of which were given)
+        self._explicit = set(self._parameter_overrides)
+        self.governor = (
+            RateGovernor(params.target_rate_hz, PROFILE_NAMES)
+            if params.target_rate_hz > 0 and "profile" not in self._explicit
+            else None
+        )
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
         self._param_checks = True
         self.matcher = load_matcher(self.params)
+        self._matchers = {self.params.weights: self.matcher}  # by weights: target_rate_hz's
         # which kernel each CPU stage runs; loading them now makes a bad STEREOWIDE_ISA a start
         # error and a slow fallback a warning before the first frame, not a silent slow robot
         self.kernels = native_kernels.in_use(
@@ -169,6 +179,8 @@ class StereoCore:
             "precision": self._precision(),
             "network": self.matcher.model.config.name,
         }
+        if self.governor is not None:
+            self._diag_info["target rate"] = self.governor.describe()
         self._diag_info.update({f"{k.stage} kernel": k.describe() for k in self.kernels})
         for text in self._kernel_warnings:
             self.get_logger().warning(text)
@@ -182,7 +194,8 @@ class StereoCore:
 
     def _ready_line(self) -> str:
         return (
-            f"ready: profile {self.params.profile}, "
+            f"ready: profile {self.params.profile}"
+            f"{' (target_rate_hz: measuring)' if self.governor else ''}, "
             f"{self.matcher.model.config.name} on {self.matcher.device}, "
             f"D={self.params.max_disparity}, "
             f"{'approximate' if self.params.approximate_sync else 'exact'} sync; "
@@ -286,6 +299,7 @@ class StereoCore:
 
     def _after_set_parameters(self, params) -> None:
         new = with_values(self.params, _ours(params))  # checked by _on_set_parameters
+        self._explicit |= set(_ours(params))
         if new.sync_config() != self.params.sync_config():
             old = self.sync
             self.sync = PairSynchronizer(new.sync_config())
@@ -295,7 +309,9 @@ class StereoCore:
         if new.precision != self.params.precision:
             # the worker applies it with the pairs that arrive from now on (_process)
             self._diag_info["precision"] = self._precision(new)
-        self.params = new  # one reference swap: the worker reads a consistent snapshot per frame
+        with self._cv:  # a target_rate_hz switch may have swapped the profile's fields meanwhile
+            # one reference swap: the worker reads a consistent snapshot per frame
+            self.params = with_values(self.params, _ours(params))
 
     # ------------------------------------------------------------------ intake (executor thread)
     def _on_info(self, side: str, msg: CameraInfo) -> None:
@@ -385,18 +401,21 @@ class StereoCore:
         self, left_item, right_item, stamp_ns: int, p: NodeParams, published: list
     ) -> None:
         (lmsg, t_arrival), (rmsg, _) = left_item, right_item
+        t_start = time.perf_counter()
+        # the matcher of the pair's own parameters (a profile switch may have come after it)
+        matcher = self._matchers.get(p.weights, self.matcher)
         inference = replace(
-            self.matcher.inference, memory_budget_mb=p.memory_budget_mb, precision=p.precision
+            matcher.inference, memory_budget_mb=p.memory_budget_mb, precision=p.precision
         )
-        if inference != self.matcher.inference:
+        if inference != matcher.inference:
             # the matcher reads its InferenceConfig once per frame (worker thread only)
-            self.matcher.inference = inference
+            matcher.inference = inference
         li, ri = self._infos(stamp_ns, p.rectify)
         if p.rectify:
             lmsg, rmsg = rectify_pair(lmsg, rmsg, li, ri, self.rectify_cache)
         calib = Calibration.from_infos(li, ri)
-        msg, conf = compute_disparity_msg(self.matcher, lmsg, rmsg, calib, p, p.publish_confidence)
-        self.last_model_s = sum(self.matcher.last_timings.values())
+        msg, conf = compute_disparity_msg(matcher, lmsg, rmsg, calib, p, p.publish_confidence)
+        self.last_model_s = sum(matcher.last_timings.values())
         self.pub.publish(msg)
         self.frames_out += 1
         published[0] = True
@@ -427,8 +446,37 @@ class StereoCore:
             self.health.output("depth")
         if cloud is not None:
             self.health.output("points")
+        if self.governor is not None:
+            self._govern(time.perf_counter() - t_start)
         if p.calibration_check_period and (self.frames_out - 1) % p.calibration_check_period == 0:
             self._check_calibration(lmsg, rmsg, p.max_disparity)
+
+    def _govern(self, seconds: float) -> None:
+        """target_rate_hz (worker thread): one more frame time for the governor; switch the
+        profile's own parameters (those not given explicitly) and network when it says so."""
+        g = self.governor
+        before, left = g.describe(), g.profile
+        name = g.frame(seconds)
+        if name is not None:
+            base = profile_defaults(name)
+            owned = set().union(*(PROFILES[n] for n in PROFILE_NAMES)) - self._explicit
+            with self._cv:  # against a parameter set on the executor thread meanwhile
+                new = replace(self.params, profile=name, **{k: getattr(base, k) for k in owned})
+                if new.weights not in self._matchers:
+                    self._matchers[new.weights] = load_matcher(new)
+                self.matcher = self._matchers[new.weights]
+                self.params = new
+            self._diag_info["profile"] = name
+            self._diag_info["network"] = self.matcher.model.config.name
+            self.get_logger().info(
+                f"target_rate_hz {g.target_hz:g}: {left} ran at {g.measured_hz:.1f} Hz, too "
+                f"slow; measuring {name}"
+            )
+        now = g.describe()
+        self._diag_info["target rate"] = now
+        if g.chosen and now != before and name is None:
+            log = self.get_logger().info if g.holds() else self.get_logger().warning
+            log(f"target_rate_hz: {now}")
 
     def _check_calibration(self, lmsg: Image, rmsg: Image, max_disparity: int) -> None:
         """After the frame's outputs went out: the vertical misalignment of the (rectified)
