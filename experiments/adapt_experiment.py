@@ -111,6 +111,7 @@ def main(argv=None) -> int:
         weights=args.start,
         threads=args.threads,
         cache_dir=str(out.parent / "cache"),
+        force=True,  # the experiment scores the adapted weights whatever a guard would say
         **over,
     )
     c0, t0 = time.process_time(), time.perf_counter()
@@ -143,10 +144,9 @@ def main(argv=None) -> int:
                 "cpu_s": cpu,
                 "wall_s": wall,
                 "steps": res.steps,
-                "best_step": res.best_step,
                 "held_out": res.held_out,
                 "start_score": res.start_score,
-                "best_score": res.best_score,
+                "final_score": res.final_score,
                 "history": res.history,
                 "recipe": cfg.recipe(),
                 "before": before,

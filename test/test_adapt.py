@@ -1,7 +1,7 @@
-"""stereowide-adapt: adaptation on a synthetic bag lowers the error (GT only to score), the guard
-refuses a model that does not beat the start, bad sources and flags fail in one line with exit
-code 2 and write nothing, an interrupted run resumes to the same weights, the GT-free score's
-fast path equals its reference."""
+"""stereowide-adapt: without a guard whose precision was measured nothing is run or written
+(exit 1), --force writes and says so, a trusted guard's decisions (planted, as none is trusted
+yet), bad sources and flags fail in one line with exit code 2 and write nothing, an interrupted
+run resumes to the same weights, the GT-free score's fast path equals its reference."""
 
 import subprocess
 import sys
@@ -20,6 +20,7 @@ from stereowide_ros.training.adapt import (
     split_frames,
 )
 from stereowide_ros.training.adapt_source import SourceError, read_source
+from stereowide_ros.training.guard import MEASURED, GuardRule, default_rule
 from stereowide_ros.cli.adapt import main
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
 from stereowide_ros.bag.synthetic import write_synthetic_bag
@@ -36,6 +37,17 @@ from stereowide_ros.training.train import params_digest
 
 D = 16
 FAST = dict(train_disp=D, eval_every=5, threads=1, progress=False, minutes=30.0)
+# a guard rule planted as if measured trustworthy (the shipped table has none): the decision
+# path the tool takes once one is
+TRUSTED = GuardRule("planted", "confirmed", runs=40, accepted=20, correct=20)
+
+
+@pytest.fixture
+def planted(monkeypatch):
+    def plant(rule: GuardRule) -> None:
+        monkeypatch.setattr("stereowide_ros.training.adapt.default_rule", lambda: rule)
+
+    return plant
 
 
 def _raw_err(ckpt, samples) -> float:
@@ -61,34 +73,38 @@ def bag(tmp_path_factory):
 def test_adaptation_on_a_synthetic_bag_lowers_the_error(bag, tmp_path):
     frames = read_source(bag.path, D)
     out = tmp_path / "adapted.pt"
-    res = adapt(frames, AdaptConfig(out=str(out), max_steps=40, cache_dir=None, **FAST))
+    res = adapt(
+        frames, AdaptConfig(out=str(out), max_steps=40, cache_dir=None, force=True, **FAST)
+    )
     assert res.written, res.message
     before, after = _raw_err(None, bag.samples), _raw_err(out, bag.samples)
     # GT only scores: the labels came from the node's own output
     assert after < before - 1.0, (before, after)
 
 
-def test_written_model_beat_the_start_on_held_out_frames_and_records_its_origin(bag, tmp_path):
+def test_a_forced_model_records_its_origin_and_the_scores_it_was_written_with(bag, tmp_path):
     from stereowide_ros.model.checkpoint import default_weights_path, load_checkpoint
 
     shipped = params_digest(load_checkpoint(default_weights_path())[0])
     frames = read_source(bag.path, D)
     assert len(frames) == 6
     out = tmp_path / "adapted.pt"
-    res = adapt(frames, AdaptConfig(out=str(out), max_steps=10, cache_dir=None, **FAST))
-    assert res.written, res.message
-    assert res.best_score["confirmed"] > res.start_score["confirmed"]
-    # the guard's figure, recomputed from the written file on the held-out frame
+    res = adapt(
+        frames, AdaptConfig(out=str(out), max_steps=10, cache_dir=None, force=True, **FAST)
+    )
+    assert res.written and res.accepted_by == "--force", res.message
+    assert "--force: no guard decided" in res.message
+    # the final held-out score, recomputed from the written file on the held-out frame
     from stereowide_ros.training.pseudo_labels import node_output
 
     m = StereoMatcher.from_checkpoint(out, inference=InferenceConfig(use_compile=False))
     f = frames[3]
     assert res.held_out == [f.name]
     sc = frame_score(f.left, f.right, node_output(m, f.left, f.right, D).disparity)
-    assert sc["confirmed"] == pytest.approx(res.best_score["confirmed"], abs=1e-6)
+    assert sc["confirmed"] == pytest.approx(res.final_score["confirmed"], abs=1e-6)
     a = read_checkpoint(out)["extra"]["adaptation"]
     assert a["start_weights"].endswith("s7_learned.pt") and a["frames"] == 6
-    assert a["start_weights_sha256"] == shipped
+    assert a["start_weights_sha256"] == shipped and a["accepted_by"] == "--force"
     assert a["recipe"]["confidence"] == AdaptConfig(out="").confidence
     assert not resume_path(out).exists()
     # the shipped default weights are only read
@@ -101,21 +117,67 @@ def test_written_model_beat_the_start_on_held_out_frames_and_records_its_origin(
     assert info.returncode == 0 and "start_weights" in info.stdout, info.stdout
 
 
-def test_guard_refuses_a_model_that_does_not_beat_the_start(bag, tmp_path):
-    # a learning rate this large wrecks the towers within the steps before the first check
+def test_without_a_trusted_guard_nothing_is_run_or_written(bag, tmp_path, capsys):
+    """No rule of the measured table earned the default: the tool says what was measured and
+    exits 1 at once, instead of spending the budget on a model it could not check."""
+    assert default_rule() is None and all(not r.trusted for r in MEASURED)
+    out, cache = tmp_path / "adapted.pt", tmp_path / "cache"
+    rc = main([str(bag.path), "--out", str(out), "--max-disparity", str(D), "--no-progress",
+               "--cache-dir", str(cache)])  # fmt: skip
+    text = capsys.readouterr().out
+    assert rc == 1 and "not run, nothing written: no GT-free guard" in text, text
+    assert "--force adapts and writes without one" in text
+    assert not out.exists() and not resume_path(out).exists() and not cache.exists()
+
+
+def test_a_trusted_guard_refuses_a_model_that_got_worse(bag, tmp_path, planted):
+    # a learning rate this large wrecks the towers within the steps
+    planted(TRUSTED)
     frames = read_source(bag.path, D)
     out = tmp_path / "bad.pt"
     res = adapt(frames, AdaptConfig(out=str(out), max_steps=10, lr=0.5, cache_dir=None, **FAST))
-    assert not res.written and "not written" in res.message
-    assert res.history and all(
-        h["score"]["confirmed"] < res.start_score["confirmed"] for h in res.history
-    )
+    assert not res.written and "not written: the guard (planted) does not accept" in res.message
+    assert res.final_score["confirmed"] < res.start_score["confirmed"]
     assert not out.exists() and not resume_path(out).exists()
+
+
+def test_a_trusted_guard_that_accepts_writes_and_names_itself(bag, tmp_path, planted):
+    planted(GuardRule("lenient", "confirmed", margin=-100.0, runs=40, accepted=20, correct=20))
+    frames = read_source(bag.path, D)
+    out = tmp_path / "ok.pt"
+    res = adapt(frames, AdaptConfig(out=str(out), max_steps=5, cache_dir=None, **FAST))
+    assert res.written and res.accepted_by == "lenient", res.message
+    assert "the guard lenient accepts (lenient: accepted 20 of 40" in res.message
+    assert read_checkpoint(out)["extra"]["adaptation"]["accepted_by"] == "lenient"
+
+
+def test_a_source_with_fewer_held_out_frames_than_the_guard_needs_is_refused(bag, planted):
+    planted(GuardRule("three", "confirmed", min_held_out=3, runs=40, accepted=20, correct=20))
+    frames = read_source(bag.path, D)  # 6 frames, 1 held out at --holdout 0.2
+    with pytest.raises(AdaptError, match="1 held-out frame.* the guard decides on at least 3"):
+        adapt(frames, AdaptConfig(out="never.pt", cache_dir=None, **FAST))
+
+
+def test_guard_rules_decide_on_every_held_out_frame_and_their_measurement():
+    start = [{"confirmed": 80.0, "photo": 0.20}, {"confirmed": 70.0, "photo": 0.30}]
+    after = [{"confirmed": 82.0, "photo": 0.25}, {"confirmed": 69.5, "photo": 0.20}]
+    mean = GuardRule("m", "confirmed")
+    assert mean.gains(start, after) == pytest.approx([2.0, -0.5]) and mean.accepts(start, after)
+    assert not GuardRule("e", "confirmed", every_frame=True).accepts(start, after)
+    assert not GuardRule("m1", "confirmed", margin=1.0).accepts(start, after)  # mean gain 0.75
+    assert GuardRule("p", "photo").gains(start, after) == pytest.approx([-0.05, 0.10])
+    assert not GuardRule("n", "confirmed", min_held_out=3).accepts(start, after)
+    # trust needs the precision over enough accepted runs
+    assert GuardRule("t", "photo", runs=40, accepted=20, correct=19).trusted  # 95 %
+    assert not GuardRule("u", "photo", runs=40, accepted=20, correct=18).trusted  # 90 %
+    assert not GuardRule("v", "photo", runs=40, accepted=5, correct=5).trusted  # too few
+    with pytest.raises(ValueError, match="unknown score 'sharpness'"):
+        GuardRule("x", "sharpness")
 
 
 def test_interrupted_run_resumes_to_the_same_weights(bag, tmp_path):
     frames = read_source(bag.path, D)
-    common = dict(max_steps=12, cache_dir=str(tmp_path / "cache"), **FAST)
+    common = dict(max_steps=12, cache_dir=str(tmp_path / "cache"), force=True, **FAST)
     ref = adapt(frames, AdaptConfig(out=str(tmp_path / "ref.pt"), **common))
     out = tmp_path / "cut.pt"
 
@@ -131,11 +193,10 @@ def test_interrupted_run_resumes_to_the_same_weights(bag, tmp_path):
     with pytest.raises(AdaptError, match="--resume"):
         adapt(frames, AdaptConfig(out=str(out), **common))  # refuses to start over silently
     res = adapt(frames, AdaptConfig(out=str(out), resume=True, **common))
-    assert res.steps == 12 and res.written == ref.written
-    if ref.written:
-        a, b = read_checkpoint(out), read_checkpoint(tmp_path / "ref.pt")
-        for k, v in b["state_dict"].items():
-            assert torch.equal(a["state_dict"][k], v), k
+    assert res.steps == 12 and res.written and ref.written
+    a, b = read_checkpoint(out), read_checkpoint(tmp_path / "ref.pt")
+    for k, v in b["state_dict"].items():
+        assert torch.equal(a["state_dict"][k], v), k
     assert not resume_path(out).exists()
 
 

@@ -92,6 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=d.seed, help="random seed")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument(
+        "--force",
+        action="store_true",
+        help="write the adapted weights even when the guard cannot show they are better "
+        "(docs/adaptation.md: what the guard's decisions are worth)",
+    )
     for flag, name, what in (
         ("left-topic", "left_image", "left rectified image topic"),
         ("right-topic", "right_image", "right rectified image topic"),
@@ -133,6 +139,7 @@ def main(argv: list[str] | None = None) -> int:
             resume=args.resume,
             threads=args.threads,
             progress=not args.no_progress,
+            force=args.force,
         )
         if not 1 <= args.max_disparity <= 1024:
             raise AdaptError(f"--max-disparity must be in 1..1024, got {args.max_disparity}")

@@ -13,10 +13,11 @@ SRC is a rosbag2 bag (topics and pairing as ``stereowide-bag process``) or a fol
      patches per crop), BatchNorm statistics frozen by default;
   3. optionally, self-training rounds: labels recomputed by the adapting model every
      ``--refresh-every`` steps;
-  4. a guard: a share of SRC's frames is held out, scored without GT every ``--eval-every`` steps
-     (self_score.py: left-right consistent and photometrically confirmed pixels of the
-     node's output); the best-scoring weights are written only if they beat the starting weights
-     there, else nothing is written (exit code 1).
+  4. a guard: a share of SRC's frames is held out and scored without GT (self_score.py) every
+     ``--eval-every`` steps and at the end; the last weights are written only if a guard rule
+     whose precision was measured (guard.py: >= 95 % of the models it accepted really better)
+     accepts them.  No rule has earned that yet, so by default nothing is run or written (exit
+     code 1, the measurement in the message); ``--force`` adapts and writes anyway.
 
 The state is kept in ``<out>.resume`` while the run lasts (``--resume`` continues it); the written
 checkpoint records its starting weights, the source and the recipe (``python -m
@@ -51,6 +52,7 @@ from ..model.matcher import StereoMatcher
 from ..model.network import InferenceConfig, cpu_has_bf16
 from .adapt_source import SourceFrame, source_digest
 from .pseudo_labels import LabelCache, NodeOutput, cached_node_output, labels_from, node_output
+from .guard import REQUIRED_PRECISION, GuardRule, best_measured, default_rule
 from .self_score import frame_score, mean_score
 from .loop import progress_bar, restore_sampler, run_steps, sampler_state
 from .train import TrainingForward, params_digest
@@ -91,6 +93,8 @@ class AdaptConfig:
     resume: bool = False
     threads: int | None = None
     progress: bool = True
+    # write the weights whatever the guard says (the best-scoring check's, else the last step's)
+    force: bool = False
 
     def __post_init__(self) -> None:
         problems = [
@@ -116,7 +120,16 @@ class AdaptConfig:
     def recipe(self) -> dict:
         """What decides the result (a resumed run must have the same)."""
         d = asdict(self)
-        for k in ("out", "minutes", "max_steps", "cache_dir", "resume", "threads", "progress"):
+        for k in (
+            "out",
+            "minutes",
+            "max_steps",
+            "cache_dir",
+            "resume",
+            "threads",
+            "progress",
+            "force",
+        ):
             d.pop(k)
         return d
 
@@ -125,13 +138,13 @@ class AdaptConfig:
 class AdaptResult:
     written: bool
     out: str
-    start_score: dict
-    best_score: dict
-    best_step: int
+    start_score: dict  # the held-out frames' mean GT-free scores, starting weights
+    final_score: dict  # the same for the last weights (the ones written, if any)
     steps: int
     held_out: list[str]
     history: list[dict] = field(default_factory=list)
     message: str = ""
+    accepted_by: str = ""  # the guard rule that accepted, "--force", or "" (not written)
 
 
 def split_frames(n: int, share: float, cap: int) -> list[int]:
@@ -161,8 +174,22 @@ def _outputs(matcher, frames, cache: LabelCache | None, digest: str) -> list[Nod
     ]
 
 
+def _frame_scores(frames, outs) -> list[dict]:
+    return [frame_score(f.left, f.right, o.disparity) for f, o in zip(frames, outs)]
+
+
 def _score(frames, outs) -> dict:
-    return mean_score([frame_score(f.left, f.right, o.disparity) for f, o in zip(frames, outs)])
+    return mean_score(_frame_scores(frames, outs))
+
+
+def guard_refusal(rule: GuardRule | None) -> str:
+    """Why nothing is run by default while no guard rule is trusted (what was measured)."""
+    said = rule.measured() if rule else "no rule measured"
+    return (
+        f"not run, nothing written: no GT-free guard has been shown to pick better models "
+        f"(needed: >= {REQUIRED_PRECISION:g} % of the models it accepts really better; the "
+        f"closest, {said}; docs/adaptation.md); --force adapts and writes without one"
+    )
 
 
 def _sampler(frames, labels, pcfg: PatchConfig, seed: int) -> PatchSampler:
@@ -196,6 +223,10 @@ def _resume_state(cfg: AdaptConfig, state_file: Path, src_digest: str) -> dict |
         raise AdaptError(f"--resume: {exc}") from exc
     if state.get("source_digest") != src_digest:
         raise AdaptError(f"--resume: {state_file} was made from another source")
+    if "start_frames" not in state:
+        raise AdaptError(
+            f"--resume: {state_file} was made by an older stereowide-adapt; start again"
+        )
     if state.get("recipe") != json.loads(json.dumps(cfg.recipe())):
         raise AdaptError(f"--resume: {state_file} was made with another recipe")
     return state
@@ -207,10 +238,7 @@ class _Run:
     window): the labels and their sampler, the guard's scores and best weights, the history."""
 
     labels: list[np.ndarray]
-    start_score: dict
-    best_score: dict
-    best_step: int
-    best_sd: dict | None
+    start_frames: list[dict]  # each held-out frame's GT-free scores, starting weights
     history: list[dict]
     rnd: int  # label rounds so far (self-training refreshes)
     elapsed0: float  # seconds of the runs this one resumes
@@ -222,26 +250,21 @@ class _Run:
 def _fresh_run(outs: list[NodeOutput], held: list[int], hold_f, confidence: float) -> _Run:
     """A new run: labels from the starting weights' node outputs, their held-out score."""
     labels = [labels_from(o, confidence) for i, o in enumerate(outs) if i not in held]
-    start_score = _score(hold_f, [outs[i] for i in held])
-    return _Run(labels, start_score, start_score, 0, None, [], 0, 0.0)
+    return _Run(labels, _frame_scores(hold_f, [outs[i] for i in held]), [], 0, 0.0)
 
 
 def _postfix(bar, run: _Run) -> None:
     bar.set_postfix(
         labels=f"{_density(run.labels):.1f}%",
         held=f"{run.history[-1]['score'][SCORE_KEY]:.2f}" if run.history else "-",
-        start=f"{run.start_score[SCORE_KEY]:.2f}",
-        best=f"{run.best_score[SCORE_KEY]:.2f}",
+        start=f"{mean_score(run.start_frames)[SCORE_KEY]:.2f}",
     )
 
 
 def _resumed_run(state: dict) -> _Run:
     return _Run(
         [t.numpy() for t in state["labels"]],
-        state["start_score"],
-        state["best_score"],
-        state["best_step"],
-        state["best_state_dict"],
+        state["start_frames"],
         state["history"],
         state["round"],
         state["elapsed_s"],
@@ -249,16 +272,13 @@ def _resumed_run(state: dict) -> _Run:
 
 
 def _check(run: _Run, step: int, net, cfg: AdaptConfig, hold_f, train_f, pcfg) -> None:
-    """The guard's held-out check after ``step``: keep the best weights; refresh the labels with
-    the adapting model when due."""
+    """The held-out check after ``step`` (the trend, for the bar and the history); refresh the
+    labels with the adapting model when due."""
     net.eval()
     m = _matcher(net, cfg.precision)
     sc = _score(hold_f, _outputs(m, hold_f, None, ""))
     run.history.append({"step": step, "loss": run.run_loss / run.run_n, "score": sc})
     run.run_loss, run.run_n = 0.0, 0
-    if sc[SCORE_KEY] > run.best_score[SCORE_KEY]:
-        run.best_score, run.best_step = sc, step
-        run.best_sd = {k: v.detach().clone() for k, v in net.state_dict().items()}
     if cfg.refresh_every and step % cfg.refresh_every == 0:
         run.rnd += 1
         run.labels = [labels_from(o, cfg.confidence) for o in _outputs(m, train_f, None, "")]
@@ -273,10 +293,7 @@ def _save_state(
         "elapsed_s": elapsed,
         "optimizer": opt.state_dict(),
         "labels": [torch.from_numpy(np.ascontiguousarray(lab)) for lab in run.labels],
-        "start_score": run.start_score,
-        "best_score": run.best_score,
-        "best_step": run.best_step,
-        "best_state_dict": run.best_sd,
+        "start_frames": run.start_frames,
         "history": run.history,
         "round": run.rnd,
         "sampler_state": sampler_state(run.sampler),
@@ -292,7 +309,7 @@ def _provenance(
     """What the written checkpoint records of its making (``source``: its digest, frame count)."""
     src_digest, n_frames = frames
     return {
-        "step": run.best_step,
+        "step": result.steps,
         "adaptation": {
             "start_weights": str(start_path),
             "start_weights_sha256": start_digest,
@@ -302,14 +319,47 @@ def _provenance(
             "frames": n_frames,
             "held_out": result.held_out,
             "recipe": cfg.recipe(),
-            "start_score": run.start_score,
-            "best_score": run.best_score,
-            "best_step": run.best_step,
+            "start_score": result.start_score,
+            "final_score": result.final_score,
+            "accepted_by": result.accepted_by,
             "steps": result.steps,
             "seconds": seconds,
             "history": run.history,
         },
     }
+
+
+def _decide(
+    result: AdaptResult,
+    rule: GuardRule | None,
+    start_frames: list[dict],
+    final_frames: list[dict],
+    force: bool,
+    write: Callable[[], None],
+    seconds: float,
+) -> None:
+    """The guard's decision on the last weights: ``write()`` them when the trusted rule accepts
+    or ``force`` asks; ``result``'s message says which, or why not."""
+    before, after = result.start_score[SCORE_KEY], result.final_score[SCORE_KEY]
+    n = len(final_frames)
+    scores = f"held-out {SCORE_KEY} {before:.2f} % -> {after:.2f} % on {n} frame(s)"
+    if rule is not None and rule.accepts(start_frames, final_frames):
+        result.accepted_by = rule.name
+        how = f"the guard {rule.name} accepts ({rule.measured()})"
+    elif force:
+        result.accepted_by = "--force"
+        how = "--force: no guard decided; docs/adaptation.md says what these scores are worth"
+    else:
+        result.message = (
+            f"not written: the guard ({rule.name if rule else 'none'}) does not accept the "
+            f"adapted weights ({scores}, {result.steps} steps)"
+        )
+        return
+    write()
+    result.written = True
+    result.message = (
+        f"wrote {result.out}: {scores} ({result.steps} steps, {seconds / 60:.1f} min); {how}"
+    )
 
 
 def adapt(
@@ -336,6 +386,18 @@ def adapt(
     state_file = resume_path(cfg.out)
     src_digest = source_digest(frames)
     state = _resume_state(cfg, state_file, src_digest)
+    rule = default_rule()
+    if rule is None and not cfg.force:
+        # hours of CPU for a model nobody could tell from a worse one: say so before them
+        return AdaptResult(
+            False, cfg.out, {}, {}, 0, [f.name for f in hold_f], [], guard_refusal(best_measured())
+        )
+    if rule is not None and len(hold_f) < rule.min_held_out and not cfg.force:
+        raise AdaptError(
+            f"{len(hold_f)} held-out frame(s) of {len(frames)}: the guard decides on at least "
+            f"{rule.min_held_out} ({rule.measured()}); give more frames or --holdout / "
+            "--max-holdout"
+        )
     cache = LabelCache(cfg.cache_dir) if cfg.cache_dir else None
     start_digest = params_digest(net)
     start_matcher = _matcher(net, cfg.precision)
@@ -399,30 +461,24 @@ def adapt(
     _postfix(bar, run)
     step = run_steps(step, bar, fwd, opt, True, torch.device("cpu"), done, prepare, after)
     net.eval()
-    seconds = spent()
-    held_out = [f.name for f in hold_f]
+    final_frames = _frame_scores(hold_f, _outputs(_matcher(net, cfg.precision), hold_f, None, ""))
     result = AdaptResult(
-        False, cfg.out, run.start_score, run.best_score, run.best_step, step, held_out, run.history
+        False,
+        cfg.out,
+        mean_score(run.start_frames),
+        mean_score(final_frames),
+        step,
+        [f.name for f in hold_f],
+        run.history,
     )
-    if run.best_sd is None:
-        result.message = (
-            f"not written: no held-out check scored better than the starting weights "
-            f"({SCORE_KEY} {run.start_score[SCORE_KEY]:.2f} % on {len(hold_f)} held-out "
-            f"frame(s), {step} steps); nothing was written"
+
+    def write() -> None:
+        origin = (src_digest, len(frames))
+        extra = _provenance(
+            run, cfg, source, start_path, start_digest, ck, origin, result, spent()
         )
-        state_file.unlink(missing_ok=True)
-        return result
-    net.load_state_dict(run.best_sd)
-    frames_info = (src_digest, len(frames))
-    extra = _provenance(
-        run, cfg, source, start_path, start_digest, ck, frames_info, result, seconds
-    )
-    save_checkpoint(net, cfg.out, ck.get("train_max_disp", cfg.train_disp), extra)
+        save_checkpoint(net, cfg.out, ck.get("train_max_disp", cfg.train_disp), extra)
+
+    _decide(result, rule, run.start_frames, final_frames, cfg.force, write, spent())
     state_file.unlink(missing_ok=True)
-    result.written = True
-    result.message = (
-        f"wrote {cfg.out}: held-out {SCORE_KEY} {run.start_score[SCORE_KEY]:.2f} % -> "
-        f"{run.best_score[SCORE_KEY]:.2f} % (step {run.best_step} of {step}, "
-        f"{seconds / 60:.1f} min)"
-    )
     return result
