@@ -6,11 +6,12 @@ from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import replace
-from typing import Iterable
+from dataclasses import fields, replace
+from typing import Any, Iterable
 
 from ..model.sgm import SgmConfig
 from ..pipeline.params import BY_NAME, NodeParams, ParamSpec, profile_defaults
+from ..training.flags import flag_name
 
 SGM_PARAMETERS = ("sgm_p1", "sgm_p2", "sgm_paths", "sgm_p2_gradient", "fill_holes")
 
@@ -128,3 +129,26 @@ def with_profile(values: dict, profile: str, given: set[str], names: Iterable[st
         if name not in given:
             out[name] = getattr(base, name)
     return out
+
+
+def add_config_flags(p: argparse.ArgumentParser, config_cls, skip: Iterable[str] = ()) -> None:
+    """One flag per field of a dataclass declared with training/flags.py's ``flag`` (its help,
+    argparse keywords and flag name from the field's metadata), stored under the field's name;
+    ``skip``: fields the tool sets otherwise."""
+    for f in fields(config_cls):
+        if f.name in skip:
+            continue
+        meta = f.metadata
+        kw = {"default": f.default, **meta["argparse"]}
+        p.add_argument(flag_name(f), dest=f.name, help=meta["help"], **kw)
+
+
+def config_values(config_cls, a: argparse.Namespace, skip: Iterable[str] = ()) -> dict[str, Any]:
+    """The field values of parsed ``add_config_flags`` flags (each through its ``parse``)."""
+    values = {}
+    for f in fields(config_cls):
+        if f.name in skip:
+            continue
+        value, parse = getattr(a, f.name), f.metadata["parse"]
+        values[f.name] = parse(value) if parse is not None else value
+    return values

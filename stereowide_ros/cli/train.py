@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-from dataclasses import fields
 
 from ..data.datasets import DatasetError
 from ..model.checkpoint import CheckpointError
@@ -14,9 +13,9 @@ from ..training.train import (
     ConfigError,
     TrainConfig,
     TrainError,
-    flag_name,
     train,
 )
+from .args import add_config_flags, config_values
 from .errors import OneLineParser, fail
 
 
@@ -27,20 +26,13 @@ def build_parser() -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    for f in fields(TrainConfig):
-        meta = f.metadata
-        kw = {"default": f.default, **meta["argparse"]}
-        ap.add_argument(flag_name(f), dest=f.name, help=meta["help"], **kw)
+    add_config_flags(ap, TrainConfig)
     return ap
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The ``TrainConfig`` of parsed ``stereowide-train`` flags."""
-    values = {}
-    for f in fields(TrainConfig):
-        value, parse = getattr(args, f.name), f.metadata["parse"]
-        values[f.name] = parse(value) if parse is not None else value
-    return TrainConfig(**values)
+    return TrainConfig(**config_values(TrainConfig, args))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -52,6 +52,8 @@ from ..model.matcher import StereoMatcher
 from ..model.network import InferenceConfig, cpu_has_bf16
 from .adapt_source import SourceFrame, source_digest
 from .pseudo_labels import LabelCache, NodeOutput, cached_node_output, labels_from, node_output
+from ..model.sgm import PRECISIONS
+from .flags import flag
 from .guard import REQUIRED_PRECISION, GuardRule, best_measured, default_rule
 from .self_score import frame_score, mean_score
 from .loop import progress_bar, restore_sampler, run_steps, sampler_state
@@ -70,31 +72,63 @@ class AdaptError(ValueError):
 
 @dataclass(frozen=True)
 class AdaptConfig:
-    out: str
-    weights: str | None = None  # starting checkpoint; None: the shipped S7 + learned
-    minutes: float = 20.0  # wall-clock budget of the whole run (labels, steps, checks)
-    max_steps: int | None = None  # stop after this many steps even with time left
-    lr: float = 1e-4
+    """One adaptation run; each field is a ``stereowide-adapt`` flag (flags.py)."""
+
+    out: str = flag("", "adapted checkpoint to write (must not exist)", required=True)
+    weights: str | None = flag(
+        None, "starting checkpoint (default: the shipped S7 + learned)", metavar="CKPT"
+    )
+    # wall-clock budget of the whole run (labels, steps, checks)
+    minutes: float = flag(20.0, "time budget in minutes (default 20)", type=float)
+    max_steps: int | None = flag(None, "stop after this many steps", type=int)
+    lr: float = flag(1e-4, "learning rate (default 1e-4)", type=float)
     # sgd: a converged network's weights move only along informative gradients (a fresh Adam moves
     # every weight by about lr per step, whatever its gradient)
-    optimizer: str = "adam"
-    batch: int = 16  # patches per step
-    strip: int = 4  # patches side by side per crop (the trainer's --strip)
-    confidence: float = DEFAULT_CONFIDENCE
-    holdout: float = 0.2  # share of the frames held out for the guard
-    max_holdout: int = 8  # at most this many held-out frames (each check runs the node on them)
-    eval_every: int = 100  # steps between held-out checks
-    refresh_every: int = 0  # steps between label refreshes by the adapting model; 0: never
-    train_disp: int = 128  # training D (labels above it are not used)
-    bn: str = "frozen"  # "frozen": BatchNorm keeps its statistics; "train": batch statistics
-    seed: int = 0
-    precision: str = "auto"  # of the node computation that makes labels and scores
-    cache_dir: str | None = "runs/adapt/cache"
-    resume: bool = False
-    threads: int | None = None
-    progress: bool = True
-    # write the weights whatever the guard says (the best-scoring check's, else the last step's)
-    force: bool = False
+    optimizer: str = flag("adam", "adam, or sgd (momentum 0.9)", choices=("adam", "sgd"))
+    batch: int = flag(16, "patches per step (default 16)", type=int)
+    strip: int = flag(4, "patches side by side per crop (default 4)", type=int)
+    confidence: float = flag(
+        DEFAULT_CONFIDENCE,
+        f"pseudo-label confidence threshold (default {DEFAULT_CONFIDENCE:g}, chosen on the "
+        "train split)",
+        type=float,
+    )
+    holdout: float = flag(0.2, "share of the frames held out for the guard (0.2)", type=float)
+    # each check runs the node on them
+    max_holdout: int = flag(8, "at most this many held-out frames (8)", type=int)
+    eval_every: int = flag(100, "steps between held-out checks (100)", type=int)
+    refresh_every: int = flag(
+        0,
+        "steps between label refreshes by the adapting model (self-training; 0 = off)",
+        type=int,
+    )
+    # labels above it are not used
+    train_disp: int = flag(
+        128, "training D (default 128)", flag="--train-disparity", type=int, metavar="D"
+    )
+    # "frozen": BatchNorm keeps its statistics; "train": batch statistics
+    bn: str = flag("frozen", "BatchNorm statistics", choices=("frozen", "train"))
+    seed: int = flag(0, "random seed", type=int)
+    precision: str = flag(
+        "auto",
+        "arithmetic of the node computation that makes labels and scores",
+        choices=PRECISIONS,
+    )
+    cache_dir: str | None = flag(
+        "runs/adapt/cache",
+        "pseudo-label cache (default runs/adapt/cache; '' for none)",
+        parse=lambda v: v or None,
+    )
+    resume: bool = flag(False, "continue an interrupted run", action="store_true")
+    threads: int | None = flag(None, "torch intra-op threads", type=int)
+    progress: bool = flag(True, "no progress bar", flag="--no-progress", action="store_false")
+    # write the weights whatever the guard says (the last step's)
+    force: bool = flag(
+        False,
+        "write the adapted weights even when no guard can show they are better "
+        "(docs/adaptation.md: what the guard's decisions are worth)",
+        action="store_true",
+    )
 
     def __post_init__(self) -> None:
         problems = [

@@ -40,6 +40,14 @@ from ..model.correlation import combine_taps, head_weights, projection_weights
 from ..model.matcher import resolve_device
 from ..model.network import NetworkConfig, StereoNetwork, cpu_has_bf16
 from ..model.siamese import SiameseConfig
+from .flags import each_value as _each
+from .flags import flag as _flag
+from .flags import flag_name
+from .flags import float_min as _float_min
+from .flags import fraction as _fraction
+from .flags import int_min as _int_min
+from .flags import optional as _optional
+from .flags import shown as _shown
 from .loop import masked_loss, progress_bar, restore_sampler, run_steps, sampler_state
 
 log = logging.getLogger("stereowide.train")
@@ -54,68 +62,8 @@ class TrainError(RuntimeError):
     created, a checkpoint that does not fit."""
 
 
-def _flag(
-    default,
-    help: str,
-    flag: str | None = None,
-    parse=None,
-    cli_default=None,
-    check=None,
-    **argparse_kw,
-):
-    """A ``TrainConfig`` field together with its ``stereowide-train`` flag and its value check.
-
-    The help text and the ``add_argument`` keywords live in the field's metadata, so that
-    ``build_parser`` and ``config_from_args`` are generated from the one declaration. ``flag``
-    names a flag other than ``--field-name`` (e.g. ``--no-augment`` for ``augment``); ``parse``
-    maps the parsed value back to the field's (e.g. a list to a tuple, "on" to True), and
-    ``cli_default`` is then the flag's default when it differs from the field's.  ``check(value)``
-    says what is wrong with a value ("must be >= 1") or returns None; ``TrainConfig`` runs it for
-    library callers and the command line alike (``choices`` are checked without one).
-    """
-    if cli_default is not None:
-        argparse_kw["default"] = cli_default
-    choices = argparse_kw.get("choices")
-    if check is None and choices is not None and parse is None:
-        check = _one_of(choices)
-    meta = {"help": help, "flag": flag, "parse": parse, "argparse": argparse_kw, "check": check}
-    return field(default=default, metadata=meta)
-
-
 def _on(value: str) -> bool:
     return value == "on"
-
-
-def _one_of(choices):
-    return lambda v: None if v in choices else "must be one of " + ", ".join(choices)
-
-
-def _int_min(lo: int):
-    return lambda v: None if v >= lo else f"must be >= {lo}"
-
-
-def _float_min(lo: float, strict: bool = False):
-    def check(v: float) -> str | None:
-        ok = math.isfinite(v) and (v > lo if strict else v >= lo)
-        return None if ok else f"must be a finite number {'>' if strict else '>='} {lo:g}"
-
-    return check
-
-
-def _fraction(v: float) -> str | None:
-    return None if 0.0 <= v <= 1.0 else "must be in 0..1"
-
-
-def _optional(check):
-    """None passes (the field's "not given": a default chosen elsewhere)."""
-    return lambda v: None if v is None else check(v)
-
-
-def _each(check):
-    def each(vs) -> str | None:
-        return next((f"{p} (each value)" for p in map(check, vs) if p), None)
-
-    return each
 
 
 def _scale_range(v: tuple[float, float]) -> str | None:
@@ -137,17 +85,6 @@ def _frame_weights_problem(v: str) -> str | None:
     except ValueError:
         return "must be PREFIX=W,... with finite weights W >= 0"
     return None
-
-
-def flag_name(f) -> str:
-    """The ``stereowide-train`` flag of a ``TrainConfig`` field."""
-    return f.metadata["flag"] or "--" + f.name.replace("_", "-")
-
-
-def _shown(v) -> str:
-    if isinstance(v, (tuple, list)):
-        return " ".join(map(str, v)) or "nothing"
-    return repr(v) if isinstance(v, str) else str(v)
 
 
 @dataclass
