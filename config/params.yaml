@@ -4,9 +4,9 @@
 /**:
   ros__parameters:
     # a documented set of parameters and weights: accurate (the defaults in this table),
-    # balanced (S4 + learned weights at half resolution), fast (the same at a third, integer
-    # disparities); parameters given explicitly override it (docs/performance.md, Profiles)
-    # [one of accurate, balanced, fast] (read-only: set at start)
+    # balanced (S4 + learned weights at half resolution), fast (a slim S7 + learned, 32
+    # channels, at a third); parameters given explicitly override it (docs/performance.md,
+    # Profiles) [one of accurate, balanced, fast] (read-only: set at start)
     profile: "accurate"
     # 0: off. Else the node picks the most accurate profile whose frames it computes within 1 /
     # target_rate_hz on this machine, measured on the first frames of the stream, and steps to
@@ -116,3 +116,7 @@
     native_kernel: true
     # row-chunk memory budget of the correlation (MB) [16..65536]
     memory_budget_mb: 512.0
+    # px of each image mirrored around it for the siamese towers, so that the border rows and
+    # columns see image-like context rather than zero padding (chosen on the train split:
+    # docs/accuracy.md, Image borders); 0: zero padding [0..256]
+    border_context: 16

@@ -30,7 +30,8 @@ def test_every_profile_is_a_valid_set_of_parameters_with_shipped_weights():
         assert not p.weights or Path(p.weights).is_file(), p.weights
         changed = {k for k in vars(NodeParams()) if getattr(p, k) != getattr(NodeParams(), k)}
         assert changed == set(PROFILES[name]) | ({"profile"} if name != "accurate" else set())
-    assert profile_defaults("fast").weights == shipped_weights("s4_learned.pt")
+    assert profile_defaults("fast").weights == shipped_weights("s7_c32t16_learned.pt")
+    assert profile_defaults("balanced").weights == shipped_weights("s4_learned.pt")
     with pytest.raises(ValueError, match="'turbo' is not one of accurate, balanced, fast"):
         profile_defaults("turbo")
 
@@ -54,12 +55,12 @@ def test_the_node_takes_the_profile_and_explicit_parameters_override_it():
     ctx, node = _node({"profile": "fast", "downscale": 2, "use_compile": False})
     try:
         got = {k: node.get_parameter(k).value for k in ("profile", "downscale", "subpixel")}
-        # downscale given: it wins; subpixel from the profile; the profile's network loaded
-        assert got == {"profile": "fast", "downscale": 2, "subpixel": False}
-        assert node.get_parameter("weights").value == shipped_weights("s4_learned.pt")
-        assert node.matcher.model.config.name == "S4-learned"
+        # downscale given: it wins; subpixel the table's default; the profile's network loaded
+        assert got == {"profile": "fast", "downscale": 2, "subpixel": True}
+        assert node.get_parameter("weights").value == shipped_weights("s7_c32t16_learned.pt")
+        assert node.matcher.model.config.name == "S7-learned-c32t16"
         assert node._diag_info["profile"] == "fast"
-        assert node._ready_line().startswith("ready: profile fast, S4-learned")
+        assert node._ready_line().startswith("ready: profile fast, S7-learned-c32t16")
     finally:
         node.shutdown()
         node.destroy_node()
@@ -83,10 +84,12 @@ def test_eval_profile_sets_the_network_and_its_readout_flags_override_it():
     base = _eval_config()
     assert base.checkpoints == () and base.downscale == 1 and base.subpixel
     fast = _eval_config("--profile", "fast")
-    assert fast.checkpoints == (shipped_weights("s4_learned.pt"),)
-    assert (fast.downscale, fast.subpixel) == (3, False)
-    mixed = _eval_config("--profile", "fast", "--down", "2", "--subpixel", "--checkpoint", "x.pt")
-    assert (mixed.downscale, mixed.subpixel, mixed.checkpoints) == (2, True, ("x.pt",))
+    assert fast.checkpoints == (shipped_weights("s7_c32t16_learned.pt"),)
+    assert (fast.downscale, fast.subpixel) == (3, True)
+    mixed = _eval_config(
+        "--profile", "fast", "--down", "2", "--no-subpixel", "--checkpoint", "x.pt"
+    )
+    assert (mixed.downscale, mixed.subpixel, mixed.checkpoints) == (2, False, ("x.pt",))
 
 
 def test_bag_process_profile_with_the_same_rule():
@@ -105,4 +108,4 @@ def test_bag_process_profile_with_the_same_rule():
     assert (p.profile, p.downscale, p.subpixel) == ("balanced", 2, False)
     assert p.weights == shipped_weights("s4_learned.pt")
     p = params("--profile", "fast", "--downscale", "1", "--weights", "w.pt")
-    assert (p.downscale, p.weights, p.subpixel) == (1, "w.pt", False)
+    assert (p.downscale, p.weights, p.subpixel) == (1, "w.pt", True)

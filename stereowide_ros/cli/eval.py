@@ -23,7 +23,14 @@ from ..model.native import kernels as native_kernels
 from ..model.native.isa import IsaError
 from ..model.sgm import REFINES
 from ..pipeline.params import PROFILE_NAMES, profile_defaults
-from .args import add_precision_argument, add_sgm_arguments, given_flags, sgm_config, with_profile
+from .args import (
+    add_param_arguments,
+    add_precision_argument,
+    add_sgm_arguments,
+    given_flags,
+    sgm_config,
+    with_profile,
+)
 from .errors import OneLineParser, fail
 
 
@@ -66,6 +73,7 @@ def config_from_args(a: argparse.Namespace, given: frozenset[str] = frozenset())
         sgm=sgm,
         precision=a.precision,
         downscale=a.downscale,
+        border_context=a.border_context,
         images=not a.no_images,
         use_compile=not a.no_compile,
     )
@@ -163,6 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_sgm_arguments(p)
     add_precision_argument(p)
+    add_param_arguments(p, ["border_context"])
     p.add_argument(
         "--downscale",
         type=int,

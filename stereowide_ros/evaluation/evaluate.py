@@ -68,6 +68,7 @@ class EvalConfig:
     sgm: SgmConfig = field(default_factory=NODE_DEFAULTS.sgm_config)
     precision: str = NODE_DEFAULTS.precision
     downscale: int = 1
+    border_context: int = NODE_DEFAULTS.border_context
     images: bool = True
     use_compile: bool = True
 
@@ -195,7 +196,9 @@ def load_methods(cfg: EvalConfig) -> list[Method]:
             specs.append((p, None))
         else:
             log.warning("shipped default weights %s not found; evaluating without them", p)
-    inference = InferenceConfig(use_compile=cfg.use_compile, precision=cfg.precision)
+    inference = InferenceConfig(
+        use_compile=cfg.use_compile, precision=cfg.precision, border_context=cfg.border_context
+    )
     refines = REFINES if cfg.refine == "both" else (cfg.refine,)
     methods: list[Method] = []
     taken: set[str] = set()

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from .checkpoint import load_checkpoint
 from .network import InferenceConfig, StereoNetwork, autocast_dtype
@@ -125,12 +126,17 @@ class StereoMatcher:
         if int(max_disparity) != max_disparity or max_disparity < 1:
             raise ValueError(f"max_disparity must be an integer >= 1, got {max_disparity}")
         x = torch.from_numpy(np.stack([gl, gr]))[:, None].to(self.device)
-        x = normalize_image(x).contiguous(memory_format=torch.channels_last)
+        x = normalize_image(x)
+        # mirrored after normalisation: the image's own statistics, context beyond the border
+        p = min(self.inference.border_context, gl.shape[0] - 1, gl.shape[1] - 1)
+        if p > 0:
+            x = F.pad(x, (p, p, p, p), mode="reflect")
+        x = x.contiguous(memory_format=torch.channels_last)
         dtype = autocast_dtype(self.inference.precision, self.device)
         if dtype is None:
-            return self.model.features(x)
+            return _crop(self.model.features(x), p)
         with torch.autocast(self.device.type, dtype=dtype):
-            f = self.model.features(x)
+            f = _crop(self.model.features(x), p)
         if self.device.type == "cpu" and f.dtype == torch.bfloat16:
             # as they are: the bf16 learned-correlation kernel takes them (AMX-BF16); every other
             # path casts them to fp32, which is exact
@@ -308,6 +314,13 @@ class StereoMatcher:
             SUBPIXEL_STEP if rc.subpixel else 1.0,
             filled=r.filled,
         )
+
+
+def _crop(f: torch.Tensor, p: int) -> torch.Tensor:
+    """The features of the image itself, without the ``p`` mirrored px around it."""
+    if p == 0:
+        return f
+    return f[..., p:-p, p:-p].contiguous(memory_format=torch.channels_last)
 
 
 def _sync(device: torch.device) -> None:

@@ -60,8 +60,8 @@ class NetworkConfig:
 
 @dataclass(frozen=True)
 class InferenceConfig:
-    """How the cost volume is computed at inference (never changes results beyond float
-    rounding)."""
+    """How the cost volume is computed at inference (nothing but ``border_context`` changes
+    results beyond float rounding)."""
 
     memory_budget_mb: float = 512.0  # row-chunk budget of the learned correlation's hidden layer
     use_compile: bool = True  # torch.compile the fused kernel (eager fallback if no compiler)
@@ -75,8 +75,15 @@ class InferenceConfig:
     # with fp32 accumulation where the CPU has AMX-BF16 (docs/design.md); the scores and the
     # readout are fp32.
     precision: str = "auto"
+    # px of each image mirrored around it before the siamese towers (and cropped from their
+    # features): at the border the towers see image-like context instead of zero padding, as in
+    # training's crops.  The one field here that changes results (chosen on the train split:
+    # docs/accuracy.md, "Image borders")
+    border_context: int = 16
 
     def __post_init__(self) -> None:
+        if not 0 <= self.border_context <= 256:
+            raise ValueError(f"border_context must be in 0..256, got {self.border_context}")
         if self.memory_budget_mb <= 0:
             raise ValueError(f"memory_budget_mb must be > 0, got {self.memory_budget_mb}")
         if self.precision not in PRECISIONS:

@@ -34,8 +34,8 @@ PROFILES: dict[str, dict[str, Any]] = {
     "accurate": {},
     # the shipped S4 + learned towers at half resolution, SGM and sub-pixel as the default
     "balanced": {"weights": "s4_learned.pt", "downscale": 2},
-    # the same at a third of the resolution, integer disparities
-    "fast": {"weights": "s4_learned.pt", "downscale": 3, "subpixel": False},
+    # a slim S7 + learned (32 channels, theta 16; docs/training.md) at a third of the resolution
+    "fast": {"weights": "s7_c32t16_learned.pt", "downscale": 3},
 }
 
 
@@ -111,8 +111,8 @@ class NodeParams:
     profile: str = param(
         "accurate",
         "a documented set of parameters and weights: `accurate` (the defaults in this table), "
-        "`balanced` (S4 + learned weights at half resolution), `fast` (the same at a third, "
-        "integer disparities); parameters given explicitly override it (docs/performance.md, "
+        "`balanced` (S4 + learned weights at half resolution), `fast` (a slim S7 + learned, "
+        "32 channels, at a third); parameters given explicitly override it (docs/performance.md, "
         "Profiles)",
         runtime=False,
         choices=PROFILE_NAMES,
@@ -325,6 +325,13 @@ class NodeParams:
         "row-chunk memory budget of the correlation (MB)",
         range=(16.0, 65536.0, 0.0),
     )
+    border_context: int = param(
+        16,
+        "px of each image mirrored around it for the siamese towers, so that the border rows and "
+        "columns see image-like context rather than zero padding (chosen on the train split: "
+        "docs/accuracy.md, Image borders); 0: zero padding",
+        range=(0, 256, 1),
+    )
 
     def sgm_config(self) -> SgmConfig:
         """The regularisation's settings (ValueError for inconsistent ones, e.g. P2 < P1)."""
@@ -344,6 +351,7 @@ class NodeParams:
             use_compile=self.use_compile,
             native_kernel=self.native_kernel,
             precision=self.precision,
+            border_context=self.border_context,
         )
 
     def readout_config(self):

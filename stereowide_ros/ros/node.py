@@ -405,7 +405,10 @@ class StereoCore:
         # the matcher of the pair's own parameters (a profile switch may have come after it)
         matcher = self._matchers.get(p.weights, self.matcher)
         inference = replace(
-            matcher.inference, memory_budget_mb=p.memory_budget_mb, precision=p.precision
+            matcher.inference,
+            memory_budget_mb=p.memory_budget_mb,
+            precision=p.precision,
+            border_context=p.border_context,
         )
         if inference != matcher.inference:
             # the matcher reads its InferenceConfig once per frame (worker thread only)
