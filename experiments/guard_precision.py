@@ -136,6 +136,13 @@ def start_figures(samples: dict[str, StereoSample], cache: Path) -> dict:
 
 GT_FREE = ("confirmed", "lr_rate", "photo", "mean_conf")
 HIGHER_IS_BETTER = {"confirmed": True, "lr_rate": True, "photo": False, "mean_conf": True}
+# in each score's own units: points of a % for the shares, std units for photo, probability
+MARGINS = {
+    "confirmed": (0.0, 0.25, 0.5, 1.0),
+    "lr_rate": (0.0, 0.25, 0.5, 1.0),
+    "photo": (0.0, 0.002, 0.005, 0.01),
+    "mean_conf": (0.0, 0.002, 0.005, 0.01),
+}
 
 
 def _mean(rec: dict, which: str, key: str, names: list[str]) -> float:
@@ -158,7 +165,7 @@ def rules() -> dict[str, callable]:
     """Guard rules over the held-out frames' GT-free scores (True: accept)."""
     out = {}
     for key in GT_FREE:
-        for margin in (0.0, 0.25, 0.5, 1.0):
+        for margin in MARGINS[key]:
             out[f"{key} mean > {margin}"] = lambda r, k=key, m=margin: (
                 float(np.mean([gain(r, k, n) for n in r["held_out"]])) > m
             )
@@ -176,9 +183,9 @@ def report(recs: list[dict]) -> None:
     print(f"{len(recs)} runs")
     print(
         "| run | frames (held out) | lr | opt | steps | conf | bn | Δ err all | Δ err held | "
-        "Δ confirmed held | tool's guard |"
+        "Δ confirmed held |"
     )
-    print("|---|---|---:|---|---:|---:|---|---:|---:|---:|---|")
+    print("|---|---|---:|---|---:|---:|---|---:|---:|---:|")
     for r in recs:
         rc = r["recipe"]
         print(
