@@ -116,3 +116,36 @@ def test_an_explicit_profile_wins_over_the_target_rate():
     )
     assert diag["profile"] == "balanced" and "target rate" not in diag, diag
     assert "target_rate_hz" not in out
+
+
+def test_a_switch_keeps_the_parameters_given_explicitly():
+    """In-process node: the governor's switch takes the new profile's weights and its other
+    fields, but a parameter given with -p (here downscale) keeps its value."""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from stereowide_ros.pipeline.params import shipped_weights
+    from stereowide_ros.ros.node import StereoWideNode
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    given = {"target_rate_hz": 1000.0, "downscale": 1, "use_compile": False}
+    node = StereoWideNode(
+        context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in given.items()]
+    )
+    try:
+        assert node.params.profile == "accurate" and node.governor is not None
+        node._govern(1.0)  # the warm-up frame: not timed
+        node._govern(1.0)  # 1000 periods: too slow at once
+        p = node.params
+        assert (p.profile, p.weights, p.downscale) == (
+            "balanced",
+            shipped_weights("s4_learned.pt"),
+            1,
+        )
+        assert node.matcher.model.config.name == "S4-learned"
+        assert node._diag_info["profile"] == "balanced"
+    finally:
+        node.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
