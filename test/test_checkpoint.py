@@ -131,12 +131,13 @@ HOSTILE = [
     # fields in range that the tensors contradict: caught before the network is built
     (
         _sia(channels=1024, theta=1024),
-        r"weights do not fit S4-learned: features.layers.0.0.weight has shape "
-        r"\(64, 1, 3, 3\), S4-learned needs \(1024, 1, 3, 3\)",
+        r"weights do not fit S4-learned-c1024t1024: features.layers.0.0.weight has shape "
+        r"\(64, 1, 3, 3\), S4-learned-c1024t1024 needs \(1024, 1, 3, 3\)",
     ),
     (
         _sia(theta=32),
-        r"features.layers.5.weight has shape \(64, 64, 3, 3\), S4-learned needs \(64, 32, 3, 3\)",
+        r"features.layers.5.weight has shape \(64, 64, 3, 3\), "
+        r"S4-learned-c64t32 needs \(64, 32, 3, 3\)",
     ),
     (
         lambda ck: ck["state_dict"].update({"corr.hidden.weight": torch.zeros(128, 128, 1, 5)}),
