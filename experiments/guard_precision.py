@@ -40,6 +40,7 @@ from stereowide_ros.model.network import InferenceConfig
 from stereowide_ros.pipeline.params import profile_defaults
 from stereowide_ros.training.adapt import AdaptConfig, adapt, split_frames
 from stereowide_ros.training.adapt_source import SourceFrame
+from stereowide_ros.training.guard import GuardRule
 from stereowide_ros.training.pseudo_labels import node_output
 from stereowide_ros.training.self_score import frame_score
 
@@ -135,7 +136,6 @@ def start_figures(samples: dict[str, StereoSample], cache: Path) -> dict:
 
 
 GT_FREE = ("confirmed", "lr_rate", "photo", "mean_conf")
-HIGHER_IS_BETTER = {"confirmed": True, "lr_rate": True, "photo": False, "mean_conf": True}
 # in each score's own units: points of a % for the shares, std units for photo, probability
 MARGINS = {
     "confirmed": (0.0, 0.25, 0.5, 1.0),
@@ -155,27 +155,19 @@ def change(rec: dict, key: str, names: list[str] | None = None) -> float:
     return _mean(rec, "after", key, names) - _mean(rec, "start", key, names)
 
 
-def gain(rec: dict, key: str, n: str) -> float:
-    """One held-out frame's GT-free improvement (positive = better by that score)."""
-    d = rec["after"][n][key] - rec["start"][n][key]
-    return d if HIGHER_IS_BETTER[key] else -d
-
-
-def rules() -> dict[str, callable]:
-    """Guard rules over the held-out frames' GT-free scores (True: accept)."""
-    out = {}
+def rules() -> list[GuardRule]:
+    """The rules measured: training/guard.py's GuardRule, the code the tool decides with."""
+    out = []
     for key in GT_FREE:
         for margin in MARGINS[key]:
-            out[f"{key} mean > {margin}"] = lambda r, k=key, m=margin: (
-                float(np.mean([gain(r, k, n) for n in r["held_out"]])) > m
-            )
-        out[f"{key} every frame > 0"] = lambda r, k=key: all(
-            gain(r, k, n) > 0 for n in r["held_out"]
-        )
-    out["confirmed and photo, every frame"] = lambda r: all(
-        gain(r, "confirmed", n) > 0 and gain(r, "photo", n) > 0 for n in r["held_out"]
-    )
+            out.append(GuardRule(f"{key} mean > {margin:g}", key, margin=margin))
+        out.append(GuardRule(f"{key} on every frame", key, every_frame=True))
     return out
+
+
+def accepts(rule: GuardRule, rec: dict) -> bool:
+    held = rec["held_out"]
+    return rule.accepts([rec["start"][n] for n in held], [rec["after"][n] for n in held])
 
 
 def report(recs: list[dict]) -> None:
@@ -198,8 +190,8 @@ def report(recs: list[dict]) -> None:
     print(f"really better: {sum(better)} of {len(recs)}")
     print("| rule | accepted | really better among them | precision |")
     print("|---|---:|---:|---:|")
-    # "confirmed mean > 0.0" is the guard the tool used to write by (one check, at the end)
-    table = {name: [bool(f(r)) for r in recs] for name, f in rules().items()}
+    # "confirmed mean > 0" is the guard the tool used to write by (one check, at the end)
+    table = {rule.name: [accepts(rule, r) for r in recs] for rule in rules()}
     for name, acc in table.items():
         n = sum(acc)
         good = sum(a and b for a, b in zip(acc, better))

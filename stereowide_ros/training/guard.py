@@ -75,8 +75,30 @@ class GuardRule:
         )
 
 
-# The rules experiments/guard_precision.py measured, with their counts (docs/adaptation.md).
-MEASURED: tuple[GuardRule, ...] = ()
+# The rules experiments/guard_precision.py measured, with their counts: 22 adaptation runs on
+# train-split frames, 1 of them really better (docs/adaptation.md, "What the guard's decisions
+# are worth").  The first is the rule the tool used to write by.  None is trusted.
+_RUNS = 22
+MEASURED: tuple[GuardRule, ...] = (
+    GuardRule("confirmed mean > 0", "confirmed", runs=_RUNS, accepted=3, correct=1),
+    GuardRule(
+        "confirmed on every frame",
+        "confirmed",
+        every_frame=True,
+        runs=_RUNS,
+        accepted=2,
+        correct=1,
+    ),
+    GuardRule("lr_rate mean > 0", "lr_rate", runs=_RUNS, accepted=5, correct=1),
+    GuardRule(
+        "lr_rate on every frame", "lr_rate", every_frame=True, runs=_RUNS, accepted=3, correct=1
+    ),
+    GuardRule("photo mean > 0", "photo", runs=_RUNS, accepted=2, correct=0),
+    GuardRule("mean_conf mean > 0", "mean_conf", runs=_RUNS, accepted=15, correct=1),
+    GuardRule(
+        "mean_conf mean > 0.005", "mean_conf", margin=0.005, runs=_RUNS, accepted=12, correct=1
+    ),
+)
 
 
 def default_rule(rules: tuple[GuardRule, ...] = MEASURED) -> GuardRule | None:
