@@ -4,9 +4,9 @@
 /**:
   ros__parameters:
     # a documented set of parameters and weights: accurate (the defaults in this table),
-    # balanced (S4 + learned weights at half resolution), fast (a slim S7 + learned, 32
-    # channels, at a third); parameters given explicitly override it (docs/performance.md,
-    # Profiles) [one of accurate, balanced, fast] (read-only: set at start)
+    # balanced (a slim S4 + learned at half resolution), fast (a slim S7 + learned at a third);
+    # parameters given explicitly override it (docs/performance.md, Profiles) [one of accurate,
+    # balanced, fast] (read-only: set at start)
     profile: "accurate"
     # 0: off. Else the node picks the most accurate profile whose frames it computes within 1 /
     # target_rate_hz on this machine, measured on the first frames of the stream, and steps to

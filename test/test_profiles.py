@@ -31,7 +31,7 @@ def test_every_profile_is_a_valid_set_of_parameters_with_shipped_weights():
         changed = {k for k in vars(NodeParams()) if getattr(p, k) != getattr(NodeParams(), k)}
         assert changed == set(PROFILES[name]) | ({"profile"} if name != "accurate" else set())
     assert profile_defaults("fast").weights == shipped_weights("s7_c32t16_learned.pt")
-    assert profile_defaults("balanced").weights == shipped_weights("s4_learned.pt")
+    assert profile_defaults("balanced").weights == shipped_weights("s4_c32t32_learned.pt")
     with pytest.raises(ValueError, match="'turbo' is not one of accurate, balanced, fast"):
         profile_defaults("turbo")
 
@@ -106,6 +106,6 @@ def test_bag_process_profile_with_the_same_rule():
     assert params() == NodeParams()
     p = params("--profile", "balanced", "--no-subpixel")
     assert (p.profile, p.downscale, p.subpixel) == ("balanced", 2, False)
-    assert p.weights == shipped_weights("s4_learned.pt")
+    assert p.weights == shipped_weights("s4_c32t32_learned.pt")
     p = params("--profile", "fast", "--downscale", "1", "--weights", "w.pt")
     assert (p.downscale, p.weights, p.subpixel) == (1, "w.pt", True)

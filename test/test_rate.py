@@ -140,10 +140,10 @@ def test_a_switch_keeps_the_parameters_given_explicitly():
         p = node.params
         assert (p.profile, p.weights, p.downscale) == (
             "balanced",
-            shipped_weights("s4_learned.pt"),
+            shipped_weights("s4_c32t32_learned.pt"),
             1,
         )
-        assert node.matcher.model.config.name == "S4-learned"
+        assert node.matcher.model.config.name == "S4-learned-c32t32"
         assert node._diag_info["profile"] == "balanced"
     finally:
         node.shutdown()

@@ -32,8 +32,8 @@ def shipped_weights(name: str) -> str:
 PROFILE_NAMES = ("accurate", "balanced", "fast")
 PROFILES: dict[str, dict[str, Any]] = {
     "accurate": {},
-    # the shipped S4 + learned towers at half resolution, SGM and sub-pixel as the default
-    "balanced": {"weights": "s4_learned.pt", "downscale": 2},
+    # a slim S4 + learned (32 channels, theta 32; docs/training.md) at half resolution
+    "balanced": {"weights": "s4_c32t32_learned.pt", "downscale": 2},
     # a slim S7 + learned (32 channels, theta 16; docs/training.md) at a third of the resolution
     "fast": {"weights": "s7_c32t16_learned.pt", "downscale": 3},
 }
@@ -111,8 +111,8 @@ class NodeParams:
     profile: str = param(
         "accurate",
         "a documented set of parameters and weights: `accurate` (the defaults in this table), "
-        "`balanced` (S4 + learned weights at half resolution), `fast` (a slim S7 + learned, "
-        "32 channels, at a third); parameters given explicitly override it (docs/performance.md, "
+        "`balanced` (a slim S4 + learned at half resolution), `fast` (a slim S7 + learned at "
+        "a third); parameters given explicitly override it (docs/performance.md, "
         "Profiles)",
         runtime=False,
         choices=PROFILE_NAMES,
