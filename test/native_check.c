@@ -347,10 +347,10 @@ int main(int argc, char **argv) {
     kernels ref = open_kernels(argv[1], argv[2]), cand = open_kernels(argv[3], argv[4]);
     printf("reference: %s / %s, candidate: %s / %s\n", ref.corr_name, ref.sgm_name, cand.corr_name, cand.sgm_name);
     /* {rows, W, hidden (2 theta), D}; {2, 213, 32, 43}: the fast profile's (theta 16, a VGA row at
-       a third of the resolution, D 128 / 3) */
+       a third of the resolution, D 128 / 3); {1, 320, 64, 64}: balanced's (theta 32, at half) */
     static const int learned_cases[][4] = {{2, 5, 16, 1}, {3, 37, 32, 7}, {2, 90, 128, 64}, {1, 300, 128, 228},
-                                           {2, 21, 7, 9}, {2, 213, 32, 43}};
-    for (int i = 0; i < 6; i++)
+                                           {2, 21, 7, 9}, {2, 213, 32, 43}, {1, 320, 64, 64}};
+    for (int i = 0; i < 7; i++)
         check_learned(&ref, &cand, learned_cases[i][0], learned_cases[i][1], learned_cases[i][2], learned_cases[i][3]);
     check_inner(&ref, &cand, 2, 37, 16, 7);
     check_inner(&ref, &cand, 2, 130, 64, 100);
