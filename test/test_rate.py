@@ -149,3 +149,42 @@ def test_a_switch_keeps_the_parameters_given_explicitly():
         node.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
+
+
+def test_the_log_says_each_change_once_not_every_frame():
+    """Once a profile holds, the watched median moves with every frame: the log must not repeat
+    it at the frame rate (it did), only say a new state (a switch, losing the rate)."""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from stereowide_ros.ros.node import StereoWideNode
+
+    class Log:
+        def __init__(self):
+            self.lines = []
+
+        def info(self, text):
+            self.lines.append(text)
+
+        warning = info
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    given = {"target_rate_hz": 10.0, "use_compile": False}
+    node = StereoWideNode(
+        context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in given.items()]
+    )
+    log = Log()
+    node.get_logger = lambda: log
+    try:
+        for t in [1.0] + [0.05] * PROBE_FRAMES:  # warm-up, then a probe that holds
+            node._govern(t)
+        assert log.lines == ["target_rate_hz: accurate holds target_rate_hz 10 at 20.0 Hz"]
+        for i in range(3 * WINDOW):  # a watched median that moves but holds
+            node._govern(0.04 + 0.001 * (i % 7))
+        assert len(log.lines) == 1, log.lines
+        assert node._diag_info["target rate"].startswith("accurate holds target_rate_hz 10 at")
+    finally:
+        node.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)

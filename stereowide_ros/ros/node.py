@@ -458,7 +458,8 @@ class StereoCore:
         """target_rate_hz (worker thread): one more frame time for the governor; switch the
         profile's own parameters (those not given explicitly) and network when it says so."""
         g = self.governor
-        before, left = g.describe(), g.profile
+        # logged when the state changes, not each time the watched median moves
+        before, left = (g.profile, g.chosen, g.holds()), g.profile
         name = g.frame(seconds)
         if name is not None:
             base = profile_defaults(name)
@@ -475,11 +476,10 @@ class StereoCore:
                 f"target_rate_hz {g.target_hz:g}: {left} ran at {g.measured_hz:.1f} Hz, too "
                 f"slow; measuring {name}"
             )
-        now = g.describe()
-        self._diag_info["target rate"] = now
-        if g.chosen and now != before and name is None:
+        self._diag_info["target rate"] = g.describe()
+        if g.chosen and (g.profile, g.chosen, g.holds()) != before and name is None:
             log = self.get_logger().info if g.holds() else self.get_logger().warning
-            log(f"target_rate_hz: {now}")
+            log(f"target_rate_hz: {g.describe()}")
 
     def _check_calibration(self, lmsg: Image, rmsg: Image, max_disparity: int) -> None:
         """After the frame's outputs went out: the vertical misalignment of the (rectified)
