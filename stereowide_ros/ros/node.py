@@ -298,20 +298,23 @@ class StereoCore:
         return SetParametersResult(successful=True)
 
     def _after_set_parameters(self, params) -> None:
-        new = with_values(self.params, _ours(params))  # checked by _on_set_parameters
-        self._explicit |= set(_ours(params))
-        if new.sync_config() != self.params.sync_config():
-            old = self.sync
-            self.sync = PairSynchronizer(new.sync_config())
-            # its queued images are lost
-            self._unmatched_before += old.dropped + sum(old.pending().values())
-        self.health.stall_s = new.diagnostics_stall_seconds
-        if new.precision != self.params.precision:
-            # the worker applies it with the pairs that arrive from now on (_process)
-            self._diag_info["precision"] = self._precision(new)
-        with self._cv:  # a target_rate_hz switch may have swapped the profile's fields meanwhile
+        mine = _ours(params)
+        # under the lock a target_rate_hz switch takes: neither swap can undo the other's fields
+        with self._cv:
+            old_p = self.params
+            new = with_values(old_p, mine)  # checked by _on_set_parameters
+            self._explicit |= set(mine)
+            if new.sync_config() != old_p.sync_config():
+                old = self.sync
+                self.sync = PairSynchronizer(new.sync_config())
+                # its queued images are lost
+                self._unmatched_before += old.dropped + sum(old.pending().values())
+            self.health.stall_s = new.diagnostics_stall_seconds
+            if new.precision != old_p.precision:
+                # the worker applies it with the pairs that arrive from now on (_process)
+                self._diag_info["precision"] = self._precision(new)
             # one reference swap: the worker reads a consistent snapshot per frame
-            self.params = with_values(self.params, _ours(params))
+            self.params = new
 
     # ------------------------------------------------------------------ intake (executor thread)
     def _on_info(self, side: str, msg: CameraInfo) -> None:
