@@ -134,7 +134,7 @@ class StereoMatcher:
         x = x.contiguous(memory_format=torch.channels_last)
         dtype = autocast_dtype(self.inference.precision, self.device)
         if dtype is None:
-            return _crop(self.model.features(x), p)
+            return _crop(self.model.features(x), p).contiguous(memory_format=torch.channels_last)
         with torch.autocast(self.device.type, dtype=dtype):
             f = _crop(self.model.features(x), p)
         if self.device.type == "cpu" and f.dtype == torch.bfloat16:
@@ -317,10 +317,9 @@ class StereoMatcher:
 
 
 def _crop(f: torch.Tensor, p: int) -> torch.Tensor:
-    """The features of the image itself, without the ``p`` mirrored px around it."""
-    if p == 0:
-        return f
-    return f[..., p:-p, p:-p].contiguous(memory_format=torch.channels_last)
+    """The features of the image itself, without the ``p`` mirrored px around it (a view: the
+    caller's channels_last copy, which it makes anyway, is the only one)."""
+    return f[..., p:-p, p:-p] if p else f
 
 
 def _sync(device: torch.device) -> None:
