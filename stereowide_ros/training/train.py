@@ -40,14 +40,7 @@ from ..model.correlation import combine_taps, head_weights, projection_weights
 from ..model.matcher import resolve_device
 from ..model.network import NetworkConfig, StereoNetwork, cpu_has_bf16
 from ..model.siamese import SiameseConfig
-from .flags import each_value as _each
-from .flags import flag as _flag
-from .flags import flag_name
-from .flags import float_min as _float_min
-from .flags import fraction as _fraction
-from .flags import int_min as _int_min
-from .flags import optional as _optional
-from .flags import shown as _shown
+from .flags import each_value, flag, flag_name, float_min, fraction, int_min, optional, shown
 from .loop import masked_loss, progress_bar, restore_sampler, run_steps, sampler_state
 
 log = logging.getLogger("stereowide.train")
@@ -89,101 +82,97 @@ def _frame_weights_problem(v: str) -> str | None:
 
 @dataclass
 class TrainConfig:
-    variant: str = _flag("S7", "siamese architecture", choices=["S4", "S7", "S9"])
-    correlation: str = _flag("learned", "correlation layer", choices=["inner", "learned"])
+    variant: str = flag("S7", "siamese architecture", choices=["S4", "S7", "S9"])
+    correlation: str = flag("learned", "correlation layer", choices=["inner", "learned"])
     # None: the paper's size for the variant
-    patch: int | None = _flag(
+    patch: int | None = flag(
         None,
         "left patch size (default: 10/28/56 for S4/S7/S9)",
         type=int,
-        check=_optional(_int_min(1)),
+        check=optional(int_min(1)),
     )
     # slimmer towers and head for the fast profiles: the FLOPs of the convolutions scale with
     # channels**2, the learned correlation's with theta (docs/performance.md, "Profiles")
-    channels: int = _flag(64, "width of the siamese conv layers", type=int, check=_int_min(1))
-    theta: int = _flag(
-        64, "feature dimension (the learned head is 2*theta wide)", type=int, check=_int_min(1)
+    channels: int = flag(64, "width of the siamese conv layers", type=int, check=int_min(1))
+    theta: int = flag(
+        64, "feature dimension (the learned head is 2*theta wide)", type=int, check=int_min(1)
     )
     # training D (inference may use any D)
-    max_disp: int = _flag(128, "training max disparity D", type=int, check=_int_min(1))
-    context: int = _flag(
-        12, "real-image margin around each crop (px)", type=int, check=_int_min(0)
+    max_disp: int = flag(128, "training max disparity D", type=int, check=int_min(1))
+    context: int = flag(12, "real-image margin around each crop (px)", type=int, check=int_min(0))
+    pixels_per_patch: int = flag(64, "GT pixels per patch in the loss", type=int, check=int_min(1))
+    batch: int = flag(16, "patches per step (per process)", type=int, check=int_min(1))
+    iterations: int = flag(1000, "training steps", type=int, check=int_min(1))
+    lr: float = flag(
+        1e-3, "Adam learning rate (paper: 1e-3)", type=float, check=float_min(0, strict=True)
     )
-    pixels_per_patch: int = _flag(
-        64, "GT pixels per patch in the loss", type=int, check=_int_min(1)
-    )
-    batch: int = _flag(16, "patches per step (per process)", type=int, check=_int_min(1))
-    iterations: int = _flag(1000, "training steps", type=int, check=_int_min(1))
-    lr: float = _flag(
-        1e-3, "Adam learning rate (paper: 1e-3)", type=float, check=_float_min(0, strict=True)
-    )
-    lr_drops: tuple[float, ...] = _flag(
+    lr_drops: tuple[float, ...] = flag(
         (0.6, 0.85),
         "fractions of the run at which the lr is divided by 5",
         parse=tuple,
-        check=_each(_fraction),
+        check=each_value(fraction),
         type=float,
         nargs="*",
     )
-    seed: int = _flag(0, "random seed", type=int, check=_int_min(0))
-    data_root: str | None = _flag(
+    seed: int = flag(0, "random seed", type=int, check=int_min(0))
+    data_root: str | None = flag(
         None, "dataset root (default: the split file's parent folder's parent)"
     )
-    train_split: str | None = _flag(None, "split file of training frames (e.g. splits/train.txt)")
-    val_split: str | None = _flag(None, "split file for periodic validation (monitoring only)")
-    synthetic: int = _flag(
-        0, "number of synthetic pairs to generate and mix in", type=int, check=_int_min(0)
+    train_split: str | None = flag(None, "split file of training frames (e.g. splits/train.txt)")
+    val_split: str | None = flag(None, "split file for periodic validation (monitoring only)")
+    synthetic: int = flag(
+        0, "number of synthetic pairs to generate and mix in", type=int, check=int_min(0)
     )
     # 1.0 if there is no real data
-    synthetic_fraction: float = _flag(
-        0.0, "share of each batch from synthetic pairs", type=float, check=_fraction
+    synthetic_fraction: float = flag(
+        0.0, "share of each batch from synthetic pairs", type=float, check=fraction
     )
-    val_every: int = _flag(500, "validate every N steps", type=int, check=_int_min(1))
-    val_batches: int = _flag(8, "validation batches (fixed crops)", type=int, check=_int_min(1))
-    checkpoint_every: int = _flag(500, "checkpoint every N steps", type=int, check=_int_min(1))
-    out: str = _flag("runs/train", "output folder (last.pt, history.json, curves.png)")
-    resume: bool = _flag(False, "continue from <out>/last.pt", action="store_true")
-    device: str = _flag("auto", "cpu, cuda, cuda:N or auto", check=_device)
-    bf16: str = _flag("auto", "bf16 autocast of the siamese pass", choices=["auto", "on", "off"])
-    threads: int | None = _flag(
-        None, "torch intra-op threads", type=int, check=_optional(_int_min(1))
+    val_every: int = flag(500, "validate every N steps", type=int, check=int_min(1))
+    val_batches: int = flag(8, "validation batches (fixed crops)", type=int, check=int_min(1))
+    checkpoint_every: int = flag(500, "checkpoint every N steps", type=int, check=int_min(1))
+    out: str = flag("runs/train", "output folder (last.pt, history.json, curves.png)")
+    resume: bool = flag(False, "continue from <out>/last.pt", action="store_true")
+    device: str = flag("auto", "cpu, cuda, cuda:N or auto", check=_device)
+    bf16: str = flag("auto", "bf16 autocast of the siamese pass", choices=["auto", "on", "off"])
+    threads: int | None = flag(
+        None, "torch intra-op threads", type=int, check=optional(int_min(1))
     )
-    augment: bool = _flag(
+    augment: bool = flag(
         True, "disable photometric/flip augmentation", flag="--no-augment", action="store_false"
     )
-    smooth_targets: bool = _flag(
+    smooth_targets: bool = flag(
         True,
         "one-hot targets instead of Luo et al.'s smoothed ones",
         flag="--hard-targets",
         action="store_false",
     )
     # towers from this checkpoint, the head starts fresh
-    init_features: str | None = _flag(
+    init_features: str | None = flag(
         None,
         "start the siamese towers from this checkpoint (same variant; e.g. an inner-product run)",
         metavar="CKPT",
     )
     # towers frozen meanwhile
-    head_warmup: int = _flag(
+    head_warmup: int = flag(
         0,
         "train only the correlation head for the first N steps (with --init-features)",
         type=int,
         metavar="N",
-        check=_int_min(0),
+        check=int_min(0),
     )
-    init: str | None = _flag(
+    init: str | None = flag(
         None,
         "start the whole network from this checkpoint (fine-tuning; same variant and correlation)",
         metavar="CKPT",
     )
     # learned correlation through learned_sparse_train (same function, faster)
-    fast_head: bool = _flag(
+    fast_head: bool = flag(
         True,
         "the original learned-correlation training path (model.correlation.learned_sparse)",
         flag="--slow-head",
         action="store_false",
     )
-    bf16_head: bool = _flag(
+    bf16_head: bool = flag(
         False,
         "with bf16 on: the correlation head's projection GEMMs in bf16 as well (measured no "
         "faster: the fp32 hidden layer dominates)",
@@ -193,13 +182,13 @@ class TrainConfig:
     )
     # batch still counts patches; 4: 2.6x the patches per CPU second of 1 and as accurate at
     # equal CPU time (docs/training.md, "Strip 4 against strip 1")
-    strip: int = _flag(
+    strip: int = flag(
         4,
         "patches side by side per crop, sharing context and range (default 4; 1: one per crop)",
         type=int,
-        check=_int_min(1),
+        check=int_min(1),
     )
-    scale: tuple[float, float] = _flag(
+    scale: tuple[float, float] = flag(
         (1.0, 1.0),
         "scale augmentation range (both views and the GT disparity), e.g. 0.5 1.2",
         parse=tuple,
@@ -208,26 +197,26 @@ class TrainConfig:
         nargs=2,
         metavar=("MIN", "MAX"),
     )
-    scale_prob: float = _flag(
-        1.0, "share of crops drawn at a random scale", type=float, check=_fraction
+    scale_prob: float = flag(
+        1.0, "share of crops drawn at a random scale", type=float, check=fraction
     )
-    v_jitter: float = _flag(
-        0.0, "max vertical shift of the right view (px)", type=float, check=_float_min(0)
+    v_jitter: float = flag(
+        0.0, "max vertical shift of the right view (px)", type=float, check=float_min(0)
     )
     # asymmetric: each view independently
-    photometric: str = _flag(
+    photometric: str = flag(
         "basic",
         "per-view photometric augmentation; strong adds a brightness ramp and blur",
         choices=["basic", "strong"],
     )
-    hard_fraction: float = _flag(
+    hard_fraction: float = flag(
         0.0,
         "share of crops centred on textureless, large-disparity or x < D pixels",
         type=float,
-        check=_fraction,
+        check=fraction,
     )
     # the last matching prefix wins, 1 where none matches
-    frame_weights: str = _flag(
+    frame_weights: str = flag(
         "",
         "sampling weights of frames by name prefix, e.g. flyingthings3d=0.3",
         metavar="PREFIX=W,...",
@@ -241,7 +230,7 @@ class TrainConfig:
             check = f.metadata.get("check")
             problem = check(getattr(self, f.name)) if check is not None else None
             if problem:
-                raise ConfigError(f"{flag_name(f)} {problem}, got {_shown(getattr(self, f.name))}")
+                raise ConfigError(f"{flag_name(f)} {problem}, got {shown(getattr(self, f.name))}")
         if self.patch is None:
             self.patch = DEFAULT_PATCH[SiameseConfig(variant=self.variant).variant]
         if self.train_split is None and self.synthetic == 0:
