@@ -241,43 +241,14 @@ def test_slim_towers_train_and_refuse_another_width(capsys, tmp_path, weights, d
     from stereowide_ros.model.checkpoint import load_checkpoint
 
     out = tmp_path / "slim"
-    p = _main(
-        capsys,
-        "--train-split",
-        str(data),
-        "--variant",
-        "S4",
-        "--channels",
-        "8",
-        "--theta",
-        "4",
-        "--max-disp",
-        "16",
-        "--batch",
-        "4",
-        "--out",
-        str(out),
-    )
+    slim = ["--train-split", str(data), "--variant", "S4", "--channels", "8", "--theta", "4"]
+    p = _main(capsys, *slim, "--max-disp", "16", "--batch", "4", "--out", str(out))
     assert p.returncode == 0, p.stderr[-3000:]
     net, _ = load_checkpoint(out / "last.pt")
     assert (net.config.siamese.channels, net.config.siamese.theta) == (8, 4)
     convs = [m for m in net.features.modules() if isinstance(m, torch.nn.Conv2d)]
     assert convs[0].out_channels == 8  # the towers really are narrower, not just labelled so
-    p = _main(
-        capsys,
-        "--train-split",
-        str(data),
-        "--variant",
-        "S4",
-        "--init",
-        weights,
-        "--channels",
-        "8",
-        "--theta",
-        "4",
-        "--out",
-        str(tmp_path / "other"),
-    )
+    p = _main(capsys, *slim, "--init", weights, "--out", str(tmp_path / "other"))
     _refused(
         p,
         f"--init: {weights}: channels 64, theta 64; this run has channels 8, theta 4 "
