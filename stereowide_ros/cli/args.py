@@ -6,12 +6,12 @@ from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import fields, replace
+from dataclasses import MISSING, fields, replace
 from typing import Any, Iterable
 
 from ..model.sgm import SgmConfig
 from ..pipeline.params import BY_NAME, NodeParams, ParamSpec, profile_defaults
-from ..training.flags import flag_name
+from ..pipeline.flags import flag_name
 
 SGM_PARAMETERS = ("sgm_p1", "sgm_p2", "sgm_paths", "sgm_p2_gradient", "fill_holes")
 
@@ -132,14 +132,16 @@ def with_profile(values: dict, profile: str, given: set[str], names: Iterable[st
 
 
 def add_config_flags(p: argparse.ArgumentParser, config_cls, skip: Iterable[str] = ()) -> None:
-    """One flag per field of a dataclass declared with training/flags.py's ``flag`` (its help,
+    """One flag per field of a dataclass declared with pipeline/flags.py's ``flag`` (its help,
     argparse keywords and flag name from the field's metadata), stored under the field's name;
-    ``skip``: fields the tool sets otherwise."""
+    ``skip``: fields the tool sets otherwise (e.g. from node-parameter flags).  A field without a
+    default is a flag without one (``required=True`` in its keywords)."""
     for f in fields(config_cls):
         if f.name in skip:
             continue
         meta = f.metadata
-        kw = {"default": f.default, **meta["argparse"]}
+        kw = {} if f.default is MISSING else {"default": f.default}
+        kw.update(meta["argparse"])
         p.add_argument(flag_name(f), dest=f.name, help=meta["help"], **kw)
 
 

@@ -29,9 +29,11 @@ from ..evaluation.colorize import colorize_disparity, error_image, save_png, sid
 from ..evaluation.metrics import bad_pixel_rate, coverage, density, epe, published_error
 from ..model.checkpoint import default_weights_path
 from ..model.sgm import REFINES
+from ..pipeline.flags import flag
 from ..ros.node_process import NodeProcess, StereoClient
 from ..ros.ros_env import RosEnvError, apply_dds_profile, node_executable, use_local_discovery
-from .errors import OneLineParser
+from .args import add_config_flags, config_values
+from .errors import OneLineParser, fail
 
 
 class DemoError(RuntimeError):
@@ -40,17 +42,47 @@ class DemoError(RuntimeError):
 
 @dataclass(frozen=True)
 class DemoConfig:
-    frames: int = 10
-    height: int = 240
-    width: int = 320
-    max_disparity: int = 64
-    weights: Path | None = None  # None: the shipped weights
-    out: Path = Path("out/demo")
-    timeout_s: float = 180.0  # node start-up, and the wait for each frame's disparity
-    compile: bool = False  # torch.compile in the node: faster frames after a slow first one
-    seed: int = 0
+    """One demo run; each field is a flag of the demo (pipeline/flags.py's ``flag``)."""
+
+    frames: int = flag(10, "number of synthetic frames (default %(default)s)", type=int)
+    height: int = flag(240, "image height, px (default %(default)s)", type=int)
+    width: int = flag(320, "image width, px (default %(default)s)", type=int)
+    max_disparity: int = flag(
+        64,
+        "the node's max_disparity D (default %(default)s; GT goes up to 3/4 of it)",
+        type=int,
+    )
+    weights: Path | None = flag(  # None: the shipped weights
+        None, "checkpoint file (default: the shipped weights)", type=Path
+    )
+    out: Path = flag(
+        Path("out/demo"), "folder for the PNGs and node.log (default %(default)s)", type=Path
+    )
+    timeout_s: float = flag(  # node start-up, and the wait for each frame's disparity
+        180.0,
+        "seconds to wait for the node to start and for each frame (default %(default)g)",
+        flag="--timeout",
+        type=float,
+        metavar="TIMEOUT",
+    )
+    compile: bool = flag(  # torch.compile in the node: faster frames after a slow first one
+        False, "let the node torch.compile its kernel (slow first frame)", action="store_true"
+    )
+    seed: int = flag(0, "seed of the synthetic scenes (default %(default)s)", type=int)
     # the node's readout: "sgm" (its default) or "none" (the paper's raw argmax)
-    refine: str = "sgm"
+    refine: str = flag(
+        "sgm",
+        "the node's readout: sgm (regularised, the node's default) or none (raw argmax; "
+        "default %(default)s)",
+        choices=REFINES,
+    )
+
+    def __post_init__(self) -> None:
+        small = min(self.frames, self.max_disparity) < 1 or min(self.height, self.width) < 8
+        if small or self.timeout_s <= 0:
+            raise DemoError(
+                "need --frames >= 1, --height/--width >= 8, --max-disparity >= 1, --timeout > 0"
+            )
 
 
 @dataclass
@@ -306,92 +338,23 @@ def run_demo(cfg: DemoConfig) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    d = DemoConfig()
+    """The demo's flags, one per DemoConfig field (from its metadata)."""
     ap = OneLineParser(
         prog="python -m stereowide_ros.cli.demo",
         description="The installed stereowide node on a "
         "synthetic stereo sequence with exact ground truth: PNGs, error and frame rate.",
     )
-    ap.add_argument(
-        "--frames",
-        type=int,
-        default=d.frames,
-        help=f"number of synthetic frames (default {d.frames})",
-    )
-    ap.add_argument(
-        "--height", type=int, default=d.height, help=f"image height, px (default {d.height})"
-    )
-    ap.add_argument(
-        "--width", type=int, default=d.width, help=f"image width, px (default {d.width})"
-    )
-    ap.add_argument(
-        "--max-disparity",
-        type=int,
-        default=d.max_disparity,
-        help=f"the node's max_disparity D (default {d.max_disparity}; GT goes up to 3/4 of it)",
-    )
-    ap.add_argument(
-        "--weights", type=Path, default=None, help="checkpoint file (default: the shipped weights)"
-    )
-    ap.add_argument(
-        "--out",
-        type=Path,
-        default=d.out,
-        help=f"folder for the PNGs and node.log (default {d.out})",
-    )
-    ap.add_argument(
-        "--timeout",
-        type=float,
-        default=d.timeout_s,
-        help=f"seconds to wait for the node to start and for each frame (default {d.timeout_s:g})",
-    )
-    ap.add_argument(
-        "--compile",
-        action="store_true",
-        help="let the node torch.compile its kernel (slow first frame)",
-    )
-    ap.add_argument(
-        "--seed", type=int, default=d.seed, help="seed of the synthetic scenes (default 0)"
-    )
-    ap.add_argument(
-        "--refine",
-        choices=REFINES,
-        default=d.refine,
-        help=(
-            "the node's readout: sgm (regularised, the node's default) or none (raw argmax; "
-            f"default {d.refine})"
-        ),
-    )
+    add_config_flags(ap, DemoConfig)
     return ap
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Bad values, missing weights, a node that does not start: one line, exit code 2."""
     a = build_parser().parse_args(argv)
-    if a.frames < 1 or a.height < 8 or a.width < 8 or a.max_disparity < 1 or a.timeout <= 0:
-        print(
-            "stereowide demo: error: need --frames >= 1, --height/--width >= 8, --max-disparity "
-            ">= 1, "
-            "--timeout > 0",
-            file=sys.stderr,
-        )
-        return 2
-    cfg = DemoConfig(
-        a.frames,
-        a.height,
-        a.width,
-        a.max_disparity,
-        a.weights,
-        a.out,
-        a.timeout,
-        a.compile,
-        a.seed,
-        a.refine,
-    )
     try:
-        return run_demo(cfg)
+        return run_demo(DemoConfig(**config_values(DemoConfig, a)))
     except DemoError as exc:
-        print(f"stereowide demo: error: {exc}", file=sys.stderr)
-        return 2
+        return fail("stereowide demo", exc)
     except KeyboardInterrupt:
         print("stereowide demo: interrupted (node stopped)", file=sys.stderr)
         return 130

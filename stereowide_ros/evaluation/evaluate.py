@@ -10,6 +10,7 @@ prediction and after KITTI-style background interpolation, optionally write a pi
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import math
@@ -17,7 +18,7 @@ import os
 import re
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -30,7 +31,8 @@ from ..model.matcher import StereoMatcher
 from ..model.network import InferenceConfig, arithmetic
 from ..model.readout import ReadoutConfig
 from ..model.sgm import REFINES, SgmConfig
-from ..pipeline.params import NodeParams
+from ..pipeline.flags import flag
+from ..pipeline.params import PROFILE_NAMES, NodeParams
 from .colorize import colorize_disparity, error_image, save_png, side_by_side
 from .metrics import BAND_ROWS, evaluate_frame, interpolate_background, published_metrics
 from .sgbm import run_sgbm, stereo_image_proc_defaults, tuned
@@ -48,29 +50,123 @@ class EvalError(ValueError):
     """A usage problem the command reports in one line (unknown dataset, nothing to evaluate)."""
 
 
+def device_name(text: str) -> str:
+    """--device's check at parse time (a bad name is a usage error, exit 2, not a traceback)."""
+    if text in ("cpu", "auto", "cuda") or re.fullmatch(r"cuda:\d+", text):
+        return text
+    raise argparse.ArgumentTypeError(f"expected cpu, cuda, cuda:N or auto, got {text!r}")
+
+
 @dataclass(frozen=True)
 class EvalConfig:
-    """What one evaluation runs (stereowide-eval's flags, typed; main builds it)."""
+    """What one evaluation runs: each field but those of node-parameter flags (sgm, precision,
+    border_context: cli/args.py's parameter table) is a ``stereowide-eval`` flag, declared with
+    pipeline/flags.py's ``flag``; cli/eval.py builds it."""
 
-    split: str
-    data_root: str | None = None
-    checkpoints: tuple[str, ...] = ()  # PATH[:LABEL] each
-    default_weights: bool = True  # without checkpoints, evaluate the shipped weights
-    sgbm: str = "both"  # none | defaults | tuned | both
-    max_disparity: int | None = None  # None: each dataset's published range
-    device: str = "cpu"
-    out: str = "runs/eval"
+    split: str = flag(
+        MISSING, "split file listing <folder>/<frame or scene> entries", required=True
+    )
+    data_root: str | None = flag(
+        None,
+        "data folder the split entries are relative to (default: the split folder's parent)",
+    )
+    checkpoints: tuple[str, ...] = flag(  # PATH[:LABEL] each
+        (),
+        "network checkpoint to evaluate (repeatable); LABEL defaults to its architecture, "
+        "e.g. S7-learned",
+        flag="--checkpoint",
+        parse=tuple,
+        cli_default=[],
+        action="append",
+        metavar="PATH[:LABEL]",
+    )
+    default_weights: bool = flag(  # without checkpoints, evaluate the shipped weights
+        True,
+        "without --checkpoint, do not evaluate the shipped default weights",
+        flag="--no-default",
+        action="store_false",
+    )
+    sgbm: str = flag(
+        "both",
+        "OpenCV SGBM baselines: stereo_image_proc's defaults, a tuned setting, both or none "
+        "(default: both)",
+        choices=("none", "defaults", "tuned", "both"),
+    )
+    max_disparity: int | None = flag(  # None: each dataset's published range
+        None,
+        "search range D for every frame (default: the dataset's published range, see "
+        "SEARCH_RANGES)",
+        type=int,
+    )
+    device: str = flag(
+        "cpu",
+        "torch device for the networks: cpu, cuda, cuda:N or auto (default: cpu)",
+        type=device_name,
+    )
+    out: str = flag(
+        "runs/eval",
+        "output folder for results.md, results.json and pictures (default: runs/eval)",
+    )
     # the node's defaults, as the flags'
-    subpixel: bool = NODE_DEFAULTS.subpixel
-    lr_check: bool = NODE_READOUT.lr_check
-    confidence_threshold: float = NODE_DEFAULTS.confidence_threshold
-    refine: str = "both"  # none | sgm | both
+    subpixel: bool = flag(
+        NODE_DEFAULTS.subpixel,
+        "networks: sub-pixel disparities (SGM: the parabola on its aggregated cost, "
+        "smoothed along the surface; raw: the parabola on the scores); default "
+        f"{NODE_DEFAULTS.subpixel}, as the node",
+        action=argparse.BooleanOptionalAction,
+    )
+    lr_check: bool = flag(
+        NODE_READOUT.lr_check,
+        "networks, raw readout (refine none): left-right consistency check, invalidating "
+        "failures "
+        f"(default {NODE_READOUT.lr_check}, as the node; SGM always runs its own)",
+        action=argparse.BooleanOptionalAction,
+    )
+    # the profile the tool took the network fields' values from where their flags were not given
+    # (cli/eval.py applies it); run reads the fields themselves
+    profile: str = flag(
+        "accurate",
+        "networks: the node's profile (its weights, downscale, sub-pixel, confidence "
+        "threshold, precision); the flags given explicitly override it (default accurate)",
+        choices=PROFILE_NAMES,
+    )
+    confidence_threshold: float = flag(
+        NODE_DEFAULTS.confidence_threshold,
+        "networks: invalidate pixels whose confidence is lower (default "
+        f"{NODE_DEFAULTS.confidence_threshold:g}, as the node; 0 publishes every valid pixel)",
+        type=float,
+    )
+    refine: str = flag(
+        "both",
+        "networks: raw argmax (none), semi-global matching on the network's cost (sgm), or "
+        "both "
+        "as two methods per checkpoint (default both)",
+        choices=(*REFINES, "both"),
+    )
     sgm: SgmConfig = field(default_factory=NODE_DEFAULTS.sgm_config)
     precision: str = NODE_DEFAULTS.precision
-    downscale: int = 1
+    downscale: int = flag(
+        1,
+        "networks: match at 1/N resolution and scale back, as the node's downscale (default 1)",
+        type=int,
+        choices=range(1, 9),
+        metavar="{1..8}",
+    )
     border_context: int = NODE_DEFAULTS.border_context
-    images: bool = True
-    use_compile: bool = True
+    images: bool = flag(
+        True, "do not write per-frame pictures", flag="--no-images", action="store_false"
+    )
+    use_compile: bool = flag(
+        True,
+        "networks: eager learned correlation instead of torch.compile (no compile wait; for "
+        "small runs)",
+        flag="--no-compile",
+        action="store_false",
+    )
+
+
+# the EvalConfig fields that node-parameter flags set (cli/args.py: add_param_arguments)
+PARAMETER_FIELDS = ("sgm", "precision", "border_context")
 
 
 # Disparity search range D (disparities 0..D) per dataset, fixed from the datasets' published
