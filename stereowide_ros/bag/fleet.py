@@ -8,12 +8,20 @@ already written are kept, the rest computed, the output identical to an uninterr
 finished output (``output_state``) is skipped, so a rerun of the same command completes the
 partial ones only.  A bag that cannot be processed is reported by name and the others go on.
 
+A bag of more than ``split_frames`` left images is split by bag time into parts that run on
+different workers (rosbags reads a part's range only: sqlite3 by timestamp, mcap by its chunk
+index), each written as a bag of its own under ``<out_dir>/<name>.parts/`` and resumed like one,
+then merged in bag-time order into ``<out_dir>/<name>/``: the single-process output.  Only where a
+pair's outputs do not depend on the pairs before it (``splittable``).
+
 Ray is an optional extra (``pip install 'stereowide_ros[fleet]'``), imported when a run starts."""
 
 from __future__ import annotations
 
 import glob
+import json
 import os
+import shutil
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -23,13 +31,25 @@ from tqdm import tqdm
 
 from ..pipeline.pair import NodeParams
 from .io import BagError, BagTopics
-from .process import ProcessConfig, load_matcher, output_state, process_bag
+from .process import (
+    ProcessConfig,
+    bag_span,
+    load_matcher,
+    merge_parts,
+    output_state,
+    process_bag,
+    split_ranges,
+)
 
 FLEET_EXTRA = "pip install 'stereowide_ros[fleet]'"
 BAG_SUFFIXES = (".db3", ".mcap")
 # a bag whose worker died this many times is given up (a bag that kills every worker, e.g. by
 # running it out of memory, must not stop the fleet)
 MAX_ATTEMPTS = 3
+# the default --split-frames: a part of this many VGA frames is minutes of one worker's time, so
+# the parts' start and merge are a small share of it
+SPLIT_FRAMES = 300
+PLAN = "plan.json"  # in <name>.parts/: the time ranges of the parts, fixed by the first run
 
 
 @dataclass(frozen=True)
@@ -44,7 +64,11 @@ class FleetConfig:
     threads_per_worker: int = 1  # torch threads (and Ray CPUs) of one matcher
     address: str | None = None  # None: a local Ray started here; "auto", "ray://host:10001"
     progress: bool = True
-    # (bag name, actor) as a bag is handed to a worker: for monitoring (and the kill tests)
+    # a bag of more left images is split into parts of about this many (0: never split)
+    split_frames: int = SPLIT_FRAMES
+    png_dir: Path | None = None  # colourised disparities of each bag in png_dir/<name>/
+    # (bag name, actor) as a bag (or a part of one) is handed to a worker: for monitoring (and
+    # the kill tests)
     on_dispatch: Callable[[str, object], None] | None = None
 
 
@@ -60,6 +84,7 @@ class BagResult:
     attempts: int = 0  # workers it was handed to (more than one: a worker died)
     resumed: int = 0  # pairs kept from an interrupted run
     worker_pid: int = 0
+    parts: int = 1  # the parts it was split into (1: processed whole)
     calibration: str = ""  # with calibration_report
     error: str = ""
 
@@ -190,16 +215,18 @@ class BagWorker:
         return os.getpid()
 
     def process(self, cfg: ProcessConfig) -> dict:
-        """``cfg`` processed (resumed where a partial output is there): the BagResult fields."""
+        """``cfg`` (a bag or a part of one) processed, resumed where a partial output is there:
+        the BagResult fields, and ``complete``: whether its output is whole."""
         t0 = time.perf_counter()
         if self.error:
-            return {"error": self.error}
+            return {"error": self.error, "complete": False}
         resume = output_state(cfg.output) == "partial"
         row = {"worker_pid": os.getpid()}
         try:
             report = process_bag(replace(cfg, resume=resume), self.matcher)
         except BagError as exc:
-            return {**row, "error": str(exc), "seconds": time.perf_counter() - t0}
+            row.update(error=str(exc), seconds=time.perf_counter() - t0)
+            return {**row, "complete": output_state(cfg.output) == "complete"}
         row.update(
             status="resumed" if report.resumed else "done",
             pairs=report.left_images,
@@ -208,11 +235,22 @@ class BagWorker:
             resumed=report.resumed,
             seconds=time.perf_counter() - t0,
             error=report.error_line(cfg.output) if report.errors else "",
+            complete=True,
         )
         if cfg.calibration_report:
             level, text = report.calibration()
             row["calibration"] = f"{'OK' if level == 0 else 'WARN'}: {text}"
         return row
+
+    def merge(self, cfg: ProcessConfig, parts: list[Path]) -> dict:
+        """A split bag's complete parts merged into ``cfg.output``, then the parts removed."""
+        t0 = time.perf_counter()
+        try:
+            written = merge_parts(cfg, parts)
+        except BagError as exc:
+            return {"error": str(exc), "seconds": time.perf_counter() - t0}
+        shutil.rmtree(parts_dir(cfg.output), ignore_errors=True)
+        return {"written": written, "seconds": time.perf_counter() - t0, "worker_pid": os.getpid()}
 
 
 # ---------------------------------------------------------------------------------- the driver
@@ -224,48 +262,168 @@ def _import_ray():
     return ray
 
 
+def parts_dir(out: Path) -> Path:
+    """Where the parts of a split bag are written before they are merged into ``out``."""
+    return out.with_name(out.name + ".parts")
+
+
+def splittable(cfg: FleetConfig) -> bool:
+    """Whether a bag may be split: only where a pair's outputs do not depend on the pairs before
+    it (the approximate policy pairs by history; points_every_n, the calibration schedule and
+    the PNGs' numbering count the pairs from the bag's start)."""
+    p = cfg.params
+    return (
+        cfg.split_frames > 0
+        and not p.approximate_sync
+        and not (p.publish_points and p.points_every_n > 1)
+        and not cfg.calibration_report
+        and cfg.png_dir is None
+    )
+
+
+def _metadata_count(out: Path, topic: str) -> int:
+    """The messages of ``topic`` in a complete bag, from its metadata (no message is read)."""
+    from rosbags.rosbag2 import Reader
+
+    with Reader(out) as r:
+        t = r.topics.get(topic)
+        return t.msgcount if t else 0
+
+
 def _finished(cfg: FleetConfig, bag: Path) -> BagResult | None:
     """The row of a bag whose output a previous run finished (None: not finished)."""
     out = cfg.out_dir / bag_name(bag)
     if output_state(out) != "complete":
         return None
+    # a merge that was stopped after the output was complete, before its parts were removed
+    shutil.rmtree(parts_dir(out), ignore_errors=True)
     row = BagResult(bag_name(bag), str(bag), "skipped")
     try:
-        from rosbags.rosbag2 import Reader
-
-        with Reader(out) as r:  # the metadata's counts: no message is read
-            topic = r.topics.get(cfg.topics.disparity)
-            row.written = topic.msgcount if topic else 0
+        row.written = _metadata_count(out, cfg.topics.disparity)
     except Exception as exc:  # noqa: BLE001 - rosbags raises several types for a foreign folder
         row.error = f"{out} exists but is not a readable output bag ({exc}); remove it"
     return row
 
 
-def _process_config(cfg: FleetConfig, bag: Path) -> ProcessConfig:
+def _process_config(
+    cfg: FleetConfig, bag: Path, part: int | None = None, time_range=None
+) -> ProcessConfig:
+    out = cfg.out_dir / bag_name(bag)
     return ProcessConfig(
         bag,
-        cfg.out_dir / bag_name(bag),
+        out if part is None else parts_dir(out) / f"{part:03d}",
         cfg.params,
         cfg.topics,
         cfg.storage,
-        None,
+        cfg.png_dir / bag_name(bag) if cfg.png_dir is not None else None,
         False,  # one bar over bags here, not one per bag in every worker's log
         cfg.calibration_report,
+        time_range=time_range,
     )
 
 
+@dataclass(frozen=True)
+class _Job:
+    bag: Path
+    part: int | None = None  # None: the whole bag (or, with merge, all its parts)
+    merge: bool = False
+
+    @property
+    def label(self) -> str:
+        name = bag_name(self.bag)
+        if self.merge:
+            return f"{name}:merge"
+        return name if self.part is None else f"{name}:{self.part:03d}"
+
+
+@dataclass
+class _Split:
+    """A bag cut into parts: their time ranges and, as they end, their rows."""
+
+    ranges: list[tuple[int, int]]
+    pairs: int  # the bag's left images
+    rows: dict[int, dict] = field(default_factory=dict)
+
+    @property
+    def complete(self) -> bool:
+        return len(self.rows) == len(self.ranges)
+
+
+def _plan(cfg: FleetConfig, bag: Path) -> _Split | None:
+    """The parts of a bag to split (kept in <name>.parts/plan.json by the first run, so that a
+    rerun resumes the same parts); None: the bag is processed whole.  A bag with an unfinished
+    whole output is resumed whole."""
+    out = cfg.out_dir / bag_name(bag)
+    plan = parts_dir(out) / PLAN
+    if plan.exists():
+        try:
+            saved = json.loads(plan.read_text())
+            return _Split([tuple(r) for r in saved["ranges"]], int(saved["pairs"]))
+        except (OSError, ValueError, KeyError, TypeError):
+            pass  # unreadable (killed while writing it): planned again, from the same metadata
+    elif not splittable(cfg) or output_state(out) != "absent":
+        return None
+    span = bag_span(bag, cfg.topics)
+    ranges = split_ranges(span, cfg.split_frames) if span is not None else None
+    if ranges is None:
+        return None
+    plan.parent.mkdir(parents=True, exist_ok=True)
+    plan.write_text(json.dumps({"ranges": ranges, "pairs": span[0]}))
+    return _Split(ranges, span[0])
+
+
+def _part_finished(cfg: FleetConfig, bag: Path, part: int) -> dict | None:
+    """The row of a part that a previous run finished (None: not finished)."""
+    out = _process_config(cfg, bag, part).output
+    if output_state(out) != "complete":
+        return None
+    try:
+        written = _metadata_count(out, cfg.topics.disparity)
+    except Exception:  # noqa: BLE001 - unreadable: computed again
+        shutil.rmtree(out, ignore_errors=True)
+        return None
+    return {"status": "skipped", "written": written, "complete": True, "attempts": 0}
+
+
+def _split_result(bag: Path, split: _Split, merged: dict, attempts: int) -> BagResult:
+    """The row of a split bag: its parts' and its merge's."""
+    parts = [split.rows[k] for k in sorted(split.rows)]
+    r = BagResult(bag_name(bag), str(bag), parts=len(split.ranges), pairs=split.pairs)
+    r.written = merged.get("written", 0)
+    r.refused = sum(p.get("refused", 0) for p in parts)
+    r.resumed = sum(p.get("resumed", 0) for p in parts)
+    r.seconds = sum(p.get("seconds", 0.0) for p in parts) + merged.get("seconds", 0.0)
+    r.attempts = max([attempts] + [p.get("attempts", 0) for p in parts])
+    r.worker_pid = merged.get("worker_pid", 0)
+    errors = [
+        f"part {k}: {split.rows[k]['error']}"
+        for k in sorted(split.rows)
+        if split.rows[k].get("error")
+    ]
+    if merged.get("error"):
+        errors.append(merged["error"])
+    r.error = "; ".join(errors)
+    if "written" not in merged:
+        r.status = "failed"
+    elif any(p.get("status") in ("resumed", "skipped") for p in parts):
+        r.status = "resumed"
+    else:
+        r.status = "done"
+    return r
+
+
 class _Pool:
-    """The actors and which bag each is working on; a dead actor is replaced by a fresh one."""
+    """The actors and which job each is working on; a dead actor is replaced by a fresh one."""
 
     def __init__(self, ray, cfg: FleetConfig, n: int):
         self.ray, self.cfg = ray, cfg
         # max_concurrency 2: pid() answers while a bag is processed (the driver never hands one
-        # actor two bags at a time)
+        # actor two jobs at a time)
         self.actor_class = ray.remote(
             num_cpus=cfg.threads_per_worker, max_restarts=0, max_concurrency=2
         )(BagWorker)
         self.idle = [self._start() for _ in range(n)]
-        self.busy: dict = {}  # ObjectRef -> (actor, bag, attempt)
+        self.busy: dict = {}  # ObjectRef -> (actor, job, attempt)
         # the first actor warm (or its load error) before any bag: unusable weights or an ISA
         # the CPU lacks are one error for the run, not one per bag
         error = ray.get(self.idle[0].ready.remote())
@@ -275,28 +433,37 @@ class _Pool:
     def _start(self):
         return self.actor_class.remote(self.cfg.params, self.cfg.threads_per_worker)
 
-    def submit(self, bag: Path, attempt: int) -> None:
+    def submit(self, job: _Job, attempt: int, split: _Split | None) -> None:
         actor = self.idle.pop()
         if self.cfg.on_dispatch is not None:
-            self.cfg.on_dispatch(bag_name(bag), actor)
-        ref = actor.process.remote(_process_config(self.cfg, bag))
-        self.busy[ref] = (actor, bag, attempt)
+            self.cfg.on_dispatch(job.label, actor)
+        if job.merge:
+            parts = [
+                _process_config(self.cfg, job.bag, k).output for k in range(len(split.ranges))
+            ]
+            ref = actor.merge.remote(_process_config(self.cfg, job.bag), parts)
+        elif job.part is None:
+            ref = actor.process.remote(_process_config(self.cfg, job.bag))
+        else:
+            rng = split.ranges[job.part]
+            ref = actor.process.remote(_process_config(self.cfg, job.bag, job.part, rng))
+        self.busy[ref] = (actor, job, attempt)
 
     def next_done(self):
-        """(bag, attempt, row or None for a dead worker, error text)."""
+        """(job, attempt, row or None for a dead worker, error text)."""
         [ref], _ = self.ray.wait(list(self.busy), num_returns=1)
-        actor, bag, attempt = self.busy.pop(ref)
+        actor, job, attempt = self.busy.pop(ref)
         try:
             row = self.ray.get(ref)
         except self.ray.exceptions.RayActorError as exc:
             self.ray.kill(actor)  # gone already; its handle is dropped for a fresh actor
             self.idle.append(self._start())
-            return bag, attempt, None, _first_line(exc)
+            return job, attempt, None, _first_line(exc)
         except self.ray.exceptions.RayTaskError as exc:  # a bug, not bad input: name it, go on
             self.idle.append(actor)
-            return bag, attempt, {"error": _first_line(exc.cause or exc)}, ""
+            return job, attempt, {"error": _first_line(exc.cause or exc)}, ""
         self.idle.append(actor)
-        return bag, attempt, row, ""
+        return job, attempt, row, ""
 
 
 def _first_line(exc: BaseException) -> str:
@@ -356,29 +523,79 @@ def process_many(cfg: FleetConfig) -> FleetReport:
     return report
 
 
+def _jobs(cfg: FleetConfig, todo: list[Path], splits: dict) -> list[tuple[_Job, int]]:
+    """The jobs of the bags to do, in input order: a whole bag, or the unfinished parts of a
+    split one (its merge straight away when a previous run finished them all)."""
+    jobs = []
+    for bag in todo:
+        split = _plan(cfg, bag)
+        if split is None:
+            jobs.append((_Job(bag), 1))
+            continue
+        splits[bag] = split
+        for k in range(len(split.ranges)):
+            done = _part_finished(cfg, bag, k)
+            if done is None:
+                jobs.append((_Job(bag, k), 1))
+            else:
+                split.rows[k] = done
+        if split.complete:
+            jobs.append((_Job(bag, merge=True), 1))
+    return jobs
+
+
 def _run(ray, cfg: FleetConfig, todo: list[Path], rows: dict, report: FleetReport) -> None:
     pool = _Pool(ray, cfg, report.workers)
-    queue = [(bag, 1) for bag in reversed(todo)]  # popped from the end: input order
-    with tqdm(
-        total=len(cfg.bags),
-        initial=len(cfg.bags) - len(todo),
-        unit="bag",
-        desc="bags",
-        disable=None if cfg.progress else True,
-    ) as bar:
+    splits: dict[Path, _Split] = {}
+    queue = list(reversed(_jobs(cfg, todo, splits)))  # popped from the end: input order
+    pairs_total = sum(s.pairs for s in splits.values()) or None
+    off = None if cfg.progress else True
+    with (
+        tqdm(
+            total=len(cfg.bags),
+            initial=len(cfg.bags) - len(todo),
+            unit="bag",
+            desc="bags",
+            disable=off,
+        ) as bags_bar,
+        tqdm(total=pairs_total, unit="pair", desc="pairs", disable=off) as pairs_bar,
+    ):
         while queue or pool.busy:
             while queue and pool.idle:
-                pool.submit(*queue.pop())
-            bag, attempt, row, died = pool.next_done()
+                job, attempt = queue.pop()
+                pool.submit(job, attempt, splits.get(job.bag))
+            job, attempt, row, died = pool.next_done()
             if row is None:
                 report.worker_deaths += 1
                 if attempt < MAX_ATTEMPTS:
                     # first in line: a fresh worker resumes it from the pairs already written
-                    queue.append((bag, attempt + 1))
+                    queue.append((job, attempt + 1))
                     continue
                 row = {"error": f"its worker died {attempt} times (last: {died})"}
-            result = BagResult(bag_name(bag), str(bag), "failed", attempts=attempt)
-            for k, v in row.items():
-                setattr(result, k, v)
-            rows[bag] = result
-            bar.update(1)
+            if not job.merge:
+                pairs_bar.update(max(0, row.get("written", 0) - row.get("resumed", 0)))
+            result = _finish(job, attempt, row, splits, queue)
+            if result is not None:
+                rows[job.bag] = result
+                bags_bar.update(1)
+
+
+def _finish(job: _Job, attempt: int, row: dict, splits: dict, queue: list) -> BagResult | None:
+    """A job's row -> the bag's result once the bag is through (None: parts still out; a split
+    bag whose parts are all complete gets its merge, first in line)."""
+    complete = row.pop("complete", False)
+    if job.part is None and not job.merge:
+        result = BagResult(bag_name(job.bag), str(job.bag), "failed", attempts=attempt)
+        for k, v in row.items():
+            setattr(result, k, v)
+        return result
+    split = splits[job.bag]
+    if job.merge:
+        return _split_result(job.bag, split, row, attempt)
+    split.rows[job.part] = {**row, "complete": complete, "attempts": attempt}
+    if not split.complete:
+        return None
+    if all(r["complete"] for r in split.rows.values()):
+        queue.append((_Job(job.bag, merge=True), 1))
+        return None
+    return _split_result(job.bag, split, {}, attempt)  # the complete parts stay for a rerun

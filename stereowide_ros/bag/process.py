@@ -72,6 +72,9 @@ from .salvage import SalvageReader
 # inside an output bag while it is being written (removed when it is complete): the settings a
 # --resume must repeat
 SIDECAR = "stereowide-process.json"
+# one part of a split bag (bag/fleet.py) reads this much bag time beyond each end of its range, so
+# that a pair whose left image is inside it finds its right image recorded just outside
+SPLIT_MARGIN_NS = 1_000_000_000
 
 
 @dataclass(frozen=True)
@@ -87,6 +90,9 @@ class ProcessConfig:
     calibration_report: bool = False
     # finish the partial output of an interrupted run of the same command
     resume: bool = False
+    # [start, stop) in bag time (ns): only the pairs whose left image was recorded in it, one part
+    # of a bag split over several workers (bag/fleet.py merges the parts); None: the whole bag
+    time_range: tuple[int, int] | None = None
 
     # what is written besides the disparities: the node's publish_* parameters
     @property
@@ -233,6 +239,7 @@ def _settings(cfg: ProcessConfig, storage: str) -> dict:
         "storage": storage,
         "params": {k: v for k, v in asdict(cfg.params).items()},
         "topics": asdict(cfg.topics),
+        "time_range": list(cfg.time_range) if cfg.time_range is not None else None,
     }
 
 
@@ -447,14 +454,46 @@ def _infos(inputs: BagInputs, stamp_ns: int, report: ProcessReport):
     return li, ri
 
 
+def _messages(reader, conns: list, time_range: tuple[int, int] | None):
+    """The messages of ``conns`` in bag order; with ``time_range``, those within SPLIT_MARGIN_NS
+    of it (rosbags reads only those: sqlite3 by timestamp, mcap by its chunk index)."""
+    if time_range is None:
+        yield from reader.messages(conns)
+        return
+    start, stop = max(0, time_range[0] - SPLIT_MARGIN_NS), time_range[1] + SPLIT_MARGIN_NS
+    if isinstance(reader, Reader):
+        yield from reader.messages(conns, start=start, stop=stop)
+        return
+    for conn, ts, raw in reader.messages(conns):  # the salvage reader has no index to seek by
+        if start <= ts < stop:
+            yield conn, ts, raw
+
+
 def iter_pairs(
-    reader: Reader, inputs: BagInputs, sync: PairSynchronizer, bar, report: ProcessReport
+    reader: Reader,
+    inputs: BagInputs,
+    sync: PairSynchronizer,
+    bar,
+    report: ProcessReport,
+    time_range: tuple[int, int] | None = None,
 ) -> Iterator[tuple[int, Image, Image, int]]:
     """(left bag timestamp, left, right, left stamp) for every pair, in bag order; compressed
-    images are decoded first (undecodable ones counted in ``report`` and left out)."""
+    images are decoded first (undecodable ones counted in ``report`` and left out).  With
+    ``time_range`` only the pairs whose left image lies in it, and only the images in it are
+    counted and named in ``report`` (the neighbouring part counts the others)."""
     side_of = {inputs.left.id: "left", inputs.right.id: "right"}
     index = {"left": 0, "right": 0}
-    for conn, bag_ts, raw in reader.messages([inputs.left, inputs.right, *inputs.foreign]):
+    conns = [inputs.left, inputs.right, *inputs.foreign]
+    for conn, bag_ts, raw in _messages(reader, conns, time_range):
+        if time_range is not None and not time_range[0] <= bag_ts < time_range[1]:
+            # read for the pairing only: its errors and its pairs are another part's
+            for item in _margin_image(conn, side_of, bag_ts, raw):
+                for (lbag_ts, lmsg), (_, rmsg), stamp in sync.add(*item):
+                    if time_range[0] <= lbag_ts < time_range[1]:
+                        yield lbag_ts, lmsg, rmsg, stamp
+            continue
+        if time_range is not None and side_of.get(conn.id) == "left":
+            report.left_images += 1
         if conn.id not in side_of:
             report.skipped[f"foreign message type {conn.msgtype} on {conn.topic}"] += 1
             report.errors.append(
@@ -486,11 +525,27 @@ def iter_pairs(
         for (lbag_ts, lmsg), (_, rmsg), stamp in sync.add(
             side, stamp_ns(msg.header), (bag_ts, msg)
         ):
-            yield lbag_ts, lmsg, rmsg, stamp
+            if time_range is None or time_range[0] <= lbag_ts < time_range[1]:
+                yield lbag_ts, lmsg, rmsg, stamp
     # the bag's end: no later image can beat the approximate policy's pending pair (the node would
     # publish it on the next image)
     for (lbag_ts, lmsg), (_, rmsg), stamp in sync.flush():
         yield lbag_ts, lmsg, rmsg, stamp
+
+
+def _margin_image(conn, side_of: dict, bag_ts: int, raw):
+    """The synchroniser's input for an image outside the part's range: as iter_pairs reads it,
+    without counting it (nothing for an unreadable one: the part that owns it names it)."""
+    side = side_of.get(conn.id)
+    if side is None:
+        return
+    try:
+        msg = _deserialize_image(conn, raw)
+        if isinstance(msg, CompressedImage):
+            msg = decode_compressed(msg)
+    except (_Unreadable, ImageConversionError):
+        return
+    yield side, stamp_ns(msg.header), (bag_ts, msg)
 
 
 def _connections(w: Writer, cfg: ProcessConfig) -> dict:
@@ -553,12 +608,13 @@ def _write_disparities(
     cache = RectifyCache(4)
     period = cfg.params.calibration_check_period
     with tqdm(
-        total=report.left_images,
+        total=report.left_images if cfg.time_range is None else None,
         unit="frame",
         desc="disparity",
         disable=None if cfg.progress else True,
     ) as bar:
-        for bag_ts, lmsg, rmsg, stamp in iter_pairs(reader, inputs, sync, bar, report):
+        pairs = iter_pairs(reader, inputs, sync, bar, report, cfg.time_range)
+        for bag_ts, lmsg, rmsg, stamp in pairs:
             if bag_ts in skip:
                 report.written += 1
                 continue
@@ -664,7 +720,8 @@ def process_bag(cfg: ProcessConfig, matcher=None) -> ProcessReport:
     keep = opened = False
     try:
         inputs = open_inputs(reader, cfg.topics, report)
-        report.left_images = reader.topics[inputs.left.topic].msgcount
+        if cfg.time_range is None:  # a part counts its own as it reads them
+            report.left_images = reader.topics[inputs.left.topic].msgcount
         matcher = matcher if matcher is not None else load_matcher(cfg.params)
         kept = _recover(cfg, storage) if resuming else []
         writer = Writer(cfg.output, version=BAG_VERSION, storage_plugin=STORAGES[storage])
@@ -707,3 +764,75 @@ def process_bag(cfg: ProcessConfig, matcher=None) -> ProcessReport:
         reader.close()
         if opened and not keep:
             shutil.rmtree(cfg.output, ignore_errors=True)  # never leave a half-written bag behind
+
+
+def bag_span(bag: Path, topics: BagTopics) -> tuple[int, int, int] | None:
+    """(left images, first bag time, last bag time) from a bag's metadata (nothing is read);
+    None for a bag rosbags cannot open or whose left topic is missing (process names why)."""
+    try:
+        with Reader(bag) as r:
+            conn = _topic_connection(r, topics.left_image, (IMAGE_TYPE, COMPRESSED_TYPE), True)
+            return r.topics[conn.topic].msgcount, r.start_time, r.end_time
+    except (ReaderError, BagError, OSError, KeyError):
+        return None
+
+
+def split_ranges(span: tuple[int, int, int], max_frames: int) -> list[tuple[int, int]] | None:
+    """Bag-time ranges [start, stop) that cut a bag of ``span`` (bag_span) with more than
+    ``max_frames`` left images into parts of about that many, evenly over its time span; None
+    for a bag of at most ``max_frames``."""
+    count, start, end = span
+    parts = -(-count // max_frames)
+    if parts < 2:
+        return None
+    cuts = [start + (end + 1 - start) * i // parts for i in range(parts + 1)]
+    return list(zip(cuts[:-1], cuts[1:]))
+
+
+def merge_parts(cfg: ProcessConfig, parts: list[Path]) -> int:
+    """The complete outputs of a split bag's parts (``cfg`` with each part's ``time_range``, in
+    bag-time order) -> ``cfg.output``, exactly what process_bag writes for the whole bag: the
+    same connections, the pairs in bag-time order and a pair's messages in process_bag's order.
+    A partial ``cfg.output`` (a merge that was killed) is written again; returns the disparity
+    images written."""
+    for part in parts:
+        if output_state(part) != "complete":
+            raise BagError(f"cannot merge {cfg.output}: its part {part} is not complete")
+    state = output_state(cfg.output)
+    if state == "complete":
+        raise BagError(f"refusing to overwrite existing {cfg.output}; choose a new output path")
+    if state == "partial":
+        shutil.rmtree(_interrupted(cfg.output), ignore_errors=True)
+        shutil.rmtree(cfg.output)
+    storage = cfg.storage or bag_storage(cfg.input)
+    writer = Writer(cfg.output, version=BAG_VERSION, storage_plugin=STORAGES[storage])
+    try:
+        writer.open()
+        (cfg.output / SIDECAR).write_text(json.dumps(_settings(cfg, storage)))
+        conns = _connections(writer, cfg)
+        rank = {topic: i for i, topic in enumerate(conns)}
+        written = 0
+        for part in parts:
+            with Reader(part) as r:
+                for ts, group in _by_time(r.messages()):
+                    for topic, raw in sorted(group, key=lambda m: rank[m[0]]):
+                        writer.write(conns[topic], ts, raw)
+                        written += topic == cfg.topics.disparity
+        writer.close()
+    except (ReaderError, WriterError, OSError, sqlite3.Error) as exc:
+        raise BagError(f"cannot merge the parts of {cfg.output}: {exc}") from exc
+    (cfg.output / SIDECAR).unlink()
+    return written
+
+
+def _by_time(messages) -> Iterator[tuple[int, list[tuple[str, bytes]]]]:
+    """(bag time, [(topic, raw)]) for each run of messages at one bag time: one pair's."""
+    ts, group = None, []
+    for conn, t, raw in messages:
+        if t != ts and group:
+            yield ts, group
+            group = []
+        ts = t
+        group.append((conn.topic, raw))
+    if group:
+        yield ts, group

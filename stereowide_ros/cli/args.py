@@ -23,14 +23,22 @@ def nonneg_float(text: str) -> float:
     return v
 
 
-def positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an int: {text}")
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
-    return v
+def _int_at_least(low: int):
+    def convert(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an int: {text}")
+        if v < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {text}")
+        return v
+
+    convert.__name__ = "int"  # argparse names the type in its messages
+    return convert
+
+
+positive_int = _int_at_least(1)
+nonneg_int = _int_at_least(0)
 
 
 def _converter(spec: ParamSpec):

@@ -22,13 +22,20 @@ import rclpy
 from rclpy.signals import SignalHandlerOptions
 
 from ..bag.io import STORAGES, BagError, BagTopics
-from ..bag.fleet import FleetConfig, expand_inputs, process_many
+from ..bag.fleet import SPLIT_FRAMES, FleetConfig, expand_inputs, process_many
 from ..bag.play import PlayConfig, play_bag
 from ..bag.process import ProcessConfig, process_bag
 from ..model.memory import reuse_freed_memory
 from ..pipeline.params import PARAMETERS, NodeParams
 from ..ros.ros_env import apply_dds_profile
-from .args import given_flags, with_profile, add_param_arguments, nonneg_float, positive_int
+from .args import (
+    add_param_arguments,
+    given_flags,
+    nonneg_float,
+    nonneg_int,
+    positive_int,
+    with_profile,
+)
 from .errors import OneLineParser
 
 # every node parameter a bag run can use (diagnostics are the running node's only)
@@ -222,6 +229,23 @@ def _add_process_many(sub, t: BagTopics) -> None:
         metavar="FILE",
         help="write the per-bag table (and the run's totals) here as JSON",
     )
+    pm.add_argument(
+        "--split-frames",
+        type=nonneg_int,
+        default=SPLIT_FRAMES,
+        metavar="N",
+        help="split a bag of more than N left images by time into parts of about N pairs that "
+        "run on different workers, merged into the same output; 0: never split (default "
+        f"{SPLIT_FRAMES}; never with --approximate-sync, --points-every-n > 1, --report or "
+        "--png-dir, whose outputs count the pairs from the bag's start)",
+    )
+    pm.add_argument(
+        "--png-dir",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="also write each bag's colourised disparities to DIR/<name>/, as process --png-dir",
+    )
     pm.add_argument("--no-progress", action="store_true", help="no progress bar")
     pm.add_argument(
         "--report",
@@ -290,6 +314,8 @@ def _process_many_main(a: argparse.Namespace) -> int:
         a.threads_per_worker,
         a.address,
         not a.no_progress,
+        split_frames=a.split_frames,
+        png_dir=a.png_dir,
     )
     report = process_many(cfg)
     print(report.table())
