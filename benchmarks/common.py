@@ -35,14 +35,25 @@ TORCH_CAPS = {
 
 
 def cpu_name() -> str:
-    """/proc/cpuinfo's model name: every speed figure names its CPU."""
+    """/proc/cpuinfo's model name, family and model, and its widest vector ISA: every speed
+    figure names its CPU (a bare "AMD EPYC" names several generations)."""
+    info: dict[str, str] = {}
     try:
         for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+            key, _, value = line.partition(":")
+            info.setdefault(key.strip(), value.strip())
+            if not line.strip():
+                break
     except OSError:
-        pass
-    return "unknown CPU"
+        return "unknown CPU"
+    name = info.get("model name", "unknown CPU")
+    flags = set(info.get("flags", "").split())
+    isa = next(
+        (f for f in ("amx_tile", "avx512_bf16", "avx512f", "avx2", "asimd") if f in flags), ""
+    )
+    family = f"family {info['cpu family']} model {info['model']}" if "cpu family" in info else ""
+    extra = ", ".join(x for x in (family, isa.replace("_tile", "").upper()) if x)
+    return f"{name} ({extra})" if extra else name
 
 
 def module_command(spec_name: str, *args: str) -> list[str]:

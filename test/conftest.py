@@ -2,6 +2,7 @@ import os
 
 import pytest
 
+from stereowide_ros.bag.fleet import LOCAL_RAY_ENV
 from stereowide_ros.ros.ros_env import PROFILE_ENV, shipped_profile, use_local_discovery
 
 # the skips grouped by reason at the end of the run; in CI a skip for a reason outside the allowed
@@ -11,6 +12,9 @@ pytest_plugins = ["skip_policy"]
 # Every rclpy process the tests start (in-process or children) keeps DDS discovery on loopback and
 # uses a domain of its own, so parallel runs and other machines' traffic never mix with ours.
 use_local_discovery()
+# and every local Ray they start listens on loopback only: set before any test module imports ray
+for _key, _value in LOCAL_RAY_ENV.items():
+    os.environ.setdefault(_key, _value)
 
 # The tests' own publishers play camera driver and bag player: like the README tells driver users,
 # they use the shipped large-image Fast DDS profile (benchmarks/bench_dds.py measures the defaults)

@@ -78,6 +78,32 @@ def _config(bags, out, weights, **kw) -> FleetConfig:
     return FleetConfig(tuple(bags), out, params, progress=False, **kw)
 
 
+def test_a_local_ray_uses_and_listens_on_loopback_only(tmp_path):
+    """As process-many starts it, in a fresh process without the tests' environment: Ray's node
+    address, its GCS and every TCP port its processes listen on are 127.0.0.1 (by default Ray
+    turns 127.0.0.1 into the machine's network address and listens there)."""
+    code = (
+        "import psutil, sys\n"
+        "from stereowide_ros.bag.fleet import import_ray, local_ray_options\n"
+        "ray = import_ray(local=True)\n"
+        f"ray.init(num_cpus=1, _temp_dir={str(tempfile.mkdtemp(prefix='swray'))!r}, "
+        "**local_ray_options())\n"
+        "ray.get(ray.remote(lambda: 0).remote())\n"
+        "procs = [psutil.Process()] + psutil.Process().children(recursive=True)\n"
+        "ports = {c.laddr.ip.removeprefix('::ffff:') for p in procs for c in p.net_connections('inet') "
+        "if c.status == psutil.CONN_LISTEN}\n"
+        "print(sorted({n['NodeManagerAddress'] for n in ray.nodes()}), "
+        "ray.get_runtime_context().gcs_address.rsplit(':', 1)[0], sorted(ports))\n"
+        "ray.shutdown()\n"
+    )
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[0] == "['127.0.0.1'] 127.0.0.1 ['127.0.0.1']", out.stdout
+
+
 def test_without_ray_one_line_names_the_extra(tmp_path, monkeypatch, capsys):
     bag = write_synthetic_bag(tmp_path / "a", 1)
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError

@@ -100,6 +100,8 @@ class FleetReport:
     threads_per_worker: int = 0
     worker_deaths: int = 0
     seconds: float = 0.0  # wall time of the run
+    # of which before the first bag was handed out: Ray's start and the first actor's warm-up
+    startup_seconds: float = 0.0
 
     @property
     def failed(self) -> list[BagResult]:
@@ -111,6 +113,7 @@ class FleetReport:
             "threads_per_worker": self.threads_per_worker,
             "worker_deaths": self.worker_deaths,
             "seconds": round(self.seconds, 3),
+            "startup_seconds": round(self.startup_seconds, 3),
             "bags": [asdict(r) for r in self.results],
         }
 
@@ -254,7 +257,19 @@ class BagWorker:
 
 
 # ---------------------------------------------------------------------------------- the driver
-def _import_ray():
+# The environment of a Ray that runs on this machine alone, read when ray is imported.  On Linux
+# Ray turns a requested 127.0.0.1 into the machine's network address (resolve_ip_for_localhost)
+# and its servers listen there, unless "clusters" are off: then every Ray process uses and listens
+# on the loopback address only.  Its usage statistics, which it would send out of the machine,
+# stay off unless the user turns them on.
+LOCAL_RAY_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
+
+
+def import_ray(local: bool):
+    """``ray``; ``local``: for a Ray started here (LOCAL_RAY_ENV, unless the user set those)."""
+    if local:
+        for key, value in LOCAL_RAY_ENV.items():
+            os.environ.setdefault(key, value)
     try:
         import ray
     except ImportError as exc:
@@ -472,11 +487,9 @@ def _first_line(exc: BaseException) -> str:
 
 
 def local_ray_options() -> dict:
-    """ray.init options for a Ray started on this machine alone: every Ray process listens on the
-    loopback address only (by default Ray binds the machine's network address), and Ray's usage
-    statistics, which it would send out of the machine, stay off unless the user turns them on."""
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    return {"include_dashboard": False, "_node_ip_address": "127.0.0.1"}
+    """ray.init options for a Ray started on this machine alone (ray imported by
+    ``import_ray(local=True)``, or with LOCAL_RAY_ENV set before, for it to stay on loopback)."""
+    return {"include_dashboard": False}
 
 
 def _init_ray(ray, address: str | None) -> bool:
@@ -501,7 +514,7 @@ def process_many(cfg: FleetConfig) -> FleetReport:
     """Every bag of ``cfg.bags`` -> ``cfg.out_dir/<name>/`` on a pool of Ray actors; a bag's
     failure is its row's ``error`` (never an exception), BagError only for a run that cannot
     start (no Ray, an output folder that cannot be made)."""
-    ray = _import_ray()
+    ray = import_ray(local=cfg.address is None)
     try:
         cfg.out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -514,7 +527,7 @@ def process_many(cfg: FleetConfig) -> FleetReport:
     try:
         if todo:
             report.workers = min(_worker_count(ray, cfg), len(todo))
-            _run(ray, cfg, todo, rows, report)
+            _run(ray, cfg, todo, rows, report, t0)
     finally:
         if started:
             ray.shutdown()
@@ -544,8 +557,11 @@ def _jobs(cfg: FleetConfig, todo: list[Path], splits: dict) -> list[tuple[_Job, 
     return jobs
 
 
-def _run(ray, cfg: FleetConfig, todo: list[Path], rows: dict, report: FleetReport) -> None:
+def _run(
+    ray, cfg: FleetConfig, todo: list[Path], rows: dict, report: FleetReport, t0: float
+) -> None:
     pool = _Pool(ray, cfg, report.workers)
+    report.startup_seconds = time.perf_counter() - t0
     splits: dict[Path, _Split] = {}
     queue = list(reversed(_jobs(cfg, todo, splits)))  # popped from the end: input order
     pairs_total = sum(s.pairs for s in splits.values()) or None
