@@ -1,7 +1,7 @@
 """The package's layering (docs/design.md, "Layers"): each subpackage imports only from the
-layers below it, ``bag`` and ``ros`` not from each other, and no module imports another module's
-private (underscore) name.  An ``ast`` walk over every module, so a violation fails here before a
-reviewer has to find it."""
+layers below it, ``bag`` and ``ros`` not from each other, no two modules import each other (not
+even inside a function), and no module imports another module's private (underscore) name.
+An ``ast`` walk over every module, so a violation fails here before a reviewer has to find it."""
 
 from __future__ import annotations
 
@@ -105,6 +105,40 @@ def violations(root: Path = PKG) -> list[str]:
             if private and module != name:
                 found.append(f"{rel}:{line}: imports private {', '.join(private)} from {module}")
     return found
+
+
+def mutual_imports(root: Path = PKG) -> list[str]:
+    """Every pair of modules that import each other, at module level or inside a function (a
+    cycle that only works because one side imports late is still a cycle)."""
+    mods = {_module_name(p, root): p for p in root.rglob("*.py")}
+    deps: dict[str, set[str]] = {}
+    for name, path in mods.items():
+        out = set()
+        for _, module, names in imports(path, root):
+            submodules = {f"{module}.{n}" for n in names} & mods.keys()
+            out |= submodules or ({module} & mods.keys())
+        deps[name] = out - {name}
+    pairs = {tuple(sorted((a, b))) for a in deps for b in deps[a] if a in deps.get(b, ())}
+    return [f"{a} and {b} import each other" for a, b in sorted(pairs)]
+
+
+def test_no_two_modules_import_each_other():
+    found = mutual_imports()
+    assert not found, "\n".join(found)
+
+
+def test_a_planted_cycle_is_found(tmp_path):
+    root = tmp_path / "stereowide_ros"
+    (root / "model").mkdir(parents=True)
+    (root / "__init__.py").write_text("")
+    (root / "model" / "__init__.py").write_text("")
+    (root / "model" / "a.py").write_text("from .b import f\n")
+    (root / "model" / "b.py").write_text("def f():\n    from . import a\n")
+    assert mutual_imports(root) == [
+        "stereowide_ros.model.a and stereowide_ros.model.b import each other"
+    ]
+    (root / "model" / "b.py").write_text("def f():\n    pass\n")
+    assert mutual_imports(root) == []
 
 
 def test_the_package_keeps_its_layers():

@@ -66,10 +66,10 @@ def refine(
     the refined (H, W) float32 disparities (invalid pixels unchanged).  The C kernels
     (native/sgm_kernel.c) when they are built, else ``refine_numpy``; both against
     ``refine_reference`` in the tests."""
-    from .sgm import native_kernels
+    # the kernels' drivers directly: sgm.py imports this module (no cycle between the two)
+    from .native import sgm as ns
 
-    ns = native_kernels()
-    if ns is None:
+    if ns.library() is None:
         return refine_numpy(left, right, disp, valid, window, iterations, max_correction, max_step)
     d0 = _start(left, right, disp, valid, window, iterations)
     if d0 is None:
