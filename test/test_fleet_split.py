@@ -257,3 +257,30 @@ def test_a_rerun_keeps_the_finished_parts_and_writes_a_stopped_merge_again(
     assert dispatched == ["b:002", "b:merge"]
     assert _payloads(out / "b") == reference
     assert not parts.exists()
+
+
+def test_parts_of_a_split_run_are_not_used_by_a_run_that_must_not_split(
+    ray_session, tmp_path, weights
+):
+    """A rerun with --report (whose calibration schedule counts pairs from the bag's start)
+    processes the bag whole and drops the parts an earlier split run left."""
+    bag = write_synthetic_bag(tmp_path / "in" / "b", 6, seed=6).path
+    out = tmp_path / "out"
+    parts = parts_dir(out / "b")
+    parts.mkdir(parents=True)
+    plan = split_ranges(bag_span(bag, T), 3)
+    (parts / PLAN).write_text(f'{{"ranges": {[list(r) for r in plan]}, "pairs": 6}}')
+    dispatched = []
+    cfg = FleetConfig(
+        (bag,),
+        out,
+        _params(weights),
+        progress=False,
+        split_frames=3,
+        calibration_report=True,
+        on_dispatch=lambda label, actor: dispatched.append(label),
+    )
+    report = process_many(cfg)
+    assert not report.failed and report.results[0].parts == 1, report.table()
+    assert dispatched == ["b"] and not parts.exists()
+    assert report.results[0].calibration.startswith(("OK", "WARN"))

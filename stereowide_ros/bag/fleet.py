@@ -23,14 +23,15 @@ import json
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import MISSING, asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
 from tqdm import tqdm
 
+from ..pipeline.flags import flag, nonneg_int, positive_int
 from ..pipeline.pair import NodeParams
-from .io import BagError, BagTopics
+from .io import STORAGES, BagError, BagTopics
 from .process import (
     ProcessConfig,
     bag_span,
@@ -54,19 +55,62 @@ PLAN = "plan.json"  # in <name>.parts/: the time ranges of the parts, fixed by t
 
 @dataclass(frozen=True)
 class FleetConfig:
+    """A process-many run; the fields from ``out_dir`` on, but ``params`` and ``topics`` (their
+    own tables) and ``on_dispatch``, are also its flags (cli/bag.py)."""
+
     bags: tuple[Path, ...]  # input bags (expand_inputs), their names unique
-    out_dir: Path
+    out_dir: Path = flag(
+        MISSING, "folder of the output bags", flag="--out", type=Path, required=True, metavar="DIR"
+    )
     params: NodeParams
     topics: BagTopics = BagTopics()
-    storage: str | None = None  # None: each input's storage
-    calibration_report: bool = False
-    workers: int | None = None  # None: the CPUs Ray sees // threads_per_worker, at least 1
-    threads_per_worker: int = 1  # torch threads (and Ray CPUs) of one matcher
-    address: str | None = None  # None: a local Ray started here; "auto", "ray://host:10001"
-    progress: bool = True
+    storage: str | None = flag(
+        None,
+        "storage plugin of the output bags (default: that of each input)",
+        choices=sorted(STORAGES),
+    )
+    calibration_report: bool = flag(
+        False,
+        "also give each bag's calibration health (as process --report) in the JSON report",
+        flag="--report",
+        action="store_true",
+    )
+    workers: int | None = flag(
+        None,
+        "Ray actors, one matcher each (default: the CPUs Ray sees // --threads-per-worker, at "
+        "least 1)",
+        type=positive_int,
+        metavar="N",
+    )
+    threads_per_worker: int = flag(
+        1,
+        "torch threads (and Ray CPUs) of each actor (default 1)",
+        type=positive_int,
+        metavar="T",
+    )
+    address: str | None = flag(
+        None,
+        "an existing Ray cluster: auto (this machine's) or ray://HEAD:10001 (default: a local Ray "
+        "started for the run)",
+        metavar="ADDR",
+    )
+    progress: bool = flag(True, "no progress bar", flag="--no-progress", action="store_false")
     # a bag of more left images is split into parts of about this many (0: never split)
-    split_frames: int = SPLIT_FRAMES
-    png_dir: Path | None = None  # colourised disparities of each bag in png_dir/<name>/
+    split_frames: int = flag(
+        SPLIT_FRAMES,
+        "split a bag of more than N left images by time into parts of about N pairs that run "
+        "on different workers, merged into the same output; 0: never split (default "
+        f"{SPLIT_FRAMES}; never with --approximate-sync, --points-every-n > 1, --report or "
+        "--png-dir, whose outputs count the pairs from the bag's start)",
+        type=nonneg_int,
+        metavar="N",
+    )
+    png_dir: Path | None = flag(
+        None,
+        "also write each bag's colourised disparities to DIR/<name>/, as process --png-dir",
+        type=Path,
+        metavar="DIR",
+    )
     # (bag name, actor) as a bag (or a part of one) is handed to a worker: for monitoring (and
     # the kill tests)
     on_dispatch: Callable[[str, object], None] | None = None
@@ -370,6 +414,10 @@ def _plan(cfg: FleetConfig, bag: Path) -> _Split | None:
     whole output is resumed whole."""
     out = cfg.out_dir / bag_name(bag)
     plan = parts_dir(out) / PLAN
+    if plan.exists() and not splittable(cfg):
+        # split by an earlier run with other settings: its parts cannot make this run's output
+        shutil.rmtree(parts_dir(out))
+        return None
     if plan.exists():
         try:
             saved = json.loads(plan.read_text())
@@ -536,15 +584,19 @@ def process_many(cfg: FleetConfig) -> FleetReport:
     return report
 
 
-def _jobs(cfg: FleetConfig, todo: list[Path], splits: dict) -> list[tuple[_Job, int]]:
+def _jobs(cfg: FleetConfig, todo: list[Path], splits: dict, pairs: dict) -> list[tuple[_Job, int]]:
     """The jobs of the bags to do, in input order: a whole bag, or the unfinished parts of a
-    split one (its merge straight away when a previous run finished them all)."""
+    split one (its merge straight away when a previous run finished them all); ``pairs``: each
+    bag's left images, from its metadata (0 where it cannot be read)."""
     jobs = []
     for bag in todo:
         split = _plan(cfg, bag)
         if split is None:
             jobs.append((_Job(bag), 1))
+            span = bag_span(bag, cfg.topics)
+            pairs[bag] = span[0] if span is not None else 0
             continue
+        pairs[bag] = split.pairs
         splits[bag] = split
         for k in range(len(split.ranges)):
             done = _part_finished(cfg, bag, k)
@@ -563,8 +615,9 @@ def _run(
     pool = _Pool(ray, cfg, report.workers)
     report.startup_seconds = time.perf_counter() - t0
     splits: dict[Path, _Split] = {}
-    queue = list(reversed(_jobs(cfg, todo, splits)))  # popped from the end: input order
-    pairs_total = sum(s.pairs for s in splits.values()) or None
+    pairs: dict[Path, int] = {}
+    queue = list(reversed(_jobs(cfg, todo, splits, pairs)))  # popped from the end: input order
+    pairs_total = sum(pairs.values()) or None
     off = None if cfg.progress else True
     with (
         tqdm(

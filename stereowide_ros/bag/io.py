@@ -20,6 +20,8 @@ from rosbags.interfaces import (
 from rosbags.rosbag2 import Reader, StoragePlugin
 from rosbags.typesys import Stores, get_typestore
 
+from ..pipeline.flags import flag
+
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_TYPE = "sensor_msgs/msg/CompressedImage"  # image_transport's <topic>/compressed
 POINTS_TYPE = "sensor_msgs/msg/PointCloud2"
@@ -40,18 +42,29 @@ class BagError(RuntimeError):
     output...)."""
 
 
+def _topic(default: str, name: str, what: str):
+    return flag(default, f"{what} (default %(default)s)", flag=f"--{name}-topic", metavar="TOPIC")
+
+
 @dataclass(frozen=True)
 class BagTopics:
-    """Absolute topic names: the node's relative names resolved in the root namespace."""
+    """Absolute topic names: the node's relative names resolved in the root namespace; each
+    field is a flag of stereowide-bag process / process-many."""
 
-    left_image: str = "/stereo/left/image_rect"
-    right_image: str = "/stereo/right/image_rect"
-    left_info: str = "/stereo/left/camera_info"
-    right_info: str = "/stereo/right/camera_info"
-    disparity: str = "/stereo/disparity"
-    confidence: str = "/stereo/disparity/confidence"
-    depth: str = "/stereo/depth"
-    points: str = "/stereo/points2"
+    left_image: str = _topic(
+        "/stereo/left/image_rect", "left", "left image topic (Image or CompressedImage)"
+    )
+    right_image: str = _topic(
+        "/stereo/right/image_rect", "right", "right image topic (Image or CompressedImage)"
+    )
+    left_info: str = _topic("/stereo/left/camera_info", "left-info", "left camera_info topic")
+    right_info: str = _topic("/stereo/right/camera_info", "right-info", "right camera_info topic")
+    disparity: str = _topic("/stereo/disparity", "output", "DisparityImage topic written")
+    confidence: str = _topic(
+        "/stereo/disparity/confidence", "confidence", "confidence topic written with --confidence"
+    )
+    depth: str = _topic("/stereo/depth", "depth", "depth topic written with --depth")
+    points: str = _topic("/stereo/points2", "points", "point cloud topic written with --points")
 
 
 def typestore():

@@ -17,19 +17,48 @@ from rosbags.interfaces import Qos, QosDurability, QosReliability
 from rosbags.rosbag2 import Reader, ReaderError
 from rosgraph_msgs.msg import Clock
 
+from ..pipeline.flags import flag, nonneg_float
 from .io import COMPRESSED_TYPE, IMAGE_TYPE, PLAYBACK_DEPTH, BagError, ros_message_type
 
 
 @dataclass(frozen=True)
 class PlayConfig:
+    """A playback; the fields from ``rate`` to ``topics`` are also ``stereowide-bag play``'s
+    flags (cli/bag.py)."""
+
     bag: Path
-    rate: float = 1.0
-    clock: bool = False
-    clock_hz: float = 40.0
-    delay_s: float = 0.0
-    wait_for_subscribers: int = 0
-    wait_timeout_s: float = 15.0
-    topics: tuple[str, ...] = ()  # empty: all
+    rate: float = flag(1.0, "playback speed factor (default 1.0)", type=float)
+    clock: bool = flag(
+        False, "publish bag time on /clock (for use_sim_time nodes)", action="store_true"
+    )
+    clock_hz: float = flag(40.0, "/clock publish rate, Hz of wall time (default 40)", type=float)
+    delay_s: float = flag(
+        0.0,
+        "wall seconds to wait (publishing /clock at the start time) before the first message",
+        flag="--delay",
+        type=nonneg_float,
+        metavar="S",
+    )
+    wait_for_subscribers: int = flag(
+        0,
+        "before playing, wait until every image topic has at least N subscriptions",
+        type=int,
+        metavar="N",
+    )
+    wait_timeout_s: float = flag(
+        15.0,
+        "give up waiting for subscribers after S seconds (exit code 2; default 15)",
+        flag="--wait-timeout",
+        type=nonneg_float,
+        metavar="S",
+    )
+    topics: tuple[str, ...] = flag(  # empty: all
+        (),
+        "play only these topics (default all)",
+        parse=tuple,
+        nargs="+",
+        metavar="TOPIC",
+    )
     ack_timeout_s: float = 5.0
 
 

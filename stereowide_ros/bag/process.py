@@ -52,6 +52,7 @@ from ..pipeline.pair import (
     valid_camera_info,
 )
 from ..camera.rectify import RectifyCache
+from ..pipeline.flags import flag
 from ..camera.sync import PairSynchronizer, StampCache
 from .io import (
     BAG_VERSION,
@@ -79,17 +80,38 @@ SPLIT_MARGIN_NS = 1_000_000_000
 
 @dataclass(frozen=True)
 class ProcessConfig:
+    """One bag's run; the fields from ``storage`` on are also ``stereowide-bag process``'s flags
+    (cli/bag.py), the node parameters and topics come from their own tables."""
+
     input: Path
     output: Path
     params: NodeParams  # the node's parameters: the same computation as the node
     topics: BagTopics = BagTopics()
-    storage: str | None = None  # None: the input's storage
-    png_dir: Path | None = None
-    progress: bool = True
+    storage: str | None = flag(
+        None,
+        "storage plugin of the output bag (default: that of the input)",
+        choices=sorted(STORAGES),
+    )
+    png_dir: Path | None = flag(
+        None, "write a colorized PNG per frame here", type=Path, metavar="DIR"
+    )
+    progress: bool = flag(True, "no progress bar", flag="--no-progress", action="store_false")
     # the calibration health over the bag (every params.calibration_check_period-th pair)
-    calibration_report: bool = False
+    calibration_report: bool = flag(
+        False,
+        "also print the calibration health of the bag: the vertical misalignment of the "
+        "(rectified) pairs, checked every --calibration-check-period pairs, as the node's "
+        "/diagnostics calibration status",
+        flag="--report",
+        action="store_true",
+    )
     # finish the partial output of an interrupted run of the same command
-    resume: bool = False
+    resume: bool = flag(
+        False,
+        "finish the partial OUTPUT_BAG of an interrupted run of the same command: its "
+        "complete pairs are kept, the rest computed",
+        action="store_true",
+    )
     # [start, stop) in bag time (ns): only the pairs whose left image was recorded in it, one part
     # of a bag split over several workers (bag/fleet.py merges the parts); None: the whole bag
     time_range: tuple[int, int] | None = None

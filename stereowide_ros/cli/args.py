@@ -5,7 +5,6 @@ No torch, no rclpy."""
 from __future__ import annotations
 
 import argparse
-import math
 from dataclasses import MISSING, fields, replace
 from typing import Any, Iterable
 
@@ -14,31 +13,6 @@ from ..pipeline.params import BY_NAME, NodeParams, ParamSpec, profile_defaults
 from ..pipeline.flags import flag_name
 
 SGM_PARAMETERS = ("sgm_p1", "sgm_p2", "sgm_paths", "sgm_p2_gradient", "fill_holes")
-
-
-def nonneg_float(text: str) -> float:
-    v = float(text)
-    if not math.isfinite(v) or v < 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return v
-
-
-def _int_at_least(low: int):
-    def convert(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not an int: {text}")
-        if v < low:
-            raise argparse.ArgumentTypeError(f"must be >= {low}, got {text}")
-        return v
-
-    convert.__name__ = "int"  # argparse names the type in its messages
-    return convert
-
-
-positive_int = _int_at_least(1)
-nonneg_int = _int_at_least(0)
 
 
 def _converter(spec: ParamSpec):

@@ -8,6 +8,7 @@ its configs with it; no torch, no ROS."""
 
 from __future__ import annotations
 
+import argparse
 import math
 from dataclasses import field
 
@@ -81,3 +82,29 @@ def shown(v) -> str:
     if isinstance(v, (tuple, list)):
         return " ".join(map(str, v)) or "nothing"
     return repr(v) if isinstance(v, str) else str(v)
+
+
+# ``type=`` of flags: argparse's one-line message for a bad value
+def nonneg_float(text: str) -> float:
+    v = float(text)
+    if not math.isfinite(v) or v < 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return v
+
+
+def _int_at_least(low: int):
+    def convert(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an int: {text}")
+        if v < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {text}")
+        return v
+
+    convert.__name__ = "int"  # argparse names the type in its messages
+    return convert
+
+
+positive_int = _int_at_least(1)
+nonneg_int = _int_at_least(0)
