@@ -157,8 +157,10 @@ def _compute_alone(a, bags: list[Path], root: Path) -> list[float]:
     import torch
 
     from stereowide_ros.bag.process import ProcessConfig, load_matcher, process_bag
+    from stereowide_ros.model.memory import reuse_freed_memory
 
     torch.set_num_threads(os.cpu_count())
+    reuse_freed_memory()  # as stereowide-bag process and every fleet worker do
     params = _profile_params(a)
     matcher = load_matcher(params)
     warm = ProcessConfig(bags[0], root / "warm", params, progress=False)

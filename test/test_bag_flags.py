@@ -80,7 +80,7 @@ def test_flags_reach_their_fields():
     assert (values["split_frames"], values["storage"], values["png_dir"]) == (0, "mcap", Path("p"))
     assert config_values(BagTopics, a)["left_image"] == "/l"
     argv = ["play", "b", "--topics", "/a", "/b", "--delay", "1.5", "--wait-timeout", "2"]
-    values = config_values(PlayConfig, bag_cli.build_parser().parse_args(argv))
+    values = config_values(PlayConfig, bag_cli.build_parser().parse_args(argv), bag_cli.PLAY_SET)
     assert values["topics"] == ("/a", "/b") and values["delay_s"] == 1.5
     assert values["wait_timeout_s"] == 2.0
 
