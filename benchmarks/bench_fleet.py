@@ -241,6 +241,17 @@ def _fleet_run(a, bags: list[Path], out: Path, kills: int = 0):
     return report, time.perf_counter() - t0, killed
 
 
+def _dispatch_gap(results) -> float:
+    """Mean seconds on a worker from the end of one bag to the start of its next one."""
+    by_worker: dict[int, list] = {}
+    for r in results:
+        by_worker.setdefault(r.worker_pid, []).append((r.started_at, r.ended_at))
+    gaps = [
+        b[0] - a[1] for runs in by_worker.values() for a, b in zip(sorted(runs), sorted(runs)[1:])
+    ]
+    return sum(gaps) / len(gaps) if gaps else 0.0
+
+
 def compare(a) -> int:
     from stereowide_ros.bag.synthetic import write_synthetic_bag
 
@@ -277,6 +288,7 @@ def compare(a) -> int:
         # it out, its result, an idle worker at the end
         overhead = ((fleet_wall - start) * fleet.workers - busy) / a.bags
         bag_compute = sum(alone) / a.bags
+        gap = _dispatch_gap(fleet.results)
         print(
             f"sequential stereowide-bag process x {a.bags}: {sum(seq):.1f} s "
             f"({sum(seq) / a.bags:.2f} s per bag)"
@@ -296,6 +308,12 @@ def compare(a) -> int:
             "per-bag overhead on warm workers ((wall - start) x workers - their bag time, per "
             f"bag): "
             f"{overhead:.2f} s = {100 * overhead / bag_compute:.1f} % of a bag's compute"
+        )
+        print(
+            f"of which between two bags on one worker (Ray's dispatch: the end of one to the "
+            f"start of the next): {gap * 1e3:.1f} ms = {100 * gap / bag_compute:.2f} % of a bag's "
+            "compute; the rest is the workers' warm-up after the first and the last bags' "
+            "imbalance"
         )
         print(f"payloads identical to the sequential runs: {same}; every pair once: {once}")
         per_frame_1t = busy / (a.bags * a.frames)  # one worker's seconds per frame, 1 thread

@@ -133,6 +133,13 @@ def test_every_bag_as_the_single_bag_tool_writes_it(ray_session, tmp_path, weigh
         ("c", "done", 4),
     ]
     assert len({b["worker_pid"] for b in got["bags"]}) == 2  # both workers were used
+    # the timeline on the workers: each bag after its start, one worker's bags one at a time
+    assert all(0 < b["started_at"] < b["ended_at"] for b in got["bags"])
+    for pid in {b["worker_pid"] for b in got["bags"]}:
+        runs = sorted(
+            (b["started_at"], b["ended_at"]) for b in got["bags"] if b["worker_pid"] == pid
+        )
+        assert all(x[1] <= y[0] for x, y in zip(runs, runs[1:])), runs
     assert "bag" in table and "refused" in table and "3 bag(s)" in table
     for bag in bags:
         assert _payloads(out / bag.name) == _single(bag, tmp_path / "ref" / bag.name, weights)

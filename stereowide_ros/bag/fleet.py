@@ -128,6 +128,9 @@ class BagResult:
     attempts: int = 0  # workers it was handed to (more than one: a worker died)
     resumed: int = 0  # pairs kept from an interrupted run
     worker_pid: int = 0
+    # on the worker's clock (time.time()), this run: when it began and ended there (0: skipped)
+    started_at: float = 0.0
+    ended_at: float = 0.0
     parts: int = 1  # the parts it was split into (1: processed whole)
     calibration: str = ""  # with calibration_report
     error: str = ""
@@ -264,15 +267,15 @@ class BagWorker:
     def process(self, cfg: ProcessConfig) -> dict:
         """``cfg`` (a bag or a part of one) processed, resumed where a partial output is there:
         the BagResult fields, and ``complete``: whether its output is whole."""
-        t0 = time.perf_counter()
+        t0, started = time.perf_counter(), time.time()
         if self.error:
             return {"error": self.error, "complete": False}
         resume = output_state(cfg.output) == "partial"
-        row = {"worker_pid": os.getpid()}
+        row = {"worker_pid": os.getpid(), "started_at": started}
         try:
             report = process_bag(replace(cfg, resume=resume), self.matcher)
         except BagError as exc:
-            row.update(error=str(exc), seconds=time.perf_counter() - t0)
+            row.update(error=str(exc), seconds=time.perf_counter() - t0, ended_at=time.time())
             return {**row, "complete": output_state(cfg.output) == "complete"}
         row.update(
             status="resumed" if report.resumed else "done",
@@ -283,6 +286,7 @@ class BagWorker:
             seconds=time.perf_counter() - t0,
             error=report.error_line(cfg.output) if report.errors else "",
             complete=True,
+            ended_at=time.time(),
         )
         if cfg.calibration_report:
             level, text = report.calibration()
@@ -291,13 +295,19 @@ class BagWorker:
 
     def merge(self, cfg: ProcessConfig, parts: list[Path]) -> dict:
         """A split bag's complete parts merged into ``cfg.output``, then the parts removed."""
-        t0 = time.perf_counter()
+        t0, started = time.perf_counter(), time.time()
         try:
             written = merge_parts(cfg, parts)
         except BagError as exc:
             return {"error": str(exc), "seconds": time.perf_counter() - t0}
         shutil.rmtree(parts_dir(cfg.output), ignore_errors=True)
-        return {"written": written, "seconds": time.perf_counter() - t0, "worker_pid": os.getpid()}
+        return {
+            "written": written,
+            "seconds": time.perf_counter() - t0,
+            "worker_pid": os.getpid(),
+            "started_at": started,
+            "ended_at": time.time(),
+        }
 
 
 # ---------------------------------------------------------------------------------- the driver
@@ -458,6 +468,9 @@ def _split_result(bag: Path, split: _Split, merged: dict, attempts: int) -> BagR
     r.seconds = sum(p.get("seconds", 0.0) for p in parts) + merged.get("seconds", 0.0)
     r.attempts = max([attempts] + [p.get("attempts", 0) for p in parts])
     r.worker_pid = merged.get("worker_pid", 0)
+    starts = [p["started_at"] for p in parts if p.get("started_at")]
+    r.started_at = min(starts) if starts else 0.0
+    r.ended_at = merged.get("ended_at", 0.0)
     errors = [
         f"part {k}: {split.rows[k]['error']}"
         for k in sorted(split.rows)
