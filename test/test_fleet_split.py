@@ -284,3 +284,16 @@ def test_parts_of_a_split_run_are_not_used_by_a_run_that_must_not_split(
     assert not report.failed and report.results[0].parts == 1, report.table()
     assert dispatched == ["b"] and not parts.exists()
     assert report.results[0].calibration.startswith(("OK", "WARN"))
+
+
+def test_png_dir_gets_each_bags_pictures_in_a_folder_of_its_name(ray_session, tmp_path, weights):
+    from stereowide_ros.cli.bag import main
+
+    for name, n in (("a", 3), ("b", 2)):
+        write_synthetic_bag(tmp_path / "in" / name, n, seed=len(name) + n)
+    out, png = tmp_path / "out", tmp_path / "png"
+    args = [str(tmp_path / "in" / "*"), "--out", str(out), "--png-dir", str(png)]
+    flags = ["--weights", weights, "--no-compile", "--max-disparity", "16", "--no-progress"]
+    assert main(["process-many", *args, *flags]) == 0
+    assert sorted(p.name for p in png.iterdir()) == ["a", "b"]
+    assert [len(list((png / n).glob("*.png"))) for n in ("a", "b")] == [3, 2]
