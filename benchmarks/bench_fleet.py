@@ -112,32 +112,11 @@ def _fleet(a, bags: list[Path], root: Path, workers: int) -> tuple[float, float]
     return report.seconds, report.seconds - busy
 
 
-def _payloads(path: Path) -> list:
-    """(topic, bag time, pixels and fields) of every message of an output bag: what must be
-    identical between two runs (the CDR bytes also hold padding that differs run to run)."""
-    from rclpy.serialization import deserialize_message
-    from rosbags.rosbag2 import Reader
-    from sensor_msgs.msg import Image
-    from stereo_msgs.msg import DisparityImage
-
-    out = []
-    with Reader(path) as r:
-        for c, ts, raw in r.messages():
-            if c.msgtype == "stereo_msgs/msg/DisparityImage":
-                m = deserialize_message(bytes(raw), DisparityImage)
-                extra = (m.f, m.t, m.min_disparity, m.max_disparity, m.delta_d)
-                out.append((c.topic, ts, bytes(m.image.data), str(m.header), extra))
-            elif c.msgtype == "sensor_msgs/msg/Image":
-                m = deserialize_message(bytes(raw), Image)
-                out.append((c.topic, ts, bytes(m.data), str(m.header), (m.encoding,)))
-            else:  # a point cloud: its bytes are its data
-                out.append((c.topic, ts, bytes(raw), "", ()))
-    return out
-
-
 def _once_each(path: Path, topic: str, frames: int) -> bool:
     """The output holds ``frames`` disparity images, at distinct stamps: nothing twice."""
-    stamps = [ts for t, ts, *_ in _payloads(path) if t == topic]
+    from stereowide_ros.bag.process import output_payloads
+
+    stamps = [ts for t, ts, *_ in output_payloads(path) if t == topic]
     return len(stamps) == frames == len(set(stamps))
 
 
@@ -253,6 +232,7 @@ def _dispatch_gap(results) -> float:
 
 
 def compare(a) -> int:
+    from stereowide_ros.bag.process import output_payloads
     from stereowide_ros.bag.synthetic import write_synthetic_bag
 
     topic = "/stereo/disparity"
@@ -278,7 +258,8 @@ def compare(a) -> int:
         fleet, fleet_wall, _ = _fleet_run(a, bags, root / "fleet")
         assert not fleet.failed, fleet.table()
         same = all(
-            _payloads(root / "fleet" / b.name) == _payloads(root / "seq" / b.name) for b in bags
+            output_payloads(root / "fleet" / b.name) == output_payloads(root / "seq" / b.name)
+            for b in bags
         )
         once = all(_once_each(root / "fleet" / b.name, topic, a.frames) for b in bags)
         busy = sum(r.seconds for r in fleet.results)
@@ -329,7 +310,7 @@ def compare(a) -> int:
         if a.kills:
             kr, kwall, killed = _fleet_run(a, bags, root / "killed", a.kills)
             ok = not kr.failed and all(
-                _payloads(root / "killed" / b.name) == _payloads(root / "seq" / b.name)
+                output_payloads(root / "killed" / b.name) == output_payloads(root / "seq" / b.name)
                 for b in bags
             )
             once = all(_once_each(root / "killed" / b.name, topic, a.frames) for b in bags)

@@ -14,13 +14,10 @@ import threading
 import time
 
 import pytest
-from rclpy.serialization import deserialize_message
-from rosbags.rosbag2 import Reader
-from sensor_msgs.msg import Image
-from stereo_msgs.msg import DisparityImage
 
 from stereowide_ros.bag.fleet import FleetConfig, local_ray_options, process_many
 from stereowide_ros.bag.io import BagTopics
+from stereowide_ros.bag.process import output_payloads
 from stereowide_ros.bag.salvage import SalvageReader
 from stereowide_ros.bag.synthetic import write_synthetic_bag
 from stereowide_ros.cli.bag import main
@@ -43,26 +40,10 @@ def ray_session():
     shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _payloads(path):
-    """(topic, bag time, image bytes and fields) of every message: what must be identical (the
-    CDR bytes of two identical runs may differ)."""
-    out = []
-    with Reader(path) as r:
-        for c, ts, raw in r.messages():
-            if c.topic == TOPIC:
-                m = deserialize_message(bytes(raw), DisparityImage)
-                fields = (m.header, m.f, m.t, m.min_disparity, m.max_disparity, m.delta_d)
-                out.append((c.topic, ts, bytes(m.image.data), fields))
-            else:
-                m = deserialize_message(bytes(raw), Image)
-                out.append((c.topic, ts, bytes(m.data), m.header))
-    return out
-
-
 def _single(bag, out, weights):
     """The single-bag tool's output, the reference."""
     assert main(["process", str(bag), str(out), "--weights", weights, *FLAGS]) == 0
-    return _payloads(out)
+    return output_payloads(out)
 
 
 def _written(out) -> int:
@@ -142,7 +123,9 @@ def test_every_bag_as_the_single_bag_tool_writes_it(ray_session, tmp_path, weigh
         assert all(x[1] <= y[0] for x, y in zip(runs, runs[1:])), runs
     assert "bag" in table and "refused" in table and "3 bag(s)" in table
     for bag in bags:
-        assert _payloads(out / bag.name) == _single(bag, tmp_path / "ref" / bag.name, weights)
+        assert output_payloads(out / bag.name) == _single(
+            bag, tmp_path / "ref" / bag.name, weights
+        )
 
 
 def test_killed_worker_has_its_bag_resumed_identically(ray_session, tmp_path, weights):
@@ -166,7 +149,7 @@ def test_killed_worker_has_its_bag_resumed_identically(ray_session, tmp_path, we
     row = {r.bag: r for r in report.results}["big"]
     assert row.attempts == 2 and row.status == "resumed" and row.resumed >= 2, row
     assert row.written == 30
-    assert _payloads(out / "big") == _single(big, tmp_path / "ref", weights)
+    assert output_payloads(out / "big") == _single(big, tmp_path / "ref", weights)
     assert not (out / "big" / "stereowide-process.json").exists()
 
 
@@ -214,4 +197,4 @@ def test_a_rerun_completes_an_interrupted_run_without_redoing(ray_session, tmp_p
     assert rows["done"].status == "skipped" and rows["done"].written == 3
     assert {p: p.stat().st_mtime_ns for p in (out / "done").iterdir()} == before
     assert rows["part"].status == "resumed" and rows["part"].resumed >= 2, rows["part"]
-    assert _payloads(out / "part") == _single(part, tmp_path / "ref", weights)
+    assert output_payloads(out / "part") == _single(part, tmp_path / "ref", weights)

@@ -12,10 +12,7 @@ import time
 from dataclasses import replace
 
 import pytest
-from rclpy.serialization import deserialize_message
 from rosbags.rosbag2 import Reader, Writer
-from sensor_msgs.msg import Image
-from stereo_msgs.msg import DisparityImage
 
 from stereowide_ros.bag.fleet import (
     PLAN,
@@ -27,6 +24,7 @@ from stereowide_ros.bag.fleet import (
 )
 from stereowide_ros.bag.io import BAG_VERSION, STORAGES, BagTopics, bag_qos, typestore
 from stereowide_ros.bag.process import (
+    output_payloads,
     SIDECAR,
     ProcessConfig,
     bag_span,
@@ -47,22 +45,6 @@ def _params(weights, **kw) -> NodeParams:
     return NodeParams(
         weights=weights, use_compile=False, max_disparity=16, publish_depth=True, **kw
     )
-
-
-def _payloads(path):
-    """(topic, bag time, the message's fields and pixels) of every message, in the reader's
-    order: what must be identical (the CDR bytes of two identical runs differ in their padding)."""
-    out = []
-    with Reader(path) as r:
-        for c, ts, raw in r.messages():
-            if c.topic == T.disparity:
-                m = deserialize_message(bytes(raw), DisparityImage)
-                fields = (m.header, m.f, m.t, m.min_disparity, m.max_disparity, m.delta_d)
-                out.append((c.topic, ts, bytes(m.image.data), m.image.header, fields))
-            else:
-                m = deserialize_message(bytes(raw), Image)
-                out.append((c.topic, ts, bytes(m.data), m.header, (m.encoding, m.step)))
-    return out
 
 
 def _lagging_bag(tmp_path, n, storage="sqlite3", seed=3):
@@ -125,7 +107,7 @@ def test_parts_merged_are_the_whole_bag_across_a_cut_between_left_and_right(
     assert (written, lefts) == (9, 9)  # every pair once, in the part of its left image
     merged = ProcessConfig(bag, tmp_path / "merged", params, progress=False)
     assert merge_parts(merged, parts) == 9
-    assert _payloads(merged.output) == _payloads(whole)
+    assert output_payloads(merged.output) == output_payloads(whole)
     assert not (merged.output / SIDECAR).exists()
     with Reader(merged.output) as a, Reader(whole) as b:
         assert [c.topic for c in a.connections] == [c.topic for c in b.connections]
@@ -149,7 +131,7 @@ def test_a_stopped_merge_is_written_again_and_a_complete_output_is_never_overwri
     (out / SIDECAR).write_text("{}")  # a merge killed right after it began
     merge_parts(ProcessConfig(bag, out, params), parts)
     process_bag(ProcessConfig(bag, tmp_path / "whole", params, progress=False))
-    assert _payloads(out) == _payloads(tmp_path / "whole")
+    assert output_payloads(out) == output_payloads(tmp_path / "whole")
     with pytest.raises(Exception, match="refusing to overwrite"):
         merge_parts(ProcessConfig(bag, out, params), parts)
 
@@ -224,7 +206,7 @@ def test_a_split_bag_with_a_killed_worker_is_the_single_process_output(
     assert row.attempts == 2 and row.resumed >= 1
     # the three parts ran on both workers
     assert {f"{bag.name}:{k:03d}" for k in range(3)} <= set(actors)
-    assert _payloads(out / bag.name) == _payloads(whole)
+    assert output_payloads(out / bag.name) == output_payloads(whole)
     assert not parts_dir(out / bag.name).exists()
 
 
@@ -237,7 +219,7 @@ def test_a_rerun_keeps_the_finished_parts_and_writes_a_stopped_merge_again(
     # what a driver killed during the merge leaves: the plan, complete parts, a partial output
     first = process_many(cfg)
     assert not first.failed and first.results[0].parts == 3, first.table()
-    reference = _payloads(out / "b")
+    reference = output_payloads(out / "b")
     shutil.rmtree(out)
     parts = parts_dir(out / "b")
     plan = split_ranges(bag_span(bag, T), 5)
@@ -255,7 +237,7 @@ def test_a_rerun_keeps_the_finished_parts_and_writes_a_stopped_merge_again(
     assert not report.failed and row.written == 12 and row.status == "resumed", report.table()
     # the finished parts are merged as they are, not computed again
     assert dispatched == ["b:002", "b:merge"]
-    assert _payloads(out / "b") == reference
+    assert output_payloads(out / "b") == reference
     assert not parts.exists()
 
 

@@ -26,7 +26,8 @@ import numpy as np
 from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.interfaces import Connection
 from rosbags.rosbag2 import Reader, ReaderError, Writer, WriterError
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
+from stereo_msgs.msg import DisparityImage
 from tqdm import tqdm
 
 from ..camera import calib_health
@@ -858,3 +859,25 @@ def _by_time(messages) -> Iterator[tuple[int, list[tuple[str, bytes]]]]:
         group.append((conn.topic, raw))
     if group:
         yield ts, group
+
+
+def output_payloads(path: Path) -> list[tuple]:
+    """(topic, bag time, pixels or points, the other fields) of every message of an output bag,
+    in the reader's order: what two runs of the same computation must share (their CDR bytes also
+    hold alignment padding, which differs from run to run)."""
+    out = []
+    with Reader(path) as r:
+        for c, ts, raw in r.messages():
+            if c.msgtype == DISPARITY_TYPE:
+                m = deserialize_message(bytes(raw), DisparityImage)
+                rest = (m.header, m.image.header, m.image.encoding, m.f, m.t)
+                rest += (m.min_disparity, m.max_disparity, m.delta_d)
+                out.append((c.topic, ts, bytes(m.image.data), rest))
+            elif c.msgtype == POINTS_TYPE:
+                m = deserialize_message(bytes(raw), PointCloud2)
+                rest = (m.header, m.height, m.width, m.fields, m.point_step, m.is_dense)
+                out.append((c.topic, ts, bytes(m.data), rest))
+            else:  # depth and confidence images
+                m = deserialize_message(bytes(raw), Image)
+                out.append((c.topic, ts, bytes(m.data), (m.header, m.encoding, m.step)))
+    return out
