@@ -1,5 +1,5 @@
 """``stereowide-adapt``: the flags of training/adapt.py's AdaptConfig, one per field, from its
-metadata (training/flags.py), and the source's own."""
+metadata (pipeline/flags.py), and the source's own."""
 
 from __future__ import annotations
 

@@ -53,7 +53,7 @@ from ..model.network import InferenceConfig, cpu_has_bf16
 from .adapt_source import SourceFrame, source_digest
 from .pseudo_labels import LabelCache, NodeOutput, cached_node_output, labels_from, node_output
 from ..model.sgm import PRECISIONS
-from .flags import flag
+from ..pipeline.flags import flag
 from .guard import REQUIRED_PRECISION, GuardRule, best_measured, default_rule
 from .self_score import frame_score, mean_score
 from .loop import progress_bar, restore_sampler, run_steps, sampler_state

@@ -40,7 +40,16 @@ from ..model.correlation import combine_taps, head_weights, projection_weights
 from ..model.matcher import resolve_device
 from ..model.network import NetworkConfig, StereoNetwork, cpu_has_bf16
 from ..model.siamese import SiameseConfig
-from .flags import each_value, flag, flag_name, float_min, fraction, int_min, optional, shown
+from ..pipeline.flags import (
+    each_value,
+    flag,
+    flag_name,
+    float_min,
+    fraction,
+    int_min,
+    optional,
+    shown,
+)
 from .loop import masked_loss, progress_bar, restore_sampler, run_steps, sampler_state
 
 log = logging.getLogger("stereowide.train")
