@@ -23,7 +23,7 @@ ALLOWED = (
             r"|cannot run the avx2 variant"
             r"|no AMX-BF16 here"
             r"|the native run of the comparison needs the avx2 kernels"
-            r"|^auto is \w+ here: "
+            r"|^auto is [\w+]+ here: "
         ),
     ),
     ("no qemu-user (or one too old) to emulate another CPU", re.compile(r"qemu-user")),

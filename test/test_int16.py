@@ -16,7 +16,12 @@ from stereowide_ros.evaluation.metrics import evaluate_frame, interpolate_backgr
 from stereowide_ros.model import native
 from stereowide_ros.model.correlation import LearnedCorrelation, learned_fast, learned_reference
 from stereowide_ros.model.native import corr as native_corr
-from stereowide_ros.model.network import arithmetic, cpu_has_bf16, int16_correlation
+from stereowide_ros.model.network import (
+    arithmetic,
+    cpu_has_bf16,
+    int8_features,
+    int16_correlation,
+)
 from stereowide_ros.training.pseudo_labels import LabelCache, cached_node_output
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -214,12 +219,15 @@ def test_arithmetic_names_what_runs():
     assert arithmetic("int16", cpu, native_kernel=False) == "fp32"
     assert arithmetic("int16", cpu, learned=False) == "fp32"
     assert arithmetic("bf16", cpu) == "bf16"  # explicit bf16 keeps the fp32 correlation
-    features = "bf16" if cpu_has_bf16() else "fp32"
+    features = "bf16" if cpu_has_bf16() else ("int8" if int8_features("auto", cpu) else "fp32")
     if int16_correlation("auto", cpu):
-        want = "int16" if features == "fp32" else "bf16+int16"
+        want = "int16" if features == "fp32" else f"{features}+int16"
     else:
         want = features
     assert arithmetic("auto", cpu) == want
+    if int8_features("int8", cpu):  # the int8 towers always pair with the int16 correlation
+        assert arithmetic("int8", cpu) == "int8+int16"
+        assert arithmetic("int8", cpu, native_kernel=False) == "int8"
 
 
 def test_label_cache_is_keyed_on_the_arithmetic_that_ran(tmp_path):
@@ -237,11 +245,12 @@ def test_label_cache_is_keyed_on_the_arithmetic_that_ran(tmp_path):
 
     assert run("auto") == 1
     resolved = arithmetic("auto", torch.device("cpu"))
-    if resolved in ("fp32", "int16", "bf16"):
-        assert run(resolved) == 1  # a cache hit (bf16+int16 has no explicit precision)
+    explicit = {"int8+int16": "int8"}.get(resolved, resolved)
+    if explicit in ("fp32", "int16", "bf16", "int8"):
+        assert run(explicit) == 1  # a cache hit (bf16+int16 has no explicit precision)
     n = 1
-    for other in ("fp32", "int16", "bf16"):
-        if other != resolved:  # another arithmetic's labels are computed anew
+    for other in ("fp32", "int16", "bf16", "int8"):
+        if other != explicit:  # another arithmetic's labels are computed anew
             n += 1
             assert run(other) == n, other
 

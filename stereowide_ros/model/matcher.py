@@ -18,7 +18,8 @@ import torch
 import torch.nn.functional as F
 
 from .checkpoint import load_checkpoint
-from .network import InferenceConfig, StereoNetwork, autocast_dtype
+from .network import InferenceConfig, StereoNetwork, autocast_dtype, int8_features
+from .quantized import Int8Tower, int8_engine
 from .readout import (
     INVALID,
     SUBPIXEL_STEP,
@@ -106,6 +107,11 @@ class StereoMatcher:
         self.inference = inference or InferenceConfig()
         self.meta = meta or {}
         self.last_timings: dict[str, float] = {}
+        self._int8: Int8Tower | None = None
+        if self.inference.precision == "int8" and self.device.type != "cpu":
+            raise ValueError(
+                f"precision int8 runs on the CPU only (device {self.device}); use auto or bf16"
+            )
 
     @classmethod
     def from_checkpoint(
@@ -132,6 +138,9 @@ class StereoMatcher:
         if p > 0:
             x = F.pad(x, (p, p, p, p), mode="reflect")
         x = x.contiguous(memory_format=torch.channels_last)
+        if int8_features(self.inference.precision, self.device):
+            f = self.model.features(x, body=self._int8_tower())
+            return _crop(f, p).contiguous(memory_format=torch.channels_last)
         dtype = autocast_dtype(self.inference.precision, self.device)
         if dtype is None:
             return _crop(self.model.features(x), p).contiguous(memory_format=torch.channels_last)
@@ -143,6 +152,12 @@ class StereoMatcher:
             return f.contiguous(memory_format=torch.channels_last)
         # the correlation's torch paths take fp32: one cast of the rounded features
         return f.float().contiguous(memory_format=torch.channels_last)
+
+    def _int8_tower(self) -> Int8Tower:
+        # built on first use and again whenever the weights changed in place (adaptation)
+        if self._int8 is None or self._int8.stale():
+            self._int8 = Int8Tower(self.model.features, int8_engine())
+        return self._int8
 
     def _scores(
         self,

@@ -69,9 +69,10 @@ class InferenceConfig:
     native_kernel: bool = True
     # the network's arithmetic: fp32, bf16 (oneDNN on AMX / AVX-512 BF16; fp16 or bf16 autocast on
     # CUDA), int16 (fp32 features, the learned correlation's C kernel in int16 with exact int32
-    # sums), or auto = bf16 features where the CPU has bf16 units, half precision on CUDA, and
-    # the int16 correlation where the C kernel is an x86 AVX2 / AVX-512 build other than the AMX
-    # one (int16_correlation), else fp32.  With bf16 the learned correlation takes bf16 inputs
+    # sums), int8 (the towers' inner convolutions in int8, model/quantized.py, and the int16
+    # correlation; CPU only), or auto = bf16 features where the CPU has bf16 units, int8 towers
+    # on other x86 CPUs, half precision on CUDA, and the int16 correlation where the C kernel is
+    # an x86 AVX2 / AVX-512 build other than the AMX one (int16_correlation), else fp32.  With bf16 the learned correlation takes bf16 inputs
     # with fp32 accumulation where the CPU has AMX-BF16 (docs/design.md); the scores and the
     # readout are fp32.
     precision: str = "auto"
@@ -101,7 +102,7 @@ def cpu_has_bf16() -> bool:
 
 def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
     """The autocast dtype of the features for ``precision`` on ``device`` (None = fp32)."""
-    if precision in ("fp32", "int16"):
+    if precision in ("fp32", "int16", "int8"):
         return None
     if device.type == "cuda":
         # bf16 asked for explicitly where the GPU supports it, else fp16 (half precision)
@@ -113,6 +114,23 @@ def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
     return torch.bfloat16 if cpu_has_bf16() else None
 
 
+def int8_features(precision: str, device: torch.device) -> bool:
+    """Whether the siamese towers run in int8 (model/quantized.py) for ``precision`` on
+    ``device``: ``int8`` on a CPU where torch has a quantised engine, and ``auto`` on x86 CPUs
+    without bf16 units (where it was measured: docs/performance.md; bf16 CPUs keep bf16
+    features, ARM keeps fp32 until measured there)."""
+    if device.type != "cpu" or precision not in ("int8", "auto"):
+        return False
+    from .quantized import int8_engine
+
+    engine = int8_engine()
+    if engine is None:
+        return False
+    if precision == "int8":
+        return True
+    return engine != "qnnpack" and not cpu_has_bf16()
+
+
 def int16_correlation(precision: str, device: torch.device) -> bool:
     """Whether the learned correlation's C kernel runs in int16 for ``precision`` on ``device``:
     ``int16`` on the CPU, and ``auto`` where the kernel variant has a native 16-bit multiply-add
@@ -122,9 +140,9 @@ def int16_correlation(precision: str, device: torch.device) -> bool:
     int16 correlation on their exact fp32 upcast; without bf16 units the features stay fp32.  (A
     network with more than 128 hidden channels on AMX still takes the fp32 kernel: the bf16 one
     cannot hold it, and this rule does not know the network.)"""
-    if device.type != "cpu" or precision not in ("int16", "auto"):
+    if device.type != "cpu" or precision not in ("int16", "int8", "auto"):
         return False
-    if precision == "int16":
+    if precision in ("int16", "int8"):
         return True
     from .native import corr as native_corr
 
@@ -137,9 +155,12 @@ def arithmetic(
     """What a matcher with ``precision`` really computes in on ``device``: the features' ``bf16``
     / ``fp16`` or ``fp32``, then ``+int16`` where the learned correlation's C kernel runs in int16
     (only with a learned correlation, ``native_kernel`` on and the kernel library built): ``fp32``,
-    ``int16`` (fp32 features, int16 correlation), ``bf16``, ``bf16+int16``, ``fp16``."""
+    ``int16`` (fp32 features, int16 correlation), ``bf16``, ``bf16+int16``, ``fp16``, ``int8``
+    (int8 towers, fp32 correlation), ``int8+int16``."""
     dtype = autocast_dtype(precision, device)
     features = {None: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}[dtype]
+    if int8_features(precision, device):
+        features = "int8"
     if learned and native_kernel and int16_correlation(precision, device):
         from .native import corr as native_corr
 

@@ -41,7 +41,7 @@ REFINES = (
 )  # the readout's choices: the paper's raw argmax / SGM on the network's cost
 # InferenceConfig.precision's choices; here (numpy only) so that the node can validate them without
 # torch
-PRECISIONS = ("fp32", "bf16", "int16", "auto")
+PRECISIONS = ("fp32", "bf16", "int16", "int8", "auto")
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ a multiple of 2**poolings and cropped back, so any H x W works.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -113,8 +114,9 @@ class SiameseNet(nn.Module):
     def multiple(self) -> int:
         return 2**self.config.n_pool
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x: (B, in_channels, H, W), already normalised. Returns (B, theta, H, W)."""
+    def forward(self, x: torch.Tensor, body: Callable | None = None) -> torch.Tensor:
+        """x: (B, in_channels, H, W), already normalised. Returns (B, theta, H, W).  ``body``
+        replaces ``forward_folded`` in eval mode (model/quantized.py's int8 tower)."""
         if x.dim() != 4 or x.shape[1] != self.config.in_channels:
             raise ValueError(
                 f"expected (B, {self.config.in_channels}, H, W) input, got {tuple(x.shape)}"
@@ -124,7 +126,7 @@ class SiameseNet(nn.Module):
         ph, pw = (-h) % m, (-w) % m
         if ph or pw:
             x = F.pad(x, (0, pw, 0, ph))
-        y = self.layers(x) if self.training else self.forward_folded(x)
+        y = self.layers(x) if self.training else (body or self.forward_folded)(x)
         return y[..., :h, :w]
 
     def forward_folded(self, x: torch.Tensor) -> torch.Tensor:

@@ -233,11 +233,13 @@ class NodeParams:
     precision: str = param(
         "auto",
         "arithmetic of the network: `fp32`, `bf16`, `int16` (fp32 features, the learned "
-        "correlation's CPU kernel in int16 with exact int32 sums), or `auto` = bf16 features "
-        "where the CPU has AMX or AVX-512 BF16 (half precision on CUDA) and the int16 "
-        "correlation on x86 CPUs without AMX (so bf16+int16 on AMD Zen 4), else fp32; errors "
-        "change by at most 0.19 points (bf16, bf16+int16) / 0.04 points (int16) "
-        "(docs/accuracy.md, Precision)",
+        "correlation's CPU kernel in int16 with exact int32 sums), `int8` (the siamese towers' "
+        "inner convolutions in int8 and the int16 correlation; CPU only), or `auto` = bf16 "
+        "features where the CPU has AMX or AVX-512 BF16 (half precision on CUDA), int8 towers "
+        "on other x86 CPUs, and the int16 correlation on x86 CPUs without AMX (so bf16+int16 on "
+        "AMD Zen 4, int8+int16 on AVX2 / AVX-512 without BF16), else fp32; errors change by at "
+        "most 0.19 points (bf16, bf16+int16) / 0.04 points (int16, int8) (docs/accuracy.md, "
+        "Precision)",
         choices=PRECISIONS,
     )
     downscale: int = param(
