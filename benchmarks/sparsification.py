@@ -1,5 +1,6 @@
 """Which pixels should the node publish?  The density-error (sparsification) curve of the node's
-default output ranked by its confidence, beside OpenCV SGBM's published pixels, on a split.
+default output ranked by its confidence (calibrated: model/trust.py; and, for comparison, by the
+network's softmax), beside OpenCV SGBM's published pixels, on a split.
 
     python -m benchmarks.sparsification --split ../shared/data/splits/train.txt \\
         --out runs/sparsification
@@ -47,9 +48,12 @@ from stereowide_ros.pipeline.params import NodeParams
 
 from benchmarks.common import cpu_name
 
-# beyond 0.4 fewer than a fifth of the pixels remain (the softmax peak rarely exceeds 0.5), and
-# the frame means are then dominated by the frames that keep a handful
-THRESHOLDS = (0.0, 0.02, 0.05, 0.08, 0.1, 0.12, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4)
+# the node's confidence: the calibrated probability of being within 3 px (model/trust.py)
+THRESHOLDS = (0.0, 0.3, 0.4, 0.5, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95)
+# the network's softmax, for comparison: beyond 0.4 fewer than a fifth of the pixels remain (its
+# peak rarely exceeds 0.5), and the frame means are then dominated by the frames that keep a
+# handful
+SOFTMAX_THRESHOLDS = (0.0, 0.02, 0.05, 0.08, 0.1, 0.12, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4)
 SGBM = {
     "SGBM stereo_image_proc defaults": stereo_image_proc_defaults(),
     "SGBM OpenCV's recommendations (MODE_HH)": opencv_recommended(),
@@ -79,8 +83,12 @@ def main(argv: list[str] | None = None) -> int:
     reuse_freed_memory()
     samples = load_split(args.split, args.data_root)
     matcher = StereoMatcher.from_checkpoint(args.weights)
+    if matcher.trust is None:
+        print("these weights have no trust model: the confidence is the softmax", file=sys.stderr)
+    matcher.record_trust_inputs = True  # the softmax rides along (trust_inputs[0])
     rc = replace(NodeParams().readout_config(), confidence_threshold=0.0)
     node: dict[float, list[dict]] = {t: [] for t in THRESHOLDS}
+    soft: dict[float, list[dict]] = {t: [] for t in SOFTMAX_THRESHOLDS}
     sgbm: dict[str, list[dict]] = {k: [] for k in SGBM}
     right_in_bin = np.zeros(len(BINS) - 1)
     in_bin = np.zeros(len(BINS) - 1)
@@ -96,6 +104,9 @@ def main(argv: list[str] | None = None) -> int:
         for t in THRESHOLDS:
             keep = r.valid & (r.confidence >= t)
             node[t].append(frame_rows(np.where(keep, r.disparity, np.nan), gt, d))
+        for t in SOFTMAX_THRESHOLDS:
+            keep = r.valid & (r.trust_inputs[0] >= t)
+            soft[t].append(frame_rows(np.where(keep, r.disparity, np.nan), gt, d))
         for name, cfg in SGBM.items():
             sgbm[name].append(frame_rows(run_sgbm(s.left, s.right, cfg, d), gt, d))
 
@@ -114,6 +125,14 @@ def main(argv: list[str] | None = None) -> int:
         curve[t] = row
         print(
             f"{'node, confidence >= ' + format(t, 'g'):<36} {row['coverage']:10.2f} "
+            f"{row['err3']:8.2f} {row['bottom_err3']:14.2f}"
+        )
+    softcurve = {}
+    for t in SOFTMAX_THRESHOLDS:
+        row = {k: mean(soft[t], k) for k in ("coverage", "err3", "bottom_err3")}
+        softcurve[t] = row
+        print(
+            f"{'node, softmax >= ' + format(t, 'g'):<36} {row['coverage']:10.2f} "
             f"{row['err3']:8.2f} {row['bottom_err3']:14.2f}"
         )
     base = {}
@@ -152,7 +171,14 @@ def main(argv: list[str] | None = None) -> int:
         out.mkdir(parents=True, exist_ok=True)
         (out / "curve.json").write_text(
             json.dumps(
-                {"split": args.split, "node": curve, "sgbm": base, "chosen": chosen}, indent=1
+                {
+                    "split": args.split,
+                    "node": curve,
+                    "softmax": softcurve,
+                    "sgbm": base,
+                    "chosen": chosen,
+                },
+                indent=1,
             )
         )
         import matplotlib
@@ -165,7 +191,14 @@ def main(argv: list[str] | None = None) -> int:
             [curve[t]["coverage"] for t in THRESHOLDS],
             [curve[t]["err3"] for t in THRESHOLDS],
             "o-",
-            label="node defaults, by confidence threshold",
+            label="node defaults, by confidence (calibrated) threshold",
+        )
+        ax.plot(
+            [softcurve[t]["coverage"] for t in SOFTMAX_THRESHOLDS],
+            [softcurve[t]["err3"] for t in SOFTMAX_THRESHOLDS],
+            ".--",
+            color="grey",
+            label="the same ranked by the network's softmax",
         )
         for t in THRESHOLDS[::3] + ((chosen,) if chosen is not None else ()):
             ax.annotate(

@@ -42,10 +42,11 @@
     # refine: none only: invalidate pixels failing the left-right check of the raw volume (sgm
     # always runs its own)
     lr_check: false
-    # invalidate pixels whose confidence (softmax probability of the chosen disparity) is
-    # lower; 0 publishes every pixel that passed SGM's checks (docs/ros.md, Which pixels to
-    # trust) [0..1]
-    confidence_threshold: 0.05
+    # invalidate pixels whose confidence is lower: with weights that have a trust model (the
+    # accurate profile's) the calibrated probability that the disparity is within 3 px, else
+    # the softmax probability of the chosen disparity (balanced, fast: 0.05); 0 publishes every
+    # pixel that passed SGM's checks (docs/ros.md, Which pixels to trust) [0..1]
+    confidence_threshold: 0.85
     # also publish the confidence (32FC1) on stereo/disparity/confidence
     publish_confidence: false
     # also publish depth on stereo/depth (32FC1, metres, Z = f T / d, NaN unknown; REP 118);
@@ -68,11 +69,13 @@
     # points2: points deeper than this (Z, metres) are NaN; 0 = no limit [0..100000]
     max_range: 0.0
     # arithmetic of the network: fp32, bf16, int16 (fp32 features, the learned correlation's
-    # CPU kernel in int16 with exact int32 sums), or auto = bf16 features where the CPU has AMX
-    # or AVX-512 BF16 (half precision on CUDA) and the int16 correlation on x86 CPUs without
-    # AMX (so bf16+int16 on AMD Zen 4), else fp32; errors change by at most 0.19 points (bf16,
-    # bf16+int16) / 0.04 points (int16) (docs/accuracy.md, Precision) [one of fp32, bf16,
-    # int16, auto]
+    # CPU kernel in int16 with exact int32 sums), int8 (the siamese towers' inner convolutions
+    # in int8 and the int16 correlation; CPU only), or auto = bf16 features where the CPU has
+    # AMX or AVX-512 BF16 (half precision on CUDA), int8 towers on other x86 CPUs, and the
+    # int16 correlation on x86 CPUs without AMX (so bf16+int16 on AMD Zen 4, int8+int16 on AVX2
+    # / AVX-512 without BF16), else fp32; errors change by at most 0.19 points (bf16,
+    # bf16+int16) / 0.04 points (int16, int8) (docs/accuracy.md, Precision) [one of fp32, bf16,
+    # int16, int8, auto]
     precision: "auto"
     # match at 1/downscale resolution for CPU-bound robots; disparity scaled back to full size,
     # delta_d x downscale [1..8]

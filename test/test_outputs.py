@@ -235,6 +235,8 @@ def test_diagnostics_counts_and_levels(weights, pair):
                 _values(first)["device"] == "cpu"
                 and _values(first)["precision"] == f"auto ({_auto_precision()})"
             )
+            # the test weights have no trust model beside them: the confidence is the softmax
+            assert _values(first)["confidence"].startswith("softmax"), _values(first)
             sec = 100
             for _ in range(2):  # 2 published
                 sec += 1

@@ -28,7 +28,9 @@ def _image(seed: int, h: int = 96, w: int = 160) -> torch.Tensor:
     return normalize_image(x).contiguous(memory_format=torch.channels_last)
 
 
-@pytest.mark.parametrize("weights", ["s7_learned.pt", "s4_c32t32_learned.pt", "s7_c32t16_learned.pt"])
+@pytest.mark.parametrize(
+    "weights", ["s7_learned.pt", "s4_c32t32_learned.pt", "s7_c32t16_learned.pt"]
+)
 def test_int8_tower_matches_the_fp32_reference(weights):
     model, _ = load_checkpoint(WEIGHTS / weights)
     net = model.features.eval()
@@ -50,7 +52,9 @@ def test_int8_matcher_gives_the_fp32_disparities():
     fp32 = StereoMatcher.from_checkpoint(
         inference=InferenceConfig(use_compile=False, precision="int16")
     )
-    int8 = StereoMatcher(fp32.model, inference=InferenceConfig(use_compile=False, precision="int8"))
+    int8 = StereoMatcher(
+        fp32.model, inference=InferenceConfig(use_compile=False, precision="int8")
+    )
     calls = []
     real = Int8Tower.__call__
     Int8Tower.__call__ = lambda self, x: (calls.append(1), real(self, x))[1]
@@ -87,7 +91,9 @@ def test_the_tower_follows_weights_changed_in_place():
 
 def test_the_process_wide_engine_is_restored():
     before = torch.backends.quantized.engine
-    others = [e for e in torch.backends.quantized.supported_engines if e not in (int8_engine(), "none")]
+    others = [
+        e for e in torch.backends.quantized.supported_engines if e not in (int8_engine(), "none")
+    ]
     if others:
         torch.backends.quantized.engine = others[0]
     try:
@@ -128,7 +134,9 @@ def test_which_cpus_take_int8(monkeypatch):
 def test_int8_on_a_gpu_is_refused():
     model, _ = load_checkpoint(WEIGHTS / "s7_c32t16_learned.pt")
     with pytest.raises(ValueError, match="int8 runs on the CPU only"):
-        StereoMatcher(model, device=torch.device("meta"), inference=InferenceConfig(precision="int8"))
+        StereoMatcher(
+            model, device=torch.device("meta"), inference=InferenceConfig(precision="int8")
+        )
 
 
 def test_padding_is_the_callers():

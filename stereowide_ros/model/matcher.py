@@ -17,9 +17,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .checkpoint import load_checkpoint
+from .checkpoint import default_weights_path, load_checkpoint
 from .network import InferenceConfig, StereoNetwork, autocast_dtype, int8_features
 from .quantized import Int8Tower, int8_engine
+from .trust import TrustModel, load_trust, trust_inputs
 from .readout import (
     INVALID,
     SUBPIXEL_STEP,
@@ -91,6 +92,8 @@ class DisparityResult:
     # refine "sgm": invalid pixels that received a filled value (published as valid only with
     # the readout's sgm.fill_holes; their confidence is 0); None for the raw readout
     filled: np.ndarray | None = None
+    # (len(trust.INPUTS), H, W) the calibrated confidence's cues, where the matcher records them
+    trust_inputs: np.ndarray | None = None
 
 
 class StereoMatcher:
@@ -108,6 +111,11 @@ class StereoMatcher:
         self.meta = meta or {}
         self.last_timings: dict[str, float] = {}
         self._int8: Int8Tower | None = None
+        # the calibrated confidence of these weights (model/trust.py); None: the softmax
+        self.trust: TrustModel | None = None
+        # keep each result's trust cues (DisparityResult.trust_inputs; training/trust.py fits on
+        # them)
+        self.record_trust_inputs = False
         if self.inference.precision == "int8" and self.device.type != "cpu":
             raise ValueError(
                 f"precision int8 runs on the CPU only (device {self.device}); use auto or bf16"
@@ -121,9 +129,11 @@ class StereoMatcher:
         inference: InferenceConfig | None = None,
     ) -> "StereoMatcher":
         model, ckpt = load_checkpoint(path)
-        return cls(
+        m = cls(
             model, device, inference, meta={k: v for k, v in ckpt.items() if k != "state_dict"}
         )
+        m.trust = load_trust(path if path is not None else default_weights_path())
+        return m
 
     def _features(self, left: np.ndarray, right: np.ndarray, max_disparity: int) -> torch.Tensor:
         gl, gr = to_gray(left), to_gray(right)
@@ -276,8 +286,9 @@ class StereoMatcher:
             np.float32
         )
         filled = None if r.filled is None else up(r.filled.astype(np.uint8)).astype(bool)
+        cues = None if r.trust_inputs is None else np.stack([up(c) for c in r.trust_inputs])
         return DisparityResult(
-            disp, valid, up(r.confidence), d_eff * s, r.delta_d * s, r.timings, filled
+            disp, valid, up(r.confidence), d_eff * s, r.delta_d * s, r.timings, filled, cues
         )
 
     def _regularised(
@@ -311,6 +322,13 @@ class StereoMatcher:
         # the score of the chosen integer disparity (r.disparity may carry a sub-pixel offset)
         s_at = vol.gather(2, torch.from_numpy(r.index.astype(np.int64)).unsqueeze(-1))[..., 0]
         conf = torch.exp(s_at - lse).numpy().astype(np.float32)
+        conf[~np.isfinite(conf)] = 0.0
+        cues = None
+        if self.trust is not None or self.record_trust_inputs:
+            peak = np.exp(r.best - r.lse).astype(np.float32)
+            cues = trust_inputs(conf, peak, r.index, gray, cost.shape[1] - 1)
+            if self.trust is not None:
+                conf = self.trust.probability(cues)
         conf[~r.valid] = 0.0
         valid = r.valid | (r.filled if rc.sgm.fill_holes else np.zeros_like(r.valid))
         conf[~np.isfinite(conf)] = 0.0
@@ -328,6 +346,7 @@ class StereoMatcher:
             cost.shape[1] - 1,
             SUBPIXEL_STEP if rc.subpixel else 1.0,
             filled=r.filled,
+            trust_inputs=cues if self.record_trust_inputs else None,
         )
 
 

@@ -72,9 +72,9 @@ class InferenceConfig:
     # sums), int8 (the towers' inner convolutions in int8, model/quantized.py, and the int16
     # correlation; CPU only), or auto = bf16 features where the CPU has bf16 units, int8 towers
     # on other x86 CPUs, half precision on CUDA, and the int16 correlation where the C kernel is
-    # an x86 AVX2 / AVX-512 build other than the AMX one (int16_correlation), else fp32.  With bf16 the learned correlation takes bf16 inputs
-    # with fp32 accumulation where the CPU has AMX-BF16 (docs/design.md); the scores and the
-    # readout are fp32.
+    # an x86 AVX2 / AVX-512 build other than the AMX one (int16_correlation), else fp32.  With
+    # bf16 the learned correlation takes bf16 inputs with fp32 accumulation where the CPU has
+    # AMX-BF16 (docs/design.md); the scores and the readout are fp32.
     precision: str = "auto"
     # px of each image mirrored around it before the siamese towers (and cropped from their
     # features): at the border the towers see image-like context instead of zero padding, as in

@@ -40,9 +40,7 @@ def int8_engine() -> str | None:
     """The quantised-kernel engine torch has for this CPU, or None: oneDNN (else fbgemm) on
     x86, QNNPACK on ARM."""
     engines = torch.backends.quantized.supported_engines
-    order = (
-        ("onednn", "x86", "fbgemm") if platform.machine().lower() in _X86 else ("qnnpack",)
-    )
+    order = ("onednn", "x86", "fbgemm") if platform.machine().lower() in _X86 else ("qnnpack",)
     for name in order:
         if name in engines:
             return name
@@ -95,7 +93,7 @@ class Int8Tower:
         x = F.pad(x, (0, (-x.shape[-1]) % m, 0, (-x.shape[-2]) % m))
         x = x.contiguous(memory_format=torch.channels_last)
         steps: list = []
-        convs = [i for i, l in enumerate(net.layers) if isinstance(l, nn.Sequential)]
+        convs = [i for i, m in enumerate(net.layers) if isinstance(m, nn.Sequential)]
         for i, layer in enumerate(net.layers):
             if not isinstance(layer, nn.Sequential):  # pooling, the linear last layer
                 x = layer(x)
@@ -127,7 +125,9 @@ class Int8Tower:
         with _quantized_engine(self.engine), warnings.catch_warnings():
             # torch announces the deprecation of its quantised tensors (issue 184982) on the
             # first creation; the pin (torch < 2.15) keeps them, docs/performance.md says so
-            warnings.filterwarnings("ignore", message=".*quantize.*deprecated", category=UserWarning)
+            warnings.filterwarnings(
+                "ignore", message=".*quantize.*deprecated", category=UserWarning
+            )
             qw = torch.quantize_per_channel(
                 w.contiguous(), ws, torch.zeros(len(ws), dtype=torch.long), 0, torch.qint8
             )
@@ -142,7 +142,9 @@ class Int8Tower:
         """Same contract as ``SiameseNet.forward_folded``: x already padded to a multiple of
         ``net.multiple``; fp32 features out."""
         with _quantized_engine(self.engine), warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=".*quantize.*deprecated", category=UserWarning)
+            warnings.filterwarnings(
+                "ignore", message=".*quantize.*deprecated", category=UserWarning
+            )
             scale = None
             for kind, obj in self.steps:
                 if kind == "scale":

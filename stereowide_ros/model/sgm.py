@@ -96,6 +96,9 @@ class SgmResult:
     # (H, W) float32: log-sum-exp of the finite scores over d <= min(D, x) (logsumexp_reference),
     # for the confidence; from the costs pass
     lse: np.ndarray | None = None
+    # (H, W) float32: the best score over the same disparities (the network's own peak; for the
+    # calibrated confidence, model/trust.py); from the costs pass
+    best: np.ndarray | None = None
 
 
 # ------------------------------------------------------------------------------------------------
@@ -479,6 +482,6 @@ def regularise(
     else:
         disp = dl.astype(np.float32)
     if valid.all():
-        return SgmResult(disp, valid, np.zeros((h, w), dtype=bool), kind, dl, lse)
+        return SgmResult(disp, valid, np.zeros((h, w), dtype=bool), kind, dl, lse, best_s)
     disp, filled = f_fill(disp, kind)
-    return SgmResult(disp, valid, filled, kind, dl, lse)
+    return SgmResult(disp, valid, filled, kind, dl, lse, best_s)

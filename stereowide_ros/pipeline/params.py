@@ -33,9 +33,12 @@ PROFILE_NAMES = ("accurate", "balanced", "fast")
 PROFILES: dict[str, dict[str, Any]] = {
     "accurate": {},
     # a slim S4 + learned (32 channels, theta 32; docs/training.md) at half resolution
-    "balanced": {"weights": "s4_c32t32_learned.pt", "downscale": 2},
+    # (no trust model: its calibrated confidence ranked unseen train frames worse than the
+    # softmax in training/trust.py's check), so the softmax threshold 0.05 chosen on train
+    # before the trust model existed
+    "balanced": {"weights": "s4_c32t32_learned.pt", "downscale": 2, "confidence_threshold": 0.05},
     # a slim S7 + learned (32 channels, theta 16; docs/training.md) at a third of the resolution
-    "fast": {"weights": "s7_c32t16_learned.pt", "downscale": 3},
+    "fast": {"weights": "s7_c32t16_learned.pt", "downscale": 3, "confidence_threshold": 0.05},
 }
 
 
@@ -183,10 +186,11 @@ class NodeParams:
     # pixels"): the smallest threshold whose published pixels are less often wrong than the
     # strongest SGBM's while covering at least 5 points more of the ground truth
     confidence_threshold: float = param(
-        0.05,
-        "invalidate pixels whose confidence (softmax probability of the chosen disparity) is "
-        "lower; 0 publishes every pixel that passed SGM's checks (docs/ros.md, Which pixels to "
-        "trust)",
+        0.85,
+        "invalidate pixels whose confidence is lower: with weights that have a trust model (the "
+        "accurate profile's) the calibrated probability that the disparity is within 3 px, "
+        "else the softmax probability of the chosen disparity (balanced, fast: 0.05); 0 "
+        "publishes every pixel that passed SGM's checks (docs/ros.md, Which pixels to trust)",
         range=(0.0, 1.0, 0.0),
     )
     publish_confidence: bool = param(

@@ -178,6 +178,7 @@ class StereoCore:
             "device": str(self.matcher.device),
             "precision": self._precision(),
             "network": self.matcher.model.config.name,
+            "confidence": self._confidence_kind(),
         }
         if self.governor is not None:
             self._diag_info["target rate"] = self.governor.describe()
@@ -192,12 +193,24 @@ class StereoCore:
         )
         self._worker.start()
 
+    def _confidence_kind(self) -> str:
+        """What ``confidence`` (and ``confidence_threshold``) means with these weights."""
+        t = self.matcher.trust
+        if t is None:
+            return "softmax probability of the chosen disparity (no trust model for these weights)"
+        return (
+            f"calibrated P(within {t.meta.get('right_px', 3):g} px) "
+            f"({t.meta.get('weights', '?')}, fitted on {t.meta.get('fitted_on', '?')})"
+        )
+
     def _ready_line(self) -> str:
         return (
             f"ready: profile {self.params.profile}"
             f"{' (target_rate_hz: measuring)' if self.governor else ''}, "
             f"{self.matcher.model.config.name} on {self.matcher.device}, "
             f"D={self.params.max_disparity}, "
+            f"confidence {'calibrated' if self.matcher.trust else 'softmax'} >= "
+            f"{self.params.confidence_threshold:g}, "
             f"{'approximate' if self.params.approximate_sync else 'exact'} sync; "
             f"in: {self.resolve_topic_name(self.image_topic)}, out: "
             f"{self.resolve_topic_name('stereo/disparity')}"

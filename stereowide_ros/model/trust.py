@@ -1,0 +1,199 @@
+"""The calibrated confidence: the probability that a published disparity is within 3 px of the
+truth (docs/accuracy.md, "Published pixels"; docs/ros.md, "Which pixels to trust").
+
+The network's softmax probability of the chosen disparity ranks pixels well but is not a
+probability of being right (pooled over the train split, pixels at 0.3-0.4 are right 99 % of the
+time).  A logistic model over a few per-pixel cues, fitted on the train split for each shipped
+network (training/trust.py; its JSON beside the weights, ``<weights>.trust.json``), turns them
+into one: the softmax at SGM's choice and the network's own peak (where SGM overrode the
+network), the local spread of the disparities (wrong pixels come in noisy patches), the image's
+texture and saturation, the disparity relative to D (a surface beyond D matches near D), and the
+image borders.  Every cue is a pure function of the readout and the image, cheap beside the
+network (a few ms at KITTI size).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+# the raw cues, in the order trust_inputs stacks them
+INPUTS = (
+    "softmax",
+    "peak",
+    "spread",
+    "texture",
+    "d_rel",
+    "saturated",
+    "from_bottom",
+    "from_top",
+    "x_rel",
+)
+WINDOW = 5  # px, the local window of spread, texture and saturation
+BORDER_PX = 8.0  # the border terms decay over this many px
+
+
+def trust_inputs(
+    softmax: np.ndarray,
+    peak: np.ndarray,
+    index: np.ndarray,
+    gray: np.ndarray,
+    max_disparity: int,
+) -> np.ndarray:
+    """(len(INPUTS), H, W) float32 cues of one readout.  ``softmax``: probability of the chosen
+    disparity; ``peak``: the network's largest probability; ``index``: the chosen integer
+    disparities; ``gray``: the left image, uint8, all at the resolution the match ran at (so a
+    downscaled profile's border distances are in its px: each profile has its own fit)."""
+    h, w = index.shape
+    if softmax.shape != (h, w) or peak.shape != (h, w) or gray.shape != (h, w):
+        raise ValueError(
+            f"trust_inputs: shapes differ: softmax {softmax.shape}, peak {peak.shape}, "
+            f"index {index.shape}, gray {gray.shape}"
+        )
+    d = index.astype(np.float32)
+    k = (WINDOW, WINDOW)
+    mean = cv2.blur(d, k)
+    spread = np.sqrt(np.maximum(cv2.blur(d * d, k) - mean * mean, 0.0))
+    g = gray.astype(np.float32)
+    texture = cv2.blur(np.abs(cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)), k)
+    saturated = cv2.blur(((gray >= 250) | (gray <= 5)).astype(np.float32), k)
+    yy = np.arange(h, dtype=np.float32)[:, None] * np.ones((1, w), np.float32)
+    xx = np.ones((h, 1), np.float32) * np.arange(w, dtype=np.float32)[None, :]
+    D = float(max(1, max_disparity))
+    out = np.stack(
+        [
+            np.nan_to_num(softmax, nan=0.0),
+            np.nan_to_num(peak, nan=0.0),
+            spread,
+            texture,
+            d / D,
+            saturated,
+            h - 1 - yy,
+            yy,
+            xx / D,
+        ]
+    )
+    return out.astype(np.float32)
+
+
+def _terms(raw: np.ndarray) -> dict[str, np.ndarray]:
+    """The model's continuous terms from the raw cues (same for fitting and prediction)."""
+    soft, peak, spread, texture, d_rel, sat, bottom, top, x_rel = raw
+    lc = np.log(soft + 1e-4)
+    lp = np.log(peak + 1e-4)
+    ls = np.log1p(spread)
+    lt = np.log1p(texture)
+    return {
+        "log_softmax": lc,
+        "log_peak": lp,
+        "log_ratio": lc - lp,
+        "log_spread": ls,
+        "log_texture": lt,
+        "d_rel": d_rel,
+        "d_rel_sq": d_rel * d_rel,
+        "saturated": sat,
+        "bottom": np.exp(-bottom / BORDER_PX),
+        "top": np.exp(-top / BORDER_PX),
+        "left_band": (x_rel < 1.0).astype(np.float32),
+        "log_softmax_x_spread": lc * ls,
+        "log_softmax_x_texture": lc * lt,
+        "log_spread_sq": ls * ls,
+    }
+
+
+# piecewise-constant terms: one weight per bin of these terms (edges fixed, not fitted)
+BINS = {
+    "log_softmax": np.linspace(-9.0, 0.0, 13),
+    "log_spread": np.linspace(0.0, 3.0, 10),
+    "log_texture": np.linspace(0.0, 6.0, 10),
+    "d_rel": np.linspace(0.0, 1.0, 10),
+    "log_ratio": np.linspace(-6.0, 0.0, 10),
+}
+
+
+def design(raw: np.ndarray) -> tuple[list[str], np.ndarray]:
+    """(column names, (N, columns) float64) of the cues ``raw`` (len(INPUTS), N): what the
+    logistic model is fitted on (training/trust.py)."""
+    t = _terms(raw)
+    names, cols = list(t), list(t.values())
+    for name, edges in BINS.items():
+        b = np.digitize(t[name], edges)
+        for k in range(1, len(edges)):
+            names.append(f"{name}_bin{k}")
+            cols.append((b == k).astype(np.float32))
+    return names, np.stack(cols, 1).astype(np.float64)
+
+
+@dataclass(frozen=True)
+class TrustModel:
+    """P(|d - d_true| <= 3 px) = sigmoid(bias + sum coef * term + sum bin weights)."""
+
+    bias: float
+    coef: dict[str, float]  # continuous terms of _terms
+    bins: dict[str, list[float]]  # per BINS term: the weight of bins 0..len(edges)
+    meta: dict
+
+    def probability(self, raw: np.ndarray) -> np.ndarray:
+        """(H, W) float32 probability from trust_inputs' (len(INPUTS), H, W) cues, computed
+        term by term (no design matrix: ~10 ms at KITTI size)."""
+        t = _terms(raw)
+        logit = np.full(raw.shape[1:], self.bias, np.float64)
+        for name, c in self.coef.items():
+            logit += c * t[name]
+        for name, weights in self.bins.items():
+            logit += np.asarray(weights, np.float64)[np.digitize(t[name], BINS[name])]
+        return (1.0 / (1.0 + np.exp(-np.clip(logit, -50, 50)))).astype(np.float32)
+
+    @classmethod
+    def from_design_weights(cls, names: list[str], w: np.ndarray, bias: float, meta: dict):
+        """From the weights of ``design``'s columns (unstandardised) and the intercept."""
+        coef = {n: float(v) for n, v in zip(names, w) if "_bin" not in n}
+        bins = {}
+        for name, edges in BINS.items():
+            table = [0.0] * (len(edges) + 1)  # bins 0 and len(edges): outside the edges
+            for k in range(1, len(edges)):
+                table[k] = float(w[names.index(f"{name}_bin{k}")])
+            bins[name] = table
+        return cls(float(bias), coef, bins, meta)
+
+    def to_json(self) -> str:
+        return json.dumps(
+            {"bias": self.bias, "coef": self.coef, "bins": self.bins, "meta": self.meta}, indent=1
+        )
+
+    @classmethod
+    def from_json(cls, text: str, source: str = "trust model") -> "TrustModel":
+        try:
+            d = json.loads(text)
+            model = cls(
+                float(d["bias"]), dict(d["coef"]), dict(d["bins"]), dict(d.get("meta", {}))
+            )
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f"{source}: not a trust model ({exc})") from exc
+        terms = set(_terms(np.zeros((len(INPUTS), 1, 1), np.float32)))
+        unknown = (set(model.coef) - terms) | (set(model.bins) - set(BINS))
+        bad_len = [n for n, t in model.bins.items() if n in BINS and len(t) != len(BINS[n]) + 1]
+        if unknown or bad_len:
+            raise ValueError(f"{source}: unknown terms {sorted(unknown)} or bad bins {bad_len}")
+        return model
+
+
+def sidecar(weights: str | Path) -> Path:
+    """Where the trust model of a weights file lives: ``<weights>.trust.json`` beside it."""
+    p = Path(weights)
+    return (
+        p.with_name(p.name + ".trust.json") if p.suffix != ".pt" else p.with_suffix(".trust.json")
+    )
+
+
+def load_trust(weights: str | Path) -> TrustModel | None:
+    """The trust model fitted for ``weights``, or None where none was fitted (then the
+    confidence is the network's softmax probability)."""
+    path = sidecar(weights)
+    if not path.is_file():
+        return None
+    return TrustModel.from_json(path.read_text(), str(path))

@@ -1,0 +1,145 @@
+"""The calibrated confidence (model/trust.py, training/trust.py): its cues as pure functions,
+the logistic fit, the JSON beside the weights, and the matcher's use of it."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stereowide_ros import ReadoutConfig, StereoMatcher
+from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
+from stereowide_ros.model import trust
+from stereowide_ros.model.trust import (
+    INPUTS,
+    TrustModel,
+    design,
+    load_trust,
+    sidecar,
+    trust_inputs,
+)
+from stereowide_ros.training.trust import fit_logistic, fit_trust, ranking_check
+
+WEIGHTS = Path(trust.__file__).resolve().parents[1] / "weights"
+
+
+def _cues(h=20, w=30):
+    rng = np.random.default_rng(0)
+    soft = rng.random((h, w)).astype(np.float32)
+    peak = np.maximum(soft, rng.random((h, w)).astype(np.float32))
+    index = np.full((h, w), 7, np.int32)
+    gray = np.full((h, w), 100, np.uint8)
+    return soft, peak, index, gray
+
+
+def test_cues_are_what_they_say():
+    soft, peak, index, gray = _cues()
+    index[:, 15:] = 12  # a disparity step
+    gray[:5, :5] = 255  # a saturated corner
+    gray[10:, 20:] = np.arange(10, dtype=np.uint8)[None, :] * 20  # a horizontal ramp
+    c = trust_inputs(soft, peak, index, gray, 16)
+    assert c.shape == (len(INPUTS), 20, 30) and c.dtype == np.float32
+    by = dict(zip(INPUTS, c))
+    assert np.array_equal(by["softmax"], soft) and np.array_equal(by["peak"], peak)
+    assert by["spread"][:, 2:10].max() == 0 and by["spread"][:, 14:16].min() > 2
+    assert by["texture"][12:, 2:12].max() < 1e-3 < by["texture"][12:, 23:27].min()
+    assert by["saturated"][1, 1] == 1.0 and by["saturated"][15, 10] == 0.0
+    assert by["from_bottom"][-1].max() == 0 and by["from_top"][0].max() == 0
+    assert by["from_bottom"][0, 0] == 19
+    assert np.allclose(by["d_rel"][:, 0], 7 / 16) and np.allclose(by["x_rel"][0, 16], 1.0)
+    with pytest.raises(ValueError, match="shapes differ"):
+        trust_inputs(soft[:-1], peak, index, gray, 16)
+    soft[0, 0] = np.nan
+    assert np.isfinite(trust_inputs(soft, peak, index, gray, 16)).all()
+
+
+def test_fit_logistic_recovers_a_known_model():
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(20000, 3)) * [1.0, 3.0, 0.5] + [0.0, 2.0, -1.0]
+    X = np.c_[X, np.ones(len(X))]  # a constant column: no weight, no failure
+    logit = 0.5 + 2.0 * X[:, 0] - 0.7 * X[:, 1] + 1.5 * X[:, 2]
+    y = (rng.random(len(X)) < 1 / (1 + np.exp(-logit))).astype(float)
+    coef, b = fit_logistic(X, y, l2=0.0)
+    assert np.allclose(coef[:3], [2.0, -0.7, 1.5], atol=0.12), coef
+    assert abs(b - 0.5) < 0.15 and coef[3] == 0.0
+
+
+def test_the_model_predicts_what_was_fitted_and_round_trips():
+    """A planted rule (right where the softmax is high and the disparities smooth): the fitted
+    model separates it, its probabilities track the share right, JSON keeps it exactly."""
+    rng = np.random.default_rng(2)
+    frames = []
+    for _ in range(3):
+        raw = np.zeros((len(INPUTS), 6000), np.float32)
+        raw[0] = rng.random(6000)  # softmax
+        raw[1] = np.maximum(raw[0], rng.random(6000))
+        raw[2] = rng.exponential(1.0, 6000)  # spread
+        raw[3] = rng.exponential(5.0, 6000)
+        raw[4] = rng.random(6000)
+        raw[6], raw[7], raw[8] = 50, 50, 2
+        p = 1 / (1 + np.exp(-(6 * raw[0] - 2 * raw[2])))
+        frames.append((raw, rng.random(6000) < p))
+    model = fit_trust(frames, {"what": "test"})
+    raw = np.concatenate([f[0] for f in frames], 1)
+    right = np.concatenate([f[1] for f in frames])
+    prob = model.probability(raw[:, None, :])[0]
+    assert ((prob >= 0) & (prob <= 1)).all()
+    hi, lo = prob > 0.8, prob < 0.3
+    assert right[hi].mean() > 0.8 and right[lo].mean() < 0.35
+    # the term-by-term prediction equals the design matrix's
+    names, X = design(raw)
+    w = np.array([model.coef.get(n, 0.0) for n in names])
+    for name in trust.BINS:
+        for k in range(1, len(trust.BINS[name])):
+            w[names.index(f"{name}_bin{k}")] = model.bins[name][k]
+    assert np.allclose(prob, 1 / (1 + np.exp(-(X @ w + model.bias))), atol=1e-5)
+    again = TrustModel.from_json(model.to_json())
+    assert np.array_equal(again.probability(raw[:, None, :]), model.probability(raw[:, None, :]))
+
+
+def test_a_bad_trust_file_is_refused_with_its_name(tmp_path):
+    f = tmp_path / "w.trust.json"
+    f.write_text("{not json")
+    with pytest.raises(ValueError, match="w.trust.json: not a trust model"):
+        TrustModel.from_json(f.read_text(), str(f))
+    good = json.loads(load_trust(WEIGHTS / "s7_learned.pt").to_json())
+    good["coef"]["moon_phase"] = 1.0
+    with pytest.raises(ValueError, match="unknown terms"):
+        TrustModel.from_json(json.dumps(good), "x")
+
+
+def test_sidecar_names():
+    assert sidecar("a/b/s7_learned.pt") == Path("a/b/s7_learned.trust.json")
+    assert sidecar("a/b/weights.ckpt") == Path("a/b/weights.ckpt.trust.json")
+    assert load_trust(WEIGHTS / "no_such.pt") is None
+
+
+def test_the_matcher_publishes_the_calibrated_probability():
+    s = make_pair(SyntheticConfig(height=96, width=160, max_disp=24, n_objects=4), seed=5)
+    m = StereoMatcher.from_checkpoint()
+    assert m.trust is not None and m.trust.meta["weights"] == "s7_learned.pt"
+    m.record_trust_inputs = True
+    rc = ReadoutConfig(refine="sgm", subpixel=True)
+    r = m.compute(s.left, s.right, 32, rc)
+    v = r.valid
+    want = m.trust.probability(r.trust_inputs)
+    assert np.allclose(r.confidence[v], want[v], atol=1e-6)
+    assert not np.allclose(r.confidence[v], r.trust_inputs[0][v], atol=0.05)  # not the softmax
+    assert (r.confidence[~v] == 0).all()
+    # and the threshold is on it: the pixels below it become holes, nothing else changes
+    cut = ReadoutConfig(refine="sgm", subpixel=True, confidence_threshold=0.9)
+    r2 = m.compute(s.left, s.right, 32, cut)
+    assert np.array_equal(r2.valid, v & (r.confidence >= 0.9))
+    # weights without a fitted model keep the softmax
+    m.trust = None
+    r3 = m.compute(s.left, s.right, 32, rc)
+    assert np.allclose(r3.confidence[r3.valid], r.trust_inputs[0][r3.valid], atol=1e-6)
+
+
+def test_ranking_check_prefers_the_better_ranker():
+    rng = np.random.default_rng(3)
+    right = [rng.random(5000) < 0.8 for _ in range(3)]
+    good = [r + 0.3 * rng.random(len(r)) for r in right]
+    noise = [rng.random(len(r)) for r in right]
+    g, n = ranking_check(good, right, [5000] * 3), ranking_check(noise, right, [5000] * 3)
+    assert g[74] < n[74] - 5
