@@ -179,7 +179,7 @@ def node_round_trip(
             if got is None:
                 raise RuntimeError(f"no DisparityImage within {timeout_s:g} s")
             t1 = time.perf_counter()
-            matcher.compute(s.left, s.right, D, params.readout_config())
+            matcher.compute(s.left, s.right, D, params.readout_for(matcher))
             if i > 0:  # frame 0 builds the kernels and maps the pages
                 trips.append(got[1] - t0)
                 library.append(time.perf_counter() - t1)

@@ -70,7 +70,7 @@ def child(row: str, size: str, frames: int) -> None:
     uses = {u.stage: u.describe() for u in kernels.in_use("cpu", m.inference.native_kernel)}
     from stereowide_ros.pipeline.params import NodeParams
 
-    rc = NodeParams().readout_config()  # the node's defaults: SGM, sub-pixel (with alignment)
+    rc = NodeParams().readout_for(m)  # the node's defaults: SGM, sub-pixel (with alignment)
     assert rc.refine == "sgm"
     m.compute(left, right, d, rc)  # warm-up: torch.compile, first-use builds, page mapping
     med = medians([timed_compute(m, left, right, d, rc) for _ in range(frames)])

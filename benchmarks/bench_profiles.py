@@ -131,7 +131,7 @@ def report_library(left, right, D: int, repeats: int, what: str) -> None:
         params = replace(profile_defaults(name), max_disparity=D, use_compile=False)
         m = load_matcher(params)
         runners[f"profile {name}"] = lambda m=m, p=params: m.compute_downscaled(
-            left, right, D, p.downscale, p.readout_config()
+            left, right, D, p.downscale, p.readout_for(m)
         )
     sgbm = {
         "OpenCV SGBM stereo_image_proc defaults": stereo_image_proc_defaults(),

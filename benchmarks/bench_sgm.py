@@ -112,7 +112,7 @@ def main() -> None:
     # holes
     configs = {
         "raw (refine none)": ReadoutConfig(),
-        "sgm (the node's default)": NodeParams().readout_config(),
+        "sgm (the node's default)": NodeParams().readout_for(m),
         "sgm, integer disparities": ReadoutConfig(refine="sgm"),
         "sgm, holes filled": ReadoutConfig(refine="sgm", sgm=SgmConfig(fill_holes=True)),
     }

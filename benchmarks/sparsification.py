@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     if matcher.trust is None:
         print("these weights have no trust model: the confidence is the softmax", file=sys.stderr)
     matcher.record_trust_inputs = True  # the softmax rides along (trust_inputs[0])
-    rc = replace(NodeParams().readout_config(), confidence_threshold=0.0)
+    rc = replace(NodeParams().readout_for(matcher), confidence_threshold=0.0)
     node: dict[float, list[dict]] = {t: [] for t in THRESHOLDS}
     soft: dict[float, list[dict]] = {t: [] for t in SOFTMAX_THRESHOLDS}
     sgbm: dict[str, list[dict]] = {k: [] for k in SGBM}

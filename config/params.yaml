@@ -42,11 +42,15 @@
     # refine: none only: invalidate pixels failing the left-right check of the raw volume (sgm
     # always runs its own)
     lr_check: false
-    # invalidate pixels whose confidence is lower: with weights that have a trust model (the
-    # accurate profile's) the calibrated probability that the disparity is within 3 px, else
-    # the softmax probability of the chosen disparity (balanced, fast: 0.05); 0 publishes every
-    # pixel that passed SGM's checks (docs/ros.md, Which pixels to trust) [0..1]
+    # invalidate pixels whose calibrated confidence (the probability that the disparity is
+    # within 3 px; weights with a trust model, such as the accurate profile's, and refine: sgm)
+    # is lower; 0 publishes every pixel that passed SGM's checks (docs/ros.md, Which pixels to
+    # trust) [0..1]
     confidence_threshold: 0.85
+    # where the confidence is the network's softmax probability of the chosen disparity
+    # (weights without a trust model, such as the balanced and fast profiles' or your own, and
+    # refine: none): invalidate pixels below this; 0 = off [0..1]
+    softmax_threshold: 0.05
     # also publish the confidence (32FC1) on stereo/disparity/confidence
     publish_confidence: false
     # also publish depth on stereo/depth (32FC1, metres, Z = f T / d, NaN unknown; REP 118);

@@ -124,7 +124,7 @@ def test_process_writes_what_the_node_computes(tmp_path, weights, storage, encod
         # and the library API's numbers (principal points equal: no cx shift)
         sample = bag.samples[i]
         lib = matcher.compute(
-            sample.left, sample.right, D, params.readout_config()
+            sample.left, sample.right, D, params.readout_for(matcher)
         )  # the node's defaults
         got = decode_disparity(rb)
         assert np.array_equal(np.isnan(got), ~lib.valid)

@@ -209,7 +209,7 @@ def test_node_compressed_input_matches_raw(pair):
     matcher = StereoMatcher.from_checkpoint(
         SHIPPED_S4, inference=InferenceConfig(use_compile=False)
     )
-    readout = NodeParams().readout_config()
+    readout = NodeParams().readout_for(matcher)
     raw = {}
     for kind, (lft, rgt) in (("gray", gray), ("colour", colour)):
         r = matcher.compute(lft, rgt, D, readout)

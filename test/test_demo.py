@@ -84,7 +84,7 @@ def test_demo_runs_the_node_and_reports_measured_figures(tmp_path, weights):
     want = {"b1": [], "b3": [], "epe": []}
     for s in make_frames(DemoConfig(frames=FRAMES, height=H, width=W, max_disparity=D)):
         res = matcher.compute(
-            s.left, s.right, D, NodeParams().readout_config()
+            s.left, s.right, D, NodeParams().readout_for(matcher)
         )  # the node's default
         pred = np.where(res.valid, res.disparity, np.nan)
         want["b1"].append(bad_pixel_rate(pred, s.disparity, 1.0, s.nonocc))

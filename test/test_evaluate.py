@@ -456,8 +456,9 @@ def test_the_config_defaults_are_the_flags_defaults():
 
 
 def test_a_confidence_threshold_publishes_fewer_pixels(tiny_split, tmp_path):
-    """--confidence-threshold reaches the network's readout: fewer GT pixels covered, and the
-    published-pixel table reports it; out of [0, 1] it is a usage error."""
+    """--softmax-threshold (the test checkpoint has no trust model) reaches the network's
+    readout: fewer GT pixels covered, and the published-pixel table reports it; out of [0, 1] it,
+    and --confidence-threshold, is a usage error."""
     split, ckpt = tiny_split
     cover = {}
     for t in ("0", "0.2"):
@@ -471,13 +472,14 @@ def test_a_confidence_threshold_publishes_fewer_pixels(tiny_split, tmp_path):
                 "--refine",
                 "sgm",
                 "--no-images",
-                "--confidence-threshold",
+                "--softmax-threshold",
                 t,
             ]
         )
         assert rc == 0
         res = json.loads((out / "results.json").read_text())
         cover[t] = res["aggregate"]["S4-learned + SGM"]["published"]["coverage"]
-        assert f"confidence_threshold={t}" in (out / "results.md").read_text()
+        assert f"/ {t} (softmax)" in (out / "results.md").read_text()
     assert cover["0.2"] < cover["0"]
     assert eval_cli.main(["--split", str(split), "--confidence-threshold", "1.5"]) == 2
+    assert eval_cli.main(["--split", str(split), "--softmax-threshold", "-1"]) == 2

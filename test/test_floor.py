@@ -56,7 +56,7 @@ def shipped():
 def _node_defaults(matcher, s):
     from stereowide_ros.pipeline.params import NodeParams
 
-    r = matcher.compute(s.left, s.right, D, NodeParams().readout_config())
+    r = matcher.compute(s.left, s.right, D, NodeParams().readout_for(matcher))
     return np.where(r.valid, r.disparity, np.nan)
 
 

@@ -174,9 +174,8 @@ def test_after_the_fuzz_a_valid_pair_still_works(fuzz_node):
     # the node's default readout (refinement included)
     from stereowide_ros.pipeline.pair import NodeParams
 
-    r = StereoMatcher.from_checkpoint(
-        weights, inference=InferenceConfig(use_compile=False)
-    ).compute(pair.left, pair.right, 16, NodeParams().readout_config())
+    matcher = StereoMatcher.from_checkpoint(weights, inference=InferenceConfig(use_compile=False))
+    r = matcher.compute(pair.left, pair.right, 16, NodeParams().readout_for(matcher))
     assert np.array_equal(disparity_array(m), np.where(r.valid, r.disparity, -1.0))
     assert m.f > 0
     assert node.proc.poll() is None

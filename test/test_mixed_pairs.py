@@ -201,7 +201,7 @@ def test_a_jpeg_colour_mono_pair_is_matched_each_image_on_its_own(images, matche
 
     # threshold 0: the untrained test weights' confidence is near uniform, and the comparison
     # needs the pixels
-    p = NodeParams(max_disparity=24, weights="x", use_compile=False, confidence_threshold=0.0)
+    p = NodeParams(max_disparity=24, weights="x", use_compile=False, softmax_threshold=0.0)
     calib = Calibration.from_infos(*[camera_info(stamp(1), W, H, r) for r in (False, True)])
     msgs = []
     for side, enc in ((0, lenc), (1, renc)):
@@ -210,7 +210,7 @@ def test_a_jpeg_colour_mono_pair_is_matched_each_image_on_its_own(images, matche
         msgs.append(msg)
     got, _ = compute_disparity_msg(matcher, *msgs, calib, p, False)
     left, right = (image_to_numpy(m) for m in msgs)
-    res = matcher.compute_downscaled(left, right, 24, 1, p.readout_config())
+    res = matcher.compute_downscaled(left, right, 24, 1, p.readout_for(matcher))
     want = np.where(res.valid, res.disparity, np.float32(got.min_disparity - 1))
     assert res.valid.mean() > 0.5 and np.array_equal(disparity_array(got), want)
     _, cloud = compute_3d_msgs(got, msgs[0], calib.geometry, p, False, True)

@@ -41,7 +41,7 @@ def _node_default_readout():
     library's ReadoutConfig: the node must publish exactly what the library computes with it."""
     from stereowide_ros.pipeline.pair import NodeParams
 
-    return NodeParams().readout_config()
+    return NodeParams().readout_config(False)  # the test weights have no trust model
 
 
 def _set_param(driver, node_name, name, value):
@@ -556,26 +556,28 @@ READOUTS = {  # name -> node parameters (the rest at their defaults)
     "raw": {},
     "subpixel": {"subpixel": True},
     "lr_check": {"lr_check": True},
-    "confidence_threshold": {"confidence_threshold": None},  # set from the library's confidences
+    # the test weights have no trust model: their confidence is the softmax, thresholded by
+    # softmax_threshold (set from the library's confidences)
+    "softmax_threshold": {"softmax_threshold": None},
     "subpixel+lr_check": {"subpixel": True, "lr_check": True},
     "downscale 2": {"downscale": 2},
     "downscale 2 + subpixel": {"downscale": 2, "subpixel": True},
     "downscale 3": {"downscale": 3},  # 96x64 -> 32x21: not a 2x2 box, so the resize method shows
 }
-DEFAULTS = {"subpixel": False, "lr_check": False, "confidence_threshold": 0.0, "downscale": 1}
+DEFAULTS = {"subpixel": False, "lr_check": False, "softmax_threshold": 0.0, "downscale": 1}
 
 
 @pytest.mark.parametrize("name", list(READOUTS))
 def test_readout_parameters_through_the_node_equal_the_library(rig, library, pair, name):
     params = dict(READOUTS[name])
-    if "confidence_threshold" in params:  # a threshold that invalidates about half of the pixels
+    if "softmax_threshold" in params:  # a threshold that invalidates about half of the pixels
         raw = library.compute(pair.left, pair.right, 24, ReadoutConfig())
-        params["confidence_threshold"] = float(np.median(raw.confidence))
+        params["softmax_threshold"] = float(np.median(raw.confidence))
     scale = params.get("downscale", 1)
     rc = ReadoutConfig(
         subpixel=params.get("subpixel", False),
         lr_check=params.get("lr_check", False),
-        confidence_threshold=params.get("confidence_threshold", 0.0),
+        confidence_threshold=params.get("softmax_threshold", 0.0),
     )
     want, valid, conf, res = _expected(library, pair.left, pair.right, 24, rc, scale)
     rig.set(**{**DEFAULTS, **params})

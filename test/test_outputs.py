@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
-from stereowide_ros.model.network import cpu_has_bf16, int16_correlation
+from stereowide_ros.model.network import cpu_has_bf16, int8_features, int16_correlation
 from stereowide_ros.pipeline.pointcloud import cloud_arrays
 
 from node_harness import (
@@ -29,10 +29,11 @@ from node_harness import (
 
 def _auto_precision() -> str:
     """What precision auto resolves to on this CPU (as the node reports it)."""
-    features = "bf16" if cpu_has_bf16() else "fp32"
-    if not int16_correlation("auto", torch.device("cpu")):
+    cpu = torch.device("cpu")
+    features = "bf16" if cpu_has_bf16() else ("int8" if int8_features("auto", cpu) else "fp32")
+    if not int16_correlation("auto", cpu):
         return features
-    return "int16" if features == "fp32" else "bf16+int16"
+    return "int16" if features == "fp32" else f"{features}+int16"
 
 
 def _base(weights, **kw):
@@ -42,7 +43,7 @@ def _base(weights, **kw):
         "weights": weights,
         "use_compile": False,
         "max_disparity": 24,
-        "confidence_threshold": 0.0,
+        "softmax_threshold": 0.0,
         **kw,
     }
 

@@ -64,7 +64,8 @@ def test_sgm_is_the_default_and_runtime_changes_apply(weights, pair):
     assert all(not r.successful and r.reason for r in refused)
     assert "p2" in refused[1].reason and "refine" in refused[2].reason
     first, second, third = drv.received[:3]
-    conf = NodeParams().confidence_threshold  # the node's default, which the node runs
+    # the node's default for weights without a trust model (the test weights), which it runs
+    conf = NodeParams().softmax_threshold
     want1, lib1 = _library(
         weights, pair, ReadoutConfig(refine="sgm", subpixel=True, confidence_threshold=conf)
     )

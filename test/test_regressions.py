@@ -153,8 +153,9 @@ def test_bag_output_inside_the_input_is_refused(tmp_path, weights, capsys):
     assert sorted(p.name for p in bag.path.iterdir()) == before
 
 
-# the bag tool runs the node's default confidence threshold unless told otherwise
-_CONF = NodeParams().confidence_threshold
+# the bag tool runs the node's default threshold for weights without a trust model (the test
+# weights: the softmax's) unless told otherwise
+_CONF = NodeParams().softmax_threshold
 
 
 @pytest.mark.parametrize(
@@ -166,7 +167,7 @@ _CONF = NodeParams().confidence_threshold
             1,
         ),
         (
-            ["--refine", "none", "--lr-check", "--confidence-threshold", "0.2"],
+            ["--refine", "none", "--lr-check", "--softmax-threshold", "0.2"],
             ReadoutConfig(lr_check=True, confidence_threshold=0.2, subpixel=True),
             1,
         ),

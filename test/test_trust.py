@@ -143,3 +143,18 @@ def test_ranking_check_prefers_the_better_ranker():
     noise = [rng.random(len(r)) for r in right]
     g, n = ranking_check(good, right, [5000] * 3), ranking_check(noise, right, [5000] * 3)
     assert g[74] < n[74] - 5
+
+
+def test_which_threshold_applies():
+    """The calibrated threshold only where there is a calibrated confidence (a trust model and
+    SGM); the softmax's elsewhere, so that weights without one never publish nothing."""
+    from dataclasses import replace
+
+    from stereowide_ros.pipeline.params import NodeParams, profile_defaults
+
+    p = NodeParams()
+    assert p.readout_config(True).confidence_threshold == p.confidence_threshold == 0.85
+    assert p.readout_config(False).confidence_threshold == p.softmax_threshold == 0.05
+    raw = replace(p, refine="none")
+    assert raw.readout_config(True).confidence_threshold == 0.05
+    assert profile_defaults("fast").threshold(False) == 0.05

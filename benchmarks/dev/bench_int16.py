@@ -67,7 +67,7 @@ def main() -> None:
         "fp32": fp32,
         "int16": StereoMatcher(fp32.model, inference=InferenceConfig(precision="int16")),
     }
-    rc = NodeParams().readout_config()
+    rc = NodeParams().readout_for(fp32)
     out = {k: m.compute(left, right, d, rc) for k, m in mats.items()}  # warm-up, and the outputs
     runs: dict[str, list[dict]] = {k: [] for k in mats}
     for _ in range(args.frames):

@@ -34,7 +34,13 @@ from .errors import OneLineParser, fail
 
 
 # the profile's parameters that stereowide-eval has flags for (weights: --checkpoint)
-PROFILE_FLAGS = ("subpixel", "downscale", "confidence_threshold", "precision")
+PROFILE_FLAGS = (
+    "subpixel",
+    "downscale",
+    "confidence_threshold",
+    "softmax_threshold",
+    "precision",
+)
 
 
 def config_from_args(a: argparse.Namespace, given: frozenset[str] = frozenset()) -> EvalConfig:
@@ -46,10 +52,10 @@ def config_from_args(a: argparse.Namespace, given: frozenset[str] = frozenset())
     weights = profile_defaults(a.profile).weights
     if not values["checkpoints"] and weights and values["default_weights"]:
         values["checkpoints"] = (weights,)  # the profile's network in place of the shipped default
-    if not 0.0 <= values["confidence_threshold"] <= 1.0:
-        raise EvalError(
-            f"--confidence-threshold must be in [0, 1], got {values['confidence_threshold']:g}"
-        )
+    for name in ("confidence_threshold", "softmax_threshold"):
+        if not 0.0 <= values[name] <= 1.0:
+            flag = "--" + name.replace("_", "-")
+            raise EvalError(f"{flag} must be in [0, 1], got {values[name]:g}")
     try:
         sgm = sgm_config(a)
     except ValueError as exc:  # e.g. --sgm-p2 below --sgm-p1: one line, exit 2

@@ -132,8 +132,15 @@ class EvalConfig:
     )
     confidence_threshold: float = flag(
         NODE_DEFAULTS.confidence_threshold,
-        "networks: invalidate pixels whose confidence is lower (default "
-        f"{NODE_DEFAULTS.confidence_threshold:g}, as the node; 0 publishes every valid pixel)",
+        "networks with a trust model, + SGM: invalidate pixels whose calibrated confidence is "
+        f"lower (default {NODE_DEFAULTS.confidence_threshold:g}, as the node; 0 publishes every "
+        "valid pixel)",
+        type=float,
+    )
+    softmax_threshold: float = flag(
+        NODE_DEFAULTS.softmax_threshold,
+        "networks without a trust model, and the raw readout: invalidate pixels whose softmax "
+        f"confidence is lower (default {NODE_DEFAULTS.softmax_threshold:g}, as the node)",
         type=float,
     )
     refine: str = flag(
@@ -301,10 +308,13 @@ def load_methods(cfg: EvalConfig) -> list[Method]:
     for path, label in specs:
         matcher = StereoMatcher.from_checkpoint(path, cfg.device, inference)
         for refine in refines:
+            calibrated = matcher.trust is not None and refine == "sgm"
             readout_config = ReadoutConfig(
                 subpixel=cfg.subpixel,
                 lr_check=cfg.lr_check,
-                confidence_threshold=cfg.confidence_threshold,
+                confidence_threshold=(
+                    cfg.confidence_threshold if calibrated else cfg.softmax_threshold
+                ),
                 refine=refine,
                 sgm=cfg.sgm,
             )
@@ -585,7 +595,8 @@ def run(cfg: EvalConfig) -> tuple[dict, list[dict], str]:
         f"{cfg.precision}; "
         f"downscale: {cfg.downscale}; "
         f"network readout: subpixel={cfg.subpixel}, lr_check={cfg.lr_check}, "
-        f"confidence_threshold={cfg.confidence_threshold:g}, "
+        f"confidence_threshold={cfg.confidence_threshold:g} (calibrated) / "
+        f"{cfg.softmax_threshold:g} (softmax), "
         f"refine={cfg.refine}"
         + (f" (SGM: {sgm_summary(cfg.sgm)})" if cfg.refine != "none" else "")
         + ".",

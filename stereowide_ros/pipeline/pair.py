@@ -129,7 +129,7 @@ def compute_disparity_msg(
             f"image {w}x{h} too small for downscale {s}", "too small for downscale"
         )
     # the library's downscaled computation: the same numbers as StereoMatcher.compute_downscaled
-    res = matcher.compute_downscaled(left, right, p.max_disparity, s, p.readout_config())
+    res = matcher.compute_downscaled(left, right, p.max_disparity, s, p.readout_for(matcher))
     valid, conf, disp = res.valid, res.confidence, res.disparity
     msg = DisparityImage()
     msg.header = lmsg.header

@@ -32,13 +32,12 @@ def shipped_weights(name: str) -> str:
 PROFILE_NAMES = ("accurate", "balanced", "fast")
 PROFILES: dict[str, dict[str, Any]] = {
     "accurate": {},
-    # a slim S4 + learned (32 channels, theta 32; docs/training.md) at half resolution
-    # (no trust model: its calibrated confidence ranked unseen train frames worse than the
-    # softmax in training/trust.py's check), so the softmax threshold 0.05 chosen on train
-    # before the trust model existed
-    "balanced": {"weights": "s4_c32t32_learned.pt", "downscale": 2, "confidence_threshold": 0.05},
+    # a slim S4 + learned (32 channels, theta 32; docs/training.md) at half resolution.  The
+    # slim networks have no trust model (a fitted one ranked unseen train frames worse than their
+    # softmax: training/trust.py's check), so softmax_threshold applies to them
+    "balanced": {"weights": "s4_c32t32_learned.pt", "downscale": 2},
     # a slim S7 + learned (32 channels, theta 16; docs/training.md) at a third of the resolution
-    "fast": {"weights": "s7_c32t16_learned.pt", "downscale": 3, "confidence_threshold": 0.05},
+    "fast": {"weights": "s7_c32t16_learned.pt", "downscale": 3},
 }
 
 
@@ -187,10 +186,17 @@ class NodeParams:
     # strongest SGBM's while covering at least 5 points more of the ground truth
     confidence_threshold: float = param(
         0.85,
-        "invalidate pixels whose confidence is lower: with weights that have a trust model (the "
-        "accurate profile's) the calibrated probability that the disparity is within 3 px, "
-        "else the softmax probability of the chosen disparity (balanced, fast: 0.05); 0 "
-        "publishes every pixel that passed SGM's checks (docs/ros.md, Which pixels to trust)",
+        "invalidate pixels whose calibrated confidence (the probability that the disparity is "
+        "within 3 px; weights with a trust model, such as the accurate profile's, and "
+        "`refine: sgm`) is lower; 0 publishes every pixel that passed SGM's checks (docs/ros.md, "
+        "Which pixels to trust)",
+        range=(0.0, 1.0, 0.0),
+    )
+    softmax_threshold: float = param(
+        0.05,
+        "where the confidence is the network's softmax probability of the chosen disparity "
+        "(weights without a trust model, such as the balanced and fast profiles' or your own, "
+        "and `refine: none`): invalidate pixels below this; 0 = off",
         range=(0.0, 1.0, 0.0),
     )
     publish_confidence: bool = param(
@@ -360,14 +366,28 @@ class NodeParams:
             border_context=self.border_context,
         )
 
-    def readout_config(self):
+    def threshold(self, calibrated: bool) -> float:
+        """The confidence threshold of a matcher whose weights have a trust model (``calibrated``)
+        or not: the calibrated confidence exists only with ``refine: sgm``."""
+        if calibrated and self.refine == "sgm":
+            return self.confidence_threshold
+        return self.softmax_threshold
+
+    def readout_for(self, matcher):
+        """The readout of these parameters for ``matcher`` (its weights with a trust model or
+        not)."""
+        return self.readout_config(matcher.trust is not None)
+
+    def readout_config(self, calibrated: bool):
+        """The readout of these parameters for a matcher with (``calibrated``) or without a trust
+        model (``matcher.trust``)."""
         from ..model.readout import ReadoutConfig  # torch: imported when a frame is computed
 
         return ReadoutConfig(
             self.subpixel,
             self.lr_check,
             1.0,
-            self.confidence_threshold,
+            self.threshold(calibrated),
             self.refine,
             self.sgm_config(),
         )

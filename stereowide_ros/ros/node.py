@@ -198,19 +198,22 @@ class StereoCore:
         t = self.matcher.trust
         if t is None:
             return "softmax probability of the chosen disparity (no trust model for these weights)"
+        if self.params.refine != "sgm":
+            return "softmax probability of the chosen disparity (the trust model is SGM's)"
         return (
             f"calibrated P(within {t.meta.get('right_px', 3):g} px) "
             f"({t.meta.get('weights', '?')}, fitted on {t.meta.get('fitted_on', '?')})"
         )
 
     def _ready_line(self) -> str:
+        calibrated = self.matcher.trust is not None and self.params.refine == "sgm"
         return (
             f"ready: profile {self.params.profile}"
             f"{' (target_rate_hz: measuring)' if self.governor else ''}, "
             f"{self.matcher.model.config.name} on {self.matcher.device}, "
             f"D={self.params.max_disparity}, "
-            f"confidence {'calibrated' if self.matcher.trust else 'softmax'} >= "
-            f"{self.params.confidence_threshold:g}, "
+            f"confidence {'calibrated' if calibrated else 'softmax'} >= "
+            f"{self.params.threshold(calibrated):g}, "
             f"{'approximate' if self.params.approximate_sync else 'exact'} sync; "
             f"in: {self.resolve_topic_name(self.image_topic)}, out: "
             f"{self.resolve_topic_name('stereo/disparity')}"

@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in tqdm(names, desc=f"trust cues ({a.profile})", unit="frame"):
         s = load_entry(Path(a.data), name)
         cues, right, n = frame_cues(
-            matcher, s, search_range(name), params.downscale, params.readout_config()
+            matcher, s, search_range(name), params.downscale, params.readout_for(matcher)
         )
         frames.append((cues, right))
         n_gt.append(n)
