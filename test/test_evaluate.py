@@ -483,3 +483,24 @@ def test_a_confidence_threshold_publishes_fewer_pixels(tiny_split, tmp_path):
     assert cover["0.2"] < cover["0"]
     assert eval_cli.main(["--split", str(split), "--confidence-threshold", "1.5"]) == 2
     assert eval_cli.main(["--split", str(split), "--softmax-threshold", "-1"]) == 2
+
+
+def test_trust_fit_cli_writes_a_model_the_matcher_loads(tiny_split, capsys):
+    """python -m stereowide_ros.training.trust --weights W: the cues of every frame, the 2-fold
+    check, and W's trust model beside it, which StereoMatcher.from_checkpoint then uses."""
+    from stereowide_ros import StereoMatcher
+    from stereowide_ros.model.trust import sidecar
+    from stereowide_ros.training import trust as trust_cli
+
+    split, ckpt = tiny_split
+    assert StereoMatcher.from_checkpoint(ckpt).trust is None
+    rc = trust_cli.main(
+        ["--split", str(split), "--data", str(split.parents[1]), "--weights", str(ckpt)]
+    )
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "2-fold by frame" in out and "calibration on unseen frames" in out
+    assert sidecar(ckpt).is_file() and sidecar(ckpt).name == "s4.trust.json"
+    m = StereoMatcher.from_checkpoint(ckpt)
+    assert m.trust is not None and m.trust.meta["frames"] == 2
+    assert m.trust.meta["command"].endswith(f"--weights {ckpt}")

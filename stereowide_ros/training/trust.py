@@ -110,7 +110,7 @@ def ranking_check(scores: list[np.ndarray], rights: list[np.ndarray], n_gt: list
 
 
 def main(argv: list[str] | None = None) -> int:
-    from ..data.datasets import load_entry
+    from ..data.datasets import load_entry, read_split
     from ..evaluation.evaluate import search_range
     from ..model.memory import reuse_freed_memory
     from ..pipeline.pair import load_matcher
@@ -121,18 +121,25 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--profile", choices=PROFILE_NAMES, default="accurate", help="node profile")
     ap.add_argument("--split", required=True, help="split file of frames with ground truth")
-    ap.add_argument("--data", default="../shared/data", help="data root of the split's entries")
+    ap.add_argument(
+        "--data", default=None, help="data root of the split's entries (default: its parent)"
+    )
+    ap.add_argument(
+        "--weights", default=None, help="checkpoint to fit for (default: the profile's weights)"
+    )
     ap.add_argument("--out", default=None, help="JSON to write (default: beside the weights)")
     ap.add_argument("--no-check", action="store_true", help="skip the 2-fold check by frame")
     a = ap.parse_args(argv)
     reuse_freed_memory()
     params = replace(profile_defaults(a.profile), use_compile=False)
+    if a.weights:
+        params = replace(params, weights=a.weights)
     matcher = load_matcher(params)
     matcher.trust = None  # fitted on the network's own cues, not on a previous fit
-    names = Path(a.split).read_text().split()
+    names = read_split(Path(a.split))
     frames, n_gt = [], []
     for name in tqdm(names, desc=f"trust cues ({a.profile})", unit="frame"):
-        s = load_entry(Path(a.data), name)
+        s = load_entry(Path(a.data) if a.data else Path(a.split).resolve().parents[1], name)
         cues, right, n = frame_cues(
             matcher, s, search_range(name), params.downscale, params.readout_for(matcher)
         )
@@ -147,6 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         "right_px": RIGHT_PX,
         "command": (
             f"python -m stereowide_ros.training.trust --profile {a.profile} --split {a.split}"
+            + (f" --weights {a.weights}" if a.weights else "")
         ),
     }
     if not a.no_check:
