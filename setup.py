@@ -75,7 +75,9 @@ setup(
     license="Apache-2.0",
     python_requires=">=3.10",
     packages=find_packages(exclude=["test", "test.*", "benchmarks", "benchmarks.*"]),
-    package_data={PACKAGE: ["weights/*.pt", "weights/*.trust.json", "config/*", "model/native/*.c"]},
+    package_data={
+        PACKAGE: ["weights/*.pt", "weights/*.trust.json", "config/*", "model/native/*.c"]
+    },
     cmdclass={"build_py": BuildWithKernels},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),

@@ -151,3 +151,32 @@ def test_padding_is_the_callers():
         ref = net(x)
     assert out.shape == ref.shape == (1, net.config.theta, 37, 53)
     assert ((out - ref).norm() / ref.norm()).item() < 0.03
+
+
+def test_the_same_features_whatever_the_thread_count():
+    """The node (2 threads) and a tool or a fleet worker (1 thread) must publish the same
+    pixels: the scales do not carry the calibration's thread-dependent last bits."""
+    model, _ = load_checkpoint(WEIGHTS / "s7_learned.pt")
+    net = model.features.eval()
+    x = calibration_image(200, 320, seed=3).contiguous(memory_format=torch.channels_last)
+    before = torch.get_num_threads()
+    out = {}
+    try:
+        with torch.inference_mode():
+            for n in (2, 1):
+                torch.set_num_threads(n)
+                tower = Int8Tower(net, int8_engine())
+                out[n] = (tower(x), [s for kind, s in tower.steps if kind == "scale"])
+    finally:
+        torch.set_num_threads(before)
+    assert out[1][1] == out[2][1]
+    assert torch.equal(out[1][0], out[2][0])
+
+
+def test_weights_made_under_inference_mode_are_served():
+    """Inference tensors have no version counter: the tower is built and kept all the same."""
+    with torch.inference_mode():
+        model, _ = load_checkpoint(WEIGHTS / "s7_c32t16_learned.pt")
+        m = StereoMatcher(model, inference=InferenceConfig(use_compile=False, precision="int8"))
+        first = m._int8_tower()
+        assert m._int8_tower() is first

@@ -108,7 +108,10 @@ class Int8Tower:
                 steps.append(("fp32_transposed", (w, b, conv)))
             else:
                 x = torch.relu(F.conv2d(x, w, b, conv.stride, conv.padding))
-            scale = MARGIN * float(_quantile(x, QUANTILE)) / 255.0
+            # to 3 significant digits: the calibration's fp32 sums differ in the last bits with
+            # the thread count, and an exact scale would carry that into every quantised value
+            # (the node's and a tool's outputs then differ in a few pixels)
+            scale = float(f"{MARGIN * float(_quantile(x, QUANTILE)) / 255.0:.3g}")
             if not transposed and i != convs[0]:
                 steps.append(("int8_conv", self._qconv(conv, w, b, max(scale, 1e-8))))
             elif not transposed:
@@ -179,8 +182,16 @@ def _quantile(x: torch.Tensor, q: float) -> torch.Tensor:
 
 
 def _weights_version(net: nn.Module) -> tuple:
-    # in-place updates (optimiser steps, load_state_dict's copy_) bump a tensor's _version
-    return tuple(t._version for t in list(net.parameters()) + list(net.buffers()))
+    # in-place updates (optimiser steps, load_state_dict's copy_) bump a tensor's _version;
+    # tensors made under inference_mode have none (and cannot be trained): their storage then
+    return tuple(_version(t) for t in list(net.parameters()) + list(net.buffers()))
+
+
+def _version(t: torch.Tensor) -> tuple[int, int]:
+    try:
+        return (t.data_ptr(), t._version)
+    except RuntimeError:  # "Inference tensors do not track version counter"
+        return (t.data_ptr(), -1)
 
 
 class _quantized_engine:
