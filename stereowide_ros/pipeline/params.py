@@ -248,8 +248,8 @@ class NodeParams:
         "features where the CPU has AMX or AVX-512 BF16 (half precision on CUDA), int8 towers "
         "on other x86 CPUs, and the int16 correlation on x86 CPUs without AMX (so bf16+int16 on "
         "AMD Zen 4, int8+int16 on AVX2 / AVX-512 without BF16), else fp32; errors change by at "
-        "most 0.19 points (bf16, bf16+int16) / 0.04 points (int16, int8) (docs/accuracy.md, "
-        "Precision)",
+        "most 0.19 points (bf16, bf16+int16) / 0.04 points (int16); int8 moves the mean > 3 px by "
+        "at most 0.06 points (docs/accuracy.md, Precision)",
         choices=PRECISIONS,
     )
     downscale: int = param(
