@@ -119,22 +119,19 @@ def main(argv: list[str] | None = None) -> int:
         f"{torch.__version__}\n"
     )
     print(f"{'published pixels of':<36} {'coverage %':>10} {'>3px %':>8} {'bottom >3px %':>14}")
-    curve = {}
-    for t in THRESHOLDS:
-        row = {k: mean(node[t], k) for k in ("coverage", "err3", "bottom_err3")}
-        curve[t] = row
-        print(
-            f"{'node, confidence >= ' + format(t, 'g'):<36} {row['coverage']:10.2f} "
-            f"{row['err3']:8.2f} {row['bottom_err3']:14.2f}"
-        )
-    softcurve = {}
-    for t in SOFTMAX_THRESHOLDS:
-        row = {k: mean(soft[t], k) for k in ("coverage", "err3", "bottom_err3")}
-        softcurve[t] = row
-        print(
-            f"{'node, softmax >= ' + format(t, 'g'):<36} {row['coverage']:10.2f} "
-            f"{row['err3']:8.2f} {row['bottom_err3']:14.2f}"
-        )
+
+    def table(rows: dict[float, list[dict]], what: str) -> dict[float, dict[str, float]]:
+        out = {}
+        for t, per_frame in rows.items():
+            row = out[t] = {k: mean(per_frame, k) for k in ("coverage", "err3", "bottom_err3")}
+            print(
+                f"{'node, ' + what + ' >= ' + format(t, 'g'):<36} {row['coverage']:10.2f} "
+                f"{row['err3']:8.2f} {row['bottom_err3']:14.2f}"
+            )
+        return out
+
+    curve = table(node, "confidence")
+    softcurve = table(soft, "softmax")
     base = {}
     for name in SGBM:
         base[name] = {k: mean(sgbm[name], k) for k in ("coverage", "err3", "bottom_err3")}
