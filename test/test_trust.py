@@ -158,3 +158,14 @@ def test_which_threshold_applies():
     raw = replace(p, refine="none")
     assert raw.readout_config(True).confidence_threshold == 0.05
     assert profile_defaults("fast").threshold(False) == 0.05
+
+
+def test_the_package_imports_without_opencv():
+    """trust.py takes cv2 when it computes cues, not at import: OpenCV's pools and allocations at
+    `import stereowide_ros` moved glibc's reuse of freed frames (test_memory.py flaked with it)."""
+    import subprocess
+    import sys
+
+    code = "import sys, stereowide_ros, stereowide_ros.model.matcher; print('cv2' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False", out.stdout + out.stderr

@@ -18,7 +18,6 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 # the raw cues, in the order trust_inputs stacks them
@@ -48,6 +47,8 @@ def trust_inputs(
     disparity; ``peak``: the network's largest probability; ``index``: the chosen integer
     disparities; ``gray``: the left image, uint8, all at the resolution the match ran at (so a
     downscaled profile's border distances are in its px: each profile has its own fit)."""
+    import cv2  # here, not at import: the package imports without OpenCV's pools and allocations
+
     h, w = index.shape
     if softmax.shape != (h, w) or peak.shape != (h, w) or gray.shape != (h, w):
         raise ValueError(
