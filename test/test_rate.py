@@ -93,10 +93,17 @@ def test_the_node_steps_down_to_the_profile_that_holds_and_says_so():
     """1000 Hz is out of reach of every profile: the node leaves accurate and balanced after one
     timed frame each (over 3 periods), ends on fast, says it does not hold, in the log and on
     /diagnostics; the fast profile's network really computes the frames."""
-    diag, out = _run({"target_rate_hz": 1000.0}, 8, lambda d: d.get("profile") == "fast")
+    # waits for the verdict, not for the profile: a /diagnostics of the moment fast is switched
+    # to says "measuring fast" (a race that failed 1 run in 2 here)
+    diag, out = _run(
+        {"target_rate_hz": 1000.0}, 8, lambda d: "does NOT hold" in d.get("target rate", "")
+    )
+    assert diag["profile"] == "fast", diag
     assert "fast does NOT hold target_rate_hz 1000" in diag["target rate"], diag
     fast_net = load_checkpoint(profile_defaults("fast").weights)[0].config.name
     assert diag["network"] == fast_net, diag
+    # and /diagnostics says what its confidence now is: the slim network has no trust model
+    assert diag["confidence"].startswith("softmax"), diag
     assert "target_rate_hz 1000: accurate ran at" in out and "measuring balanced" in out, out
     assert "target_rate_hz 1000: balanced ran at" in out and "measuring fast" in out, out
     assert "target_rate_hz: fast does NOT hold" in out, out
@@ -107,6 +114,7 @@ def test_a_rate_the_accurate_profile_holds_keeps_it():
         {"target_rate_hz": 0.01}, PROBE_FRAMES + 1, lambda d: "holds" in d.get("target rate", "")
     )
     assert diag["profile"] == "accurate" and diag["target rate"].startswith("accurate holds")
+    assert diag["confidence"].startswith("calibrated P(within 3 px)"), diag
     assert "target_rate_hz: accurate holds" in out, out
 
 

@@ -178,7 +178,6 @@ class StereoCore:
             "device": str(self.matcher.device),
             "precision": self._precision(),
             "network": self.matcher.model.config.name,
-            "confidence": self._confidence_kind(),
         }
         if self.governor is not None:
             self._diag_info["target rate"] = self.governor.describe()
@@ -195,6 +194,8 @@ class StereoCore:
 
     def _confidence_kind(self) -> str:
         """What ``confidence`` (and ``confidence_threshold``) means with these weights."""
+        if self.matcher is None:  # unconfigured (lifecycle): no network loaded
+            return "no network loaded"
         t = self.matcher.trust
         if t is None:
             return "softmax probability of the chosen disparity (no trust model for these weights)"
@@ -564,6 +565,8 @@ class StereoCore:
     def _publish_diagnostics(self) -> None:
         p = self.params
         info = dict(self._diag_info)
+        # each time: refine and (through target_rate_hz) the weights change while the node runs
+        info["confidence"] = self._confidence_kind()
         info["sync"] = (
             f"approximate (message_filters ApproximateTime, max interval "
             f"{p.approximate_sync_tolerance_seconds:g} s, queue {p.queue_size})"
