@@ -31,6 +31,7 @@ from ..model.matcher import StereoMatcher
 from ..model.network import InferenceConfig, arithmetic
 from ..model.readout import ReadoutConfig
 from ..model.sgm import REFINES, SgmConfig
+from ..model.trust import calibrated
 from ..pipeline.flags import flag
 from ..pipeline.params import PROFILE_NAMES, NodeParams
 from .colorize import colorize_disparity, error_image, save_png, side_by_side
@@ -308,12 +309,13 @@ def load_methods(cfg: EvalConfig) -> list[Method]:
     for path, label in specs:
         matcher = StereoMatcher.from_checkpoint(path, cfg.device, inference)
         for refine in refines:
-            calibrated = matcher.trust is not None and refine == "sgm"
             readout_config = ReadoutConfig(
                 subpixel=cfg.subpixel,
                 lr_check=cfg.lr_check,
                 confidence_threshold=(
-                    cfg.confidence_threshold if calibrated else cfg.softmax_threshold
+                    cfg.confidence_threshold
+                    if calibrated(matcher.trust is not None, refine)
+                    else cfg.softmax_threshold
                 ),
                 refine=refine,
                 sgm=cfg.sgm,

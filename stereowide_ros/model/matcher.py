@@ -322,7 +322,6 @@ class StereoMatcher:
         # the score of the chosen integer disparity (r.disparity may carry a sub-pixel offset)
         s_at = vol.gather(2, torch.from_numpy(r.index.astype(np.int64)).unsqueeze(-1))[..., 0]
         conf = torch.exp(s_at - lse).numpy().astype(np.float32)
-        conf[~np.isfinite(conf)] = 0.0
         cues = None
         if self.trust is not None or self.record_trust_inputs:
             peak = np.exp(r.best - r.lse).astype(np.float32)

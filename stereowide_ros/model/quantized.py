@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .siamese import SiameseNet, normalize_image
+from .siamese import SiameseNet, fold_batchnorm, normalize_image
 
 # quantile of each layer's activations on the calibration image, and the headroom above it
 QUANTILE = 0.99999
@@ -61,16 +61,6 @@ def calibration_image(height: int, width: int, seed: int = 0) -> torch.Tensor:
     return normalize_image(img)
 
 
-def _folded(layer: nn.Sequential) -> tuple[nn.Module, torch.Tensor, torch.Tensor]:
-    conv, bn, _ = layer
-    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
-    bias = bn.bias - bn.running_mean * scale
-    if conv.bias is not None:
-        bias = bias + conv.bias * scale
-    dim = (None, slice(None)) if isinstance(conv, nn.ConvTranspose2d) else (slice(None), None)
-    return conv, (conv.weight * scale[dim + (None, None)]).detach(), bias.detach()
-
-
 class Int8Tower:
     """A ``SiameseNet``'s eval-mode function with its inner 3x3 convolutions in int8.
 
@@ -99,7 +89,9 @@ class Int8Tower:
                 x = layer(x)
                 steps.append(("fp32_module" if i == len(net.layers) - 1 else "module", layer))
                 continue
-            conv, w, b = _folded(layer)
+            conv, w, b = (
+                t.detach() if isinstance(t, torch.Tensor) else t for t in fold_batchnorm(layer)
+            )
             transposed = isinstance(conv, nn.ConvTranspose2d)
             if transposed:
                 x = torch.relu(

@@ -141,26 +141,28 @@ class SiameseNet(nn.Module):
             if not isinstance(layer, nn.Sequential):  # pooling, the linear last layer
                 x = layer(x)
                 continue
-            conv, bn, act = layer
-            scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
-            bias = bn.bias - bn.running_mean * scale
-            if conv.bias is not None:
-                bias = bias + conv.bias * scale
-            if isinstance(conv, nn.ConvTranspose2d):  # weight (in, out, kh, kw)
+            conv, weight, bias = fold_batchnorm(layer)
+            if isinstance(conv, nn.ConvTranspose2d):
                 x = F.conv_transpose2d(
-                    x,
-                    conv.weight * scale[None, :, None, None],
-                    bias,
-                    conv.stride,
-                    conv.padding,
-                    conv.output_padding,
+                    x, weight, bias, conv.stride, conv.padding, conv.output_padding
                 )
             else:
-                x = F.conv2d(
-                    x, conv.weight * scale[:, None, None, None], bias, conv.stride, conv.padding
-                )
-            x = act(x)
+                x = F.conv2d(x, weight, bias, conv.stride, conv.padding)
+            x = layer[2](x)
         return x
+
+
+def fold_batchnorm(block: nn.Sequential) -> tuple[nn.Module, torch.Tensor, torch.Tensor]:
+    """(conv, weight, bias) of a conv + BN (+ ReLU) block with the BN's running statistics folded
+    into the conv (forward_folded, and model/quantized.py's int8 tower)."""
+    conv, bn = block[0], block[1]
+    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+    bias = bn.bias - bn.running_mean * scale
+    if conv.bias is not None:
+        bias = bias + conv.bias * scale
+    if isinstance(conv, nn.ConvTranspose2d):  # weight (in, out, kh, kw)
+        return conv, conv.weight * scale[None, :, None, None], bias
+    return conv, conv.weight * scale[:, None, None, None], bias
 
 
 def normalize_image(x: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:

@@ -183,6 +183,12 @@ class TrustModel:
         return model
 
 
+def calibrated(has_trust: bool, refine: str) -> bool:
+    """Whether a matcher's confidence is the calibrated probability: its weights have a trust
+    model and SGM runs (the model is fitted on SGM's output; the raw readout keeps the softmax)."""
+    return has_trust and refine == "sgm"
+
+
 def sidecar(weights: str | Path) -> Path:
     """Where the trust model of a weights file lives: ``<weights>.trust.json`` beside it."""
     p = Path(weights)

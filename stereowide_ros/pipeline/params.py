@@ -366,10 +366,12 @@ class NodeParams:
             border_context=self.border_context,
         )
 
-    def threshold(self, calibrated: bool) -> float:
-        """The confidence threshold of a matcher whose weights have a trust model (``calibrated``)
-        or not: the calibrated confidence exists only with ``refine: sgm``."""
-        if calibrated and self.refine == "sgm":
+    def threshold(self, has_trust: bool) -> float:
+        """The confidence threshold of a matcher whose weights have a trust model (``has_trust``)
+        or not: the calibrated one where its confidence is calibrated (model/trust.py)."""
+        from ..model.trust import calibrated
+
+        if calibrated(has_trust, self.refine):
             return self.confidence_threshold
         return self.softmax_threshold
 
@@ -378,8 +380,8 @@ class NodeParams:
         not)."""
         return self.readout_config(matcher.trust is not None)
 
-    def readout_config(self, calibrated: bool):
-        """The readout of these parameters for a matcher with (``calibrated``) or without a trust
+    def readout_config(self, has_trust: bool):
+        """The readout of these parameters for a matcher with (``has_trust``) or without a trust
         model (``matcher.trust``)."""
         from ..model.readout import ReadoutConfig  # torch: imported when a frame is computed
 
@@ -387,7 +389,7 @@ class NodeParams:
             self.subpixel,
             self.lr_check,
             1.0,
-            self.threshold(calibrated),
+            self.threshold(has_trust),
             self.refine,
             self.sgm_config(),
         )

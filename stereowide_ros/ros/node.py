@@ -46,6 +46,7 @@ from ..camera.compressed import decode_compressed
 from ..camera.image_msgs import ImageConversionError, image_to_numpy, stamp_ns
 from ..model.memory import give_back_freed_memory, reuse_freed_memory, single_arena, trim_due
 from ..model.native import kernels as native_kernels
+from ..model.trust import calibrated
 from ..pipeline.params import PROFILE_NAMES, PROFILES, profile_defaults
 from ..pipeline.rate import RateGovernor
 from ..pipeline.pair import (
@@ -199,7 +200,7 @@ class StereoCore:
         t = self.matcher.trust
         if t is None:
             return "softmax probability of the chosen disparity (no trust model for these weights)"
-        if self.params.refine != "sgm":
+        if not calibrated(True, self.params.refine):
             return "softmax probability of the chosen disparity (the trust model is SGM's)"
         return (
             f"calibrated P(within {t.meta.get('right_px', 3):g} px) "
@@ -207,14 +208,15 @@ class StereoCore:
         )
 
     def _ready_line(self) -> str:
-        calibrated = self.matcher.trust is not None and self.params.refine == "sgm"
+        has_trust = self.matcher.trust is not None
+        calib = calibrated(has_trust, self.params.refine)
         return (
             f"ready: profile {self.params.profile}"
             f"{' (target_rate_hz: measuring)' if self.governor else ''}, "
             f"{self.matcher.model.config.name} on {self.matcher.device}, "
             f"D={self.params.max_disparity}, "
-            f"confidence {'calibrated' if calibrated else 'softmax'} >= "
-            f"{self.params.threshold(calibrated):g}, "
+            f"confidence {'calibrated' if calib else 'softmax'} >= "
+            f"{self.params.threshold(has_trust):g}, "
             f"{'approximate' if self.params.approximate_sync else 'exact'} sync; "
             f"in: {self.resolve_topic_name(self.image_topic)}, out: "
             f"{self.resolve_topic_name('stereo/disparity')}"
