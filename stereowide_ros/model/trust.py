@@ -8,8 +8,8 @@ network (training/trust.py; its JSON beside the weights, ``<weights>.trust.json`
 into one: the softmax at SGM's choice and the network's own peak (where SGM overrode the
 network), the local spread of the disparities (wrong pixels come in noisy patches), the image's
 texture and saturation, the disparity relative to D (a surface beyond D matches near D), and the
-image borders.  Every cue is a pure function of the readout and the image, cheap beside the
-network (a few ms at KITTI size).
+image borders.  Every cue is a pure function of the readout and the image (a few box filters and
+elementwise numpy over the frame; the node figures in docs/performance.md include it).
 """
 
 from __future__ import annotations
@@ -140,7 +140,7 @@ class TrustModel:
 
     def probability(self, raw: np.ndarray) -> np.ndarray:
         """(H, W) float32 probability from trust_inputs' (len(INPUTS), H, W) cues, computed
-        term by term (no design matrix: ~10 ms at KITTI size)."""
+        term by term (no design matrix of some 50 columns per pixel)."""
         t = _terms(raw)
         logit = np.full(raw.shape[1:], self.bias, np.float64)
         for name, c in self.coef.items():
