@@ -14,10 +14,13 @@ defaults, OpenCV's recommendations (MODE_HH) and the same in MODE_SGBM_3WAY, and
 ``sgbm.tuned()`` (the strongest on train).  Also the confidence's
 calibration: the share of pixels within 3 px per confidence bin, pooled over the frames.
 
-It prints the table, picks the smallest threshold whose error among published pixels is at most
-the best SGBM's while publishing at least 5 points more (the goal of the published-pixel policy,
-docs/accuracy.md), and with ``--out`` writes ``curve.json`` and ``curve.png``.  Choose on train;
-run val once to report.
+Beside them, what a benchmark that fills the holes sees: > 3 px and EPE over all GT pixels after
+KITTI's background interpolation (``interpolate_background``).
+
+It prints the table, picks the largest threshold whose coverage is still at least 5 points above
+the least wrong SGBM's (the fewest wrong published pixels at the density the published-pixel
+policy asks for, docs/accuracy.md), says whether its error is at most that SGBM's, and with
+``--out`` writes ``curve.json`` and ``curve.png``.  Choose on train; run val once to report.
 """
 
 from __future__ import annotations
@@ -35,7 +38,14 @@ from tqdm import tqdm
 
 from stereowide_ros.data.datasets import load_split
 from stereowide_ros.evaluation.evaluate import search_range
-from stereowide_ros.evaluation.metrics import border_bands, coverage, published_error
+from stereowide_ros.evaluation.metrics import (
+    bad_pixel_rate,
+    border_bands,
+    coverage,
+    epe,
+    interpolate_background,
+    published_error,
+)
 from stereowide_ros.evaluation.sgbm import (
     opencv_recommended,
     run_sgbm,
@@ -65,11 +75,17 @@ BINS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.01)
 
 def frame_rows(pred: np.ndarray, gt: np.ndarray, d: int) -> dict[str, float]:
     bottom = border_bands(gt.shape, d)["bottom"]
+    filled = interpolate_background(pred)
     return {
         "coverage": coverage(pred, gt),
         "err3": published_error(pred, gt, 3.0),
         "bottom_err3": published_error(pred, gt, 3.0, bottom),
+        "filled_err3": bad_pixel_rate(filled, gt, 3.0),
+        "filled_epe": epe(filled, gt),
     }
+
+
+COLUMNS = ("coverage", "err3", "bottom_err3", "filled_err3", "filled_epe")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -118,46 +134,47 @@ def main(argv: list[str] | None = None) -> int:
         f"{len(samples)} frames of {args.split}; {cpu_name()}, {os.cpu_count()} CPUs, torch "
         f"{torch.__version__}\n"
     )
-    print(f"{'published pixels of':<36} {'coverage %':>10} {'>3px %':>8} {'bottom >3px %':>14}")
+    print(
+        f"{'published pixels of':<36} {'coverage %':>10} {'>3px %':>8} {'bottom >3px %':>14}"
+        f" {'filled >3px %':>14} {'filled EPE':>11}"
+    )
+
+    def show(name: str, row: dict[str, float]) -> None:
+        print(
+            f"{name:<36} {row['coverage']:10.2f} {row['err3']:8.2f} {row['bottom_err3']:14.2f}"
+            f" {row['filled_err3']:14.2f} {row['filled_epe']:11.3f}"
+        )
 
     def table(rows: dict[float, list[dict]], what: str) -> dict[float, dict[str, float]]:
         out = {}
         for t, per_frame in rows.items():
-            row = out[t] = {k: mean(per_frame, k) for k in ("coverage", "err3", "bottom_err3")}
-            print(
-                f"{'node, ' + what + ' >= ' + format(t, 'g'):<36} {row['coverage']:10.2f} "
-                f"{row['err3']:8.2f} {row['bottom_err3']:14.2f}"
-            )
+            out[t] = {k: mean(per_frame, k) for k in COLUMNS}
+            show(f"node, {what} >= {t:g}", out[t])
         return out
 
     curve = table(node, "confidence")
     softcurve = table(soft, "softmax")
     base = {}
     for name in SGBM:
-        base[name] = {k: mean(sgbm[name], k) for k in ("coverage", "err3", "bottom_err3")}
-        b = base[name]
-        print(f"{name:<36} {b['coverage']:10.2f} {b['err3']:8.2f} {b['bottom_err3']:14.2f}")
+        base[name] = {k: mean(sgbm[name], k) for k in COLUMNS}
+        show(name, base[name])
     best = min(base, key=lambda k: base[k]["err3"])
     target = base[best]
-    chosen = next(
-        (
-            t
-            for t in THRESHOLDS
-            if curve[t]["err3"] <= target["err3"]
-            and curve[t]["coverage"] >= target["coverage"] + args.margin
-        ),
-        None,
-    )
+    floor = target["coverage"] + args.margin
+    dense_enough = [t for t in THRESHOLDS if curve[t]["coverage"] >= floor]
+    chosen = max(dense_enough) if dense_enough else None
     print(
         f"\nleast wrong SGBM: {best} ({target['err3']:.2f} % wrong at {target['coverage']:.1f} % "
         f"coverage); the goal: <= that error at >= {target['coverage'] + args.margin:.1f} %"
     )
     if chosen is None:
-        print("no threshold meets both")
+        print("no threshold publishes that much")
     else:
+        c = curve[chosen]
         print(
-            f"smallest threshold meeting it: {chosen:g} ({curve[chosen]['err3']:.2f} % wrong at "
-            f"{curve[chosen]['coverage']:.1f} % coverage)"
+            f"largest threshold publishing that much: {chosen:g} ({c['err3']:.2f} % wrong at "
+            f"{c['coverage']:.1f} % coverage: "
+            f"{'within' if c['err3'] <= target['err3'] else 'ABOVE'} that SGBM's error)"
         )
     print("\ncalibration (pooled): confidence bin -> pixels within 3 px")
     for lo, hi, n, k in zip(BINS[:-1], BINS[1:], in_bin, right_in_bin):

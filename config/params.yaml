@@ -123,6 +123,10 @@
     native_kernel: true
     # row-chunk memory budget of the correlation (MB) [16..65536]
     memory_budget_mb: 512.0
+    # share of max_disparity also searched beyond it: a surface nearer than D reaches (true
+    # disparity up to D x (1 + range_guard)) matches there and is published invalid instead of
+    # at a wrong, farther disparity; 0 = off (docs/ros.md, Which pixels to trust) [0..1]
+    range_guard: 0.25
     # px of each image mirrored around it for the siamese towers, so that the border rows and
     # columns see image-like context rather than zero padding (chosen on the train split:
     # docs/accuracy.md, Image borders); 0: zero padding [0..256]

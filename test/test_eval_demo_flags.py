@@ -19,7 +19,7 @@ from stereowide_ros.pipeline.flags import flag_name
 from stereowide_ros.pipeline.params import BY_NAME
 
 # the node parameters whose flags (the parameter table's) stereowide-eval has
-EVAL_PARAMETERS = (*SGM_PARAMETERS, "precision", "border_context")
+EVAL_PARAMETERS = (*SGM_PARAMETERS, "precision", "border_context", "range_guard")
 
 
 def _flags(parser: argparse.ArgumentParser) -> dict[str, argparse.Action]:
@@ -48,11 +48,13 @@ def test_every_flag_is_a_config_field_or_a_node_parameter(parser, config, skip, 
 
 def test_the_eval_node_parameter_fields_come_from_their_flags():
     argv = ["--split", "s", "--precision", "fp32", "--border-context", "0", "--sgm-p1", "3"]
+    argv += ["--range-guard", "0.5"]
     parser = eval_cli.build_parser()
     cfg = eval_cli.config_from_args(
         parser.parse_args(argv), frozenset(eval_cli.given_flags(parser, argv))
     )
     assert (cfg.precision, cfg.border_context, cfg.sgm.p1) == ("fp32", 0, 3.0)
+    assert cfg.range_guard == 0.5
 
 
 def test_eval_flags_reach_their_fields():

@@ -66,11 +66,33 @@ def test_the_default_output_has_no_phantom_obstacles(shipped, seed):
     assert phantom_share(_node_defaults(shipped, s), s.disparity, D) <= 0.1
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_surface_within_the_range_guard_is_not_published(shipped, seed):
+    """A box at 75 px with D = 64: the default range guard (D/4 searched beyond D) finds its
+    match beyond D and invalidates it.  Measured without the guard (range_guard 0): 4.2 % and
+    6.7 % of its pixels published at wrong, farther disparities."""
+    s = floor_scene(FloorConfig(box_disp=75.0), seed)
+    assert beyond_range_published(_node_defaults(shipped, s), s.disparity, D) <= 0.5
+
+
+def test_the_range_guard_is_what_invalidates_it(shipped):
+    from dataclasses import replace
+
+    from stereowide_ros.pipeline.params import NodeParams
+
+    s = floor_scene(FloorConfig(box_disp=75.0), 1)
+    r = shipped.compute(
+        s.left, s.right, D, replace(NodeParams(), range_guard=0.0).readout_for(shipped)
+    )
+    assert beyond_range_published(np.where(r.valid, r.disparity, np.nan), s.disparity, D) > 2.0
+
+
 @pytest.mark.xfail(
     strict=True,
-    reason="known: a surface nearer than D reaches is published at a wrong disparity (17-31 % of "
-    "its pixels with the defaults; docs/accuracy.md, Published pixels)",
+    reason="known: a box beyond the guard band whose match also lies outside the right image "
+    "(x < its disparity) has no match anywhere; 3-9 % of its pixels are published at wrong, "
+    "farther disparities (docs/accuracy.md, Published pixels)",
 )
-def test_a_surface_beyond_the_search_range_is_not_published(shipped):
+def test_a_surface_with_no_match_in_the_right_image_is_not_published(shipped):
     s = floor_scene(FloorConfig(box_disp=90.0), 0)
-    assert beyond_range_published(_node_defaults(shipped, s), s.disparity, D) <= 5.0
+    assert beyond_range_published(_node_defaults(shipped, s), s.disparity, D) <= 1.0

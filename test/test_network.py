@@ -113,6 +113,44 @@ def test_readout_argmax_masking_and_confidence():
     assert r2.disparity[0, 0, 1] == INVALID
 
 
+def test_the_range_guard_invalidates_matches_beyond_the_published_range():
+    cost = torch.zeros(1, 7, 1, 10)
+    cost[0, 2, 0, :] = 5.0  # d = 2 everywhere ...
+    cost[0, 6, 0, 6:] = 9.0  # ... but x >= 6 match best at d = 6, beyond a published D of 4
+    for cfg in (ReadoutConfig(), ReadoutConfig(subpixel=True)):
+        r = readout(cost, cfg, max_disparity=4)
+        assert r.valid[0, 0].tolist() == [True] * 6 + [False] * 4
+        assert (r.disparity[0, 0, 6:] == INVALID).all()
+        assert readout(cost, cfg).valid[0, 0, 6:].all()  # without it: published at d = 6
+    assert ReadoutConfig(range_guard=0.25).searched(128) == 160
+    assert ReadoutConfig(range_guard=0.25).searched(5) == 7  # at least a whole disparity more
+    assert ReadoutConfig().searched(128) == 128
+    with pytest.raises(ValueError, match="range_guard"):
+        ReadoutConfig(range_guard=1.5)
+
+
+def test_the_matcher_publishes_d_and_searches_past_it():
+    """With a range guard the matcher searches D x (1 + guard) but the result is for D: every
+    published disparity <= D, and its max_disparity is D."""
+    from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
+
+    s = make_pair(SyntheticConfig(height=60, width=120, max_disp=40, n_objects=3), seed=3)
+    m = StereoMatcher.from_checkpoint(inference=InferenceConfig(use_compile=False))
+    far = np.isfinite(s.disparity) & (s.disparity > 20) & (s.disparity < 30)
+    assert far.sum() > 200  # inside the guard band (16..32)
+    for refine in ("none", "sgm"):
+        r = m.compute(s.left, s.right, 16, ReadoutConfig(refine=refine, range_guard=1.0))
+        assert r.max_disparity == 16
+        assert r.valid.any() and (r.disparity[r.valid] <= 16.5).all()
+        # published: at most those the search to 32 gets wrong (matched at <= 16 anyway; 31 %
+        # with the raw readout here)
+        full = m.compute(s.left, s.right, 32, ReadoutConfig(refine=refine))
+        wrong = ~full.valid | (np.abs(full.disparity - s.disparity) > 3)
+        assert r.valid[far].mean() <= wrong[far].mean() + 0.05, refine
+        off = m.compute(s.left, s.right, 16, ReadoutConfig(refine=refine))
+        assert off.valid[far].mean() > 0.8, refine  # without: published at wrong disparities
+
+
 def test_subpixel_parabola():
     cost = torch.full((1, 5, 1, 6), -10.0)
     cost[0, 2, 0, 5], cost[0, 1, 0, 5], cost[0, 3, 0, 5] = 0.0, -1.0, -3.0

@@ -13,6 +13,7 @@ from rcl_interfaces.msg import ParameterType, ParameterValue
 from stereowide_ros import InferenceConfig, ReadoutConfig, StereoMatcher
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
 from stereowide_ros.camera.image_msgs import numpy_to_image
+from stereowide_ros.pipeline.params import NodeParams
 
 from node_harness import (
     BASELINE,
@@ -552,6 +553,14 @@ def _expected(library, left, right, d, rc, scale=1):
     return np.where(valid, disp, -1.0).astype(np.float32), valid, conf, r
 
 
+GUARD = NodeParams().range_guard  # the node's default: every expected readout carries it
+
+
+def _rc(**kw) -> ReadoutConfig:
+    """The library's ReadoutConfig of a node parameter set: the node's range guard included."""
+    return ReadoutConfig(range_guard=kw.pop("range_guard", GUARD), **kw)
+
+
 READOUTS = {  # name -> node parameters (the rest at their defaults)
     "raw": {},
     "subpixel": {"subpixel": True},
@@ -563,21 +572,29 @@ READOUTS = {  # name -> node parameters (the rest at their defaults)
     "downscale 2": {"downscale": 2},
     "downscale 2 + subpixel": {"downscale": 2, "subpixel": True},
     "downscale 3": {"downscale": 3},  # 96x64 -> 32x21: not a 2x2 box, so the resize method shows
+    "range_guard off": {"range_guard": 0.0},
 }
-DEFAULTS = {"subpixel": False, "lr_check": False, "softmax_threshold": 0.0, "downscale": 1}
+DEFAULTS = {
+    "subpixel": False,
+    "lr_check": False,
+    "softmax_threshold": 0.0,
+    "downscale": 1,
+    "range_guard": GUARD,
+}
 
 
 @pytest.mark.parametrize("name", list(READOUTS))
 def test_readout_parameters_through_the_node_equal_the_library(rig, library, pair, name):
     params = dict(READOUTS[name])
     if "softmax_threshold" in params:  # a threshold that invalidates about half of the pixels
-        raw = library.compute(pair.left, pair.right, 24, ReadoutConfig())
+        raw = library.compute(pair.left, pair.right, 24, _rc())
         params["softmax_threshold"] = float(np.median(raw.confidence))
     scale = params.get("downscale", 1)
-    rc = ReadoutConfig(
+    rc = _rc(
         subpixel=params.get("subpixel", False),
         lr_check=params.get("lr_check", False),
         confidence_threshold=params.get("softmax_threshold", 0.0),
+        range_guard=params.get("range_guard", GUARD),
     )
     want, valid, conf, res = _expected(library, pair.left, pair.right, 24, rc, scale)
     rig.set(**{**DEFAULTS, **params})
@@ -589,7 +606,7 @@ def test_readout_parameters_through_the_node_equal_the_library(rig, library, pai
     assert m.delta_d == (1.0 / 16 if rc.subpixel else 1.0) * scale
     assert m.max_disparity == 24.0 and m.min_disparity == 0.0
     # the features are really on: each changes the result against the raw readout
-    raw_want = _expected(library, pair.left, pair.right, 24, ReadoutConfig())[0]
+    raw_want = _expected(library, pair.left, pair.right, 24, _rc())[0]
     if name != "raw":
         assert not np.array_equal(want, raw_want), (
             f"{name} changes nothing on this pair: a useless check"
@@ -623,7 +640,7 @@ def test_principal_point_shift_is_applied(rig, library, pair):
 
     rig.set(**DEFAULTS)
     m, _ = rig.frame(pair.left, pair.right, right_cx=CX - 3.0)  # dcx = 3
-    want, valid, _, _ = _expected(library, pair.left, pair.right, 24, ReadoutConfig())
+    want, valid, _, _ = _expected(library, pair.left, pair.right, 24, _rc())
     assert m.min_disparity == -3.0 and m.max_disparity == 21.0
     assert np.array_equal(disparity_array(m), np.where(valid, want - 3.0, -4.0).astype(np.float32))
 
@@ -651,12 +668,10 @@ def test_8bit_encodings_equal_the_library(rig, library, pair, encoding):
             )
         sent = (left[..., order], right[..., order])
     m, _ = rig.frame(*sent, encoding=encoding)
-    want = _expected(library, left, right, 24, ReadoutConfig())[0]
+    want = _expected(library, left, right, 24, _rc())[0]
     assert np.array_equal(disparity_array(m), want)
     if encoding != "mono8":  # the colour pair really is another input than the grey one
-        assert not np.array_equal(
-            want, _expected(library, pair.left, pair.right, 24, ReadoutConfig())[0]
-        )
+        assert not np.array_equal(want, _expected(library, pair.left, pair.right, 24, _rc())[0])
 
 
 @pytest.mark.parametrize(
@@ -691,4 +706,4 @@ def test_16bit_padded_and_big_endian_images(rig, library, pair, encoding, bigend
             )
         )
     m, _ = rig.frame(None, None, messages=msgs)
-    assert np.array_equal(disparity_array(m), _expected(library, *arrays, 24, ReadoutConfig())[0])
+    assert np.array_equal(disparity_array(m), _expected(library, *arrays, 24, _rc())[0])

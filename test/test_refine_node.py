@@ -66,8 +66,11 @@ def test_sgm_is_the_default_and_runtime_changes_apply(weights, pair):
     first, second, third = drv.received[:3]
     # the node's default for weights without a trust model (the test weights), which it runs
     conf = NodeParams().softmax_threshold
+    guard = NodeParams().range_guard
     want1, lib1 = _library(
-        weights, pair, ReadoutConfig(refine="sgm", subpixel=True, confidence_threshold=conf)
+        weights,
+        pair,
+        ReadoutConfig(refine="sgm", subpixel=True, confidence_threshold=conf, range_guard=guard),
     )
     assert np.array_equal(disparity_array(first), want1)
     dense_cfg = ReadoutConfig(
@@ -76,12 +79,15 @@ def test_sgm_is_the_default_and_runtime_changes_apply(weights, pair):
         subpixel=True,
         sgm=SgmConfig(p1=2.0, p2=24.0, paths=8, fill_holes=True),
         confidence_threshold=conf,
+        range_guard=guard,
     )
     want2, lib2 = _library(weights, pair, dense_cfg)
     assert np.array_equal(disparity_array(second), want2)
     assert lib2.filled.any()  # the LR check found holes, and the node published them filled
     want3, _ = _library(
-        weights, pair, ReadoutConfig(lr_check=True, subpixel=True, confidence_threshold=conf)
+        weights,
+        pair,
+        ReadoutConfig(lr_check=True, subpixel=True, confidence_threshold=conf, range_guard=guard),
     )
     assert np.array_equal(disparity_array(third), want3)
     assert not np.array_equal(want1, want3)

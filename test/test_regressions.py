@@ -156,6 +156,7 @@ def test_bag_output_inside_the_input_is_refused(tmp_path, weights, capsys):
 # the bag tool runs the node's default threshold for weights without a trust model (the test
 # weights: the softmax's) unless told otherwise
 _CONF = NodeParams().softmax_threshold
+_GUARD = NodeParams().range_guard
 
 
 @pytest.mark.parametrize(
@@ -163,18 +164,20 @@ _CONF = NodeParams().softmax_threshold
     [
         (
             ["--refine", "none", "--subpixel"],
-            ReadoutConfig(subpixel=True, confidence_threshold=_CONF),
+            ReadoutConfig(subpixel=True, confidence_threshold=_CONF, range_guard=_GUARD),
             1,
         ),
         (
             ["--refine", "none", "--lr-check", "--softmax-threshold", "0.2"],
-            ReadoutConfig(lr_check=True, confidence_threshold=0.2, subpixel=True),
+            ReadoutConfig(
+                lr_check=True, confidence_threshold=0.2, subpixel=True, range_guard=_GUARD
+            ),
             1,
         ),
         (["--refine", "sgm", "--fill-holes"], None, 1),
         (
             ["--refine", "none", "--downscale", "2"],
-            ReadoutConfig(subpixel=True, confidence_threshold=_CONF),
+            ReadoutConfig(subpixel=True, confidence_threshold=_CONF, range_guard=_GUARD),
             2,
         ),
     ],
@@ -183,7 +186,11 @@ def test_bag_process_readout_flags_equal_the_library(tmp_path, weights, flags, r
     from stereowide_ros import SgmConfig
 
     rc = rc or ReadoutConfig(
-        refine="sgm", subpixel=True, sgm=SgmConfig(fill_holes=True), confidence_threshold=_CONF
+        refine="sgm",
+        subpixel=True,
+        sgm=SgmConfig(fill_holes=True),
+        confidence_threshold=_CONF,
+        range_guard=_GUARD,
     )
     bag = write_synthetic_bag(tmp_path / "in", 1, height=48, width=64, max_disp=10)
     out = tmp_path / "out"

@@ -7,7 +7,7 @@ import pytest
 from stereowide_ros import ReadoutConfig, StereoMatcher
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
 from stereowide_ros.model import sgm
-from stereowide_ros.model.sgm import MISMATCH, OCCLUDED, VALID, SgmConfig
+from stereowide_ros.model.sgm import BEYOND, MISMATCH, OCCLUDED, VALID, SgmConfig
 
 
 def _volume(rng, h, w, D, nan_frac=0.05):
@@ -170,6 +170,45 @@ def test_left_band_policy_and_fill():
         vol, np.zeros((h, w), np.uint8), SgmConfig(band_margin=-1), lr_check=False
     )
     assert off.valid.all() and (off.disparity[:, :15] == np.arange(15)).all()
+
+
+@pytest.mark.parametrize("h,w,D,paths,grad", CASES[:3] + CASES[5:])
+def test_the_range_guard_matches_the_reference(h, w, D, paths, grad, sgm_variant):
+    """A volume searched past the published range (max_disparity < D): the C path and the
+    reference agree, and every pixel whose match lies beyond it is BEYOND, invalid, unfilled."""
+    rng = np.random.default_rng(h * 1000 + w * 10 + D + 7)
+    vol = _volume(rng, h, w, D)
+    gray = rng.integers(0, 256, (h, w)).astype(np.uint8)
+    cfg = SgmConfig(p1=1.5, p2=9.0, paths=paths, p2_gradient=grad, cost_cap=6.0)
+    published = D // 2
+    fast = sgm.regularise(vol, gray, cfg, lr_check=True, max_disparity=published)
+    ref = sgm.regularise(vol, gray, cfg, lr_check=True, reference=True, max_disparity=published)
+    for name in ("disparity", "valid", "filled", "kind", "index"):
+        assert np.array_equal(getattr(fast, name), getattr(ref, name)), name
+    beyond = (fast.index > published) & np.isfinite(fast.best)
+    assert (fast.kind[beyond] == BEYOND).all() and not (fast.valid | fast.filled)[beyond].any()
+    assert (fast.kind == BEYOND).sum() == beyond.sum()
+
+
+def test_beyond_pixels_are_neither_filled_nor_the_fill_value(sgm_variant):
+    """An occluded run beside a BEYOND pixel takes the background of the usable pixels around
+    both (BEYOND is a hole of the run, never its fill value); the BEYOND pixel stays a hole."""
+    disp = np.array([[60.0, 0.0, 0.0], [9.0, 60.0, 0.0]], np.float32)
+    kind = np.array([[BEYOND, OCCLUDED, OCCLUDED], [VALID, BEYOND, OCCLUDED]], np.uint8)
+    out, filled = sgm.fill(disp, kind)
+    ref, ref_f = sgm.fill_reference(disp, kind)
+    assert np.array_equal(out, ref) and np.array_equal(filled, ref_f)
+    # row 0: nothing usable beside the run: unfilled (not 60); row 1: the valid 9 on its left
+    assert not filled[0].any() and filled[1, 2] and out[1, 2] == 9.0
+    assert not filled[1, 1] and out[1, 1] == 60.0
+    disp = np.array([[5.0, 60.0, 0.0, 0.0, 9.0, 9.0]], np.float32)
+    kind = np.array([[VALID, BEYOND, OCCLUDED, OCCLUDED, VALID, VALID]], np.uint8)
+    # a mismatch takes the median of valid neighbours only
+    kind[0, 2:4] = MISMATCH
+    out, filled = sgm.fill(disp, kind)
+    ref, ref_f = sgm.fill_reference(disp, kind)
+    assert np.array_equal(out, ref) and np.array_equal(filled, ref_f)
+    assert (out[0, 2:4] != 60.0).all()
 
 
 def test_mismatch_takes_the_median_of_16_directions():

@@ -47,7 +47,9 @@ def config_from_args(a: argparse.Namespace, given: frozenset[str] = frozenset())
     """The EvalConfig of parsed ``stereowide-eval`` flags; ``given``: the flags set explicitly,
     which override ``--profile``'s values."""
     values = config_values(EvalConfig, a, skip=PARAMETER_FIELDS)
-    values.update(precision=a.precision, border_context=a.border_context)
+    values.update(
+        precision=a.precision, border_context=a.border_context, range_guard=a.range_guard
+    )
     values = with_profile(values, a.profile, set(given), PROFILE_FLAGS)
     weights = profile_defaults(a.profile).weights
     if not values["checkpoints"] and weights and values["default_weights"]:
@@ -74,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_config_flags(p, EvalConfig, skip=PARAMETER_FIELDS)
     add_sgm_arguments(p)
     add_precision_argument(p)
-    add_param_arguments(p, ["border_context"])
+    add_param_arguments(p, ["border_context", "range_guard"])
     return p
 
 

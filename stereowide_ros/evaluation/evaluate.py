@@ -161,6 +161,7 @@ class EvalConfig:
         metavar="{1..8}",
     )
     border_context: int = NODE_DEFAULTS.border_context
+    range_guard: float = NODE_DEFAULTS.range_guard
     images: bool = flag(
         True, "do not write per-frame pictures", flag="--no-images", action="store_false"
     )
@@ -174,7 +175,7 @@ class EvalConfig:
 
 
 # the EvalConfig fields that node-parameter flags set (cli/args.py: add_param_arguments)
-PARAMETER_FIELDS = ("sgm", "precision", "border_context")
+PARAMETER_FIELDS = ("sgm", "precision", "border_context", "range_guard")
 
 
 # Disparity search range D (disparities 0..D) per dataset, fixed from the datasets' published
@@ -319,6 +320,7 @@ def load_methods(cfg: EvalConfig) -> list[Method]:
                 ),
                 refine=refine,
                 sgm=cfg.sgm,
+                range_guard=cfg.range_guard,
             )
             base = label or matcher.model.config.name
             name = _unique(base + (" + SGM" if refine == "sgm" else ""), taken, path)

@@ -222,26 +222,33 @@ class StereoMatcher:
     ) -> DisparityResult:
         rc = readout_config or ReadoutConfig()
         timings: dict[str, float] = {}
+        max_disparity = int(max_disparity)
+        search = rc.searched(max_disparity)
+        guard = max_disparity if search > max_disparity else None
         with torch.inference_mode():
             # the raw readout needs only each pixel's peak: the C kernels give it without ever
             # storing the volume (400 MB at KITTI size); sub-pixel, the LR check and SGM need it
             if rc.refine == "sgm":
-                cost = self._scores(left, right, max_disparity, timings, want_peak=False)[1]
+                cost = self._scores(left, right, search, timings, want_peak=False)[1]
                 t0 = time.perf_counter()
-                res = self._regularised(cost, left, rc, right)
+                res = self._regularised(cost, left, rc, right, max_disparity)
                 del cost
                 res.timings = {**timings, "readout_s": time.perf_counter() - t0}
                 self.last_timings = res.timings
                 return res
             peak, cost = self._scores(
-                left, right, max_disparity, timings, want_peak=not (rc.subpixel or rc.lr_check)
+                left, right, search, timings, want_peak=not (rc.subpixel or rc.lr_check)
             )
             t0 = time.perf_counter()
             if peak is not None:
-                r = readout_from_peak(*peak, rc)
+                r = readout_from_peak(*peak, rc, max_disparity=guard)
             else:
                 r = readout(
-                    cost, rc, fused=self.inference.use_compile, native=self.inference.native_kernel
+                    cost,
+                    rc,
+                    fused=self.inference.use_compile,
+                    native=self.inference.native_kernel,
+                    max_disparity=guard,
                 )
                 del cost  # the volume's munmap belongs to the model's time too
             disp = r.disparity[0].cpu().numpy()
@@ -250,7 +257,7 @@ class StereoMatcher:
             timings["readout_s"] = time.perf_counter() - t0
         self.last_timings = timings
         return DisparityResult(
-            disp, valid, conf, int(max_disparity), SUBPIXEL_STEP if rc.subpixel else 1.0, timings
+            disp, valid, conf, max_disparity, SUBPIXEL_STEP if rc.subpixel else 1.0, timings
         )
 
     def compute_downscaled(
@@ -292,10 +299,16 @@ class StereoMatcher:
         )
 
     def _regularised(
-        self, cost: torch.Tensor, left: np.ndarray, rc: ReadoutConfig, right: np.ndarray
+        self,
+        cost: torch.Tensor,
+        left: np.ndarray,
+        rc: ReadoutConfig,
+        right: np.ndarray,
+        max_disparity: int,
     ) -> DisparityResult:
-        """SGM on the (1, D+1, H, W) volume (model/sgm.py); the confidence of a pixel is the
-        network's softmax probability of the disparity SGM chose (0 for filled pixels)."""
+        """SGM on the (1, D'+1, H, W) volume (model/sgm.py; D' >= ``max_disparity``, the range
+        guard); the confidence of a pixel is the network's softmax probability of the disparity
+        SGM chose (0 for filled pixels)."""
         from . import sgm
 
         vol = (
@@ -316,6 +329,7 @@ class StereoMatcher:
                 if rc.subpixel
                 else None
             ),  # the sub-pixel step aligns the disparities with the images
+            max_disparity=max_disparity,
         )
         # the softmax's normaliser comes with the SGM costs (one pass over the volume)
         lse = torch.from_numpy(r.lse)
@@ -325,7 +339,7 @@ class StereoMatcher:
         cues = None
         if self.trust is not None or self.record_trust_inputs:
             peak = np.exp(r.best - r.lse).astype(np.float32)
-            cues = trust_inputs(conf, peak, r.index, gray, cost.shape[1] - 1)
+            cues = trust_inputs(conf, peak, r.index, gray, max_disparity)
             if self.trust is not None:
                 conf = self.trust.probability(cues)
         conf[~r.valid] = 0.0
@@ -342,7 +356,7 @@ class StereoMatcher:
             disp,
             valid,
             conf,
-            cost.shape[1] - 1,
+            max_disparity,
             SUBPIXEL_STEP if rc.subpixel else 1.0,
             filled=r.filled,
             trust_inputs=cues if self.record_trust_inputs else None,

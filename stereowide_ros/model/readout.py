@@ -6,6 +6,7 @@ first (model/sgm.py, run by the matcher)."""
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -23,6 +24,9 @@ class ReadoutConfig:
     confidence_threshold: float = 0.0  # softmax peak probability below this -> invalid
     refine: str = "none"  # "sgm": regularise the cost volume (model/sgm.py) before the readout
     sgm: SgmConfig = field(default_factory=SgmConfig)
+    # the share of D also searched beyond it, so that a surface nearer than D reaches matches
+    # there and comes out invalid instead of at a wrong disparity <= D (docs/design.md, Readout)
+    range_guard: float = 0.0
 
     def __post_init__(self) -> None:
         if self.refine not in REFINES:
@@ -33,6 +37,12 @@ class ReadoutConfig:
             )
         if self.lr_tolerance < 0:
             raise ValueError(f"lr_tolerance must be >= 0, got {self.lr_tolerance}")
+        if not 0.0 <= self.range_guard <= 1.0:
+            raise ValueError(f"range_guard must be in [0, 1], got {self.range_guard}")
+
+    def searched(self, max_disparity: int) -> int:
+        """The largest disparity searched for a published range of ``max_disparity``."""
+        return int(max_disparity) + math.ceil(self.range_guard * int(max_disparity))
 
 
 SUBPIXEL_STEP = 1.0 / 16.0  # sub-pixel disparities are quantised to this (DisparityImage.delta_d)
@@ -96,8 +106,10 @@ def readout(
     config: ReadoutConfig | None = None,
     fused: bool = False,
     native: bool = False,
+    max_disparity: int | None = None,
 ) -> Readout:
-    """Masked argmax (+ optional sub-pixel, confidence threshold, left-right check).  ``fused``:
+    """Masked argmax (+ optional sub-pixel, confidence threshold, left-right check; argmaxes
+    beyond ``max_disparity`` invalid, see ``readout_from_peak``).  ``fused``:
     the mask, max and logsumexp as one compiled pass over the volume (no masked copy).
     ``native``: that pass in C first (model/native/corr_kernel.c), for the volumes the C paths
     write."""
@@ -121,7 +133,7 @@ def readout(
                 exc,
             )
             best, idx, lse = _peak(cost)
-    return readout_from_peak(best, idx, lse, config, cost)
+    return readout_from_peak(best, idx, lse, config, cost, max_disparity)
 
 
 def readout_from_peak(
@@ -130,9 +142,11 @@ def readout_from_peak(
     lse: torch.Tensor,
     config: ReadoutConfig,
     cost: torch.Tensor | None = None,
+    max_disparity: int | None = None,
 ) -> Readout:
     """The readout from the masked peak (best score, argmax, logsumexp); sub-pixel and the
-    left-right check also need the volume ``cost``."""
+    left-right check also need the volume ``cost``.  ``max_disparity`` below the volume's D: the
+    pixels whose argmax lies beyond it are invalid (the range guard)."""
     if (config.subpixel or config.lr_check) and cost is None:
         raise ValueError("sub-pixel refinement and the left-right check need the cost volume")
     disp = idx.float()
@@ -145,6 +159,8 @@ def readout_from_peak(
         valid &= conf >= config.confidence_threshold
     if config.lr_check:
         valid &= lr_consistent(masked, idx, config.lr_tolerance)
+    if max_disparity is not None:
+        valid &= idx <= max_disparity
     disp = torch.where(valid, disp, torch.full_like(disp, INVALID))
     return Readout(disp, valid, conf)
 

@@ -35,6 +35,9 @@ PATHS = {
 }
 
 VALID, MISMATCH, OCCLUDED = 0, 1, 2
+# the best match lies beyond the published range (the guard band searched past D): a surface
+# nearer than D reaches; never filled, and never the value a hole is filled with
+BEYOND = 3
 REFINES = (
     "none",
     "sgm",
@@ -89,7 +92,7 @@ class SgmResult:
     disparity: np.ndarray  # (H, W) float32: the regularised disparity, filled where ``filled``
     valid: np.ndarray  # (H, W) bool: passed every check (not filled)
     filled: np.ndarray  # (H, W) bool: invalid pixels that received a filled value
-    kind: np.ndarray  # (H, W) uint8: VALID, MISMATCH or OCCLUDED (before filling)
+    kind: np.ndarray  # (H, W) uint8: VALID, MISMATCH, OCCLUDED or BEYOND (before filling)
     index: (
         np.ndarray
     )  # (H, W) int32: the aggregated costs' argmin d_L (before sub-pixel and filling)
@@ -235,7 +238,7 @@ def readout_reference(S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
 def fill_reference(disp: np.ndarray, kind: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Mismatches: lower median of the nearest valid value along 16 directions; then occlusions:
     the smaller of the nearest usable values left and right along the row (see
-    native/sgm_kernel.c)."""
+    native/sgm_kernel.c).  BEYOND pixels are neither filled nor used."""
     h, w = disp.shape
     out = disp.astype(np.float32).copy()
     filled = np.zeros((h, w), dtype=bool)
@@ -270,7 +273,9 @@ def fill_reference(disp: np.ndarray, kind: np.ndarray) -> tuple[np.ndarray, np.n
             out[y, x] = sorted(vals)[(len(vals) - 1) // 2]
             filled[y, x] = True
     for y in range(h):
-        unusable = (kind[y] == OCCLUDED) | ((kind[y] == MISMATCH) & ~filled[y])
+        unusable = (
+            (kind[y] == OCCLUDED) | (kind[y] == BEYOND) | ((kind[y] == MISMATCH) & ~filled[y])
+        )
         x = 0
         while x < w:
             if not unusable[x]:
@@ -454,11 +459,13 @@ def regularise(
     lr_tolerance: float = 1.0,
     reference: bool = False,
     right_gray: np.ndarray | None = None,
+    max_disparity: int | None = None,
 ) -> SgmResult:
     """The whole regularisation of one image's (H, W, D+1) float32 score volume; ``gray`` is the
     left image as uint8 (H, W) (for the adaptive P2).  ``reference``: the numpy path throughout.
     ``right_gray`` (the right image as ``gray``): sub-pixel disparities are also aligned
-    photometrically (``refine_subpixel``)."""
+    photometrically (``refine_subpixel``).  ``max_disparity`` < D: the volume searched past the
+    published range; pixels whose match lies beyond it are BEYOND (invalid, not filled)."""
     if vol.ndim != 3 or 0 in vol.shape:
         raise ValueError(f"regularise needs a non-empty (H, W, D+1) score volume, got {vol.shape}")
     h, w, n = vol.shape
@@ -473,6 +480,8 @@ def regularise(
     kind = f_kind(dl, dr, lr_tolerance, n - 1) if lr_check else np.zeros((h, w), dtype=np.uint8)
     if config.band_margin >= 0:
         kind[left_band_mask(dl, n - 1, config.band_margin)] = OCCLUDED
+    if max_disparity is not None and max_disparity < n - 1:
+        kind[dl > max_disparity] = BEYOND
     kind[~np.isfinite(best_s)] = MISMATCH  # no usable score at all
     valid = kind == VALID
     if subpixel:

@@ -337,6 +337,13 @@ class NodeParams:
         "row-chunk memory budget of the correlation (MB)",
         range=(16.0, 65536.0, 0.0),
     )
+    range_guard: float = param(
+        0.25,
+        "share of `max_disparity` also searched beyond it: a surface nearer than D reaches "
+        "(true disparity up to D x (1 + range_guard)) matches there and is published invalid "
+        "instead of at a wrong, farther disparity; 0 = off (docs/ros.md, Which pixels to trust)",
+        range=(0.0, 1.0, 0.0),
+    )
     border_context: int = param(
         16,
         "px of each image mirrored around it for the siamese towers, so that the border rows and "
@@ -392,6 +399,7 @@ class NodeParams:
             self.threshold(has_trust),
             self.refine,
             self.sgm_config(),
+            self.range_guard,
         )
 
     def sync_config(self) -> SyncConfig:

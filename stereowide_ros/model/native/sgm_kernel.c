@@ -435,7 +435,8 @@ int sgm_lr_kind(const int32_t *dl, const int32_t *dr, uint8_t *kind, int r0, int
     return 0;
 }
 
-/* Hole filling of rows r0..r1 (docs/design.md): kind[p] 0 = valid, 1 = mismatch, 2 = occluded.
+/* Hole filling of rows r0..r1 (docs/design.md): kind[p] 0 = valid, 1 = mismatch, 2 = occluded,
+ * 3 = beyond the published range.
  * Mismatches take the lower median of the nearest valid (kind 0) disparity along each of 16
  * directions (MC-CNN); pixels with none stay unfilled (filled[p] = 0).  Reads only kind-0 pixels,
  * so rows are independent.  Occlusions are filled afterwards, along rows (sgm_fill_occluded). */
@@ -483,7 +484,8 @@ int sgm_fill_mismatch(const float *disp, const uint8_t *kind, float *out, uint8_
 
 /* Occluded pixels (kind 2) of rows r0..r1 take the smaller (background) of the nearest usable
  * disparities left and right of them along the row, as the KITTI devkit interpolates; usable =
- * valid or a filled mismatch; with only one side, that side's value. */
+ * valid or a filled mismatch (kind 3, beyond the published range, is neither filled nor used);
+ * with only one side, that side's value. */
 int sgm_fill_occluded(float *disp, const uint8_t *kind, uint8_t *filled, int r0, int r1, int W) {
     for (int y = r0; y < r1; y++) {
         float *d = disp + (long)y * W;
@@ -491,12 +493,12 @@ int sgm_fill_occluded(float *disp, const uint8_t *kind, uint8_t *filled, int r0,
         uint8_t *f = filled + (long)y * W;
         int x = 0;
         while (x < W) {
-            if (!(k[x] == 2 || (k[x] == 1 && !f[x]))) {
+            if (!(k[x] >= 2 || (k[x] == 1 && !f[x]))) {
                 x++;
                 continue;
             }
             int e = x;
-            while (e < W && (k[e] == 2 || (k[e] == 1 && !f[e])))
+            while (e < W && (k[e] >= 2 || (k[e] == 1 && !f[e])))
                 e++;
             /* [x, e) is a run of unusable pixels; fill its occluded ones */
             int has_l = x > 0, has_r = e < W;
