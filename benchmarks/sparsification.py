@@ -17,10 +17,12 @@ calibration: the share of pixels within 3 px per confidence bin, pooled over the
 Beside them, what a benchmark that fills the holes sees: > 3 px and EPE over all GT pixels after
 KITTI's background interpolation (``interpolate_background``).
 
-It prints the table, picks the largest threshold whose coverage is still at least 5 points above
-the least wrong SGBM's (the fewest wrong published pixels at the density the published-pixel
-policy asks for, docs/accuracy.md), says whether its error is at most that SGBM's, and with
-``--out`` writes ``curve.json`` and ``curve.png``.  Choose on train; run val once to report.
+It prints the table and picks the threshold by the published-pixel policy (docs/accuracy.md):
+among the thresholds whose published pixels are at most as often wrong as the least wrong SGBM's
+and cover at least 5 points more, the largest (the fewest wrong pixels at that density).  It also
+names those whose filled > 3 px and EPE are not worse than the previous default's (the softmax
+>= 0.05, same run): the policy does not ask for that, a benchmark that fills holes does.  With
+``--out`` it writes ``curve.json`` and ``curve.png``.  Choose on train; run val once to report.
 """
 
 from __future__ import annotations
@@ -64,6 +66,8 @@ THRESHOLDS = (0.0, 0.3, 0.4, 0.5, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95)
 # peak rarely exceeds 0.5), and the frame means are then dominated by the frames that keep a
 # handful
 SOFTMAX_THRESHOLDS = (0.0, 0.02, 0.05, 0.08, 0.1, 0.12, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4)
+# the default before the calibrated confidence: the filled figures must not get worse than its
+PREVIOUS_DEFAULT = 0.05  # softmax threshold
 SGBM = {
     "SGBM stereo_image_proc defaults": stereo_image_proc_defaults(),
     "SGBM OpenCV's recommendations (MODE_HH)": opencv_recommended(),
@@ -86,6 +90,31 @@ def frame_rows(pred: np.ndarray, gt: np.ndarray, d: int) -> dict[str, float]:
 
 
 COLUMNS = ("coverage", "err3", "bottom_err3", "filled_err3", "filled_epe")
+
+
+def choose(
+    curve: dict[float, dict[str, float]], sgbm: dict[str, float], margin: float
+) -> float | None:
+    """The policy's threshold: the largest whose error among published pixels is <= ``sgbm``'s
+    at a coverage >= its + ``margin``; None if none is."""
+    ok = [
+        t
+        for t, c in curve.items()
+        if c["err3"] <= sgbm["err3"] and c["coverage"] >= sgbm["coverage"] + margin
+    ]
+    return max(ok) if ok else None
+
+
+def filled_not_worse(
+    curve: dict[float, dict[str, float]], previous: dict[str, float]
+) -> list[float]:
+    """The thresholds whose filled > 3 px and EPE are not worse than ``previous``'s."""
+    return [
+        t
+        for t, c in curve.items()
+        if c["filled_err3"] <= previous["filled_err3"]
+        and c["filled_epe"] <= previous["filled_epe"]
+    ]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -160,22 +189,26 @@ def main(argv: list[str] | None = None) -> int:
         show(name, base[name])
     best = min(base, key=lambda k: base[k]["err3"])
     target = base[best]
-    floor = target["coverage"] + args.margin
-    dense_enough = [t for t in THRESHOLDS if curve[t]["coverage"] >= floor]
-    chosen = max(dense_enough) if dense_enough else None
+    prev = softcurve[PREVIOUS_DEFAULT]
+    chosen = choose(curve, target, args.margin)
     print(
         f"\nleast wrong SGBM: {best} ({target['err3']:.2f} % wrong at {target['coverage']:.1f} % "
         f"coverage); the goal: <= that error at >= {target['coverage'] + args.margin:.1f} %"
     )
     if chosen is None:
-        print("no threshold publishes that much")
+        print("no threshold meets it")
     else:
         c = curve[chosen]
         print(
-            f"largest threshold publishing that much: {chosen:g} ({c['err3']:.2f} % wrong at "
-            f"{c['coverage']:.1f} % coverage: "
-            f"{'within' if c['err3'] <= target['err3'] else 'ABOVE'} that SGBM's error)"
+            f"largest threshold meeting it: {chosen:g} ({c['err3']:.2f} % wrong at "
+            f"{c['coverage']:.1f} % coverage; filled {c['filled_err3']:.2f} %, "
+            f"{c['filled_epe']:.3f} px)"
         )
+    kept = filled_not_worse(curve, prev)
+    print(
+        f"filled > 3 px <= {prev['filled_err3']:.2f} % and EPE <= {prev['filled_epe']:.3f} px "
+        f"(softmax >= {PREVIOUS_DEFAULT:g}) at thresholds: {', '.join(f'{t:g}' for t in kept)}"
+    )
     print("\ncalibration (pooled): confidence bin -> pixels within 3 px")
     for lo, hi, n, k in zip(BINS[:-1], BINS[1:], in_bin, right_in_bin):
         if n:
