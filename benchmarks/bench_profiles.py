@@ -7,7 +7,8 @@ Each profile is timed through the node's computation (``load_matcher`` and
 ``StereoMatcher.compute_downscaled`` with the profile's parameters, as pipeline/pair.py runs a
 frame) on the same synthetic VGA pair, interleaved with OpenCV SGBM (stereo_image_proc's
 defaults, OpenCV's recommendations in MODE_SGBM_3WAY, ``tuned()``) so that the ratios come from
-the same moments of this noisy machine.  Median of --repeats after a warm-up.  The accuracy of
+the same moments of this noisy machine, and each beside itself without the range guard (its
+cost).  Median of --repeats after a warm-up.  The accuracy of
 each profile: ``stereowide-eval --split ../shared/data/splits/val.txt --profile NAME``.
 
 ``--node`` also times each profile through the installed node (``AMENT_PREFIX_PATH=.venv``): the
@@ -131,6 +132,11 @@ def report_library(left, right, D: int, repeats: int, what: str) -> None:
         params = replace(profile_defaults(name), max_disparity=D, use_compile=False)
         m = load_matcher(params)
         runners[f"profile {name}"] = lambda m=m, p=params: m.compute_downscaled(
+            left, right, D, p.downscale, p.readout_for(m)
+        )
+        # what the range guard's search past D costs, beside it
+        off = replace(params, range_guard=0.0)
+        runners[f"profile {name}, range_guard 0"] = lambda m=m, p=off: m.compute_downscaled(
             left, right, D, p.downscale, p.readout_for(m)
         )
     sgbm = {
