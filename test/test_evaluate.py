@@ -263,6 +263,16 @@ def test_format_per_frame():
     assert t[3] == "| b | 32 | 20.00 / 16.00 | 50.00 / 20.00 |"
 
 
+def test_format_published_per_frame():
+    recs = _records()
+    recs[0]["published"] = {"coverage": 80.0, ">3px published": 2.5, ">3px published bottom": 7.0}
+    recs[1]["published"] = {"coverage": 70.0, ">3px published": 4.0}  # no bottom band figure
+    t = evaluate.format_published_per_frame(recs).splitlines()
+    assert t[0] == "| frame | D | net | sgbm |"
+    assert t[2] == "| a | 16 | 80.00 / 2.50 / 7.00 | 70.00 / 4.00 / n/a |"
+    assert t[3] == "| b | 32 | n/a / n/a / n/a | n/a / n/a / n/a |"
+
+
 def test_search_ranges_and_checkpoint_specs(tmp_path):
     assert evaluate.search_range("kitti2015/000004") == 228
     assert evaluate.search_range("middlebury/tsukuba") == 16

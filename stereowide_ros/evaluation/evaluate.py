@@ -452,27 +452,43 @@ def format_published(agg: dict) -> str:
     return "\n".join(lines)
 
 
-def format_per_frame(per_frame: list[dict], metric: str = ">3px all") -> str:
-    """Frames x methods, each cell ``raw / interpolated`` of one metric."""
+def _frames_by_methods(per_frame: list[dict], cell) -> str:
+    """Frames x methods, each cell ``cell(record)`` (``n/a`` where a method lacks the frame)."""
     methods = list(dict.fromkeys(r["method"] for r in per_frame))
     frames = list(dict.fromkeys(r["frame"] for r in per_frame))
-    cell = {(r["frame"], r["method"]): r for r in per_frame}
+    by = {(r["frame"], r["method"]): r for r in per_frame}
     d_of = {r["frame"]: r.get("max_disparity") for r in per_frame}
     lines = ["| frame | D | " + " | ".join(methods) + " |", "|---|---:|" + "---:|" * len(methods)]
     for f in frames:
-        cells = []
-        for m in methods:
-            r = cell.get((f, m))
-            cells.append(
-                "n/a"
-                if r is None
-                else f"{_fmt(r['raw'].get(metric), metric)} / "
-                f"{_fmt(r['interp'].get(metric), metric)}"
-            )
+        cells = ["n/a" if by.get((f, m)) is None else cell(by[(f, m)]) for m in methods]
         lines.append(
             f"| {f} | {d_of[f] if d_of[f] is not None else 'n/a'} | " + " | ".join(cells) + " |"
         )
     return "\n".join(lines)
+
+
+def format_per_frame(per_frame: list[dict], metric: str = ">3px all") -> str:
+    """Frames x methods, each cell ``raw / interpolated`` of one metric."""
+    return _frames_by_methods(
+        per_frame,
+        lambda r: (
+            f"{_fmt(r['raw'].get(metric), metric)} / {_fmt(r['interp'].get(metric), metric)}"
+        ),
+    )
+
+
+# the per-frame published-pixel cell: coverage / > 3 px among published / the same in the
+# bottom band
+PER_FRAME_PUBLISHED = ("coverage", ">3px published", ">3px published bottom")
+
+
+def format_published_per_frame(per_frame: list[dict]) -> str:
+    """Frames x methods, each cell ``coverage / > 3 px among published / bottom rows' > 3 px``
+    (what a robot got from that frame; no filling)."""
+    return _frames_by_methods(
+        per_frame,
+        lambda r: " / ".join(_fmt(r.get("published", {}).get(k), k) for k in PER_FRAME_PUBLISHED),
+    )
 
 
 def format_report(agg: dict, per_frame: list[dict], header: list[str]) -> str:
@@ -524,6 +540,11 @@ def format_report(agg: dict, per_frame: list[dict], header: list[str]) -> str:
         "## Per frame: >3px All (raw / with background interpolation)",
         "",
         format_per_frame(per_frame),
+        "",
+        "## Per frame: published pixels (coverage % / >3px among published % / the same in the "
+        f"bottom {BAND_ROWS} rows)",
+        "",
+        format_published_per_frame(per_frame),
         "",
     ]
     return "\n".join(parts)
