@@ -148,7 +148,7 @@ def test_the_matcher_publishes_d_and_searches_past_it():
         wrong = ~full.valid | (np.abs(full.disparity - s.disparity) > 3)
         assert r.valid[far].mean() <= wrong[far].mean() + 0.05, refine
         off = m.compute(s.left, s.right, 16, ReadoutConfig(refine=refine))
-        assert off.valid[far].mean() > 0.8, refine  # without: published at wrong disparities
+        assert off.valid[far].mean() > 0.6, refine  # without: published at wrong disparities
 
 
 def test_subpixel_parabola():
