@@ -131,14 +131,14 @@ def report_library(left, right, D: int, repeats: int, what: str) -> None:
     for name in PROFILE_NAMES:
         params = replace(profile_defaults(name), max_disparity=D, use_compile=False)
         m = load_matcher(params)
-        runners[f"profile {name}"] = lambda m=m, p=params: m.compute_downscaled(
-            left, right, D, p.downscale, p.readout_for(m)
-        )
-        # what the range guard's search past D costs, beside it
-        off = replace(params, range_guard=0.0)
-        runners[f"profile {name}, range_guard 0"] = lambda m=m, p=off: m.compute_downscaled(
-            left, right, D, p.downscale, p.readout_for(m)
-        )
+        # beside it, without the range guard's search past D: what the guard costs
+        for label, p in (
+            (name, params),
+            (f"{name}, range_guard 0", replace(params, range_guard=0.0)),
+        ):
+            runners[f"profile {label}"] = lambda m=m, p=p: m.compute_downscaled(
+                left, right, D, p.downscale, p.readout_for(m)
+            )
     sgbm = {
         "OpenCV SGBM stereo_image_proc defaults": stereo_image_proc_defaults(),
         "OpenCV SGBM recommended, MODE_SGBM_3WAY": replace(opencv_recommended(), mode="3way"),

@@ -66,7 +66,8 @@ THRESHOLDS = (0.0, 0.3, 0.4, 0.5, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95)
 # peak rarely exceeds 0.5), and the frame means are then dominated by the frames that keep a
 # handful
 SOFTMAX_THRESHOLDS = (0.0, 0.02, 0.05, 0.08, 0.1, 0.12, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4)
-# the default before the calibrated confidence: the filled figures must not get worse than its
+# the default before the calibrated confidence, whose filled figures each threshold's are
+# compared with (filled_not_worse)
 PREVIOUS_DEFAULT = 0.05  # softmax threshold
 SGBM = {
     "SGBM stereo_image_proc defaults": stereo_image_proc_defaults(),

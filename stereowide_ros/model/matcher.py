@@ -223,8 +223,7 @@ class StereoMatcher:
         rc = readout_config or ReadoutConfig()
         timings: dict[str, float] = {}
         max_disparity = int(max_disparity)
-        search = rc.searched(max_disparity)
-        guard = max_disparity if search > max_disparity else None
+        search = rc.searched(max_disparity)  # D' >= D: matches in (D, D'] come out invalid
         with torch.inference_mode():
             # the raw readout needs only each pixel's peak: the C kernels give it without ever
             # storing the volume (400 MB at KITTI size); sub-pixel, the LR check and SGM need it
@@ -241,14 +240,14 @@ class StereoMatcher:
             )
             t0 = time.perf_counter()
             if peak is not None:
-                r = readout_from_peak(*peak, rc, max_disparity=guard)
+                r = readout_from_peak(*peak, rc, max_disparity=max_disparity)
             else:
                 r = readout(
                     cost,
                     rc,
                     fused=self.inference.use_compile,
                     native=self.inference.native_kernel,
-                    max_disparity=guard,
+                    max_disparity=max_disparity,
                 )
                 del cost  # the volume's munmap belongs to the model's time too
             disp = r.disparity[0].cpu().numpy()
