@@ -1,7 +1,12 @@
-# DDS discovery stays on this machine (the workplace forbids multicast out of eth0) and test runs get
-# their own domain; every rclpy process started from here inherits these.
+# DDS discovery stays on this machine (the workplace forbids multicast out of eth0) and every make
+# run gets a domain of its own (20..99 from make's shell's pid, as ros_env.use_local_discovery
+# picks one), so two test runs on one machine do not receive each other's messages; every rclpy
+# process started from here inherits these.
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
-export ROS_DOMAIN_ID ?= 57
+ifeq ($(origin ROS_DOMAIN_ID),undefined)
+ROS_DOMAIN_ID := $(shell echo $$((20 + $$$$ % 80)))
+endif
+export ROS_DOMAIN_ID
 export RMW_IMPLEMENTATION ?= rmw_fastrtps_cpp
 
 PYTHON ?= python3

@@ -30,7 +30,7 @@ import torch
 
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
 from stereowide_ros.evaluation.sgbm import (
-    opencv_recommended,
+    recommended_3way,
     run_sgbm,
     stereo_image_proc_defaults,
     tuned,
@@ -141,7 +141,7 @@ def report_library(left, right, D: int, repeats: int, what: str) -> None:
             )
     sgbm = {
         "OpenCV SGBM stereo_image_proc defaults": stereo_image_proc_defaults(),
-        "OpenCV SGBM recommended, MODE_SGBM_3WAY": replace(opencv_recommended(), mode="3way"),
+        "OpenCV SGBM recommended, MODE_SGBM_3WAY": recommended_3way(),
         "OpenCV SGBM tuned (train, MODE_HH4)": tuned(),
     }
     for name, cfg in sgbm.items():

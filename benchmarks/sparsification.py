@@ -50,6 +50,7 @@ from stereowide_ros.evaluation.metrics import (
 )
 from stereowide_ros.evaluation.sgbm import (
     opencv_recommended,
+    recommended_3way,
     run_sgbm,
     stereo_image_proc_defaults,
     tuned,
@@ -72,7 +73,7 @@ PREVIOUS_DEFAULT = 0.05  # softmax threshold
 SGBM = {
     "SGBM stereo_image_proc defaults": stereo_image_proc_defaults(),
     "SGBM OpenCV's recommendations (MODE_HH)": opencv_recommended(),
-    "SGBM the same, MODE_SGBM_3WAY": replace(opencv_recommended(), mode="3way"),
+    "SGBM the same, MODE_SGBM_3WAY": recommended_3way(),
     "SGBM tuned on train (MODE_HH4)": tuned(),
 }
 BINS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.01)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -30,6 +31,7 @@ from stereowide_ros.model.network import NetworkConfig, StereoNetwork, arithmeti
 from stereowide_ros.model.siamese import SiameseConfig
 from stereowide_ros.evaluation.sgbm import (
     opencv_recommended,
+    recommended_3way,
     SGBMConfig,
     num_disparities_for,
     run_sgbm,
@@ -87,6 +89,9 @@ def test_tuned_penalties_scale_with_block_size():
     assert c.p1 == 16 * c.block_size**2 and c.p2 == 64 * c.block_size**2
     r = opencv_recommended(96)
     assert r.p1 == 8 * r.block_size**2 and r.p2 == 32 * r.block_size**2 and r.mode == "hh"
+    # the "block 5, 3-way" baseline: the same but for the mode
+    three = recommended_3way(96)
+    assert three.mode == "3way" and replace(three, mode="hh") == r
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -427,6 +432,24 @@ def test_no_images_and_usage_errors(tiny_split, tmp_path):
     assert list(res["aggregate"]) == ["SGBM (tuned)"]
     assert set(res["max_disparity"].values()) == {24}
     assert not (out / "sgbm_tuned").exists()
+    # every SGBM preset, and the 3-way one runs its own setting (not another preset's)
+    assert (
+        eval_cli.main(
+            ["--split", str(split), "--no-default", "--sgbm", "all", "--out", str(out)]
+            + ["--no-images", "--max-disparity", "24"]
+        )
+        == 0
+    )
+    res = json.loads((out / "results.json").read_text())
+    three = "SGBM (recommended, 3-way)"
+    assert list(res["aggregate"]) == [
+        "SGBM (stereo_image_proc defaults)",
+        "SGBM (tuned)",
+        three,
+    ]
+    assert res["methods"][three]["config"]["mode"] == "3way"
+    assert res["methods"][three]["config"]["block_size"] == 5
+    assert res["aggregate"][three]["raw"] != res["aggregate"]["SGBM (tuned)"]["raw"]
     assert (
         eval_cli.main(["--split", str(split), "--no-default", "--sgbm", "none", "--out", str(out)])
         == 2

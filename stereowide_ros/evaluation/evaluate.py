@@ -36,7 +36,7 @@ from ..pipeline.flags import flag
 from ..pipeline.params import PROFILE_NAMES, NodeParams
 from .colorize import colorize_disparity, error_image, save_png, side_by_side
 from .metrics import BAND_ROWS, evaluate_frame, interpolate_background, published_metrics
-from .sgbm import run_sgbm, stereo_image_proc_defaults, tuned
+from .sgbm import recommended_3way, run_sgbm, stereo_image_proc_defaults, tuned
 
 log = logging.getLogger(__name__)
 NODE_READOUT = (
@@ -89,9 +89,10 @@ class EvalConfig:
     )
     sgbm: str = flag(
         "both",
-        "OpenCV SGBM baselines: stereo_image_proc's defaults, a tuned setting, both or none "
-        "(default: both)",
-        choices=("none", "defaults", "tuned", "both"),
+        "OpenCV SGBM baselines: stereo_image_proc's defaults, `tuned` (the strongest on train), "
+        "`3way` (OpenCV's recommendations, 5x5 blocks, in MODE_SGBM_3WAY, the densest of the "
+        "three), `both` (defaults and tuned), `all` or none (default: both)",
+        choices=("none", "defaults", "tuned", "3way", "both", "all"),
     )
     max_disparity: int | None = flag(  # None: each dataset's published range
         None,
@@ -213,7 +214,25 @@ METRIC_COLUMNS: tuple[tuple[str, str], ...] = (
     ("runtime_s", "runtime (s)"),
 )
 VARIANTS = ("raw", "interp", "published")  # raw / after interpolate_background / valid pixels only
-SGBM_LABELS = {"defaults": "SGBM (stereo_image_proc defaults)", "tuned": "SGBM (tuned)"}
+SGBM_LABELS = {
+    "defaults": "SGBM (stereo_image_proc defaults)",
+    "tuned": "SGBM (tuned)",
+    "3way": "SGBM (recommended, 3-way)",
+}
+SGBM_PRESETS = {
+    "defaults": stereo_image_proc_defaults,
+    "tuned": tuned,
+    "3way": recommended_3way,
+}
+# what each --sgbm choice runs, in the tables' column order
+SGBM_CHOICES = {
+    "none": (),
+    "defaults": ("defaults",),
+    "tuned": ("tuned",),
+    "3way": ("3way",),
+    "both": ("defaults", "tuned"),
+    "all": ("defaults", "tuned", "3way"),
+}
 
 
 def search_range(frame: str) -> int:
@@ -261,7 +280,7 @@ def network_method(
 
 
 def sgbm_method(which: str) -> Method:
-    cfg = stereo_image_proc_defaults() if which == "defaults" else tuned()
+    cfg = SGBM_PRESETS[which]()
 
     def run(sample: StereoSample, max_disparity: int) -> np.ndarray:
         return run_sgbm(sample.left, sample.right, cfg, max_disparity)
@@ -341,10 +360,7 @@ def load_methods(cfg: EvalConfig) -> list[Method]:
             }
             info["downscale"] = cfg.downscale
             methods.append(network_method(matcher, name, readout_config, info, cfg.downscale))
-    if cfg.sgbm in ("defaults", "both"):
-        methods.append(sgbm_method("defaults"))
-    if cfg.sgbm in ("tuned", "both"):
-        methods.append(sgbm_method("tuned"))
+    methods.extend(sgbm_method(which) for which in SGBM_CHOICES[cfg.sgbm])
     return methods
 
 

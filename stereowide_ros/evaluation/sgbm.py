@@ -109,6 +109,13 @@ def opencv_recommended(num_disparities: int = 64) -> SGBMConfig:
     )
 
 
+def recommended_3way(num_disparities: int = 64) -> SGBMConfig:
+    """``opencv_recommended`` in MODE_SGBM_3WAY (three directions, the mode OpenCV made for
+    speed): on both splits the densest of these settings, the one robot stacks run at frame rate
+    (docs/accuracy.md, "Published pixels")."""
+    return replace(opencv_recommended(num_disparities), mode="3way")
+
+
 def tuned(num_disparities: int = 64) -> SGBMConfig:
     """The strongest SGBM on the train split, the baseline the node is compared against: chosen by
     ``experiments/tune_sgbm.py`` (coordinate descent from ``opencv_recommended`` over mode, block

@@ -182,8 +182,8 @@ class NodeParams:
         "(`sgm` always runs its own)",
     )
     # chosen on the train split (benchmarks/sparsification.py, docs/accuracy.md "Published
-    # pixels"): the smallest threshold whose published pixels are less often wrong than the
-    # strongest SGBM's while covering at least 5 points more of the ground truth
+    # pixels"): the largest threshold whose published pixels are at most as often wrong as the
+    # least wrong SGBM's while covering at least 5 points more of the ground truth
     confidence_threshold: float = param(
         0.85,
         "invalidate pixels whose calibrated confidence (the probability that the disparity is "
