@@ -18,8 +18,11 @@ Beside them, what a benchmark that fills the holes sees: > 3 px and EPE over all
 KITTI's background interpolation (``interpolate_background``).
 
 It prints the table and picks the threshold by the published-pixel policy (docs/accuracy.md):
-among the thresholds whose published pixels are at most as often wrong as the least wrong SGBM's
-and cover at least 5 points more, the largest (the fewest wrong pixels at that density).  It also
+among the thresholds whose published pixels are at most as often wrong as the least wrong SGBM
+setting's and cover at least 5 points more than the densest setting's, the largest (the fewest
+wrong pixels at that density).  Against every SGBM setting at once, so that the goal holds
+whichever a reader compares with: the strongest on train (``tuned()``) or the 3-way one robot
+stacks run at frame rate.  It also
 names those whose filled > 3 px and EPE are not worse than the previous default's (the softmax
 >= 0.05, same run): the policy does not ask for that, a benchmark that fills holes does.  With
 ``--out`` it writes ``curve.json`` and ``curve.png``.  Choose on train; run val once to report.
@@ -94,16 +97,22 @@ def frame_rows(pred: np.ndarray, gt: np.ndarray, d: int) -> dict[str, float]:
 COLUMNS = ("coverage", "err3", "bottom_err3", "filled_err3", "filled_epe")
 
 
+def targets(sgbm: dict[str, dict[str, float]], margin: float) -> tuple[float, float]:
+    """(the largest error among published pixels, the smallest coverage) the policy allows:
+    the least wrong SGBM setting's error and the densest one's coverage + ``margin``."""
+    return (
+        min(row["err3"] for row in sgbm.values()),
+        max(row["coverage"] for row in sgbm.values()) + margin,
+    )
+
+
 def choose(
-    curve: dict[float, dict[str, float]], sgbm: dict[str, float], margin: float
+    curve: dict[float, dict[str, float]], sgbm: dict[str, dict[str, float]], margin: float
 ) -> float | None:
-    """The policy's threshold: the largest whose error among published pixels is <= ``sgbm``'s
-    at a coverage >= its + ``margin``; None if none is."""
-    ok = [
-        t
-        for t, c in curve.items()
-        if c["err3"] <= sgbm["err3"] and c["coverage"] >= sgbm["coverage"] + margin
-    ]
+    """The policy's threshold: the largest whose error among published pixels is <= every
+    SGBM setting's at a coverage >= every one's + ``margin``; None if none is."""
+    max_err, min_cov = targets(sgbm, margin)
+    ok = [t for t, c in curve.items() if c["err3"] <= max_err and c["coverage"] >= min_cov]
     return max(ok) if ok else None
 
 
@@ -189,13 +198,15 @@ def main(argv: list[str] | None = None) -> int:
     for name in SGBM:
         base[name] = {k: mean(sgbm[name], k) for k in COLUMNS}
         show(name, base[name])
-    best = min(base, key=lambda k: base[k]["err3"])
-    target = base[best]
+    least_wrong = min(base, key=lambda k: base[k]["err3"])
+    densest = max(base, key=lambda k: base[k]["coverage"])
+    max_err, min_cov = targets(base, args.margin)
     prev = softcurve[PREVIOUS_DEFAULT]
-    chosen = choose(curve, target, args.margin)
+    chosen = choose(curve, base, args.margin)
     print(
-        f"\nleast wrong SGBM: {best} ({target['err3']:.2f} % wrong at {target['coverage']:.1f} % "
-        f"coverage); the goal: <= that error at >= {target['coverage'] + args.margin:.1f} %"
+        f"\nleast wrong SGBM: {least_wrong} ({max_err:.2f} % wrong); densest: {densest} "
+        f"({base[densest]['coverage']:.1f} % coverage); the goal: <= {max_err:.2f} % wrong at "
+        f">= {min_cov:.1f} % coverage"
     )
     if chosen is None:
         print("no threshold meets it")

@@ -1,10 +1,10 @@
 """The published-pixel policy's threshold rule (benchmarks/sparsification.py): the largest
-threshold at most as often wrong as SGBM at 5 points more coverage, none when none is; and which
-thresholds keep the filled figures of the previous default."""
+threshold at most as often wrong as every SGBM setting at 5 points more coverage than every one,
+none when none is; and which thresholds keep the filled figures of the previous default."""
 
-from benchmarks.sparsification import choose, filled_not_worse
+from benchmarks.sparsification import choose, filled_not_worse, targets
 
-SGBM = {"coverage": 70.0, "err3": 5.0}
+SGBM = {"one": {"coverage": 70.0, "err3": 5.0}}
 PREVIOUS = {"filled_err3": 9.5, "filled_epe": 3.1}
 
 
@@ -37,3 +37,22 @@ def test_the_thresholds_that_keep_the_filled_figures():
         0.9: _row(74.0, 2.0, filled_err3=9.5, filled_epe=3.1),  # equal is not worse
     }
     assert filled_not_worse(curve, PREVIOUS) == [0.0, 0.9]
+
+
+def test_the_goal_holds_against_every_sgbm_setting():
+    """The least wrong setting sets the error, the densest one the coverage: here no single
+    setting is both, and each alone would allow a threshold the other rules out."""
+    sgbm = {
+        "strong": {"coverage": 70.0, "err3": 4.0},
+        "dense": {"coverage": 75.0, "err3": 5.0},
+    }
+    assert targets(sgbm, 5.0) == (4.0, 80.0)
+    curve = {
+        0.5: _row(86.0, 4.5),  # within 5 points of "dense" but more often wrong than "strong"
+        0.8: _row(81.0, 3.0),
+        0.9: _row(77.0, 2.0),  # 5 points denser than "strong", not than "dense"
+    }
+    assert choose(curve, sgbm, 5.0) == 0.8
+    assert choose(curve, {"strong": sgbm["strong"]}, 5.0) == 0.9
+    assert choose(curve, {"dense": sgbm["dense"]}, 5.0) == 0.8
+    assert choose({0.5: curve[0.5], 0.9: curve[0.9]}, sgbm, 5.0) is None

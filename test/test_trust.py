@@ -29,15 +29,17 @@ def _cues(h=20, w=30):
     peak = np.maximum(soft, rng.random((h, w)).astype(np.float32))
     index = np.full((h, w), 7, np.int32)
     gray = np.full((h, w), 100, np.uint8)
-    return soft, peak, index, gray
+    kept = np.ones((h, w), bool)
+    return soft, peak, index, gray, kept
 
 
 def test_cues_are_what_they_say():
-    soft, peak, index, gray = _cues()
+    soft, peak, index, gray, kept = _cues()
     index[:, 15:] = 12  # a disparity step
     gray[:5, :5] = 255  # a saturated corner
     gray[10:, 20:] = np.arange(10, dtype=np.uint8)[None, :] * 20  # a horizontal ramp
-    c = trust_inputs(soft, peak, index, gray, 16)
+    kept[10, 3] = False  # one pixel SGM did not keep
+    c = trust_inputs(soft, peak, index, gray, 16, kept)
     assert c.shape == (len(INPUTS), 20, 30) and c.dtype == np.float32
     by = dict(zip(INPUTS, c))
     assert np.array_equal(by["softmax"], soft) and np.array_equal(by["peak"], peak)
@@ -47,10 +49,44 @@ def test_cues_are_what_they_say():
     assert by["from_bottom"][-1].max() == 0 and by["from_top"][0].max() == 0
     assert by["from_bottom"][0, 0] == 19
     assert np.allclose(by["d_rel"][:, 0], 7 / 16) and np.allclose(by["x_rel"][0, 16], 1.0)
+    # px to the hole: 0 on it, 1 beside it, 5 five columns away; the share of holes around
+    # (31 x 31 window, mirrored at the border) nonzero near it only
+    dist = by["hole_dist"]
+    assert dist[10, 3] == 0 and dist[10, 4] == pytest.approx(1.0) and dist[10, 8] == 5.0
+    assert dist[10, 29] == pytest.approx(26.0) and dist[0, 3] == pytest.approx(10.0)
+    assert dist[0, 0] == pytest.approx(np.hypot(10, 3)) and dist.max() <= trust.HOLE_DIST_CAP
+    assert by["holes_around"][10, 3] > 0 and by["holes_around"][10, 29] == 0
+    # a frame SGM kept whole: as far from a hole as the cues go, none around
+    whole = dict(zip(INPUTS, trust_inputs(soft, peak, index, gray, 16, np.ones_like(kept))))
+    assert (whole["hole_dist"] == trust.HOLE_DIST_CAP).all() and whole["holes_around"].max() == 0
     with pytest.raises(ValueError, match="shapes differ"):
-        trust_inputs(soft[:-1], peak, index, gray, 16)
+        trust_inputs(soft[:-1], peak, index, gray, 16, kept)
+    with pytest.raises(ValueError, match="kept"):
+        trust_inputs(soft, peak, index, gray, 16, kept[:, :-1])
     soft[0, 0] = np.nan
-    assert np.isfinite(trust_inputs(soft, peak, index, gray, 16)).all()
+    assert np.isfinite(trust_inputs(soft, peak, index, gray, 16, kept)).all()
+
+
+def test_wrong_pixels_near_holes_are_given_less_confidence():
+    """A planted rule the hole cues alone can see (wrong within 2 px of a hole, else right):
+    the fit gives pixels beside holes a much lower probability than pixels far from any."""
+    rng = np.random.default_rng(4)
+    frames = []
+    for _ in range(3):
+        raw = np.zeros((len(INPUTS), 6000), np.float32)
+        by = dict(zip(INPUTS, raw))
+        by["softmax"][:] = by["peak"][:] = 0.5
+        by["from_bottom"][:], by["from_top"][:], by["x_rel"][:] = 50, 50, 2
+        by["hole_dist"][:] = rng.integers(1, 40, 6000)
+        by["holes_around"][:] = np.where(by["hole_dist"] < 10, 0.2, 0.0)
+        right = (by["hole_dist"] > 2) | (rng.random(6000) < 0.1)
+        frames.append((raw, right))
+    model = fit_trust(frames, {"what": "test"})
+    raw = frames[0][0].copy()
+    by = dict(zip(INPUTS, raw))
+    by["hole_dist"][:2], by["holes_around"][:2] = (1, 30), (0.2, 0.0)
+    near, far = model.probability(raw[:, None, :2])[0]
+    assert near < 0.3 < 0.9 < far
 
 
 def test_fit_logistic_recovers_a_known_model():

@@ -338,7 +338,7 @@ class StereoMatcher:
         cues = None
         if self.trust is not None or self.record_trust_inputs:
             peak = np.exp(r.best - r.lse).astype(np.float32)
-            cues = trust_inputs(conf, peak, r.index, gray, max_disparity)
+            cues = trust_inputs(conf, peak, r.index, gray, max_disparity, r.valid)
             if self.trust is not None:
                 conf = self.trust.probability(cues)
         conf[~r.valid] = 0.0

@@ -7,10 +7,12 @@ time).  A logistic model over a few per-pixel cues, fitted on the train split fo
 network (training/trust.py; its JSON beside the weights, ``<weights>.trust.json``), turns them
 into one: the softmax at SGM's choice and the network's own peak (where SGM overrode the
 network), the local spread of the disparities (wrong pixels come in noisy patches), the image's
-texture and saturation, the disparity relative to D (a surface beyond D matches near D), and the
-image borders.  Every cue is a pure function of the readout and the image (a few box filters and
-elementwise numpy over the frame; the node figures in docs/performance.md include it).
-"""
+texture and saturation, the disparity relative to D (a surface beyond D matches near D), the
+image borders, and how near and how many the pixels SGM itself did not keep are (wrong
+matches gather around occlusions and the patches the left-right check rejects).  Every cue is
+a pure function of the readout, the image and SGM's mask (a few box filters, a distance
+transform and elementwise numpy over the frame; the node figures in docs/performance.md
+include it)."""
 
 from __future__ import annotations
 
@@ -31,9 +33,16 @@ INPUTS = (
     "from_bottom",
     "from_top",
     "x_rel",
+    "hole_dist",
+    "holes_around",
 )
 WINDOW = 5  # px, the local window of spread, texture and saturation
 BORDER_PX = 8.0  # the border terms decay over this many px
+# the holes' window: on the train split's 2-fold check by frame a 31 px share of holes with the
+# distance ranked better than 11 or 21 px (docs/accuracy.md, "Published pixels")
+HOLE_WINDOW = 31
+HOLE_PX = 4.0  # the near-hole term decays over this many px
+HOLE_DIST_CAP = 64.0  # px: farther is as good as no hole in the frame
 
 
 def trust_inputs(
@@ -42,18 +51,22 @@ def trust_inputs(
     index: np.ndarray,
     gray: np.ndarray,
     max_disparity: int,
+    kept: np.ndarray,
 ) -> np.ndarray:
     """(len(INPUTS), H, W) float32 cues of one readout.  ``softmax``: probability of the chosen
     disparity; ``peak``: the network's largest probability; ``index``: the chosen integer
-    disparities; ``gray``: the left image, uint8, all at the resolution the match ran at (so a
-    downscaled profile's border distances are in its px: each profile has its own fit)."""
+    disparities; ``gray``: the left image, uint8; ``kept``: bool, the pixels SGM kept (its
+    left-right check, occlusion and range tests; before any confidence threshold), all at the
+    resolution the match ran at (so a downscaled profile's distances are in its px: each profile
+    has its own fit)."""
     import cv2  # here, not at import: the package imports without OpenCV's pools and allocations
 
     h, w = index.shape
-    if softmax.shape != (h, w) or peak.shape != (h, w) or gray.shape != (h, w):
+    shapes = (softmax.shape, peak.shape, gray.shape, kept.shape)
+    if any(sh != (h, w) for sh in shapes):
         raise ValueError(
             f"trust_inputs: shapes differ: softmax {softmax.shape}, peak {peak.shape}, "
-            f"index {index.shape}, gray {gray.shape}"
+            f"index {index.shape}, gray {gray.shape}, kept {kept.shape}"
         )
     d = index.astype(np.float32)
     k = (WINDOW, WINDOW)
@@ -65,6 +78,15 @@ def trust_inputs(
     yy = np.arange(h, dtype=np.float32)[:, None] * np.ones((1, w), np.float32)
     xx = np.ones((h, 1), np.float32) * np.arange(w, dtype=np.float32)[None, :]
     D = float(max(1, max_disparity))
+    keep8 = np.ascontiguousarray(kept, dtype=np.uint8)
+    # px to the nearest pixel SGM did not keep (the exact Euclidean distance; a frame without
+    # holes gets the cap everywhere)
+    if keep8.all():
+        hole_dist = np.full((h, w), HOLE_DIST_CAP, np.float32)
+    else:
+        hole_dist = cv2.distanceTransform(keep8, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        hole_dist = np.minimum(hole_dist, HOLE_DIST_CAP)
+    holes = cv2.blur((1 - keep8).astype(np.float32), (HOLE_WINDOW, HOLE_WINDOW))
     out = np.stack(
         [
             np.nan_to_num(softmax, nan=0.0),
@@ -76,6 +98,8 @@ def trust_inputs(
             h - 1 - yy,
             yy,
             xx / D,
+            hole_dist,
+            holes,
         ]
     )
     return out.astype(np.float32)
@@ -83,7 +107,7 @@ def trust_inputs(
 
 def _terms(raw: np.ndarray) -> dict[str, np.ndarray]:
     """The model's continuous terms from the raw cues (same for fitting and prediction)."""
-    soft, peak, spread, texture, d_rel, sat, bottom, top, x_rel = raw
+    soft, peak, spread, texture, d_rel, sat, bottom, top, x_rel, hole_dist, holes = raw
     lc = np.log(soft + 1e-4)
     lp = np.log(peak + 1e-4)
     ls = np.log1p(spread)
@@ -103,6 +127,10 @@ def _terms(raw: np.ndarray) -> dict[str, np.ndarray]:
         "log_softmax_x_spread": lc * ls,
         "log_softmax_x_texture": lc * lt,
         "log_spread_sq": ls * ls,
+        "log_hole_dist": np.log1p(hole_dist),
+        "near_hole": np.exp(-hole_dist / HOLE_PX),
+        "holes_around": holes,
+        "sqrt_holes_around": np.sqrt(np.maximum(holes, 0.0)),
     }
 
 
