@@ -183,7 +183,8 @@ class NodeParams:
     )
     # chosen on the train split (benchmarks/sparsification.py, docs/accuracy.md "Published
     # pixels"): the largest threshold whose published pixels are at most as often wrong as the
-    # least wrong SGBM's while covering at least 5 points more of the ground truth
+    # least wrong SGBM setting's while covering at least 5 points more of the ground truth than
+    # the densest setting's
     confidence_threshold: float = param(
         0.85,
         "invalidate pixels whose calibrated confidence (the probability that the disparity is "
