@@ -20,7 +20,9 @@ pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="no make on
 
 
 def _show(**env: str) -> tuple[int, str]:
-    clean = {k: v for k, v in os.environ.items() if not k.startswith("ROS_")}
+    # neither this run's domain nor an outer make's flags (a jobserver's pipes do not reach us)
+    drop = ("MAKEFLAGS", "MFLAGS", "MAKELEVEL")
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("ROS_") and k not in drop}
     out = subprocess.run(
         ["make", "--no-print-directory", "-s", "-f", "-", "show-env"],
         input=SHOW,
