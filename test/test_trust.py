@@ -144,6 +144,21 @@ def test_a_bad_trust_file_is_refused_with_its_name(tmp_path):
         TrustModel.from_json(json.dumps(good), "x")
 
 
+def test_a_model_fitted_before_the_mask_cues_predicts_what_it_did():
+    """A user's trust JSON from before the hole cues has no weights for them: it loads, and its
+    probabilities do not depend on SGM's mask."""
+    old = json.loads(load_trust(WEIGHTS / "s7_learned.pt").to_json())
+    for term in ("log_hole_dist", "near_hole", "holes_around", "sqrt_holes_around"):
+        del old["coef"][term]
+    model = TrustModel.from_json(json.dumps(old), "old.trust.json")
+    soft, peak, index, gray, kept = _cues()
+    whole = trust_inputs(soft, peak, index, gray, 16, kept)
+    kept[::3, ::2] = False
+    holey = trust_inputs(soft, peak, index, gray, 16, kept)
+    assert not np.array_equal(whole, holey)
+    assert np.array_equal(model.probability(whole), model.probability(holey))
+
+
 def test_sidecar_names():
     assert sidecar("a/b/s7_learned.pt") == Path("a/b/s7_learned.trust.json")
     assert sidecar("a/b/weights.ckpt") == Path("a/b/weights.ckpt.trust.json")

@@ -8,8 +8,10 @@ network (training/trust.py; its JSON beside the weights, ``<weights>.trust.json`
 into one: the softmax at SGM's choice and the network's own peak (where SGM overrode the
 network), the local spread of the disparities (wrong pixels come in noisy patches), the image's
 texture and saturation, the disparity relative to D (a surface beyond D matches near D), the
-image borders, and how near and how many the pixels SGM itself did not keep are (wrong
-matches gather around occlusions and the patches the left-right check rejects).  Every cue is
+image borders, and SGM's own mask: how far away the nearest pixel SGM did not keep is and how
+many such pixels are around (wrong matches gather around occlusions and the patches the
+left-right check rejects).  A model fitted before the mask cues existed has no weights for them
+and predicts what it did.  Every cue is
 a pure function of the readout, the image and SGM's mask (a few box filters, a distance
 transform and elementwise numpy over the frame; the node figures in docs/performance.md
 include it)."""
