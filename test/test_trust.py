@@ -67,6 +67,37 @@ def test_cues_are_what_they_say():
     assert np.isfinite(trust_inputs(soft, peak, index, gray, 16, kept)).all()
 
 
+def _hole_dist_reference(kept: np.ndarray) -> np.ndarray:
+    """The distance to the nearest hole by brute force over every hole, in integers."""
+    hy, hx = np.nonzero(~kept)
+    yy, xx = np.indices(kept.shape)
+    sq = ((yy[..., None] - hy) ** 2 + (xx[..., None] - hx) ** 2).min(-1)
+    return np.minimum(np.sqrt(sq.astype(np.float32)), np.float32(trust.HOLE_DIST_CAP))
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_hole_distance_is_exact_on_any_thread_count(threads):
+    """OpenCV's distance transform changes its last bits with its thread count (the node and a
+    tool run on different counts and must publish the same confidences): the cue equals the
+    brute-force integer distance exactly on both."""
+    import cv2
+
+    rng = np.random.default_rng(6)
+    soft, peak, _, _, _ = _cues(90, 140)
+    index = np.full((90, 140), 7, np.int32)
+    gray = np.full((90, 140), 100, np.uint8)
+    kept = rng.random((90, 140)) > 0.03
+    kept[:, 100:] = True  # far from every hole: up to the cap
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(threads)
+    try:
+        c = trust_inputs(soft, peak, index, gray, 16, kept)
+    finally:
+        cv2.setNumThreads(before)
+    got = c[INPUTS.index("hole_dist")]
+    assert np.array_equal(got, _hole_dist_reference(kept))
+
+
 def test_wrong_pixels_near_holes_are_given_less_confidence():
     """A planted rule the hole cues alone can see (wrong within 2 px of a hole, else right):
     the fit gives pixels beside holes a much lower probability than pixels far from any."""

@@ -82,12 +82,14 @@ def trust_inputs(
     D = float(max(1, max_disparity))
     keep8 = np.ascontiguousarray(kept, dtype=np.uint8)
     # px to the nearest pixel SGM did not keep (the exact Euclidean distance; a frame without
-    # holes gets the cap everywhere)
+    # holes gets the cap everywhere).  OpenCV's last bits depend on its thread count (up to 4e-6
+    # in the squared distance at KITTI size), so the squares are rounded to the integers they
+    # are: the node and a tool on another thread count publish the same confidences
     if keep8.all():
         hole_dist = np.full((h, w), HOLE_DIST_CAP, np.float32)
     else:
-        hole_dist = cv2.distanceTransform(keep8, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-        hole_dist = np.minimum(hole_dist, HOLE_DIST_CAP)
+        near = cv2.distanceTransform(keep8, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        hole_dist = np.minimum(np.sqrt(np.rint(near * near)), HOLE_DIST_CAP)
     holes = cv2.blur((1 - keep8).astype(np.float32), (HOLE_WINDOW, HOLE_WINDOW))
     out = np.stack(
         [
