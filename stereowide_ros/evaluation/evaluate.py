@@ -214,15 +214,11 @@ METRIC_COLUMNS: tuple[tuple[str, str], ...] = (
     ("runtime_s", "runtime (s)"),
 )
 VARIANTS = ("raw", "interp", "published")  # raw / after interpolate_background / valid pixels only
-SGBM_LABELS = {
-    "defaults": "SGBM (stereo_image_proc defaults)",
-    "tuned": "SGBM (tuned)",
-    "3way": "SGBM (recommended, 3-way)",
-}
+# each SGBM baseline's label in the tables and its setting
 SGBM_PRESETS = {
-    "defaults": stereo_image_proc_defaults,
-    "tuned": tuned,
-    "3way": recommended_3way,
+    "defaults": ("SGBM (stereo_image_proc defaults)", stereo_image_proc_defaults),
+    "tuned": ("SGBM (tuned)", tuned),
+    "3way": ("SGBM (recommended, 3-way)", recommended_3way),
 }
 # what each --sgbm choice runs, in the tables' column order
 SGBM_CHOICES = {
@@ -280,7 +276,8 @@ def network_method(
 
 
 def sgbm_method(which: str) -> Method:
-    cfg = SGBM_PRESETS[which]()
+    label, setting = SGBM_PRESETS[which]
+    cfg = setting()
 
     def run(sample: StereoSample, max_disparity: int) -> np.ndarray:
         return run_sgbm(sample.left, sample.right, cfg, max_disparity)
@@ -290,7 +287,7 @@ def sgbm_method(which: str) -> Method:
         "config": asdict(cfg),
         "note": "num_disparities is replaced per frame by the smallest multiple of 16 covering D",
     }
-    return Method(SGBM_LABELS[which], f"sgbm_{which}", "sgbm", run, info)
+    return Method(label, f"sgbm_{which}", "sgbm", run, info)
 
 
 def parse_checkpoint_spec(spec: str) -> tuple[Path, str | None]:

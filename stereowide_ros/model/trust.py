@@ -82,9 +82,10 @@ def trust_inputs(
     D = float(max(1, max_disparity))
     keep8 = np.ascontiguousarray(kept, dtype=np.uint8)
     # px to the nearest pixel SGM did not keep (the exact Euclidean distance; a frame without
-    # holes gets the cap everywhere).  OpenCV's last bits depend on its thread count (up to 4e-6
-    # in the squared distance at KITTI size), so the squares are rounded to the integers they
-    # are: the node and a tool on another thread count publish the same confidences
+    # holes gets the cap everywhere: OpenCV would give 1.8e19, whose square overflows).
+    # OpenCV's last bits depend on its thread count (up to 4e-6 in the squared distance at
+    # KITTI size), so the squares are rounded to the integers they are: the node and a tool on
+    # another thread count publish the same confidences
     if keep8.all():
         hole_dist = np.full((h, w), HOLE_DIST_CAP, np.float32)
     else:
