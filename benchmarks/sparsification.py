@@ -17,15 +17,15 @@ calibration: the share of pixels within 3 px per confidence bin, pooled over the
 Beside them, what a benchmark that fills the holes sees: > 3 px and EPE over all GT pixels after
 KITTI's background interpolation (``interpolate_background``).
 
-It prints the table and picks the threshold by the published-pixel policy (docs/accuracy.md):
-among the thresholds whose published pixels are at most as often wrong as the least wrong SGBM
-setting's and cover at least 5 points more than the densest setting's, the largest (the fewest
-wrong pixels at that density).  Against every SGBM setting at once, so that the goal holds
+It prints the table and picks the threshold by the published-pixel policy (docs/accuracy.md),
+every goal of the policy measured on the split at once: published pixels at most as often wrong
+as the least wrong SGBM setting's, covering at least 5 points more than the densest setting's,
+and filled figures (> 3 px and EPE) no worse than those of the dense output (threshold 0: every
+pixel SGM keeps, the default before the policy); among the thresholds meeting them, the largest
+(the fewest wrong published pixels).  Against every SGBM setting at once, so that the goal holds
 whichever a reader compares with: the strongest on train (``tuned()``) or the 3-way one robot
-stacks run at frame rate.  It also
-names those whose filled > 3 px and EPE are not worse than the previous default's (the softmax
->= 0.05, same run): the policy does not ask for that, a benchmark that fills holes does.  With
-``--out`` it writes ``curve.json`` and ``curve.png``.  Choose on train; run val once to report.
+stacks run at frame rate.  With ``--out`` it writes ``curve.json`` and ``curve.png``.  Choose on
+train; run val once to report.
 """
 
 from __future__ import annotations
@@ -70,9 +70,9 @@ THRESHOLDS = (0.0, 0.3, 0.4, 0.5, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95)
 # peak rarely exceeds 0.5), and the frame means are then dominated by the frames that keep a
 # handful
 SOFTMAX_THRESHOLDS = (0.0, 0.02, 0.05, 0.08, 0.1, 0.12, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4)
-# the default before the calibrated confidence, whose filled figures each threshold's are
-# compared with (filled_not_worse)
-PREVIOUS_DEFAULT = 0.05  # softmax threshold
+# the dense output (every pixel SGM keeps): the default before the policy, whose filled figures
+# a threshold must not make worse (filled_not_worse)
+DENSE = 0.0
 SGBM = {
     "SGBM stereo_image_proc defaults": stereo_image_proc_defaults(),
     "SGBM OpenCV's recommendations (MODE_HH)": opencv_recommended(),
@@ -110,9 +110,15 @@ def choose(
     curve: dict[float, dict[str, float]], sgbm: dict[str, dict[str, float]], margin: float
 ) -> float | None:
     """The policy's threshold: the largest whose error among published pixels is <= every
-    SGBM setting's at a coverage >= every one's + ``margin``; None if none is."""
+    SGBM setting's at a coverage >= every one's + ``margin`` and whose filled figures are no
+    worse than the dense output's (``curve[DENSE]``); None if none is."""
     max_err, min_cov = targets(sgbm, margin)
-    ok = [t for t, c in curve.items() if c["err3"] <= max_err and c["coverage"] >= min_cov]
+    keeps = set(filled_not_worse(curve, curve[DENSE]))
+    ok = [
+        t
+        for t, c in curve.items()
+        if c["err3"] <= max_err and c["coverage"] >= min_cov and t in keeps
+    ]
     return max(ok) if ok else None
 
 
@@ -201,12 +207,15 @@ def main(argv: list[str] | None = None) -> int:
     least_wrong = min(base, key=lambda k: base[k]["err3"])
     densest = max(base, key=lambda k: base[k]["coverage"])
     max_err, min_cov = targets(base, args.margin)
-    prev = softcurve[PREVIOUS_DEFAULT]
+    dense = curve[DENSE]
     chosen = choose(curve, base, args.margin)
+    kept = filled_not_worse(curve, dense)
     print(
         f"\nleast wrong SGBM: {least_wrong} ({max_err:.2f} % wrong); densest: {densest} "
         f"({base[densest]['coverage']:.1f} % coverage); the goal: <= {max_err:.2f} % wrong at "
-        f">= {min_cov:.1f} % coverage"
+        f">= {min_cov:.1f} % coverage, filled > 3 px <= {dense['filled_err3']:.2f} % and EPE "
+        f"<= {dense['filled_epe']:.3f} px (confidence >= {DENSE:g}; met at thresholds "
+        f"{', '.join(f'{t:g}' for t in kept)})"
     )
     if chosen is None:
         print("no threshold meets it")
@@ -217,11 +226,6 @@ def main(argv: list[str] | None = None) -> int:
             f"{c['coverage']:.1f} % coverage; filled {c['filled_err3']:.2f} %, "
             f"{c['filled_epe']:.3f} px)"
         )
-    kept = filled_not_worse(curve, prev)
-    print(
-        f"filled > 3 px <= {prev['filled_err3']:.2f} % and EPE <= {prev['filled_epe']:.3f} px "
-        f"(softmax >= {PREVIOUS_DEFAULT:g}) at thresholds: {', '.join(f'{t:g}' for t in kept)}"
-    )
     print("\ncalibration (pooled): confidence bin -> pixels within 3 px")
     for lo, hi, n, k in zip(BINS[:-1], BINS[1:], in_bin, right_in_bin):
         if n:

@@ -46,7 +46,7 @@
     # within 3 px; weights with a trust model, such as the accurate profile's, and refine: sgm)
     # is lower; 0 publishes every pixel that passed SGM's checks (docs/ros.md, Which pixels to
     # trust) [0..1]
-    confidence_threshold: 0.85
+    confidence_threshold: 0.6
     # where the confidence is the network's softmax probability of the chosen disparity
     # (weights without a trust model, such as the balanced and fast profiles' or your own, and
     # refine: none): invalidate pixels below this; 0 = off [0..1]

@@ -124,6 +124,29 @@ def test_sgbm_rgb_input_is_converted_to_gray():
         run_sgbm(s.left, s.right[:, :-1], tuned(), 12)
 
 
+@pytest.mark.parametrize("width", [20, 31, 32, 48])
+def test_sgbm_on_a_frame_no_wider_than_its_search_gives_no_disparity(width):
+    """OpenCV 5.1's SGBM fails an assertion on a frame as wide as numDisparities and crashes
+    the process (SIGSEGV) on a narrower one: such a frame is all in the band SGBM cannot
+    search, so it is all invalid; a wider one is searched as usual.  In a subprocess, so
+    that a crash fails the test instead of ending the run."""
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np\n"
+        "from stereowide_ros.evaluation.sgbm import recommended_3way, run_sgbm\n"
+        f"a = np.random.default_rng(0).integers(0, 256, (24, {width}), dtype=np.uint8)\n"
+        "d = run_sgbm(a, a, recommended_3way(), 16)\n"  # numDisparities 32
+        "print(int(np.isfinite(d).sum()), d.shape)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    n, shape = out.stdout.split(maxsplit=1)
+    assert shape.strip() == f"(24, {width})"
+    assert (int(n) == 0) if width <= 32 else (int(n) > 0)
+
+
 # ---------------------------------------------------------------- colorize
 
 

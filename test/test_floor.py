@@ -91,11 +91,11 @@ def test_the_range_guard_is_what_invalidates_it(shipped):
 @pytest.mark.xfail(
     strict=True,
     reason="known: a box beyond the guard band whose match also lies outside the right image "
-    "(x < its disparity) has no match anywhere; 0.3-2.9 % of its pixels are published at wrong, "
+    "(x < its disparity) has no match anywhere; 9-23 % of its pixels are published at wrong, "
     "farther disparities (docs/accuracy.md, Published pixels)",
 )
 def test_a_surface_with_no_match_in_the_right_image_is_not_published(shipped):
-    # the bar is the phantom goal's 0.1 %: seed 0 publishes 1.4 % of the box, so the failure
+    # the bar is the phantom goal's 0.1 %: seed 0 publishes 23 % of the box, so the failure
     # keeps a wide margin on every CPU's arithmetic (a strict xfail that passed would fail CI)
     s = floor_scene(FloorConfig(box_disp=90.0), 0)
     assert beyond_range_published(_node_defaults(shipped, s), s.disparity, D) <= 0.1

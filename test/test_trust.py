@@ -33,13 +33,18 @@ def _cues(h=20, w=30):
     return soft, peak, index, gray, kept
 
 
+def _images(gray, index):
+    """(right image, disparities) a flat left image matches exactly at ``index``."""
+    return gray.copy(), index.astype(np.float32)
+
+
 def test_cues_are_what_they_say():
     soft, peak, index, gray, kept = _cues()
     index[:, 15:] = 12  # a disparity step
     gray[:5, :5] = 255  # a saturated corner
     gray[10:, 20:] = np.arange(10, dtype=np.uint8)[None, :] * 20  # a horizontal ramp
     kept[10, 3] = False  # one pixel SGM did not keep
-    c = trust_inputs(soft, peak, index, gray, 16, kept)
+    c = trust_inputs(soft, peak, index, gray, 16, kept, *_images(gray, index))
     assert c.shape == (len(INPUTS), 20, 30) and c.dtype == np.float32
     by = dict(zip(INPUTS, c))
     assert np.array_equal(by["softmax"], soft) and np.array_equal(by["peak"], peak)
@@ -56,15 +61,26 @@ def test_cues_are_what_they_say():
     assert dist[10, 29] == pytest.approx(26.0) and dist[0, 3] == pytest.approx(10.0)
     assert dist[0, 0] == pytest.approx(np.hypot(10, 3)) and dist.max() <= trust.HOLE_DIST_CAP
     assert by["holes_around"][10, 3] > 0 and by["holes_around"][10, 29] == 0
+    # narrower than SGBM's search (32 columns): SGBM finds nothing, which is no agreement;
+    # where the shifted right image (the same flat grey) is the left one, no residual
+    assert (by["sgbm_has"] == 0).all() and (by["sgbm_diff"] == trust.AGREE_CAP).all()
+    assert by["photo"][7, 12:18].max() == 0 and by["photo"][1, 8] > 0
     # a frame SGM kept whole: as far from a hole as the cues go, none around
-    whole = dict(zip(INPUTS, trust_inputs(soft, peak, index, gray, 16, np.ones_like(kept))))
+    whole = dict(
+        zip(
+            INPUTS,
+            trust_inputs(soft, peak, index, gray, 16, np.ones_like(kept), *_images(gray, index)),
+        )
+    )
     assert (whole["hole_dist"] == trust.HOLE_DIST_CAP).all() and whole["holes_around"].max() == 0
     with pytest.raises(ValueError, match="shapes differ"):
-        trust_inputs(soft[:-1], peak, index, gray, 16, kept)
+        trust_inputs(soft[:-1], peak, index, gray, 16, kept, *_images(gray, index))
     with pytest.raises(ValueError, match="kept"):
-        trust_inputs(soft, peak, index, gray, 16, kept[:, :-1])
+        trust_inputs(soft, peak, index, gray, 16, kept[:, :-1], *_images(gray, index))
     soft[0, 0] = np.nan
-    assert np.isfinite(trust_inputs(soft, peak, index, gray, 16, kept)).all()
+    assert np.isfinite(
+        trust_inputs(soft, peak, index, gray, 16, kept, *_images(gray, index))
+    ).all()
 
 
 def _hole_dist_reference(kept: np.ndarray) -> np.ndarray:
@@ -91,11 +107,104 @@ def test_hole_distance_is_exact_on_any_thread_count(threads):
     before = cv2.getNumThreads()
     cv2.setNumThreads(threads)
     try:
-        c = trust_inputs(soft, peak, index, gray, 16, kept)
+        c = trust_inputs(soft, peak, index, gray, 16, kept, *_images(gray, index))
     finally:
         cv2.setNumThreads(before)
     got = c[INPUTS.index("hole_dist")]
     assert np.array_equal(got, _hole_dist_reference(kept))
+
+
+def _textured_pair(h=60, w=120, shift=8, seed=7):
+    """A random-texture left image and its right view: the scene at constant disparity."""
+    rng = np.random.default_rng(seed)
+    wide = rng.integers(0, 256, (h, w + shift), dtype=np.uint8)
+    import cv2
+
+    wide = cv2.GaussianBlur(wide, (3, 3), 0.8)
+    return np.ascontiguousarray(wide[:, :w]), np.ascontiguousarray(wide[:, shift:])
+
+
+def test_sgbm_agreement_says_where_sgbm_finds_the_same_disparity():
+    left, right = _textured_pair(shift=8)
+    on = np.full(left.shape, 8.0, np.float32)
+    diff, has = trust.second_opinion(left, right, on, 16)
+    inside = (slice(5, -5), slice(40, -5))  # past SGBM's unsearchable left band (its D)
+    assert has[inside].mean() > 0.95 and np.median(diff[inside][has[inside] > 0]) <= 0.5
+    off = trust.second_opinion(left, right, on + 12, 16)[0]
+    assert np.median(off[inside][has[inside] > 0]) >= 11.0
+    # where SGBM finds nothing (its left band of 32 columns) the cue is no agreement at all
+    assert (has[:, :32] == 0).all() and (diff[:, :32] == trust.AGREE_CAP).all()
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_sgbm_agreement_does_not_depend_on_the_thread_count(threads):
+    import cv2
+
+    left, right = _textured_pair(h=90, w=160, shift=5, seed=9)
+    d = np.full(left.shape, 5.0, np.float32)
+    want = trust.second_opinion(left, right, d, 32)
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(threads)
+    try:
+        got = trust.second_opinion(left, right, d, 32)
+    finally:
+        cv2.setNumThreads(before)
+    assert all(np.array_equal(a, b) for a, b in zip(got, want))
+
+
+def _photo_reference(left, right, disp):
+    """The residual one pixel at a time (float64), then the window mean mirrored at the border
+    (OpenCV's default border, numpy's "reflect")."""
+    h, w = left.shape
+    res = np.zeros((h, w))
+    for y in range(h):
+        for x in range(w):
+            xs = min(max(x - float(disp[y, x]), 0.0), w - 1.0)
+            x0 = int(np.floor(xs))
+            x1 = min(x0 + 1, w - 1)
+            f = xs - x0
+            res[y, x] = abs(float(left[y, x]) - (right[y, x0] * (1 - f) + right[y, x1] * f))
+    k, r = trust.PHOTO_WINDOW, trust.PHOTO_WINDOW // 2
+    padded = np.pad(res, r, mode="reflect")
+    return np.array([[padded[y : y + k, x : x + k].mean() for x in range(w)] for y in range(h)])
+
+
+def test_photometric_residual_is_that_of_the_reference():
+    rng = np.random.default_rng(8)
+    left, right = _textured_pair(h=14, w=23, shift=3, seed=8)
+    disp = (3 + rng.normal(0, 1.5, left.shape)).astype(np.float32)
+    disp[0, :4] = 30.0  # off the right image: clamped to its first column
+    got = trust.photometric_residual(left, right, disp)
+    assert got.dtype == np.float32 and got.shape == left.shape
+    assert np.allclose(got, _photo_reference(left, right, disp), atol=1e-3)
+    # the true shift reproduces the left image; a wrong one does not
+    exact = trust.photometric_residual(left, right, np.full(left.shape, 3.0, np.float32))
+    wrong = trust.photometric_residual(left, right, np.full(left.shape, 7.0, np.float32))
+    assert exact[:, 5:].max() < 1e-3 and wrong[:, 10:].mean() > 10
+
+
+def test_pixels_sgbm_disputes_are_given_less_confidence():
+    """A planted rule only the independent cues can see (wrong where SGBM disagrees and the
+    images do not match): the fit gives such pixels a much lower probability."""
+    rng = np.random.default_rng(5)
+    frames = []
+    for _ in range(3):
+        raw = np.zeros((len(INPUTS), 6000), np.float32)
+        by = dict(zip(INPUTS, raw))
+        by["softmax"][:] = by["peak"][:] = 0.5
+        by["from_bottom"][:], by["from_top"][:], by["x_rel"][:] = 50, 50, 2
+        by["hole_dist"][:] = trust.HOLE_DIST_CAP
+        by["sgbm_has"][:] = 1
+        by["sgbm_diff"][:] = rng.choice([0.0, 0.5, 8.0, 20.0], 6000)
+        by["photo"][:] = np.where(by["sgbm_diff"] > 3, 30.0, 2.0) + rng.random(6000)
+        right = (by["sgbm_diff"] <= 3) | (rng.random(6000) < 0.1)
+        frames.append((raw, right))
+    model = fit_trust(frames, {"what": "test"})
+    raw = frames[0][0][:, :2].copy()
+    by = dict(zip(INPUTS, raw))
+    by["sgbm_diff"][:], by["photo"][:] = (0.0, 20.0), (2.0, 30.0)
+    agree, dispute = model.probability(raw[:, None, :])[0]
+    assert dispute < 0.3 < 0.9 < agree
 
 
 def test_wrong_pixels_near_holes_are_given_less_confidence():
@@ -181,13 +290,47 @@ def test_a_model_fitted_before_the_mask_cues_predicts_what_it_did():
     old = json.loads(load_trust(WEIGHTS / "s7_learned.pt").to_json())
     for term in ("log_hole_dist", "near_hole", "holes_around", "sqrt_holes_around"):
         del old["coef"][term]
+    for term in NEW_TERMS:
+        del old["coef"][term]
     model = TrustModel.from_json(json.dumps(old), "old.trust.json")
     soft, peak, index, gray, kept = _cues()
-    whole = trust_inputs(soft, peak, index, gray, 16, kept)
+    whole = trust_inputs(soft, peak, index, gray, 16, kept, *_images(gray, index))
     kept[::3, ::2] = False
-    holey = trust_inputs(soft, peak, index, gray, 16, kept)
+    holey = trust_inputs(soft, peak, index, gray, 16, kept, *_images(gray, index))
     assert not np.array_equal(whole, holey)
     assert np.array_equal(model.probability(whole), model.probability(holey))
+
+
+# the terms of the independent cues (SGBM's agreement, the photometric residual)
+NEW_TERMS = (
+    "sgbm_within_1",
+    "sgbm_within_3",
+    "sgbm_off",
+    "log_sgbm_diff",
+    "log_photo",
+    "log_photo_sq",
+)
+
+
+def test_a_model_fitted_before_the_independent_cues_predicts_what_it_did():
+    """A trust JSON from before SGBM's agreement and the photometric residual: it loads, and its
+    probabilities do not depend on the right image."""
+    old = json.loads(load_trust(WEIGHTS / "s7_learned.pt").to_json())
+    for term in NEW_TERMS:
+        del old["coef"][term]
+    model = TrustModel.from_json(json.dumps(old), "old.trust.json")
+    left, right = _textured_pair(h=40, w=80, shift=6)
+    soft, peak, _, _, kept = _cues(40, 80)
+    index = np.full(left.shape, 6, np.int32)
+    d = index.astype(np.float32)
+    good = trust_inputs(soft, peak, index, left, 16, kept, right, d)
+    bad = trust_inputs(soft, peak, index, left, 16, kept, np.roll(right, 9, axis=1), d)
+    assert not np.array_equal(good, bad)
+    assert np.array_equal(model.probability(good), model.probability(bad))
+    # the shipped model does read them
+    shipped = load_trust(WEIGHTS / "s7_learned.pt")
+    assert set(NEW_TERMS) <= set(shipped.coef)
+    assert shipped.probability(bad)[:, 30:].mean() < shipped.probability(good)[:, 30:].mean()
 
 
 def test_sidecar_names():
@@ -235,7 +378,7 @@ def test_which_threshold_applies():
     from stereowide_ros.pipeline.params import NodeParams, profile_defaults
 
     p = NodeParams()
-    assert p.readout_config(True).confidence_threshold == p.confidence_threshold == 0.85
+    assert p.readout_config(True).confidence_threshold == p.confidence_threshold == 0.6
     assert p.readout_config(False).confidence_threshold == p.softmax_threshold == 0.05
     raw = replace(p, refine="none")
     assert raw.readout_config(True).confidence_threshold == 0.05

@@ -193,6 +193,10 @@ def run_sgbm(
         cfg = replace(
             cfg, num_disparities=num_disparities_for(int(max_disparity), cfg.min_disparity)
         )
+    if gl.shape[1] <= cfg.min_disparity + cfg.num_disparities:
+        # every column lies in the band SGBM cannot search (it would mark them all invalid),
+        # and OpenCV 5.1 fails an assertion at that width and crashes the process below it
+        return np.full(gl.shape, np.nan, np.float32)
     raw = create_matcher(cfg).compute(gl, gr)
     disp = raw.astype(np.float32) / DISP_SCALE
     # OpenCV marks invalid pixels (failed uniqueness / LR check, speckles, the left border that

@@ -314,6 +314,12 @@ class StereoMatcher:
             cost[0].permute(1, 2, 0).float().cpu().contiguous()
         )  # (H, W, D+1): free for the C paths' layout
         gray = np.rint(to_gray(left) * np.float32(255.0)).astype(np.uint8)
+        trusting = self.trust is not None or self.record_trust_inputs
+        right_gray = (
+            np.rint(to_gray(right) * np.float32(255.0)).astype(np.uint8)
+            if rc.subpixel or trusting
+            else None
+        )
         # the SGM pipeline always classifies occlusions by its own left-right check (measured on
         # the train split: better than without, docs/accuracy.md); rc.lr_check is the raw readout's
         r = sgm.regularise(
@@ -323,11 +329,8 @@ class StereoMatcher:
             subpixel=rc.subpixel,
             lr_check=True,
             lr_tolerance=rc.lr_tolerance,
-            right_gray=(
-                np.rint(to_gray(right) * np.float32(255.0)).astype(np.uint8)
-                if rc.subpixel
-                else None
-            ),  # the sub-pixel step aligns the disparities with the images
+            # the sub-pixel step aligns the disparities with the images
+            right_gray=right_gray if rc.subpixel else None,
             max_disparity=max_disparity,
         )
         # the softmax's normaliser comes with the SGM costs (one pass over the volume)
@@ -336,9 +339,11 @@ class StereoMatcher:
         s_at = vol.gather(2, torch.from_numpy(r.index.astype(np.int64)).unsqueeze(-1))[..., 0]
         conf = torch.exp(s_at - lse).numpy().astype(np.float32)
         cues = None
-        if self.trust is not None or self.record_trust_inputs:
+        if trusting:
             peak = np.exp(r.best - r.lse).astype(np.float32)
-            cues = trust_inputs(conf, peak, r.index, gray, max_disparity, r.valid)
+            cues = trust_inputs(
+                conf, peak, r.index, gray, max_disparity, r.valid, right_gray, r.disparity
+            )
             if self.trust is not None:
                 conf = self.trust.probability(cues)
         conf[~r.valid] = 0.0

@@ -8,13 +8,15 @@ network (training/trust.py; its JSON beside the weights, ``<weights>.trust.json`
 into one: the softmax at SGM's choice and the network's own peak (where SGM overrode the
 network), the local spread of the disparities (wrong pixels come in noisy patches), the image's
 texture and saturation, the disparity relative to D (a surface beyond D matches near D), the
-image borders, and SGM's own mask: how far away the nearest pixel SGM did not keep is and how
+image borders, SGM's own mask: how far away the nearest pixel SGM did not keep is and how
 many such pixels are around (wrong matches gather around occlusions and the patches the
-left-right check rejects).  A model fitted before the mask cues existed has no weights for them
-and predicts what it did.  Every cue is
-a pure function of the readout, the image and SGM's mask (a few box filters, a distance
-transform and elementwise numpy over the frame; the node figures in docs/performance.md
-include it)."""
+left-right check rejects), and two opinions independent of the network: whether OpenCV's
+block-matching SGBM finds the same disparity, and how well the right image, shifted by the
+disparity, reproduces the left one (a pixel with no true match, off the right image or beyond
+D, matches neither way).  A model fitted before a cue existed has no weights for it and
+predicts what it did.  Every cue is a pure function of the readout, the two images and SGM's
+mask (a few box filters, a distance transform, one SGBM run and elementwise numpy over the
+frame; the node figures in docs/performance.md include it)."""
 
 from __future__ import annotations
 
@@ -37,6 +39,9 @@ INPUTS = (
     "x_rel",
     "hole_dist",
     "holes_around",
+    "sgbm_diff",
+    "sgbm_has",
+    "photo",
 )
 WINDOW = 5  # px, the local window of spread, texture and saturation
 BORDER_PX = 8.0  # the border terms decay over this many px
@@ -45,6 +50,8 @@ BORDER_PX = 8.0  # the border terms decay over this many px
 HOLE_WINDOW = 31
 HOLE_PX = 4.0  # the near-hole term decays over this many px
 HOLE_DIST_CAP = 64.0  # px: farther is as good as no hole in the frame
+AGREE_CAP = 64.0  # px: SGBM's disparity this far off (or none) is no agreement at all
+PHOTO_WINDOW = 5  # px, the window of the photometric residual
 
 
 def trust_inputs(
@@ -54,21 +61,25 @@ def trust_inputs(
     gray: np.ndarray,
     max_disparity: int,
     kept: np.ndarray,
+    right_gray: np.ndarray,
+    disparity: np.ndarray,
 ) -> np.ndarray:
     """(len(INPUTS), H, W) float32 cues of one readout.  ``softmax``: probability of the chosen
     disparity; ``peak``: the network's largest probability; ``index``: the chosen integer
-    disparities; ``gray``: the left image, uint8; ``kept``: bool, the pixels SGM kept (its
-    left-right check, occlusion and range tests; before any confidence threshold), all at the
-    resolution the match ran at (so a downscaled profile's distances are in its px: each profile
-    has its own fit)."""
+    disparities; ``gray``, ``right_gray``: the left and right images, uint8; ``kept``: bool, the
+    pixels SGM kept (its left-right check, occlusion and range tests; before any confidence
+    threshold); ``disparity``: the published (sub-pixel) disparities, all at the resolution the
+    match ran at (so a downscaled profile's distances are in its px: each profile has its own
+    fit)."""
     import cv2  # here, not at import: the package imports without OpenCV's pools and allocations
 
     h, w = index.shape
-    shapes = (softmax.shape, peak.shape, gray.shape, kept.shape)
+    shapes = (softmax.shape, peak.shape, gray.shape, kept.shape, right_gray.shape, disparity.shape)
     if any(sh != (h, w) for sh in shapes):
         raise ValueError(
             f"trust_inputs: shapes differ: softmax {softmax.shape}, peak {peak.shape}, "
-            f"index {index.shape}, gray {gray.shape}, kept {kept.shape}"
+            f"index {index.shape}, gray {gray.shape}, kept {kept.shape}, "
+            f"right_gray {right_gray.shape}, disparity {disparity.shape}"
         )
     d = index.astype(np.float32)
     k = (WINDOW, WINDOW)
@@ -92,6 +103,8 @@ def trust_inputs(
         near = cv2.distanceTransform(keep8, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
         hole_dist = np.minimum(np.sqrt(np.rint(near * near)), HOLE_DIST_CAP)
     holes = cv2.blur((1 - keep8).astype(np.float32), (HOLE_WINDOW, HOLE_WINDOW))
+    disp = np.nan_to_num(disparity.astype(np.float32), nan=0.0)
+    sgbm_diff, sgbm_has = second_opinion(gray, right_gray, disp, max_disparity)
     out = np.stack(
         [
             np.nan_to_num(softmax, nan=0.0),
@@ -105,14 +118,55 @@ def trust_inputs(
             xx / D,
             hole_dist,
             holes,
+            sgbm_diff,
+            sgbm_has,
+            photometric_residual(gray, right_gray, disp),
         ]
     )
     return out.astype(np.float32)
 
 
+def second_opinion(
+    gray: np.ndarray, right_gray: np.ndarray, disparity: np.ndarray, max_disparity: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(|disparity - SGBM's| capped at AGREE_CAP, SGBM found one: 0/1) per pixel, float32.
+    SGBM (OpenCV's recommendations in 3-way mode over the same range) matches blocks of pixel
+    intensities: it shares none of the network's errors of learning, so where the two agree a
+    pixel is more likely right (on the train split's 2-fold check it ranked better than every
+    other cue added to the mask cues, docs/accuracy.md).  Its output does not depend on OpenCV's
+    thread count (checked on 1-16 threads), so neither does the confidence."""
+    from ..evaluation.sgbm import recommended_3way, run_sgbm  # cv2 at call, not at import
+
+    sg = run_sgbm(gray, right_gray, recommended_3way(), max(1, int(max_disparity)))
+    has = np.isfinite(sg)
+    diff = np.where(has, np.abs(np.where(has, sg, 0.0) - disparity), AGREE_CAP)
+    return np.minimum(diff, AGREE_CAP).astype(np.float32), has.astype(np.float32)
+
+
+def photometric_residual(gray: np.ndarray, right_gray: np.ndarray, disparity: np.ndarray):
+    """(H, W) float32: the mean over PHOTO_WINDOW x PHOTO_WINDOW px of |L(x, y) - R(x - d, y)|,
+    R linearly interpolated along the row and clamped to the image (grey levels).  A match that
+    the images do not support (no counterpart in the right image, a surface beyond D matched
+    near D) leaves a large residual even where the network's softmax is sure."""
+    import cv2
+
+    h, w = gray.shape
+    xs = np.clip(np.arange(w, dtype=np.float32)[None, :] - disparity, 0.0, np.float32(w - 1))
+    x0 = np.floor(xs).astype(np.int64)
+    x1 = np.minimum(x0 + 1, w - 1)
+    f = (xs - x0).astype(np.float32)
+    r = right_gray.astype(np.float32)
+    rows = np.arange(h)[:, None]
+    warped = r[rows, x0] * (1 - f) + r[rows, x1] * f
+    res = np.abs(gray.astype(np.float32) - warped)
+    return cv2.blur(res, (PHOTO_WINDOW, PHOTO_WINDOW)).astype(np.float32)
+
+
 def _terms(raw: np.ndarray) -> dict[str, np.ndarray]:
     """The model's continuous terms from the raw cues (same for fitting and prediction)."""
-    soft, peak, spread, texture, d_rel, sat, bottom, top, x_rel, hole_dist, holes = raw
+    soft, peak, spread, texture, d_rel, sat, bottom, top, x_rel, hole_dist, holes = raw[:11]
+    sgbm_diff, sgbm_has, photo = raw[11:14]
+    lph = np.log1p(photo)
     lc = np.log(soft + 1e-4)
     lp = np.log(peak + 1e-4)
     ls = np.log1p(spread)
@@ -136,6 +190,12 @@ def _terms(raw: np.ndarray) -> dict[str, np.ndarray]:
         "near_hole": np.exp(-hole_dist / HOLE_PX),
         "holes_around": holes,
         "sqrt_holes_around": np.sqrt(np.maximum(holes, 0.0)),
+        "sgbm_within_1": ((sgbm_has > 0) & (sgbm_diff <= 1)).astype(np.float32),
+        "sgbm_within_3": ((sgbm_has > 0) & (sgbm_diff > 1) & (sgbm_diff <= 3)).astype(np.float32),
+        "sgbm_off": ((sgbm_has > 0) & (sgbm_diff > 3)).astype(np.float32),
+        "log_sgbm_diff": np.log1p(np.where(sgbm_has > 0, sgbm_diff, 0.0)),
+        "log_photo": lph,
+        "log_photo_sq": lph * lph,
     }
 
 

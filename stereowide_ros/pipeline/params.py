@@ -183,10 +183,10 @@ class NodeParams:
     )
     # chosen on the train split (benchmarks/sparsification.py, docs/accuracy.md "Published
     # pixels"): the largest threshold whose published pixels are at most as often wrong as the
-    # least wrong SGBM setting's while covering at least 5 points more of the ground truth than
-    # the densest setting's
+    # least wrong SGBM setting's, cover at least 5 points more of the ground truth than the
+    # densest setting's, and whose holes leave the filled figures no worse than the dense output
     confidence_threshold: float = param(
-        0.85,
+        0.6,
         "invalidate pixels whose calibrated confidence (the probability that the disparity is "
         "within 3 px; weights with a trust model, such as the accurate profile's, and "
         "`refine: sgm`) is lower; 0 publishes every pixel that passed SGM's checks (docs/ros.md, "
