@@ -7,8 +7,10 @@ Each profile is timed through the node's computation (``load_matcher`` and
 ``StereoMatcher.compute_downscaled`` with the profile's parameters, as pipeline/pair.py runs a
 frame) on the same synthetic VGA pair, interleaved with OpenCV SGBM (stereo_image_proc's
 defaults, OpenCV's recommendations in MODE_SGBM_3WAY, ``tuned()``) so that the ratios come from
-the same moments of this noisy machine, and each beside itself without the range guard (its
-cost).  Median of --repeats after a warm-up.  The accuracy of
+the same moments of this noisy machine, and each beside itself without the range guard and,
+where its weights have a trust model, without it (the calibrated confidence's cues: SGBM's
+agreement, the photometric residual, SGM's mask): their costs.  Median of --repeats after a
+warm-up.  The accuracy of
 each profile: ``stereowide-eval --split ../shared/data/splits/val.txt --profile NAME``.
 
 ``--node`` also times each profile through the installed node (``AMENT_PREFIX_PATH=.venv``): the
@@ -139,6 +141,13 @@ def report_library(left, right, D: int, repeats: int, what: str) -> None:
             runners[f"profile {label}"] = lambda m=m, p=p: m.compute_downscaled(
                 left, right, D, p.downscale, p.readout_for(m)
             )
+        if m.trust is not None:
+            bare = load_matcher(params)
+            bare.trust = None  # the softmax as confidence: no cues computed
+            # the same readout (the calibrated threshold), so only the cues' cost differs
+            runners[f"profile {name}, no trust model"] = lambda b=bare, p=params, m=m: (
+                b.compute_downscaled(left, right, D, p.downscale, p.readout_for(m))
+            )
     sgbm = {
         "OpenCV SGBM stereo_image_proc defaults": stereo_image_proc_defaults(),
         "OpenCV SGBM recommended, MODE_SGBM_3WAY": recommended_3way(),
@@ -157,7 +166,7 @@ def report_library(left, right, D: int, repeats: int, what: str) -> None:
     for name, ts in times.items():
         t = statistics.median(ts)
         print(
-            f"  {name:42s}: {t:.3f} s per frame = {1 / t:5.1f} Hz; {t / ref:5.2f}x the "
+            f"  {name:44s}: {t:.3f} s per frame = {1 / t:5.1f} Hz; {t / ref:5.2f}x the "
             f"stereo_image_proc SGBM's time, {t / fast:5.2f}x the 3-way's "
             f"(range {min(ts):.3f}-{max(ts):.3f} s)"
         )

@@ -3,10 +3,11 @@ default output ranked by its confidence (calibrated: model/trust.py; and, for co
 network's softmax), beside OpenCV SGBM's published pixels, on a split.
 
     python -m benchmarks.sparsification --split ../shared/data/splits/train.txt \\
-        --out runs/sparsification
+        --out runs/sparsification [--profile balanced]
 
-For each frame the shipped weights compute the node's default output (library, the node's
-parameters with ``confidence_threshold`` 0) once; every threshold is then applied afterwards.  Per
+For each frame the profile's weights compute its default output (library, the node's
+parameters with ``confidence_threshold`` 0, at the profile's resolution) once; every threshold is
+then applied afterwards.  Per
 threshold: coverage (% of the GT pixels published) and the error among the published pixels
 (> 3 px, holes counting neither way; evaluation/metrics.py), each the mean over the frames as
 ``stereowide-eval`` averages, and the same in the bottom border band.  SGBM: stereo_image_proc's
@@ -58,9 +59,9 @@ from stereowide_ros.evaluation.sgbm import (
     stereo_image_proc_defaults,
     tuned,
 )
-from stereowide_ros.model.matcher import StereoMatcher
 from stereowide_ros.model.memory import reuse_freed_memory
-from stereowide_ros.pipeline.params import NodeParams
+from stereowide_ros.pipeline.pair import load_matcher
+from stereowide_ros.pipeline.params import PROFILE_NAMES, profile_defaults
 
 from benchmarks.common import cpu_name
 
@@ -138,17 +139,23 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--split", required=True, help="split file (e.g. splits/train.txt)")
     ap.add_argument("--data-root", default=None, help="data folder (default: the split's parent)")
-    ap.add_argument("--weights", default=None, help="checkpoint (default: the shipped weights)")
+    ap.add_argument(
+        "--profile", choices=PROFILE_NAMES, default="accurate", help="node profile to sweep"
+    )
+    ap.add_argument("--weights", default=None, help="checkpoint (default: the profile's)")
     ap.add_argument("--out", default=None, help="folder for curve.json and curve.png")
     ap.add_argument("--margin", type=float, default=5.0, help="coverage points above SGBM")
     args = ap.parse_args(argv)
     reuse_freed_memory()
     samples = load_split(args.split, args.data_root)
-    matcher = StereoMatcher.from_checkpoint(args.weights)
+    params = replace(profile_defaults(args.profile), use_compile=False)
+    if args.weights:
+        params = replace(params, weights=args.weights)
+    matcher = load_matcher(params)
     if matcher.trust is None:
         print("these weights have no trust model: the confidence is the softmax", file=sys.stderr)
     matcher.record_trust_inputs = True  # the softmax rides along (trust_inputs[0])
-    rc = replace(NodeParams().readout_for(matcher), confidence_threshold=0.0)
+    rc = replace(params.readout_for(matcher), confidence_threshold=0.0)
     node: dict[float, list[dict]] = {t: [] for t in THRESHOLDS}
     soft: dict[float, list[dict]] = {t: [] for t in SOFTMAX_THRESHOLDS}
     sgbm: dict[str, list[dict]] = {k: [] for k in SGBM}
@@ -157,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     for s in tqdm(samples, desc="frames", file=sys.stderr):
         d = search_range(s.name)
         gt = s.disparity
-        r = matcher.compute(s.left, s.right, d, rc)
+        r = matcher.compute_downscaled(s.left, s.right, d, params.downscale, rc)
         ok = np.isfinite(gt) & r.valid
         e = np.abs(r.disparity - np.nan_to_num(gt))
         b = np.digitize(r.confidence[ok], BINS) - 1
@@ -177,8 +184,8 @@ def main(argv: list[str] | None = None) -> int:
         return float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
 
     print(
-        f"{len(samples)} frames of {args.split}; {cpu_name()}, {os.cpu_count()} CPUs, torch "
-        f"{torch.__version__}\n"
+        f"{len(samples)} frames of {args.split}, profile {args.profile}; {cpu_name()}, "
+        f"{os.cpu_count()} CPUs, torch {torch.__version__}\n"
     )
     print(
         f"{'published pixels of':<36} {'coverage %':>10} {'>3px %':>8} {'bottom >3px %':>14}"

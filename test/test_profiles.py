@@ -36,6 +36,22 @@ def test_every_profile_is_a_valid_set_of_parameters_with_shipped_weights():
         profile_defaults("turbo")
 
 
+def test_every_profile_publishes_a_calibrated_confidence():
+    """Each profile's weights have a trust model fitted for that profile (its resolution): the
+    node's confidence_threshold is a probability in every profile, not a softmax value."""
+    from stereowide_ros.model.checkpoint import default_weights_path
+    from stereowide_ros.model.trust import calibrated, load_trust
+
+    for name in PROFILE_NAMES:
+        p = profile_defaults(name)
+        weights = Path(p.weights) if p.weights else default_weights_path()
+        model = load_trust(weights)
+        assert model is not None, name
+        assert model.meta["profile"] == name and model.meta["weights"] == weights.name
+        assert calibrated(True, p.refine)
+        assert p.readout_config(True).confidence_threshold == p.confidence_threshold
+
+
 def _node(overrides):
     from stereowide_ros.ros.node import StereoWideNode
 

@@ -200,12 +200,13 @@ def _terms(raw: np.ndarray) -> dict[str, np.ndarray]:
 
 
 # piecewise-constant terms: one weight per bin of these terms (edges fixed, not fitted)
+# float32 edges: the terms are float32, and numpy would copy every term to float64 to compare
 BINS = {
-    "log_softmax": np.linspace(-9.0, 0.0, 13),
-    "log_spread": np.linspace(0.0, 3.0, 10),
-    "log_texture": np.linspace(0.0, 6.0, 10),
-    "d_rel": np.linspace(0.0, 1.0, 10),
-    "log_ratio": np.linspace(-6.0, 0.0, 10),
+    "log_softmax": np.linspace(-9.0, 0.0, 13, dtype=np.float32),
+    "log_spread": np.linspace(0.0, 3.0, 10, dtype=np.float32),
+    "log_texture": np.linspace(0.0, 6.0, 10, dtype=np.float32),
+    "d_rel": np.linspace(0.0, 1.0, 10, dtype=np.float32),
+    "log_ratio": np.linspace(-6.0, 0.0, 10, dtype=np.float32),
 }
 
 
@@ -235,12 +236,15 @@ class TrustModel:
         """(H, W) float32 probability from trust_inputs' (len(INPUTS), H, W) cues, computed
         term by term (no design matrix of some 50 columns per pixel)."""
         t = _terms(raw)
-        logit = np.full(raw.shape[1:], self.bias, np.float64)
+        # float32 throughout (a frame's worth of float64 temporaries cost as much as the cues):
+        # the logit's rounding, ~1e-6 of it, is far below what a probability threshold resolves
+        logit = np.full(raw.shape[1:], self.bias, np.float32)
         for name, c in self.coef.items():
-            logit += c * t[name]
+            logit += np.float32(c) * t[name]
         for name, weights in self.bins.items():
-            logit += np.asarray(weights, np.float64)[np.digitize(t[name], BINS[name])]
-        return (1.0 / (1.0 + np.exp(-np.clip(logit, -50, 50)))).astype(np.float32)
+            logit += np.asarray(weights, np.float32)[np.digitize(t[name], BINS[name])]
+        np.clip(logit, -50, 50, out=logit)
+        return (1.0 / (1.0 + np.exp(-logit))).astype(np.float32)
 
     @classmethod
     def from_design_weights(cls, names: list[str], w: np.ndarray, bias: float, meta: dict):

@@ -32,9 +32,9 @@ def shipped_weights(name: str) -> str:
 PROFILE_NAMES = ("accurate", "balanced", "fast")
 PROFILES: dict[str, dict[str, Any]] = {
     "accurate": {},
-    # a slim S4 + learned (32 channels, theta 32; docs/training.md) at half resolution.  The
-    # slim networks have no trust model (a fitted one ranked unseen train frames worse than their
-    # softmax: training/trust.py's check), so softmax_threshold applies to them
+    # a slim S4 + learned (32 channels, theta 32; docs/training.md) at half resolution.  Each
+    # shipped network has its own trust model (fitted at its profile's resolution), so the
+    # calibrated confidence_threshold means the same probability in every profile
     "balanced": {"weights": "s4_c32t32_learned.pt", "downscale": 2},
     # a slim S7 + learned (32 channels, theta 16; docs/training.md) at a third of the resolution
     "fast": {"weights": "s7_c32t16_learned.pt", "downscale": 3},
