@@ -43,13 +43,13 @@
     # always runs its own)
     lr_check: false
     # invalidate pixels whose calibrated confidence (the probability that the disparity is
-    # within 3 px; weights with a trust model, such as the accurate profile's, and refine: sgm)
-    # is lower; 0 publishes every pixel that passed SGM's checks (docs/ros.md, Which pixels to
+    # within 3 px; weights with a trust model, such as every profile's, and refine: sgm) is
+    # lower; 0 publishes every pixel that passed SGM's checks (docs/ros.md, Which pixels to
     # trust) [0..1]
     confidence_threshold: 0.6
     # where the confidence is the network's softmax probability of the chosen disparity
-    # (weights without a trust model, such as the balanced and fast profiles' or your own, and
-    # refine: none): invalidate pixels below this; 0 = off [0..1]
+    # (weights without a trust model, such as your own before you fit one, and refine: none):
+    # invalidate pixels below this; 0 = off [0..1]
     softmax_threshold: 0.05
     # also publish the confidence (32FC1) on stereo/disparity/confidence
     publish_confidence: false

@@ -188,7 +188,7 @@ class NodeParams:
     confidence_threshold: float = param(
         0.6,
         "invalidate pixels whose calibrated confidence (the probability that the disparity is "
-        "within 3 px; weights with a trust model, such as the accurate profile's, and "
+        "within 3 px; weights with a trust model, such as every profile's, and "
         "`refine: sgm`) is lower; 0 publishes every pixel that passed SGM's checks (docs/ros.md, "
         "Which pixels to trust)",
         range=(0.0, 1.0, 0.0),
@@ -196,7 +196,7 @@ class NodeParams:
     softmax_threshold: float = param(
         0.05,
         "where the confidence is the network's softmax probability of the chosen disparity "
-        "(weights without a trust model, such as the balanced and fast profiles' or your own, "
+        "(weights without a trust model, such as your own before you fit one, "
         "and `refine: none`): invalidate pixels below this; 0 = off",
         range=(0.0, 1.0, 0.0),
     )
