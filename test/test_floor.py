@@ -69,9 +69,9 @@ def test_the_default_output_has_no_phantom_obstacles(shipped, seed):
 @pytest.mark.parametrize("seed", [0, 1])
 def test_a_surface_within_the_range_guard_is_not_published(shipped, seed):
     """A box at 75 px with D = 64: the default range guard (D/4 searched beyond D) finds its
-    match beyond D and invalidates it.  Measured without the guard (range_guard 0): 0.3 % and
-    4.8 % of its pixels published at wrong, farther disparities (seed 1 is the guard's test
-    below)."""
+    match beyond D and invalidates it (0.0 % and 0.2 % of its pixels published).  Measured
+    without the guard (range_guard 0): 10.5 % and 23.9 % published at wrong, farther disparities
+    (seed 1 is the guard's test below)."""
     s = floor_scene(FloorConfig(box_disp=75.0), seed)
     assert beyond_range_published(_node_defaults(shipped, s), s.disparity, D) <= 0.5
 
