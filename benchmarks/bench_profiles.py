@@ -31,7 +31,7 @@ from dataclasses import replace
 import torch
 
 from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
-from stereowide_ros.evaluation.sgbm import (
+from stereowide_ros.model.sgbm import (
     recommended_3way,
     run_sgbm,
     stereo_image_proc_defaults,

@@ -179,7 +179,7 @@ def main() -> None:
     )
 
     import cv2  # noqa: F401  (OpenCV's own timing below)
-    from stereowide_ros.evaluation.sgbm import run_sgbm, tuned
+    from stereowide_ros.model.sgbm import run_sgbm, tuned
 
     run_sgbm(left, right, tuned(), D)
     t_sgbm = statistics.median(

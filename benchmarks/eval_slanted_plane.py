@@ -23,7 +23,7 @@ from stereowide_ros.cli.demo import Client
 from stereowide_ros.camera.image_msgs import decode_disparity
 from stereowide_ros.ros.node_process import NodeProcess
 from stereowide_ros.ros.ros_env import apply_dds_profile, use_local_discovery
-from stereowide_ros.evaluation.sgbm import run_sgbm, stereo_image_proc_defaults, tuned
+from stereowide_ros.model.sgbm import run_sgbm, stereo_image_proc_defaults, tuned
 
 D = 64
 FX, BASELINE = 256.0, 0.12  # the camera_info the plane is published with (0.8 w, 12 cm)

@@ -52,7 +52,7 @@ from stereowide_ros.evaluation.metrics import (
     interpolate_background,
     published_error,
 )
-from stereowide_ros.evaluation.sgbm import (
+from stereowide_ros.model.sgbm import (
     opencv_recommended,
     recommended_3way,
     run_sgbm,

@@ -1,5 +1,5 @@
 """Choose the strongest OpenCV SGBM setting on the train split: the baseline the node is compared
-against (``evaluation/sgbm.py``'s ``tuned()``).
+against (``model/sgbm.py``'s ``tuned()``).
 
     python experiments/tune_sgbm.py --split ../shared/data/splits/train.txt
 
@@ -26,7 +26,7 @@ import numpy as np
 from stereowide_ros.data.datasets import load_split
 from stereowide_ros.evaluation.evaluate import search_range
 from stereowide_ros.evaluation.metrics import bad_pixel_rate, interpolate_background
-from stereowide_ros.evaluation.sgbm import SGBMConfig, opencv_recommended, run_sgbm
+from stereowide_ros.model.sgbm import SGBMConfig, opencv_recommended, run_sgbm
 
 
 def with_block(cfg: SGBMConfig, bs: int, f1: int, f2: int) -> SGBMConfig:

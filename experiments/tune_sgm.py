@@ -132,7 +132,7 @@ def main() -> None:
     root = args.data_root or Path(args.split).resolve().parent.parent
     frames = list(cached_volumes(read_split(args.split), root, args.cache))
     if args.baselines:
-        from stereowide_ros.evaluation.sgbm import run_sgbm, tuned
+        from stereowide_ros.model.sgbm import run_sgbm, tuned
 
         base = {}
         for e, path in frames:

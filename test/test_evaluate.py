@@ -29,7 +29,7 @@ from stereowide_ros.evaluation.metrics import bad_pixel_rate, interpolate_backgr
 from stereowide_ros.model.checkpoint import save_checkpoint
 from stereowide_ros.model.network import NetworkConfig, StereoNetwork, arithmetic
 from stereowide_ros.model.siamese import SiameseConfig
-from stereowide_ros.evaluation.sgbm import (
+from stereowide_ros.model.sgbm import (
     opencv_recommended,
     recommended_3way,
     SGBMConfig,
@@ -135,7 +135,7 @@ def test_sgbm_on_a_frame_no_wider_than_its_search_gives_no_disparity(width):
 
     code = (
         "import numpy as np\n"
-        "from stereowide_ros.evaluation.sgbm import recommended_3way, run_sgbm\n"
+        "from stereowide_ros.model.sgbm import recommended_3way, run_sgbm\n"
         f"a = np.random.default_rng(0).integers(0, 256, (24, {width}), dtype=np.uint8)\n"
         "d = run_sgbm(a, a, recommended_3way(), 16)\n"  # numDisparities 32
         "print(int(np.isfinite(d).sum()), d.shape)\n"

@@ -102,8 +102,9 @@ def test_the_node_steps_down_to_the_profile_that_holds_and_says_so():
     assert "fast does NOT hold target_rate_hz 1000" in diag["target rate"], diag
     fast_net = load_checkpoint(profile_defaults("fast").weights)[0].config.name
     assert diag["network"] == fast_net, diag
-    # and /diagnostics says what its confidence now is: the slim network has no trust model
-    assert diag["confidence"].startswith("softmax"), diag
+    # and /diagnostics says what its confidence now is: the slim network's own trust model
+    assert diag["confidence"].startswith("calibrated"), diag
+    assert "s7_c32t16_learned.pt" in diag["confidence"], diag
     assert "target_rate_hz 1000: accurate ran at" in out and "measuring balanced" in out, out
     assert "target_rate_hz 1000: balanced ran at" in out and "measuring fast" in out, out
     assert "target_rate_hz: fast does NOT hold" in out, out

@@ -272,9 +272,21 @@ def test_refine_none_is_the_raw_readout(shipped):
 
 def test_sgm_confidence_is_that_of_the_chosen_disparity(shipped):
     """Sub-pixel refinement moves the published disparity, not the disparity whose probability the
-    confidence reports: with and without it, the confidence is the same softmax probability."""
+    softmax reports: without a trust model the confidence is the same softmax probability with and
+    without it.  The calibrated confidence judges the published disparity (SGBM's agreement and
+    the photometric residual read it), so on the same pixels it moves a little, not wholesale."""
     s = make_pair(SyntheticConfig(height=48, width=80, max_disp=12), seed=5)
-    a = shipped.compute(s.left, s.right, 16, ReadoutConfig(refine="sgm"))
-    b = shipped.compute(s.left, s.right, 16, ReadoutConfig(refine="sgm", subpixel=True))
+    trust = shipped.trust
+    shipped.trust = None
+    try:
+        a = shipped.compute(s.left, s.right, 16, ReadoutConfig(refine="sgm"))
+        b = shipped.compute(s.left, s.right, 16, ReadoutConfig(refine="sgm", subpixel=True))
+    finally:
+        shipped.trust = trust
     assert (b.disparity[b.valid] != np.round(b.disparity[b.valid])).any()  # offsets were applied
     assert np.array_equal(a.valid, b.valid) and np.array_equal(a.confidence, b.confidence)
+    ca = shipped.compute(s.left, s.right, 16, ReadoutConfig(refine="sgm"))
+    cb = shipped.compute(s.left, s.right, 16, ReadoutConfig(refine="sgm", subpixel=True))
+    assert np.array_equal(ca.valid, a.valid) and np.array_equal(cb.valid, a.valid)
+    moved = np.abs(ca.confidence - cb.confidence)[a.valid]
+    assert 0 < moved.mean() < 0.03, moved.mean()

@@ -152,6 +152,25 @@ def test_sgbm_agreement_does_not_depend_on_the_thread_count(threads):
     assert all(np.array_equal(a, b) for a, b in zip(got, want))
 
 
+@pytest.mark.parametrize("threads", [1, 2, 5])
+def test_photometric_residual_does_not_depend_on_the_thread_count(threads):
+    """Its box filter sums non-integer values (unlike every other cue's): the node and an offline
+    tool on other thread counts must still get the same bits."""
+    import cv2
+
+    rng = np.random.default_rng(10)
+    left, right = _textured_pair(h=200, w=300, shift=9, seed=10)
+    disp = (rng.random(left.shape) * 30).astype(np.float32)
+    want = trust.photometric_residual(left, right, disp)
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(threads)
+    try:
+        got = trust.photometric_residual(left, right, disp)
+    finally:
+        cv2.setNumThreads(before)
+    assert np.array_equal(got, want)
+
+
 def _photo_reference(left, right, disp):
     """The residual one pixel at a time (float64), then the window mean mirrored at the border
     (OpenCV's default border, numpy's "reflect")."""

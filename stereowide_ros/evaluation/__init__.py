@@ -1,5 +1,5 @@
-"""Measuring disparity maps: KITTI / Middlebury error metrics (metrics.py, pure functions), the
-OpenCV SGBM baseline (sgbm.py), colorised disparity pictures (colorize.py) and the evaluation over
-a split (evaluate.py).
+"""Measuring disparity maps: KITTI / Middlebury error metrics (metrics.py, pure functions),
+colorised disparity pictures (colorize.py) and the evaluation over a split (evaluate.py), which
+compares with the OpenCV SGBM baseline of ``model/sgbm.py``.
 
 May import: ``model``, ``camera``, ``data``, ``pipeline``.  No ROS."""

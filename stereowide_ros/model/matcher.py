@@ -341,6 +341,9 @@ class StereoMatcher:
         cues = None
         if trusting:
             peak = np.exp(r.best - r.lse).astype(np.float32)
+            # the independent cues judge the published (sub-pixel) disparity: at a third of the
+            # resolution one integer step is 3 px of the full image (the fast profile's model
+            # fitted on integer disparities ranked worse than its softmax at 82-86 % coverage)
             cues = trust_inputs(
                 conf, peak, r.index, gray, max_disparity, r.valid, right_gray, r.disparity
             )

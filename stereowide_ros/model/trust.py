@@ -68,9 +68,9 @@ def trust_inputs(
     disparity; ``peak``: the network's largest probability; ``index``: the chosen integer
     disparities; ``gray``, ``right_gray``: the left and right images, uint8; ``kept``: bool, the
     pixels SGM kept (its left-right check, occlusion and range tests; before any confidence
-    threshold); ``disparity``: the published (sub-pixel) disparities, all at the resolution the
-    match ran at (so a downscaled profile's distances are in its px: each profile has its own
-    fit)."""
+    threshold); ``disparity``: the published (sub-pixel) disparities, which SGBM's agreement and
+    the residual judge, all at the resolution the match ran at (so a downscaled profile's
+    distances are in its px: each profile has its own fit)."""
     import cv2  # here, not at import: the package imports without OpenCV's pools and allocations
 
     h, w = index.shape
@@ -135,7 +135,7 @@ def second_opinion(
     pixel is more likely right (on the train split's 2-fold check it ranked better than every
     other cue added to the mask cues, docs/accuracy.md).  Its output does not depend on OpenCV's
     thread count (checked on 1-16 threads), so neither does the confidence."""
-    from ..evaluation.sgbm import recommended_3way, run_sgbm  # cv2 at call, not at import
+    from .sgbm import recommended_3way, run_sgbm  # cv2 at call, not at import
 
     sg = run_sgbm(gray, right_gray, recommended_3way(), max(1, int(max_disparity)))
     has = np.isfinite(sg)

@@ -1,4 +1,6 @@
-"""OpenCV semi-global block matching (SGBM) baseline.
+"""OpenCV semi-global block matching (SGBM): the baseline every evaluation compares with, and the
+second opinion of the calibrated confidence (trust.py), which is why it lives in the bottom
+layer.
 
 Presets: what ROS users get out of the box (``stereo_image_proc_defaults``), OpenCV's documented
 recommendations (``opencv_recommended``) and the strongest setting on the train split (``tuned``),
