@@ -30,7 +30,6 @@ from dataclasses import replace
 
 import torch
 
-from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
 from stereowide_ros.model.sgbm import (
     recommended_3way,
     run_sgbm,
@@ -41,7 +40,7 @@ from stereowide_ros.model.memory import reuse_freed_memory
 from stereowide_ros.pipeline.pair import load_matcher
 from stereowide_ros.pipeline.params import PROFILE_NAMES, profile_defaults
 
-from benchmarks.common import DATA, cpu_name, timed
+from benchmarks.common import DATA, cpu_name, timed, vga_pair
 
 
 def node_times(profile: str, left, right, D: int, frames: int, sgbm_cfg) -> tuple[list, list]:
@@ -108,7 +107,7 @@ def main() -> None:
     args = ap.parse_args()
     reuse_freed_memory()
     D = args.max_disparity
-    s = make_pair(SyntheticConfig(height=480, width=640, max_disp=0.75 * D, n_objects=6), seed=0)
+    s = vga_pair(D)
     print(
         f"machine: {cpu_name()}, {os.cpu_count()} CPUs, torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads; median of {args.repeats}"

@@ -20,13 +20,12 @@ import cv2
 import numpy as np
 import torch
 
-from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
 from stereowide_ros.model.memory import reuse_freed_memory
 from stereowide_ros.model.trust import trust_inputs
 from stereowide_ros.pipeline.pair import load_matcher
 from stereowide_ros.pipeline.params import PROFILE_NAMES, profile_defaults
 
-from benchmarks.common import cpu_name, matmul_gflops, timed
+from benchmarks.common import cpu_name, matmul_gflops, timed, vga_pair
 
 
 def main() -> None:
@@ -36,7 +35,7 @@ def main() -> None:
     args = ap.parse_args()
     reuse_freed_memory()
     D = args.max_disparity
-    s = make_pair(SyntheticConfig(height=480, width=640, max_disp=0.75 * D, n_objects=6), seed=0)
+    s = vga_pair(D)
     print(
         f"machine: {cpu_name()}, {os.cpu_count()} CPUs, torch {torch.__version__}; fp32 matmul "
         f"{matmul_gflops():.0f} GFLOP/s now; median of {args.repeats}"

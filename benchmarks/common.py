@@ -87,6 +87,14 @@ def timed_compute(matcher, left, right, d: int, rc=None) -> dict[str, float]:
     return dict(r.timings, total_s=time.perf_counter() - t)
 
 
+def vga_pair(max_disparity: int):
+    """The synthetic VGA scene (640x480, objects up to 0.75 D) the profile benchmarks time."""
+    from stereowide_ros.data.synthetic import SyntheticConfig, make_pair
+
+    cfg = SyntheticConfig(height=480, width=640, max_disp=0.75 * max_disparity, n_objects=6)
+    return make_pair(cfg, seed=0)
+
+
 def textured_pair(h: int, w: int, shift: int = 20) -> tuple[np.ndarray, np.ndarray]:
     """A blurred-noise pair, the right view shifted ``shift`` px: texture everywhere, no data."""
     import cv2

@@ -202,17 +202,24 @@ def test_photometric_residual_is_that_of_the_reference():
     assert exact[:, 5:].max() < 1e-3 and wrong[:, 10:].mean() > 10
 
 
+def _neutral(n=6000):
+    """(raw cues (len(INPUTS), n), the same by name) that say nothing: a middling softmax, far
+    from every border and hole, no SGBM opinion, no residual; a planted rule sets its own cue."""
+    raw = np.zeros((len(INPUTS), n), np.float32)
+    by = dict(zip(INPUTS, raw))
+    by["softmax"][:] = by["peak"][:] = 0.5
+    by["from_bottom"][:], by["from_top"][:], by["x_rel"][:] = 50, 50, 2
+    by["hole_dist"][:], by["sgbm_diff"][:] = trust.HOLE_DIST_CAP, trust.AGREE_CAP
+    return raw, by
+
+
 def test_pixels_sgbm_disputes_are_given_less_confidence():
     """A planted rule only the independent cues can see (wrong where SGBM disagrees and the
     images do not match): the fit gives such pixels a much lower probability."""
     rng = np.random.default_rng(5)
     frames = []
     for _ in range(3):
-        raw = np.zeros((len(INPUTS), 6000), np.float32)
-        by = dict(zip(INPUTS, raw))
-        by["softmax"][:] = by["peak"][:] = 0.5
-        by["from_bottom"][:], by["from_top"][:], by["x_rel"][:] = 50, 50, 2
-        by["hole_dist"][:] = trust.HOLE_DIST_CAP
+        raw, by = _neutral()
         by["sgbm_has"][:] = 1
         by["sgbm_diff"][:] = rng.choice([0.0, 0.5, 8.0, 20.0], 6000)
         by["photo"][:] = np.where(by["sgbm_diff"] > 3, 30.0, 2.0) + rng.random(6000)
@@ -232,10 +239,7 @@ def test_wrong_pixels_near_holes_are_given_less_confidence():
     rng = np.random.default_rng(4)
     frames = []
     for _ in range(3):
-        raw = np.zeros((len(INPUTS), 6000), np.float32)
-        by = dict(zip(INPUTS, raw))
-        by["softmax"][:] = by["peak"][:] = 0.5
-        by["from_bottom"][:], by["from_top"][:], by["x_rel"][:] = 50, 50, 2
+        raw, by = _neutral()
         by["hole_dist"][:] = rng.integers(1, 40, 6000)
         by["holes_around"][:] = np.where(by["hole_dist"] < 10, 0.2, 0.0)
         right = (by["hole_dist"] > 2) | (rng.random(6000) < 0.1)

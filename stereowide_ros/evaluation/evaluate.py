@@ -32,11 +32,11 @@ from ..model.network import InferenceConfig, arithmetic
 from ..model.readout import ReadoutConfig
 from ..model.sgm import REFINES, SgmConfig
 from ..model.trust import calibrated
+from ..model.sgbm import recommended_3way, run_sgbm, stereo_image_proc_defaults, tuned
 from ..pipeline.flags import flag
 from ..pipeline.params import PROFILE_NAMES, NodeParams
 from .colorize import colorize_disparity, error_image, save_png, side_by_side
 from .metrics import BAND_ROWS, evaluate_frame, interpolate_background, published_metrics
-from ..model.sgbm import recommended_3way, run_sgbm, stereo_image_proc_defaults, tuned
 
 log = logging.getLogger(__name__)
 NODE_READOUT = (

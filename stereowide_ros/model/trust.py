@@ -139,7 +139,8 @@ def second_opinion(
 
     sg = run_sgbm(gray, right_gray, recommended_3way(), max(1, int(max_disparity)))
     has = np.isfinite(sg)
-    diff = np.where(has, np.abs(np.where(has, sg, 0.0) - disparity), AGREE_CAP)
+    diff = np.abs(sg - disparity)  # NaN where SGBM has none
+    diff[~has] = AGREE_CAP
     return np.minimum(diff, AGREE_CAP).astype(np.float32), has.astype(np.float32)
 
 
